@@ -1,0 +1,35 @@
+# The two commands a new user needs. Each sets itself up from a fresh clone:
+#   make demo   create .venv if missing, install, run the main job
+#   make test   create .venv if missing, install .[test], run the test suite
+#
+# The install is redone only when pyproject.toml changes (stamp files in .venv).
+
+PYTHON ?= python3.11
+VENV   ?= .venv
+DATA   ?= ../shared/data
+BIN     = $(VENV)/bin
+# Ray listens on 127.0.0.1 only (this workplace's network is loopback-only).
+export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER = 0
+export HF_HUB_OFFLINE = 1
+export TRANSFORMERS_OFFLINE = 1
+
+.PHONY: demo test
+
+demo: $(VENV)/.installed
+	$(BIN)/trackref3d scene info $(DATA)/fox
+
+test: $(VENV)/.installed-test
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+$(VENV)/bin/python:
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (trackref3d needs Python 3.11; set PYTHON=...)"; exit 2; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(VENV)/bin/python
+	$(BIN)/python -m pip install --quiet --progress-bar off -e .
+	@touch $@
+
+$(VENV)/.installed-test: pyproject.toml | $(VENV)/bin/python
+	$(BIN)/python -m pip install --quiet --progress-bar off -e ".[test]"
+	@touch $@ $(VENV)/.installed

@@ -1,0 +1,148 @@
+"""The ``trackref3d`` command line.
+
+Errors caused by input (:class:`~trackref3d.errors.TrackRef3DError`) print one line on
+stderr and exit with code 2; ``--debug`` prints the traceback as well. Anything else is a
+bug: one line, exit code 1 (``--debug`` shows where).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from trackref3d import __version__
+from trackref3d.errors import TrackRef3DError
+
+app = typer.Typer(
+    name="trackref3d",
+    help="Track-then-label referring segmentation for 3D Gaussian Splatting scenes.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+scene_app = typer.Typer(help="Inspect captures (transforms.json, COLMAP, LLFF, 3DGS .ply).", no_args_is_help=True)
+app.add_typer(scene_app, name="scene")
+
+_state = {"debug": False}
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"trackref3d {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False,
+    version: Annotated[
+        Optional[bool], typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = None,
+) -> None:
+    _state["debug"] = debug
+
+
+def _fmt_vec(v) -> str:
+    return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
+
+
+@scene_app.command("info")
+def scene_info(
+    uri: Annotated[str, typer.Argument(help="Scene directory or file: local path, file:// or s3:// URI.")],
+    format: Annotated[
+        Optional[str], typer.Option("--format", "-f", help="Camera source: transforms, colmap, llff or ply.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+    check_images: Annotated[
+        bool, typer.Option("--check-images/--no-check-images", help="Read every image header.")
+    ] = True,
+) -> None:
+    """Summarise a capture: views, resolutions, camera models, Gaussians and warnings."""
+    from trackref3d.scene import load_scene
+    from trackref3d.scene.summary import summarize
+
+    summary = summarize(load_scene(uri, format=format), check_images=check_images)
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    _print_summary(summary)
+
+
+def _print_summary(s: dict) -> None:
+    t = Table(show_header=False, box=None, pad_edge=False)
+    t.add_column(style="bold cyan")
+    t.add_column()
+    t.add_row("scene", f"{escape(s['scene_id'])}  [dim]{escape(s['uri'])}[/dim]")
+    t.add_row("format", s["format"])
+    views = f"{s['views']}"
+    if s["views_with_images"] != s["views"]:
+        views += f" ({s['views_with_images']} with images)"
+    if s["views_with_masks"]:
+        views += f", {s['views_with_masks']} with masks"
+    t.add_row("views", views)
+    if s.get("unposed_cameras"):
+        t.add_row("unposed cameras", str(s["unposed_cameras"]))
+    t.add_row("resolution", ", ".join(f"{r['width']}x{r['height']} ({r['views']})" for r in s["resolutions"]) or "-")
+    t.add_row("camera model", ", ".join(f"{m} ({n})" for m, n in s["camera_models"].items()) or "-")
+    if "focal_px" in s:
+        fx, fy = s["focal_px"]["fx"], s["focal_px"]["fy"]
+        t.add_row("focal (px)", f"fx {fx[0]:.1f}-{fx[1]:.1f}, fy {fy[0]:.1f}-{fy[1]:.1f}")
+    cap = s.get("capture")
+    if cap and "look_at_point" in cap:
+        d = cap["distance_to_look_at"]
+        t.add_row("cameras look at", f"{_fmt_vec(cap['look_at_point'])} from {d[0]:.3g}-{d[1]:.3g} units")
+    g = s.get("gaussians")
+    if g and "count" in g:
+        t.add_row("gaussians", f"{g['count']:,}, SH degree {g['sh_degree']}")
+        t.add_row("bounds", f"{_fmt_vec(g['bounds_min'])} to {_fmt_vec(g['bounds_max'])}")
+        if "visible_in_some_view" in g:
+            t.add_row("visible", f"{g['visible_in_some_view']:.0%} of Gaussians in some view")
+    elif g:
+        t.add_row("gaussians", f"{escape(g['uri'])} (not loaded)")
+    else:
+        t.add_row("gaussians", "none")
+    out.print(t)
+    for w in s["warnings"]:
+        out.print(f"[yellow]warning:[/yellow] {escape(w)}", highlight=False)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: runs the typer app and turns errors into one line and an exit code.
+
+    Usage errors are click's (its message, exit code 2); input errors are ours (one line,
+    exit code 2); anything else is a bug (one line, exit code 1).
+    """
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args
+    try:
+        app(args=args, prog_name="trackref3d")
+    except TrackRef3DError as exc:
+        if debug:
+            traceback.print_exc()
+        err.print(f"[bold red]error:[/bold red] {escape(str(exc))}", highlight=False)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 - last resort: one line, not a traceback
+        if debug:
+            traceback.print_exc()
+        err.print(
+            f"[bold red]internal error:[/bold red] {type(exc).__name__}: {escape(str(exc))} "
+            "(rerun with --debug for the traceback)",
+            highlight=False,
+        )
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
