@@ -169,7 +169,11 @@ def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
         raise SceneFormatError(
             where, f"{len(rows)} Gaussians have a zero quaternion rot_0..3 (first: vertex {int(rows[0])})"
         )
-    quats = (quats / norms[:, None]).astype(np.float32)
+    # Normalise, but leave quaternions that are already unit to float32 precision untouched:
+    # re-normalising a unit float32 quaternion flips low bits, and write -> read must be exact.
+    renorm = np.abs(norms - 1.0) > 4e-7
+    quats = quats.copy()
+    quats[renorm] = (quats[renorm] / norms[renorm, None]).astype(np.float32)
 
     # channel-major f_rest (N, 3 * (K-1)) -> (N, K-1, 3)
     rest = rest.reshape(count, 3, per_channel).transpose(0, 2, 1)
