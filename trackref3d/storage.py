@@ -111,14 +111,17 @@ def _filesystem(uri: str) -> tuple[fsspec.AbstractFileSystem, str]:
             # Listings are re-read every time: atomic publish must see other writers' markers.
             "use_listings_cache": False,
             # Fail in seconds, not minutes, when the endpoint is down or wrong.
-            "retries": 2,
             "config_kwargs": {"connect_timeout": 5, "read_timeout": 30, "retries": {"max_attempts": 2}},
         }
         endpoint = s3_endpoint_url()
         if endpoint:
             options["endpoint_url"] = endpoint
         options.update({k: v for k, v in _config.items() if k != "s3_endpoint_url"})
+        # ``retries`` is an S3FileSystem attribute, not a constructor option: passed to the
+        # constructor it reaches aiobotocore's AioSession and every S3 call fails.
+        retries = options.pop("retries", 2)
         fs, path = fsspec.core.url_to_fs(uri, **options)
+        fs.retries = retries
     else:
         fs, path = fsspec.core.url_to_fs(uri)
     return fs, path
@@ -128,7 +131,11 @@ def _storage_error(uri: str, exc: BaseException) -> StorageError:
     """Translate a filesystem/S3 exception into a StorageError with a plain-language reason."""
     text = str(exc) or type(exc).__name__
     if isinstance(exc, FileNotFoundError):
-        if scheme(uri) == "s3" and "bucket" in text.lower():
+        # Judge by the server's answer, not the path: s3fs puts the bare path in the text of a
+        # missing key, and a missing key in "s3://my-bucket/..." is not a missing bucket.
+        cause = exc.__cause__
+        code = (getattr(cause, "response", None) or {}).get("Error", {}).get("Code")
+        if scheme(uri) == "s3" and (code == "NoSuchBucket" or "specified bucket does not exist" in text.lower()):
             return StorageError(uri, f"bucket does not exist ({text})")
         return StorageError(uri, "does not exist")
     if isinstance(exc, PermissionError):
@@ -383,7 +390,8 @@ def publish(destination: str, *, overwrite: bool = False, marker: dict | None = 
     staging_uri = join(parent(destination), f"{STAGING_PREFIX}{basename(destination)}-{uuid.uuid4().hex[:12]}")
     stage = Staging(uri=staging_uri, destination=destination)
     if scheme(destination) == "file":
-        os.makedirs(staging_uri, exist_ok=True)
+        # The local path, not the URI: os.makedirs("file:///x") would create "./file:/x".
+        os.makedirs(_filesystem(staging_uri)[1], exist_ok=True)
     try:
         yield stage
     except BaseException:
@@ -410,7 +418,10 @@ def _commit(stage: Staging, *, overwrite: bool, marker: dict | None) -> None:
     with _io(dest):
         if scheme(dest) == "file":
             if os.path.exists(dest_path):
-                trash = join(parent(dest), f"{STAGING_PREFIX}old-{basename(dest)}-{uuid.uuid4().hex[:12]}")
+                # A local path (dest may be a file:// URI, which os.replace would take as relative).
+                trash = os.path.join(
+                    os.path.dirname(dest_path), f"{STAGING_PREFIX}old-{basename(dest)}-{uuid.uuid4().hex[:12]}"
+                )
                 os.replace(dest_path, trash)
                 os.replace(stage_path, dest_path)
                 remove(trash, recursive=True)

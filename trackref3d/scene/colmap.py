@@ -298,11 +298,12 @@ class ColmapModel:
         """``(image name, posed Camera)`` per registered image, sorted by name (capture order
         for the usual numbered file names)."""
         out = []
+        where = colmap_file(self.directory, "images")
+        cameras_where = colmap_file(self.directory, "cameras")
         for img in sorted(self.images.values(), key=lambda im: im.name):
-            where = storage.join(self.directory, "images.bin|txt")
             if img.camera_id not in self.cameras:
                 raise SceneFormatError(where, f"image {img.image_id} ({img.name}) refers to camera {img.camera_id}, which cameras does not define")
-            cam = self.cameras[img.camera_id].to_camera(img.world_to_camera(where), where=storage.join(self.directory, "cameras"))
+            cam = self.cameras[img.camera_id].to_camera(img.world_to_camera(where), where=cameras_where)
             out.append((img.name, cam))
         return out
 
@@ -316,9 +317,16 @@ def _pick(directory: str, stem: str) -> tuple[str, bool] | None:
     return None
 
 
+def colmap_file(directory: str, stem: str) -> str:
+    """The ``stem.bin``/``stem.txt`` file of a model, for naming it in errors."""
+    found = _pick(directory, stem)
+    return found[0] if found else storage.join(directory, stem + ".bin|txt")
+
+
 def read_colmap_cameras(directory: str) -> dict[int, ColmapCamera]:
     found = _pick(directory, "cameras")
     if found is None:
+        storage.list_dir(directory)  # StorageError if the directory is missing or is a file
         raise SceneFormatError(directory, "COLMAP model has no cameras.bin or cameras.txt")
     uri, binary = found
     data = storage.read_bytes(uri)

@@ -193,7 +193,12 @@ def read_ply(uri: str) -> GaussianCloud:
 
 
 def ply_bytes(cloud: GaussianCloud) -> bytes:
-    """Encode as binary little-endian INRIA 3DGS ``.ply`` (float32, standard property order)."""
+    """Encode as binary little-endian INRIA 3DGS ``.ply`` (float32, standard property order).
+
+    Raises ValueError, before anything is written, for a cloud :func:`parse_ply` would reject:
+    inconsistent shapes (fields reassigned after construction), NaN/inf values or zero quaternions.
+    """
+    GaussianCloud(*cloud._tensors())  # re-checks the shapes
     n = len(cloud)
     k = cloud.sh.shape[1]
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
@@ -211,6 +216,19 @@ def ply_bytes(cloud: GaussianCloud) -> bytes:
         cloud.quats.detach().cpu().to(torch.float32).numpy(),
     ]
     body = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype="<f4")
+    bad = ~np.isfinite(body)
+    if bad.any():
+        rows, props = np.nonzero(bad)
+        raise ValueError(
+            f"cannot write a 3DGS .ply: {len(np.unique(rows))} Gaussians have NaN or infinite values "
+            f"(first: vertex {int(rows[0])}, '{names[int(props[0])]}')"
+        )
+    zero = np.linalg.norm(body[:, -4:].astype(np.float64), axis=1) < 1e-12
+    if zero.any():
+        raise ValueError(
+            f"cannot write a 3DGS .ply: {int(zero.sum())} Gaussians have a zero quaternion "
+            f"(first: vertex {int(np.nonzero(zero)[0][0])})"
+        )
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property float {name}" for name in names]
     header += ["end_header"]

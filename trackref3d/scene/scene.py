@@ -13,7 +13,7 @@ import numpy as np
 from trackref3d import storage
 from trackref3d.errors import FormatError, SceneFormatError, StorageError
 from trackref3d.scene.camera import Camera
-from trackref3d.scene.colmap import ColmapModel, read_colmap_cameras, read_colmap_images
+from trackref3d.scene.colmap import ColmapModel, colmap_file, read_colmap_cameras, read_colmap_images
 from trackref3d.scene.gaussians import GaussianCloud
 from trackref3d.scene.llff import read_llff
 from trackref3d.scene.ply import read_ply
@@ -281,7 +281,8 @@ def _load_colmap(scene: Scene, root: str, directory: str, missing_images: Missin
     cameras = read_colmap_cameras(directory)
     images = read_colmap_images(directory)
     if images is None:
-        scene.unposed_cameras = [c.to_camera(where=storage.join(directory, "cameras")) for c in cameras.values()]
+        where = colmap_file(directory, "cameras")
+        scene.unposed_cameras = [c.to_camera(where=where) for c in cameras.values()]
         scene.warnings.append(
             f"{storage.join(directory, '')} has cameras but no images.bin/images.txt: "
             f"{len(cameras)} camera(s) without poses, so the scene has no posed views"
