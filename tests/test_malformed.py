@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from trackref3d.errors import SceneFormatError, StorageError, TrackRef3DError
+from trackref3d.errors import ConfigError, SceneFormatError, StorageError, TrackRef3DError
 from trackref3d.scene import (
     GaussianCloud,
     load_scene,
@@ -553,7 +553,7 @@ def test_nonexistent_path(tmp_path: Path) -> None:
 
 
 def test_unknown_format(fox: Path) -> None:
-    fails(SceneFormatError, fox, "unknown format 'nerf'", "transforms", call=lambda: load_scene(str(fox), format="nerf"))
+    fails(ConfigError, fox, "unknown format 'nerf'", "transforms", call=lambda: load_scene(str(fox), format="nerf"))
 
 
 def test_format_colmap_without_model(fox: Path) -> None:
@@ -596,7 +596,13 @@ def _reshaped_cloud() -> GaussianCloud:
     return c
 
 
-@pytest.mark.parametrize("make", [_nan_cloud, _zero_quat_cloud, _reshaped_cloud], ids=["nan", "zero-quat", "bad-shape"])
+def _empty_cloud() -> GaussianCloud:
+    return _cloud().subset(torch.zeros(5, dtype=torch.bool))
+
+
+@pytest.mark.parametrize(
+    "make", [_nan_cloud, _zero_quat_cloud, _reshaped_cloud, _empty_cloud], ids=["nan", "zero-quat", "bad-shape", "empty"]
+)
 def test_write_ply_of_invalid_cloud_writes_nothing(tmp_path: Path, make) -> None:
     out = tmp_path / "out"
     out.mkdir()

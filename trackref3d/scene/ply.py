@@ -196,10 +196,13 @@ def ply_bytes(cloud: GaussianCloud) -> bytes:
     """Encode as binary little-endian INRIA 3DGS ``.ply`` (float32, standard property order).
 
     Raises ValueError, before anything is written, for a cloud :func:`parse_ply` would reject:
-    inconsistent shapes (fields reassigned after construction), NaN/inf values or zero quaternions.
+    no Gaussians, inconsistent shapes (fields reassigned after construction), NaN/inf values
+    or zero quaternions.
     """
     GaussianCloud(*cloud._tensors())  # re-checks the shapes
     n = len(cloud)
+    if n == 0:
+        raise ValueError("cannot write a 3DGS .ply with 0 Gaussians (readers reject it)")
     k = cloud.sh.shape[1]
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     names += [f"f_rest_{i}" for i in range(3 * (k - 1))]

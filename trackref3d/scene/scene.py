@@ -11,7 +11,7 @@ from typing import Literal
 import numpy as np
 
 from trackref3d import storage
-from trackref3d.errors import FormatError, SceneFormatError, StorageError
+from trackref3d.errors import ConfigError, FormatError, SceneFormatError, StorageError
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.colmap import ColmapModel, colmap_file, read_colmap_cameras, read_colmap_images
 from trackref3d.scene.gaussians import GaussianCloud
@@ -226,12 +226,13 @@ def load_scene(
     the load fail (``"error"``). A capture none of whose images exist always fails.
 
     Raises:
+        ConfigError: ``format`` is not one of FORMATS.
         SceneFormatError: the content is malformed, or no scene is recognised.
         StorageError: the URI cannot be read.
     """
     uri = storage.normalize(uri)
     if format is not None and format not in FORMATS:
-        raise SceneFormatError(uri, f"unknown format {format!r} (choose from {', '.join(FORMATS)})")
+        raise ConfigError(uri, f"unknown format {format!r} (choose from {', '.join(FORMATS)})")
     found = detect(uri)
     root = _scene_root(uri)
     cams = found.cameras if format is None else (None if format == "ply" else format)
