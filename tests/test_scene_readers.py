@@ -402,6 +402,21 @@ def test_llff_with_downscaled_images(tmp_path):
     assert not small.has_masks
 
 
+def test_llff_picks_images_factor_folder(tmp_path):
+    """No images/: the images_<factor>/ folder with one image per pose is used."""
+    src = DATA / "ethiopian_head"
+    shutil.copy(src / "poses_bounds.npy", tmp_path / "poses_bounds.npy")
+    names = sorted(p.stem for p in (src / "images").iterdir())
+    for folder, size, count in (("images_2", 250, 66), ("images_4", 125, 66), ("images_1", 500, 3)):
+        (tmp_path / folder).mkdir()
+        for stem in names[:count]:
+            storage.write_image(str(tmp_path / folder / f"{stem}.png"), np.zeros((size, size, 3), np.uint8))
+    scene = load_scene(tmp_path)
+    assert Path(scene.views[0].image_uri).parent.name == "images_2"
+    assert scene.views[0].camera.width == 250
+    assert scene.views[0].camera.fx == pytest.approx(942.9468300816939 / 2)
+
+
 def test_rotation_quaternion_round_trip():
     rng = _rng(1)
     for _ in range(100):

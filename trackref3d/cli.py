@@ -7,14 +7,17 @@ bug: one line, exit code 1 (``--debug`` shows where).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import traceback
+from collections.abc import Callable, Iterator
 from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from trackref3d import __version__
@@ -51,6 +54,24 @@ def _main(
     _state["debug"] = debug
 
 
+@contextlib.contextmanager
+def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
+    """A transient progress bar on stderr, shown only on a terminal (never in pipes or logs)."""
+    if not err.is_terminal:
+        yield lambda done, total: None
+        return
+    with Progress(
+        TextColumn(f"[cyan]{label}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        console=err, transient=True,
+    ) as bar:  # fmt: skip
+        task = bar.add_task(label, total=None)
+
+        def advance(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield advance
+
+
 def _fmt_vec(v) -> str:
     return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
 
@@ -70,7 +91,9 @@ def scene_info(
     from trackref3d.scene import load_scene
     from trackref3d.scene.summary import summarize
 
-    summary = summarize(load_scene(uri, format=format), check_images=check_images)
+    scene = load_scene(uri, format=format)
+    with _progress("checking images") as advance:
+        summary = summarize(scene, check_images=check_images, progress=advance)
     if as_json:
         print(json.dumps(summary, indent=2))
         return

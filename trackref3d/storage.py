@@ -290,34 +290,51 @@ def write_parquet(uri: str, table) -> None:
 
 
 def read_image_size(uri: str) -> tuple[int, int]:
-    """``(width, height)`` from the image header, without decoding the pixels."""
+    """``(width, height)`` from the image header. Only the first blocks of the file are
+    fetched (the header), so this is cheap on S3 too."""
     from PIL import Image, UnidentifiedImageError
 
-    data = read_bytes(uri)
-    try:
-        with Image.open(io.BytesIO(data)) as img:
-            return int(img.width), int(img.height)
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise FormatError(uri, f"not a readable image ({exc})") from exc
+    fs, path = _filesystem(uri)
+    with _io(uri):
+        if fs.isdir(path):
+            raise StorageError(uri, "is a directory, expected a file")
+        with fs.open(path, "rb", block_size=1 << 16) as fh:
+            try:
+                with Image.open(fh) as img:
+                    return int(img.width), int(img.height)
+            except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+                raise FormatError(uri, f"not a readable image ({exc})") from exc
 
 
-def read_image(uri: str) -> np.ndarray:
-    """Decode an image fully. RGB(A) images give ``uint8 (H, W, 3|4)``, greyscale ``(H, W)``
-    (``uint8``, or ``uint16`` for 16-bit PNGs). A truncated or corrupt file raises FormatError."""
+def read_image(uri: str, mode: str | None = None) -> np.ndarray:
+    """Decode an image fully; a truncated or corrupt file raises FormatError.
+
+    ``mode=None`` keeps the stored layout: RGB ``uint8 (H, W, 3)``, RGBA ``(H, W, 4)``,
+    greyscale ``uint8 (H, W)``, 16-bit PNG ``uint16 (H, W)``, palette images as their
+    ``uint8`` indices (label maps). ``mode="RGB"`` converts anything to ``uint8 (H, W, 3)``.
+    """
     from PIL import Image, UnidentifiedImageError
 
     data = read_bytes(uri)
     try:
         with Image.open(io.BytesIO(data)) as img:
             img.load()  # forces the full decode: truncated JPEGs fail here, not later
-            if img.mode in ("I;16", "I;16B", "I;16L", "I"):
-                return np.asarray(img, dtype=np.uint16 if img.mode.startswith("I;16") else np.int32)
-            if img.mode in ("1", "L", "P"):
-                return np.asarray(img.convert("L") if img.mode != "P" else img.convert("RGB"))
-            if img.mode == "RGBA":
+            if mode == "RGB":
+                if img.mode.startswith("I"):
+                    raise FormatError(uri, f"is a {img.mode} (integer) image, not a colour image")
+                return np.asarray(img.convert("RGB"))
+            if mode is not None:
+                raise ValueError(f"read_image: mode must be None or 'RGB', got {mode!r}")
+            if img.mode.startswith("I;16"):
+                return np.asarray(img, dtype=np.uint16)
+            if img.mode in ("I", "F"):
                 return np.asarray(img)
+            if img.mode in ("L", "P", "RGB", "RGBA"):
+                return np.asarray(img)
+            if img.mode == "1":
+                return np.asarray(img.convert("L"))
             return np.asarray(img.convert("RGB"))
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise FormatError(uri, f"corrupt or unreadable image ({exc})") from exc
 
 
@@ -431,9 +448,9 @@ def _commit(stage: Staging, *, overwrite: bool, marker: dict | None) -> None:
         else:
             if fs.exists(dest_path):
                 fs.rm(dest_path, recursive=True)
-            staged = [p for p in fs.find(stage_path)]
+            staged = fs.find(stage_path)
             for src in staged:
-                rel = posixpath.relpath(src, stage_path)
-                fs.copy(src, posixpath.join(dest_path, rel))
-            fs.rm(stage_path, recursive=True) if staged else None
+                fs.copy(src, posixpath.join(dest_path, posixpath.relpath(src, stage_path)))
+            if staged:
+                fs.rm(stage_path, recursive=True)
     write_json(join(dest, SUCCESS_MARKER), marker or {})

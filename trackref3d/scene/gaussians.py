@@ -9,14 +9,16 @@ import torch
 
 #: Zeroth-order real spherical harmonic, Y_0^0 = 1 / (2 sqrt(pi)); colour = 0.5 + C0 * sh_dc.
 SH_C0 = 0.28209479177387814
+#: 3DGS (and gsplat's renderers) use spherical harmonics up to degree 3: 16 coefficients.
+MAX_SH_DEGREE = 3
 
 
 def sh_degree_from_coefficients(n_coeffs: int) -> int:
     """Degree ``d`` with ``(d + 1)^2 == n_coeffs``; raises ValueError for other counts."""
-    for d in range(0, 5):
+    for d in range(0, MAX_SH_DEGREE + 1):
         if (d + 1) ** 2 == n_coeffs:
             return d
-    raise ValueError(f"{n_coeffs} SH coefficients per channel is not (d+1)^2 for any degree 0-4")
+    raise ValueError(f"{n_coeffs} SH coefficients per channel is not (d+1)^2 for any degree 0-{MAX_SH_DEGREE}")
 
 
 @dataclass

@@ -32,8 +32,22 @@ def list_images(directory: str) -> list[str]:
     return [n for n in storage.list_dir(directory) if n.lower().endswith(IMAGE_SUFFIXES) and not n.startswith(".")]
 
 
-def read_llff(root: str, *, images_dir: str = "images") -> tuple[list[FrameRecord], list[str]]:
-    """Parse ``root/poses_bounds.npy`` and pair it with ``root/images_dir``."""
+def _pick_images_dir(root: str, n_poses: int) -> str:
+    """``images`` if present, else the highest-resolution ``images_<factor>`` folder holding
+    one image per pose (LLFF ships downsampled copies as images_4, images_8, ...)."""
+    names = storage.list_dir(root)
+    if "images" in names:
+        return "images"
+    factors = sorted(int(n[7:]) for n in names if n.startswith("images_") and n[7:].isdigit())
+    for f in factors:
+        if len(list_images(storage.join(root, f"images_{f}"))) == n_poses:
+            return f"images_{f}"
+    return "images"
+
+
+def read_llff(root: str, *, images_dir: str | None = None) -> tuple[list[FrameRecord], list[str]]:
+    """Parse ``root/poses_bounds.npy`` and pair it with ``root/images_dir`` (default:
+    ``images/``, else an ``images_<factor>/`` folder with one image per pose)."""
     uri = storage.join(root, "poses_bounds.npy")
     try:
         arr = np.load(io.BytesIO(storage.read_bytes(uri)), allow_pickle=False)
@@ -45,6 +59,7 @@ def read_llff(root: str, *, images_dir: str = "images") -> tuple[list[FrameRecor
         raise SceneFormatError(uri, "holds no poses")
     if not np.all(np.isfinite(arr)):
         raise SceneFormatError(uri, "contains NaN or infinite values")
+    images_dir = images_dir or _pick_images_dir(root, arr.shape[0])
     image_root = storage.join(root, images_dir)
     if not storage.is_dir(image_root):
         raise SceneFormatError(uri, f"no '{images_dir}/' folder beside it")

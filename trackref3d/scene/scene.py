@@ -91,14 +91,9 @@ class Scene:
         if v.image_uri is None:
             raise SceneFormatError(f"{self.uri} (view {v.view_id})", "the view's image file does not exist")
         try:
-            img = storage.read_image(v.image_uri)
-        except FormatError as exc:
+            img = storage.read_image(v.image_uri, mode="RGB")
+        except (FormatError, StorageError) as exc:
             raise SceneFormatError(v.image_uri, exc.problem) from exc
-        except StorageError as exc:
-            raise SceneFormatError(v.image_uri, exc.problem) from exc
-        if img.ndim == 2:
-            img = np.repeat(img[:, :, None], 3, axis=2)
-        img = img[:, :, :3]
         if img.shape[:2] != (v.camera.height, v.camera.width):
             raise SceneFormatError(
                 v.image_uri,
@@ -107,7 +102,10 @@ class Scene:
         return img
 
     def load_mask(self, view: View | str | int) -> np.ndarray | None:
-        """(H, W) bool foreground mask of a view (pixels > 127), or None if the view has none."""
+        """(H, W) bool foreground mask of a view, or None if the view has none.
+
+        0/1 masks (and palette masks with index 1) are foreground where non-zero; 8-bit masks
+        where > 127, which also absorbs JPEG noise around 0 and 255."""
         v = self._resolve(view)
         if v.mask_uri is None:
             return None
@@ -121,7 +119,9 @@ class Scene:
             raise SceneFormatError(
                 v.mask_uri, f"mask is {m.shape[1]}x{m.shape[0]} but its camera says {v.camera.width}x{v.camera.height}"
             )
-        return m > 127
+        if m.dtype == np.uint8 and m.max() > 1:
+            return m > 127
+        return m > 0
 
     def content_hash(self) -> str:
         """SHA-256 over cameras, image and mask bytes, and the Gaussians: equal content, equal
@@ -299,11 +299,29 @@ def _load_colmap(scene: Scene, root: str, directory: str, missing_images: Missin
     scene.views = _finish_views(records, directory, missing_images, scene.warnings)
 
 
+class _DirectoryIndex:
+    """Answers "does this file exist?" from one listing per directory: one request per folder
+    instead of one per image, which matters on S3."""
+
+    def __init__(self) -> None:
+        self._names: dict[str, set[str]] = {}
+
+    def exists(self, uri: str) -> bool:
+        directory = storage.parent(uri)
+        if directory not in self._names:
+            try:
+                self._names[directory] = set(storage.list_dir(directory))
+            except StorageError:
+                self._names[directory] = set()
+        return storage.basename(uri) in self._names[directory]
+
+
 def _finish_views(records: list[FrameRecord], source: str, policy: MissingImages, warnings: list[str]) -> list[View]:
     views: list[View] = []
     missing: list[str] = []
+    index = _DirectoryIndex()
     for i, rec in enumerate(records):
-        exists = storage.is_file(rec.image_uri)
+        exists = index.exists(rec.image_uri)
         if not exists:
             missing.append(rec.image_uri)
             if policy == "error":
@@ -318,7 +336,7 @@ def _finish_views(records: list[FrameRecord], source: str, policy: MissingImages
                 raise SceneFormatError(rec.image_uri, exc.problem) from exc
             cam = rec.camera_for_size(w, h)
         mask = rec.mask_uri
-        if mask is not None and not storage.is_file(mask):
+        if mask is not None and not index.exists(mask):
             warnings.append(f"mask of view {rec.view_id} does not exist: {mask}")
             mask = None
         if exists or policy == "warn":

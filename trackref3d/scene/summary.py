@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 
 import numpy as np
 
@@ -28,11 +29,14 @@ def look_at_point(centers: np.ndarray, forwards: np.ndarray) -> np.ndarray | Non
     return np.linalg.solve(a, b)
 
 
-def summarize(scene: Scene, *, check_images: bool = True) -> dict:
+def summarize(
+    scene: Scene, *, check_images: bool = True, progress: Callable[[int, int], None] | None = None
+) -> dict:
     """Views, resolutions, camera models, masks, capture geometry, Gaussians and warnings.
 
     With ``check_images`` every image header is read: an unreadable image raises
     SceneFormatError, a size that disagrees with its camera becomes a warning.
+    ``progress(done, total)`` is called after each image header.
     """
     warnings = list(scene.warnings)
     views = scene.views
@@ -74,7 +78,9 @@ def summarize(scene: Scene, *, check_images: bool = True) -> dict:
         out["capture"] = geo
 
     if check_images:
-        for v in views:
+        for done, v in enumerate(views, start=1):
+            if progress is not None:
+                progress(done, len(views))
             if v.image_uri is None:
                 continue
             try:
