@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from test_scene_readers import DATA
+from sample_data import DATA, copy_sample
 
 CLI = Path(sys.executable).with_name("trackref3d")
 
@@ -68,9 +68,7 @@ def test_text_output_is_readable():
 
 
 def test_missing_images_are_warnings(tmp_path):
-    import shutil
-
-    shutil.copytree(DATA / "fox", tmp_path / "fox")
+    copy_sample("fox", tmp_path / "fox")
     for name in ("0001.jpg", "0002.jpg"):
         (tmp_path / "fox" / "images" / name).unlink()
     r = run("scene", "info", str(tmp_path / "fox"), "--json")

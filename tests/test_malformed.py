@@ -38,30 +38,12 @@ from trackref3d.scene import (
 )
 from trackref3d.scene.summary import summarize
 
-DATA = Path(os.environ.get("TRACKREF3D_TEST_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+from sample_data import copy_sample, sample
+
 TRACKREF3D = Path(sys.executable).with_name("trackref3d")
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def sample(name: str) -> Path:
-    src = DATA / name
-    if not src.is_dir():
-        pytest.fail(f"sample data set {src} is missing (set TRACKREF3D_TEST_DATA to the shared/data folder)")
-    return src
-
-
-def copy_sample(name: str, dst: Path) -> Path:
-    """A writable copy of ``shared/data/<name>`` (the originals are read-only, and copytree
-    would copy that mode onto the directories)."""
-    src = sample(name)
-    for dirpath, _, files in os.walk(src):
-        target = dst / Path(dirpath).relative_to(src)
-        target.mkdir(parents=True, exist_ok=True)
-        for f in files:
-            shutil.copyfile(Path(dirpath) / f, target / f)
-    return dst
 
 
 @pytest.fixture

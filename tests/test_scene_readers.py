@@ -31,10 +31,10 @@ from trackref3d.scene import (
 from trackref3d.scene.camera import quat_to_rotmat, rotmat_to_quat
 from trackref3d.scene.summary import look_at_point
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-if not DATA.is_dir():  # CI clones next to shared/ as ../shared
-    DATA = Path("../shared/data").resolve()
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not present")
+from sample_data import DATA, copy_sample, sample
+
+for _name in ("fox", "ethiopian_head", "plush_dog"):
+    sample(_name)  # fail at collection, loudly, if the shared captures are missing
 
 
 def _rng(seed=0):
@@ -305,8 +305,17 @@ def _random_cameras(n: int, models=("PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENC
         fy = f if model in ("SIMPLE_RADIAL", "RADIAL") else float(rng.uniform(200, 900))
         n_dist = {"PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4, "FULL_OPENCV": 8, "OPENCV_FISHEYE": 4}[model]
         cams.append(
-            Camera(f, fy, rng.uniform(100, 300), rng.uniform(100, 300), 640, 480, w2c, model,
-                   tuple(rng.normal(scale=0.01, size=n_dist)))  # fmt: skip
+            Camera(
+                f,
+                fy,
+                rng.uniform(100, 300),
+                rng.uniform(100, 300),
+                640,
+                480,
+                w2c,
+                model,
+                tuple(rng.normal(scale=0.01, size=n_dist)),
+            )  # fmt: skip
         )
     return cams
 
@@ -359,7 +368,7 @@ def test_colmap_simple_pinhole_becomes_pinhole(tmp_path):
 
 def test_transforms_round_trip_and_per_frame_intrinsics(tmp_path):
     cams = _random_cameras(5, models=("PINHOLE", "OPENCV", "OPENCV_FISHEYE"))
-    for i, c in enumerate(cams):
+    for i in range(len(cams)):
         storage.write_image(str(tmp_path / "images" / f"f{i}.png"), np.zeros((480, 640, 3), np.uint8))
     write_transforms(str(tmp_path / "transforms.json"), [(f"images/f{i}.png", c) for i, c in enumerate(cams)])
     scene = load_scene(tmp_path)
@@ -390,7 +399,7 @@ def test_transforms_nerf_synthetic_variant(tmp_path):
 
 def test_llff_with_downscaled_images(tmp_path):
     src = DATA / "ethiopian_head"
-    shutil.copy(src / "poses_bounds.npy", tmp_path / "poses_bounds.npy")
+    shutil.copyfile(src / "poses_bounds.npy", tmp_path / "poses_bounds.npy")
     (tmp_path / "images").mkdir()
     for p in sorted((src / "images").iterdir()):
         storage.write_image(str(tmp_path / "images" / (p.stem + ".png")), np.zeros((125, 125, 3), np.uint8))
@@ -405,7 +414,7 @@ def test_llff_with_downscaled_images(tmp_path):
 def test_llff_picks_images_factor_folder(tmp_path):
     """No images/: the images_<factor>/ folder with one image per pose is used."""
     src = DATA / "ethiopian_head"
-    shutil.copy(src / "poses_bounds.npy", tmp_path / "poses_bounds.npy")
+    shutil.copyfile(src / "poses_bounds.npy", tmp_path / "poses_bounds.npy")
     names = sorted(p.stem for p in (src / "images").iterdir())
     for folder, size, count in (("images_2", 250, 66), ("images_4", 125, 66), ("images_1", 500, 3)):
         (tmp_path / folder).mkdir()
@@ -446,7 +455,7 @@ def test_single_ply_file_is_a_scene():
 
 
 def test_format_override(tmp_path):
-    shutil.copytree(DATA / "plush_dog", tmp_path / "dog")
+    copy_sample("plush_dog", tmp_path / "dog")
     scene = load_scene(tmp_path / "dog", format="ply")
     assert scene.source_format == "ply" and scene.unposed_cameras == []
 
@@ -454,8 +463,8 @@ def test_format_override(tmp_path):
 def test_content_hash_depends_on_content_not_location(tmp_path):
     a = tmp_path / "a"
     b = tmp_path / "b"
-    shutil.copytree(DATA / "fox", a)
-    shutil.copytree(DATA / "fox", b)
+    copy_sample("fox", a)
+    copy_sample("fox", b)
     ha, hb = load_scene(a).content_hash(), load_scene(b).content_hash()
     assert ha == hb
     img = b / "images" / "0001.jpg"

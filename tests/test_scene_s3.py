@@ -14,7 +14,7 @@ from trackref3d import StorageError, storage
 from trackref3d.scene import load_scene
 from trackref3d.scene.summary import summarize
 
-from test_scene_readers import DATA
+from sample_data import DATA
 
 pytestmark = pytest.mark.s3
 
@@ -55,6 +55,8 @@ def test_missing_bucket_is_a_storage_error(s3_server):
     with pytest.raises(StorageError, match="s3://no-such-bucket-trackref3d/scene"):
         load_scene("s3://no-such-bucket-trackref3d/scene")
     cli = Path(sys.executable).with_name("trackref3d")
-    r = subprocess.run([str(cli), "scene", "info", "s3://no-such-bucket-trackref3d/scene"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [str(cli), "scene", "info", "s3://no-such-bucket-trackref3d/scene"], capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no-such-bucket-trackref3d" in r.stderr
     assert "Traceback" not in r.stderr

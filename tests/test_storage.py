@@ -534,9 +534,9 @@ def _crash_mid_move(monkeypatch, root):
         real_replace = os.replace
 
         def replace(src, dst, *a, **kw):
-            if os.path.basename(str(src)).startswith(storage.STAGING_PREFIX) and not os.path.basename(
-                str(src)
-            ).startswith(storage.STAGING_PREFIX + "old-"):
+            if os.path.basename(str(src)).startswith(storage.STAGING_PREFIX) and not os.path.basename(str(src)).startswith(
+                storage.STAGING_PREFIX + "old-"
+            ):
                 raise SimulatedCrash(f"crash moving {src}")
             return real_replace(src, dst, *a, **kw)
 

@@ -83,9 +83,7 @@ def scene_info(
         Optional[str], typer.Option("--format", "-f", help="Camera source: transforms, colmap, llff or ply.")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
-    check_images: Annotated[
-        bool, typer.Option("--check-images/--no-check-images", help="Read every image header.")
-    ] = True,
+    check_images: Annotated[bool, typer.Option("--check-images/--no-check-images", help="Read every image header.")] = True,
 ) -> None:
     """Summarise a capture: views, resolutions, camera models, Gaussians and warnings."""
     from trackref3d.scene import load_scene

@@ -87,9 +87,7 @@ def join(base: str, *parts: str) -> str:
 
 
 def basename(uri: str) -> str:
-    return posixpath.basename(str(uri).rstrip("/")) if "://" in str(uri) else os.path.basename(
-        os.path.normpath(str(uri))
-    )
+    return posixpath.basename(str(uri).rstrip("/")) if "://" in str(uri) else os.path.basename(os.path.normpath(str(uri)))
 
 
 def parent(uri: str) -> str:
@@ -103,9 +101,7 @@ def parent(uri: str) -> str:
 def _filesystem(uri: str) -> tuple[fsspec.AbstractFileSystem, str]:
     sch = scheme(uri)
     if sch not in SUPPORTED_SCHEMES:
-        raise StorageError(
-            uri, f"unknown storage scheme '{sch}://' (supported: local paths, file://, s3://)"
-        )
+        raise StorageError(uri, f"unknown storage scheme '{sch}://' (supported: local paths, file://, s3://)")
     if sch == "s3":
         options: dict[str, Any] = {
             # Listings are re-read every time: atomic publish must see other writers' markers.
@@ -436,9 +432,7 @@ def _commit(stage: Staging, *, overwrite: bool, marker: dict | None) -> None:
         if scheme(dest) == "file":
             if os.path.exists(dest_path):
                 # A local path (dest may be a file:// URI, which os.replace would take as relative).
-                trash = os.path.join(
-                    os.path.dirname(dest_path), f"{STAGING_PREFIX}old-{basename(dest)}-{uuid.uuid4().hex[:12]}"
-                )
+                trash = os.path.join(os.path.dirname(dest_path), f"{STAGING_PREFIX}old-{basename(dest)}-{uuid.uuid4().hex[:12]}")
                 os.replace(dest_path, trash)
                 os.replace(stage_path, dest_path)
                 remove(trash, recursive=True)

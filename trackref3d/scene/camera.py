@@ -50,9 +50,7 @@ def check_rigid(matrix: np.ndarray, where: str, what: str = "pose") -> np.ndarra
     r = m[:3, :3]
     err = float(np.abs(r.T @ r - np.eye(3)).max())
     if err > RIGID_TOLERANCE:
-        raise SceneFormatError(
-            where, f"{what} is not rigid: rotation is not orthonormal (max |R^T R - I| = {err:.3g})"
-        )
+        raise SceneFormatError(where, f"{what} is not rigid: rotation is not orthonormal (max |R^T R - I| = {err:.3g})")
     det = float(np.linalg.det(r))
     if det < 0:
         raise SceneFormatError(where, f"{what} is a reflection (det R = {det:.3g}), not a rotation")

@@ -254,9 +254,7 @@ def parse_images_txt(data: bytes, where: str) -> dict[int, ColmapImage]:
             continue
         parts = line.split()
         if len(parts) < 10:
-            raise SceneFormatError(
-                where, f"line {lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'"
-            )
+            raise SceneFormatError(where, f"line {lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
         image_id, cam_id = _numbers([parts[0], parts[8]], where, lineno, int)
         q = _numbers(parts[1:5], where, lineno)
         t = _numbers(parts[5:8], where, lineno)
@@ -302,7 +300,9 @@ class ColmapModel:
         cameras_where = colmap_file(self.directory, "cameras")
         for img in sorted(self.images.values(), key=lambda im: im.name):
             if img.camera_id not in self.cameras:
-                raise SceneFormatError(where, f"image {img.image_id} ({img.name}) refers to camera {img.camera_id}, which cameras does not define")
+                raise SceneFormatError(
+                    where, f"image {img.image_id} ({img.name}) refers to camera {img.camera_id}, which cameras does not define"
+                )
             cam = self.cameras[img.camera_id].to_camera(img.world_to_camera(where), where=cameras_where)
             out.append((img.name, cam))
         return out
@@ -398,7 +398,11 @@ def write_colmap_model(directory: str, views: list[tuple[str, Camera]], *, binar
     else:
         ct = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
         ct += [f"{cid} {model} {w} {h} " + " ".join(repr(p) for p in params) for cid, model, w, h, params in cameras]
-        it = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+        it = [
+            "# Image list with two lines of data per image:",
+            "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+            "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        ]
         for iid, q, t, cid, name in images:
             it.append(f"{iid} " + " ".join(repr(float(v)) for v in (*q, *t)) + f" {cid} {name}")
             it.append("")

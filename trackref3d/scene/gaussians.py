@@ -119,8 +119,7 @@ class GaussianCloud:
     def equal(self, other: GaussianCloud) -> bool:
         """Bitwise equality of every tensor."""
         return all(
-            a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
-            for a, b in zip(self._tensors(), other._tensors())
+            a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b) for a, b in zip(self._tensors(), other._tensors())
         )
 
     def content_hash(self) -> str:

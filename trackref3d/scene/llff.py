@@ -90,7 +90,8 @@ def read_llff(root: str, *, images_dir: str | None = None) -> tuple[list[FrameRe
         sx, sy = img_w / w, img_h / h
         if abs(sx - sy) > 1e-3 * max(sx, sy):
             raise SceneFormatError(
-                first, f"image is {img_w}x{img_h} but row {i} says {w:g}x{h:g}: aspect ratios differ, so it is no resize of the posed image"
+                first,
+                f"image is {img_w}x{img_h} but row {i} says {w:g}x{h:g}: aspect ratios differ, so it is no resize of the posed image",
             )
         down, right, back, centre = pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3]
         c2w = np.eye(4)
@@ -104,5 +105,7 @@ def read_llff(root: str, *, images_dir: str | None = None) -> tuple[list[FrameRe
         )
     if masks and len(masks) != len(names):
         missing = [r.view_id for r in records if r.mask_uri is None]
-        warnings.append(f"masks/ has {len(masks)} masks for {len(names)} images (no mask for {', '.join(missing[:5])}{'...' if len(missing) > 5 else ''})")
+        warnings.append(
+            f"masks/ has {len(masks)} masks for {len(names)} images (no mask for {', '.join(missing[:5])}{'...' if len(missing) > 5 else ''})"
+        )
     return records, warnings

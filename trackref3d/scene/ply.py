@@ -87,9 +87,7 @@ def _required_properties(names: list[str], where: str) -> tuple[int, list[str]]:
     present = set(names)
     missing = [n for n in base if n not in present]
     if missing:
-        raise SceneFormatError(
-            where, f"not a 3D Gaussian Splatting PLY: missing vertex properties {', '.join(missing)}"
-        )
+        raise SceneFormatError(where, f"not a 3D Gaussian Splatting PLY: missing vertex properties {', '.join(missing)}")
     rest = sorted((n for n in names if n.startswith("f_rest_")), key=lambda n: int(n[7:]) if n[7:].isdigit() else -1)
     for i, n in enumerate(rest):
         if n != f"f_rest_{i}":
@@ -125,7 +123,9 @@ def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
         text = data[body:].decode("ascii", errors="replace").split()
         need = count * len(props)
         if len(text) < need:
-            raise SceneFormatError(where, f"truncated: {count} vertices x {len(props)} values need {need} numbers, found {len(text)}")
+            raise SceneFormatError(
+                where, f"truncated: {count} vertices x {len(props)} values need {need} numbers, found {len(text)}"
+            )
         try:
             values = np.asarray(text[:need], dtype=np.float64).reshape(count, len(props))
         except ValueError as exc:
@@ -166,9 +166,7 @@ def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
     zero = norms < 1e-12
     if zero.any():
         rows = np.nonzero(zero)[0]
-        raise SceneFormatError(
-            where, f"{len(rows)} Gaussians have a zero quaternion rot_0..3 (first: vertex {int(rows[0])})"
-        )
+        raise SceneFormatError(where, f"{len(rows)} Gaussians have a zero quaternion rot_0..3 (first: vertex {int(rows[0])})")
     # Normalise, but leave quaternions that are already unit to float32 precision untouched:
     # re-normalising a unit float32 quaternion flips low bits, and write -> read must be exact.
     renorm = np.abs(norms - 1.0) > 4e-7

@@ -295,7 +295,9 @@ def _load_colmap(scene: Scene, root: str, directory: str, missing_images: Missin
     named = model.views()
     for view_id, (name, cam) in zip(view_ids([name for name, _ in named]), named):
         mask = storage.join(root, "masks", posixpath.splitext(name)[0] + ".png")
-        records.append(FrameRecord(view_id, cam, storage.join(image_dir, *name.split("/")), mask if storage.exists(mask) else None))
+        records.append(
+            FrameRecord(view_id, cam, storage.join(image_dir, *name.split("/")), mask if storage.exists(mask) else None)
+        )
     scene.views = _finish_views(records, directory, missing_images, scene.warnings)
 
 

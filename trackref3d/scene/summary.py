@@ -29,9 +29,7 @@ def look_at_point(centers: np.ndarray, forwards: np.ndarray) -> np.ndarray | Non
     return np.linalg.solve(a, b)
 
 
-def summarize(
-    scene: Scene, *, check_images: bool = True, progress: Callable[[int, int], None] | None = None
-) -> dict:
+def summarize(scene: Scene, *, check_images: bool = True, progress: Callable[[int, int], None] | None = None) -> dict:
     """Views, resolutions, camera models, masks, capture geometry, Gaussians and warnings.
 
     With ``check_images`` every image header is read: an unreadable image raises
@@ -88,9 +86,7 @@ def summarize(
             except FormatError as exc:
                 raise SceneFormatError(v.image_uri, exc.problem) from exc
             if (w, h) != (v.camera.width, v.camera.height):
-                warnings.append(
-                    f"view {v.view_id}: image is {w}x{h} but its camera says {v.camera.width}x{v.camera.height}"
-                )
+                warnings.append(f"view {v.view_id}: image is {w}x{h} but its camera says {v.camera.width}x{v.camera.height}")
 
     g = scene.gaussians
     if g is not None:
