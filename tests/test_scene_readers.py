@@ -449,6 +449,19 @@ def test_inria_output_layout_picks_latest_iteration(tmp_path):
     assert scene.gaussians.equal(_random_cloud(10, 0, 2))
 
 
+def test_point_cloud_ply_beside_transforms_is_not_taken_for_gaussians(tmp_path):
+    """nerfstudio captures carry sparse_pc.ply (x y z + colours): not a 3DGS model."""
+    copy_sample("fox", tmp_path / "fox")
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+    header += "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    (tmp_path / "fox" / "sparse_pc.ply").write_bytes(header.encode() + bytes(2 * 15))
+    scene = load_scene(tmp_path / "fox")
+    assert scene.gaussians is None and scene.gaussians_uri is None and len(scene.views) == 50
+    # a 3DGS model under any single .ply name is found
+    write_ply(tmp_path / "fox" / "sparse_pc.ply", _random_cloud(4, 1))
+    assert load_scene(tmp_path / "fox").gaussians.equal(_random_cloud(4, 1))
+
+
 def test_single_ply_file_is_a_scene():
     scene = load_scene(DATA / "plush_dog" / "gaussians.ply")
     assert scene.source_format == "ply" and len(scene.gaussians) == 15105 and scene.views == []

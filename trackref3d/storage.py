@@ -210,6 +210,15 @@ def read_bytes(uri: str) -> bytes:
         return fs.cat_file(path)
 
 
+def read_head(uri: str, nbytes: int) -> bytes:
+    """The first ``nbytes`` of a file (fewer if it is shorter): one ranged read on S3."""
+    fs, path = _filesystem(uri)
+    with _io(uri):
+        if fs.isdir(path):
+            raise StorageError(uri, "is a directory, expected a file")
+        return fs.cat_file(path, start=0, end=nbytes)
+
+
 def write_bytes(uri: str, data: bytes) -> None:
     """Write a whole object. Local files are written to a temporary name and renamed, so a
     reader sees either the old or the new content, never a partial file."""

@@ -185,6 +185,19 @@ def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
     )
 
 
+def is_gaussian_ply(uri: str) -> bool:
+    """Whether a ``.ply`` declares any 3DGS-specific property (``f_dc_*``, ``opacity``,
+    ``scale_*``, ``rot_*``), from its header alone. False for plain point clouds (x y z plus
+    colours or normals, e.g. nerfstudio's ``sparse_pc.ply``); a file that claims some 3DGS
+    properties but is malformed is True, so that reading it reports the problem."""
+    head = storage.read_head(uri, _MAX_HEADER_BYTES)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return False
+    props = {line.split()[-1] for line in head[:end].decode("ascii", "replace").splitlines() if line.startswith("property")}
+    return any(p in props for p in ("f_dc_0", "opacity", "scale_0", "rot_0"))
+
+
 def read_ply(uri: str) -> GaussianCloud:
     """Read an INRIA 3DGS ``.ply`` from any storage URI."""
     return parse_ply(storage.read_bytes(uri), where=str(uri))

@@ -16,7 +16,7 @@ from trackref3d.scene.camera import Camera
 from trackref3d.scene.colmap import ColmapModel, colmap_file, read_colmap_cameras, read_colmap_images
 from trackref3d.scene.gaussians import GaussianCloud
 from trackref3d.scene.llff import read_llff
-from trackref3d.scene.ply import read_ply
+from trackref3d.scene.ply import is_gaussian_ply, read_ply
 from trackref3d.scene.transforms import FrameRecord, read_transforms, view_ids
 
 SceneFormat = Literal["transforms", "colmap", "llff", "ply"]
@@ -159,8 +159,10 @@ def _find_ply(root: str, names: list[str]) -> str | None:
             candidate = storage.join(pc, d, "point_cloud.ply")
             if storage.is_file(candidate):
                 return candidate
+    # Any other single .ply counts only if it is a 3DGS model, not a plain point cloud
+    # (nerfstudio captures carry sparse_pc.ply beside transforms.json).
     plys = [n for n in names if n.lower().endswith(".ply")]
-    if len(plys) == 1:
+    if len(plys) == 1 and is_gaussian_ply(storage.join(root, plys[0])):
         return storage.join(root, plys[0])
     return None
 
