@@ -467,6 +467,21 @@ def test_single_ply_file_is_a_scene():
     assert scene.source_format == "ply" and len(scene.gaussians) == 15105 and scene.views == []
 
 
+def test_several_camera_sources_warn_and_format_chooses(tmp_path):
+    copy_sample("fox", tmp_path / "s")
+    fox = load_scene(tmp_path / "s")
+    write_colmap_model(tmp_path / "s" / "sparse" / "0", [(Path(v.image_uri).name, v.camera) for v in fox.views])
+    scene = load_scene(tmp_path / "s")
+    assert scene.source_format == "transforms"
+    assert any("also holds colmap" in w for w in scene.warnings)
+    colmap = load_scene(tmp_path / "s", format="colmap", missing_images="error")
+    assert colmap.source_format == "colmap" and len(colmap.views) == 50
+    for a, b in zip(fox.views, colmap.views):
+        # fox's rotations are orthonormal to ~1e-6 only; COLMAP's quaternions project them
+        assert a.image_uri == b.image_uri and np.allclose(a.camera.world_to_camera, b.camera.world_to_camera, atol=1e-5)
+    assert not any("also holds" in w for w in colmap.warnings)
+
+
 def test_format_override(tmp_path):
     copy_sample("plush_dog", tmp_path / "dog")
     scene = load_scene(tmp_path / "dog", format="ply")

@@ -145,6 +145,7 @@ class _Found:
     cameras: str | None  # format of the camera source
     colmap_dir: str | None
     ply: str | None
+    others: tuple[str, ...] = ()  # camera sources also present but not chosen
 
 
 def _find_ply(root: str, names: list[str]) -> str | None:
@@ -192,16 +193,13 @@ def detect(uri: str) -> _Found:
     if not storage.exists(uri):
         raise StorageError(uri, "does not exist")
     names = storage.list_dir(uri)
-    cams = None
-    colmap_dir = None
-    if "transforms.json" in names:
-        cams = "transforms"
-    elif "poses_bounds.npy" in names:
-        cams = "llff"
-    else:
-        colmap_dir = _find_colmap(uri)
-        cams = "colmap" if colmap_dir else None
-    return _Found(cams, colmap_dir, _find_ply(uri, names))
+    colmap_dir = _find_colmap(uri)
+    # Priority when several are present: transforms.json, then LLFF, then COLMAP.
+    sources = [f for f, present in (("transforms", "transforms.json" in names),
+                                    ("llff", "poses_bounds.npy" in names),
+                                    ("colmap", colmap_dir is not None)) if present]  # fmt: skip
+    cams = sources[0] if sources else None
+    return _Found(cams, colmap_dir, _find_ply(uri, names), tuple(sources[1:]))
 
 
 def _scene_root(uri: str) -> str:
@@ -254,6 +252,8 @@ def load_scene(
         uri=uri,
         source_format=cams or "ply",
     )
+    if format is None and found.others:
+        scene.warnings.append(f"cameras read from {cams}; the folder also holds {', '.join(found.others)} (choose with --format)")
     if cams == "transforms":
         tf = uri if storage.is_file(uri) else storage.join(root, "transforms.json")
         records, warns = read_transforms(tf)
