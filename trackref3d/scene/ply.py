@@ -102,6 +102,23 @@ def _required_properties(names: list[str], where: str) -> tuple[int, list[str]]:
     return per_channel, missing
 
 
+def _invalid_values(groups: list[tuple[str, np.ndarray]]) -> str | None:
+    """What makes these per-Gaussian arrays unusable (NaN/inf values, or a zero quaternion in
+    the group named ``rot``), or None. Shared by the reader and the writer so that whatever
+    is written can be read back."""
+    for label, arr in groups:
+        bad = ~np.isfinite(arr.reshape(len(arr), -1))
+        if bad.any():
+            rows = np.nonzero(bad.any(axis=1))[0]
+            return f"{len(rows)} Gaussians have NaN or infinite '{label}' values (first: vertex {int(rows[0])})"
+    quats = dict(groups)["rot"]
+    zero = np.linalg.norm(quats.astype(np.float64), axis=1) < 1e-12
+    if zero.any():
+        rows = np.nonzero(zero)[0]
+        return f"{len(rows)} Gaussians have a zero quaternion rot_0..3 (first: vertex {int(rows[0])})"
+    return None
+
+
 def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
     """Parse the bytes of an INRIA 3DGS ``.ply``; ``where`` names the source in errors."""
     fmt, elements, body = _parse_header(data, where)
@@ -154,19 +171,12 @@ def parse_ply(data: bytes, where: str = "<bytes>") -> GaussianCloud:
     log_scales = stack(["scale_0", "scale_1", "scale_2"])
     quats = stack(["rot_0", "rot_1", "rot_2", "rot_3"])
 
-    for label, arr in (("x/y/z", means), ("f_dc", dc), ("f_rest", rest), ("opacity", opacity),
-                       ("scale", log_scales), ("rot", quats)):  # fmt: skip
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            rows = np.nonzero(bad.reshape(count, -1).any(axis=1))[0]
-            raise SceneFormatError(
-                where, f"{len(rows)} Gaussians have NaN or infinite '{label}' values (first: vertex {int(rows[0])})"
-            )
+    problem = _invalid_values(
+        [("x/y/z", means), ("f_dc", dc), ("f_rest", rest), ("opacity", opacity), ("scale", log_scales), ("rot", quats)]
+    )
+    if problem:
+        raise SceneFormatError(where, problem)
     norms = np.linalg.norm(quats.astype(np.float64), axis=1)
-    zero = norms < 1e-12
-    if zero.any():
-        rows = np.nonzero(zero)[0]
-        raise SceneFormatError(where, f"{len(rows)} Gaussians have a zero quaternion rot_0..3 (first: vertex {int(rows[0])})")
     # Normalise, but leave quaternions that are already unit to float32 precision untouched:
     # re-normalising a unit float32 quaternion flips low bits, and write -> read must be exact.
     renorm = np.abs(norms - 1.0) > 4e-7
@@ -191,10 +201,13 @@ def is_gaussian_ply(uri: str) -> bool:
     colours or normals, e.g. nerfstudio's ``sparse_pc.ply``); a file that claims some 3DGS
     properties but is malformed is True, so that reading it reports the problem."""
     head = storage.read_head(uri, _MAX_HEADER_BYTES)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
+    if not head.startswith(b"ply"):
         return False
-    props = {line.split()[-1] for line in head[:end].decode("ascii", "replace").splitlines() if line.startswith("property")}
+    try:
+        _, elements, _ = _parse_header(head, str(uri))
+    except SceneFormatError:
+        return True  # a PLY whose header is broken: let read_ply say what is wrong
+    props = {name for element, _, props in elements if element == "vertex" for name, _ in props}
     return any(p in props for p in ("f_dc_0", "opacity", "scale_0", "rot_0"))
 
 
@@ -218,31 +231,24 @@ def ply_bytes(cloud: GaussianCloud) -> bytes:
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     names += [f"f_rest_{i}" for i in range(3 * (k - 1))]
     names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    sh = cloud.sh.detach().cpu().to(torch.float32).numpy()
-    rest = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1)  # back to channel-major
-    cols = [
-        cloud.means.detach().cpu().to(torch.float32).numpy(),
-        np.zeros((n, 3), np.float32),
-        sh[:, 0, :],
-        rest,
-        cloud.opacity_logits.detach().cpu().to(torch.float32).numpy()[:, None],
-        cloud.log_scales.detach().cpu().to(torch.float32).numpy(),
-        cloud.quats.detach().cpu().to(torch.float32).numpy(),
+
+    def f32(t: torch.Tensor) -> np.ndarray:
+        return t.detach().cpu().to(torch.float32).numpy()
+
+    sh = f32(cloud.sh)
+    groups = [
+        ("x/y/z", f32(cloud.means)),
+        ("f_dc", sh[:, 0, :]),
+        ("f_rest", sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1)),  # back to channel-major
+        ("opacity", f32(cloud.opacity_logits)[:, None]),
+        ("scale", f32(cloud.log_scales)),
+        ("rot", f32(cloud.quats)),
     ]
+    problem = _invalid_values(groups)
+    if problem:
+        raise ValueError(f"cannot write a 3DGS .ply: {problem}")
+    cols = [groups[0][1], np.zeros((n, 3), np.float32)] + [arr for _, arr in groups[1:]]  # zero normals after x y z
     body = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype="<f4")
-    bad = ~np.isfinite(body)
-    if bad.any():
-        rows, props = np.nonzero(bad)
-        raise ValueError(
-            f"cannot write a 3DGS .ply: {len(np.unique(rows))} Gaussians have NaN or infinite values "
-            f"(first: vertex {int(rows[0])}, '{names[int(props[0])]}')"
-        )
-    zero = np.linalg.norm(body[:, -4:].astype(np.float64), axis=1) < 1e-12
-    if zero.any():
-        raise ValueError(
-            f"cannot write a 3DGS .ply: {int(zero.sum())} Gaussians have a zero quaternion "
-            f"(first: vertex {int(np.nonzero(zero)[0][0])})"
-        )
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property float {name}" for name in names]
     header += ["end_header"]
