@@ -288,75 +288,57 @@ def parse_points3d_txt(data: bytes, where: str) -> ColmapPoints:
 
 @dataclass
 class ColmapModel:
+    """Cameras and registered images, with the files they were read from (named in errors)."""
+
     cameras: dict[int, ColmapCamera]
     images: dict[int, ColmapImage]
     directory: str
+    cameras_uri: str
+    images_uri: str | None = None  # None: the model has no images file (cameras without poses)
 
     def views(self) -> list[tuple[str, Camera]]:
         """``(image name, posed Camera)`` per registered image, sorted by name (capture order
         for the usual numbered file names)."""
         out = []
-        where = colmap_file(self.directory, "images")
-        cameras_where = colmap_file(self.directory, "cameras")
         for img in sorted(self.images.values(), key=lambda im: im.name):
             if img.camera_id not in self.cameras:
                 raise SceneFormatError(
-                    where, f"image {img.image_id} ({img.name}) refers to camera {img.camera_id}, which cameras does not define"
+                    self.images_uri,
+                    f"image {img.image_id} ({img.name}) refers to camera {img.camera_id}, which cameras does not define",
                 )
-            cam = self.cameras[img.camera_id].to_camera(img.world_to_camera(where), where=cameras_where)
+            cam = self.cameras[img.camera_id].to_camera(img.world_to_camera(self.images_uri), where=self.cameras_uri)
             out.append((img.name, cam))
         return out
 
+    def unposed_cameras(self) -> list[Camera]:
+        """The cameras' intrinsics with identity poses (for a model without images)."""
+        return [c.to_camera(where=self.cameras_uri) for c in self.cameras.values()]
 
-def _pick(directory: str, stem: str) -> tuple[str, bool] | None:
-    """The ``stem.bin`` (preferred) or ``stem.txt`` file in ``directory``: (uri, is_binary)."""
-    for ext, binary in ((".bin", True), (".txt", False)):
+
+def _read(directory: str, stem: str, parse_bin, parse_txt):
+    """Parse ``stem.bin`` (preferred) or ``stem.txt`` in ``directory``: (result, uri), or
+    (None, None) when neither exists."""
+    for ext, parse in ((".bin", parse_bin), (".txt", parse_txt)):
         uri = storage.join(directory, stem + ext)
         if storage.is_file(uri):
-            return uri, binary
-    return None
-
-
-def colmap_file(directory: str, stem: str) -> str:
-    """The ``stem.bin``/``stem.txt`` file of a model, for naming it in errors."""
-    found = _pick(directory, stem)
-    return found[0] if found else storage.join(directory, stem + ".bin|txt")
-
-
-def read_colmap_cameras(directory: str) -> dict[int, ColmapCamera]:
-    found = _pick(directory, "cameras")
-    if found is None:
-        storage.list_dir(directory)  # StorageError if the directory is missing or is a file
-        raise SceneFormatError(directory, "COLMAP model has no cameras.bin or cameras.txt")
-    uri, binary = found
-    data = storage.read_bytes(uri)
-    return parse_cameras_bin(data, uri) if binary else parse_cameras_txt(data, uri)
-
-
-def read_colmap_images(directory: str) -> dict[int, ColmapImage] | None:
-    """The registered images, or None when the model has no images file."""
-    found = _pick(directory, "images")
-    if found is None:
-        return None
-    uri, binary = found
-    data = storage.read_bytes(uri)
-    return parse_images_bin(data, uri) if binary else parse_images_txt(data, uri)
+            return parse(storage.read_bytes(uri), uri), uri
+    return None, None
 
 
 def read_colmap_points3d(directory: str) -> ColmapPoints | None:
-    found = _pick(directory, "points3D")
-    if found is None:
-        return None
-    uri, binary = found
-    data = storage.read_bytes(uri)
-    return parse_points3d_bin(data, uri) if binary else parse_points3d_txt(data, uri)
+    """The sparse points, or None when the model has no points3D file."""
+    return _read(directory, "points3D", parse_points3d_bin, parse_points3d_txt)[0]
 
 
 def read_colmap_model(directory: str) -> ColmapModel:
-    """Read cameras and images (an absent images file gives an empty ``images``)."""
-    cameras = read_colmap_cameras(directory)
-    images = read_colmap_images(directory)
-    return ColmapModel(cameras=cameras, images=images or {}, directory=directory)
+    """Read cameras and images (an absent images file gives an empty ``images`` and
+    ``images_uri = None``)."""
+    cameras, cameras_uri = _read(directory, "cameras", parse_cameras_bin, parse_cameras_txt)
+    if cameras is None:
+        storage.list_dir(directory)  # StorageError if the directory is missing or is a file
+        raise SceneFormatError(directory, "COLMAP model has no cameras.bin or cameras.txt")
+    images, images_uri = _read(directory, "images", parse_images_bin, parse_images_txt)
+    return ColmapModel(cameras, images or {}, directory, cameras_uri, images_uri)
 
 
 # --------------------------------------------------------------------------- writer

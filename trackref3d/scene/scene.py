@@ -13,7 +13,7 @@ import numpy as np
 from trackref3d import storage
 from trackref3d.errors import ConfigError, FormatError, SceneFormatError, StorageError
 from trackref3d.scene.camera import Camera
-from trackref3d.scene.colmap import ColmapModel, colmap_file, read_colmap_cameras, read_colmap_images
+from trackref3d.scene.colmap import read_colmap_model
 from trackref3d.scene.gaussians import GaussianCloud
 from trackref3d.scene.llff import read_llff
 from trackref3d.scene.ply import is_gaussian_ply, read_ply
@@ -281,17 +281,14 @@ def _image_dir_for_colmap(root: str) -> str:
 
 
 def _load_colmap(scene: Scene, root: str, directory: str, missing_images: MissingImages) -> None:
-    cameras = read_colmap_cameras(directory)
-    images = read_colmap_images(directory)
-    if images is None:
-        where = colmap_file(directory, "cameras")
-        scene.unposed_cameras = [c.to_camera(where=where) for c in cameras.values()]
+    model = read_colmap_model(directory)
+    if model.images_uri is None:
+        scene.unposed_cameras = model.unposed_cameras()
         scene.warnings.append(
             f"{storage.join(directory, '')} has cameras but no images.bin/images.txt: "
-            f"{len(cameras)} camera(s) without poses, so the scene has no posed views"
+            f"{len(model.cameras)} camera(s) without poses, so the scene has no posed views"
         )
         return
-    model = ColmapModel(cameras, images, directory)
     image_dir = _image_dir_for_colmap(root)
     records = []
     named = model.views()
