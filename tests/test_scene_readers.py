@@ -343,6 +343,22 @@ def test_colmap_round_trip(tmp_path, binary):
         _assert_same_camera(cam, view.camera)
 
 
+def test_colmap_scene_picks_up_masks_where_present(tmp_path):
+    cams = _random_cameras(3, models=("PINHOLE",))
+    names = ["a.jpg", "sub/b.jpg", "c.jpg"]
+    write_colmap_model(tmp_path / "sparse" / "0", list(zip(names, cams)))
+    for name in names:
+        storage.write_image(str(tmp_path / "images" / name), np.zeros((480, 640, 3), np.uint8))
+    mask = np.zeros((480, 640), bool)
+    mask[10:20, 30:50] = True
+    storage.write_image(str(tmp_path / "masks" / "sub" / "b.png"), mask)
+    storage.write_image(str(tmp_path / "masks" / "c.png"), mask)
+    scene = load_scene(tmp_path)
+    assert [v.mask_uri is not None for v in scene.views] == [False, True, True]
+    assert np.array_equal(scene.load_mask(1), mask) and scene.load_mask(0) is None
+    assert not any("mask" in w for w in scene.warnings)
+
+
 def test_colmap_text_and_binary_agree(tmp_path):
     cams = _random_cameras(6)
     views = [(f"v{i}.jpg", c) for i, c in enumerate(cams)]

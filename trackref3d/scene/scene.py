@@ -291,13 +291,13 @@ def _load_colmap(scene: Scene, root: str, directory: str, missing_images: Missin
         return
     image_dir = _image_dir_for_colmap(root)
     records = []
+    index = _DirectoryIndex()  # shared with _finish_views: each folder is listed once
     named = model.views()
     for view_id, (name, cam) in zip(view_ids([name for name, _ in named]), named):
-        mask = storage.join(root, "masks", posixpath.splitext(name)[0] + ".png")
-        records.append(
-            FrameRecord(view_id, cam, storage.join(image_dir, *name.split("/")), mask if storage.exists(mask) else None)
-        )
-    scene.views = _finish_views(records, directory, missing_images, scene.warnings)
+        # COLMAP has no mask convention; masks/<image name>.png is picked up where present.
+        mask = storage.join(root, "masks", *(posixpath.splitext(name)[0] + ".png").split("/"))
+        records.append(FrameRecord(view_id, cam, storage.join(image_dir, *name.split("/")), mask if index.exists(mask) else None))
+    scene.views = _finish_views(records, directory, missing_images, scene.warnings, index)
 
 
 class _DirectoryIndex:
@@ -317,10 +317,16 @@ class _DirectoryIndex:
         return storage.basename(uri) in self._names[directory]
 
 
-def _finish_views(records: list[FrameRecord], source: str, policy: MissingImages, warnings: list[str]) -> list[View]:
+def _finish_views(
+    records: list[FrameRecord],
+    source: str,
+    policy: MissingImages,
+    warnings: list[str],
+    index: _DirectoryIndex | None = None,
+) -> list[View]:
     views: list[View] = []
     missing: list[str] = []
-    index = _DirectoryIndex()
+    index = index or _DirectoryIndex()
     for i, rec in enumerate(records):
         exists = index.exists(rec.image_uri)
         if not exists:
