@@ -145,6 +145,8 @@ class _Found:
     cameras: str | None  # format of the camera source
     colmap_dir: str | None
     ply: str | None
+    root: str  # the scene folder: the URI itself, or the folder of a single-file URI
+    is_file: bool = False  # the URI names a single file (transforms.json, poses_bounds.npy, .ply)
     others: tuple[str, ...] = ()  # camera sources also present but not chosen
 
 
@@ -183,12 +185,13 @@ def detect(uri: str) -> _Found:
     """What a scene URI holds: a camera source and/or a Gaussian model."""
     if storage.is_file(uri):
         name = posixpath.basename(str(uri)).lower()
+        root = storage.parent(uri)
         if name.endswith(".ply"):
-            return _Found(None, None, uri)
+            return _Found(None, None, uri, root, is_file=True)
         if name.endswith(".json"):
-            return _Found("transforms", None, None)
+            return _Found("transforms", None, None, root, is_file=True)
         if name == "poses_bounds.npy":
-            return _Found("llff", None, None)
+            return _Found("llff", None, None, root, is_file=True)
         raise SceneFormatError(uri, "not a scene file (expected a directory, transforms.json, poses_bounds.npy or a .ply)")
     if not storage.exists(uri):
         raise StorageError(uri, "does not exist")
@@ -199,11 +202,7 @@ def detect(uri: str) -> _Found:
                                     ("llff", "poses_bounds.npy" in names),
                                     ("colmap", colmap_dir is not None)) if present]  # fmt: skip
     cams = sources[0] if sources else None
-    return _Found(cams, colmap_dir, _find_ply(uri, names), tuple(sources[1:]))
-
-
-def _scene_root(uri: str) -> str:
-    return storage.parent(uri) if storage.is_file(uri) else str(uri)
+    return _Found(cams, colmap_dir, _find_ply(uri, names), uri, others=tuple(sources[1:]))
 
 
 def load_scene(
@@ -234,7 +233,7 @@ def load_scene(
     if format is not None and format not in FORMATS:
         raise ConfigError(uri, f"unknown format {format!r} (choose from {', '.join(FORMATS)})")
     found = detect(uri)
-    root = _scene_root(uri)
+    root = found.root
     cams = found.cameras if format is None else (None if format == "ply" else format)
     if format == "colmap" and found.colmap_dir is None:
         found.colmap_dir = _find_colmap(root)
@@ -255,7 +254,7 @@ def load_scene(
     if format is None and found.others:
         scene.warnings.append(f"cameras read from {cams}; the folder also holds {', '.join(found.others)} (choose with --format)")
     if cams == "transforms":
-        tf = uri if storage.is_file(uri) else storage.join(root, "transforms.json")
+        tf = uri if found.is_file else storage.join(root, "transforms.json")
         records, warns = read_transforms(tf)
         scene.warnings += warns
         scene.views = _finish_views(records, tf, missing_images, scene.warnings)
