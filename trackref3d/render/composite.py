@@ -19,7 +19,7 @@ saturated drop out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -47,6 +47,9 @@ class Entries:
         falloffs: (E,) ``exp(-sigma)``: with the opacity ``o`` it gives ``alpha = min(alpha_max, o * falloff)``,
             which lets the weights be recomputed differentiably w.r.t. opacities.
         transmittance: (P,) transmittance left after the pixel's last contribution.
+        stats: work counters: ``visible`` Gaussians, tile ``intersections``, Gaussian-pixel
+            ``evaluations`` (intersections x tile pixels, before early stopping), ``evaluated``
+            (what the chunked loop actually computed, padding included), ``steps``.
     """
 
     width: int
@@ -56,6 +59,7 @@ class Entries:
     weights: Tensor
     falloffs: Tensor
     transmittance: Tensor
+    stats: dict = field(default_factory=dict, compare=False)
 
     @property
     def rows(self) -> Tensor:
@@ -153,10 +157,13 @@ def composite(
     found: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
     arange_chunk = torch.arange(chunk, device=device)
     batch = max(1, step_elements // (n_pix * chunk))
+    evaluated = steps = 0
 
     for step in range(0, int(tile_counts.max().item()) if n_tiles else 0, chunk):
         active = torch.nonzero((tile_counts > step) & ~done.all(dim=1)).squeeze(1)
         for part in torch.split(active, batch):
+            evaluated += len(part) * n_pix * chunk
+            steps += 1
             position = step + arange_chunk  # (C,) position in each tile's list
             listed = position[None, :] < tile_counts[part, None]  # (b, C)
             slot = (tile_offsets[part, None] + position[None, :]).clamp(max=max(len(sorted_ids) - 1, 0))
@@ -196,7 +203,9 @@ def composite(
     offsets[1:] = torch.cumsum(torch.bincount(pixel, minlength=n_pixels), 0)
     per_pixel_t = torch.ones(n_pixels, dtype=dtype, device=device)
     per_pixel_t[pixel_ids[inside]] = transmittance[inside]
-    return Entries(width, height, offsets, gid, weight, falloff, per_pixel_t)
+    stats = {"visible": int((proj.visible & (opacities >= alpha_min)).sum()), "intersections": len(sorted_ids),
+             "evaluations": len(sorted_ids) * n_pix, "evaluated": evaluated, "steps": steps}  # fmt: skip
+    return Entries(width, height, offsets, gid, weight, falloff, per_pixel_t, stats)
 
 
 def differentiable_weights(entries: Entries, opacities: Tensor, *, alpha_max: float = ALPHA_MAX) -> Tensor:
