@@ -38,7 +38,10 @@ def preprocess_image(image: np.ndarray, size: int, mean=IMAGENET_MEAN, std=IMAGE
     import torch
     import torch.nn.functional as F
 
-    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
+    image = np.ascontiguousarray(image)
+    if not image.flags.writeable:
+        image = image.copy()  # torch refuses read-only arrays
+    x = torch.from_numpy(image).permute(2, 0, 1)[None].float()
     x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
     x = x.clamp_(0, 255) / 255.0
     m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
