@@ -37,7 +37,13 @@ def florence2_tokenizer():
 
 def build_florence2(directory: Path, seed: int = 0) -> Path:
     import torch
-    from transformers import BartConfig, CLIPImageProcessor, Florence2Config, Florence2ForConditionalGeneration, Florence2Processor
+    from transformers import (
+        BartConfig,
+        CLIPImageProcessor,
+        Florence2Config,
+        Florence2ForConditionalGeneration,
+        Florence2Processor,
+    )
     from transformers.models.florence2.configuration_florence2 import Florence2VisionConfig
 
     key = f"florence2:{directory}"
@@ -62,7 +68,9 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         pad_token_id=0, bos_token_id=2, eos_token_id=3, decoder_start_token_id=2, forced_bos_token_id=2, forced_eos_token_id=3,
     )  # fmt: skip
     torch.manual_seed(seed)
-    model = Florence2ForConditionalGeneration(Florence2Config(vision_config=vision, text_config=text, image_token_id=tok.image_token_id))
+    model = Florence2ForConditionalGeneration(
+        Florence2Config(vision_config=vision, text_config=text, image_token_id=tok.image_token_id)
+    )
     directory.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(directory)
     processor.save_pretrained(directory)
@@ -94,7 +102,9 @@ def build_sam2(directory: Path, seed: int = 0, image_size: int = 256) -> Path:
         backbone_feature_sizes=[[s // 4, s // 4], [s // 8, s // 8], [s // 16, s // 16]], fpn_hidden_size=32,
     )  # fmt: skip
     prompt = Sam2PromptEncoderConfig(hidden_size=32, image_size=s, patch_size=16, mask_input_channels=4)
-    decoder = Sam2MaskDecoderConfig(hidden_size=32, mlp_dim=64, num_hidden_layers=1, num_attention_heads=2, iou_head_hidden_dim=32)
+    decoder = Sam2MaskDecoderConfig(
+        hidden_size=32, mlp_dim=64, num_hidden_layers=1, num_attention_heads=2, iou_head_hidden_dim=32
+    )
     torch.manual_seed(seed)
     model = Sam2Model(Sam2Config(vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder))
     directory.mkdir(parents=True, exist_ok=True)

@@ -98,6 +98,69 @@ def scene_info(
     _print_summary(summary)
 
 
+@app.command("detect")
+def detect(
+    scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
+    detector: Annotated[str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large.")],
+    out_uri: Annotated[str, typer.Option("--out", help="Output Parquet file (local path, file:// or s3:// URI).")],
+    segmenter: Annotated[
+        Optional[str],
+        typer.Option(
+            "--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."
+        ),
+    ] = None,
+    batch_size: Annotated[
+        Optional[int], typer.Option("--batch-size", min=1, help="Views per model batch (default: the spec's batch_size, else 4).")
+    ] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    dtype: Annotated[
+        Optional[str], typer.Option("--dtype", help="float32, float16 or bfloat16 (default: bf16/fp16 on CUDA, fp32 on CPU).")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output file.")] = False,
+) -> None:
+    """Detect (and segment) objects in every view; write one Parquet row per detection (RLE masks)."""
+    import time
+
+    from trackref3d import storage
+    from trackref3d.perception import load_detector, load_segmenter, to_table
+    from trackref3d.scene import load_scene
+
+    if not out_uri.lower().endswith(".parquet"):
+        raise TrackRef3DError(out_uri, "--out must name a .parquet file")
+    if storage.exists(out_uri) and not overwrite:
+        raise TrackRef3DError(out_uri, "already exists (pass --overwrite to replace it)")
+    s = load_scene(scene)
+    views = [v for v in s.views if v.image_uri is not None]
+    if not views:
+        raise TrackRef3DError(s.uri, "the scene has no views with images")
+    options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
+    det = load_detector(detector, **options)
+    seg = None if segmenter in (None, "none") else load_segmenter(segmenter, **options)
+    views_per_step = batch_size or getattr(det, "batch_size", None) or 4
+    results = []
+    start = time.perf_counter()
+    with _progress("detecting") as advance:
+        advance(0, len(views))
+        for first in range(0, len(views), views_per_step):
+            chunk = views[first : first + views_per_step]
+            images = [s.load_image(v) for v in chunk]
+            found = det.detect(images, [v.view_id for v in chunk])
+            if seg is not None:
+                masks = seg.segment_batch(images, [d.boxes for d in found])
+                found = [d.with_masks(m) for d, m in zip(found, masks)]
+            results.extend(found)
+            advance(len(results), len(views))
+    elapsed = time.perf_counter() - start
+    storage.write_parquet(out_uri, to_table(results))  # local: temp file + rename; S3: one PUT
+    n = sum(len(d) for d in results)
+    with_masks = sum(len(d) for d in results if d.masks is not None)
+    err.print(
+        f"wrote {n} detections ({with_masks} with masks) in {len(results)} views to {escape(out_uri)} "
+        f"({elapsed / len(results):.2f} s/view)",
+        highlight=False,
+    )
+
+
 def _print_summary(s: dict) -> None:
     t = Table(show_header=False, box=None, pad_edge=False)
     t.add_column(style="bold cyan")

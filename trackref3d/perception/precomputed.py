@@ -167,9 +167,12 @@ def read_precomputed(path: str, where: str | None = None) -> dict[str, ViewDetec
 
 
 class PrecomputedDetections:
-    """A Detector that returns detections read from a file; it needs the view ids."""
+    """A Detector that returns detections read from a file; it needs the view ids.
 
-    def __init__(self, path: str, *, where: str | None = None, **options):
+    ``device``, ``dtype`` and ``batch_size`` are accepted and ignored, so one command line
+    serves every detector; any other option is a ConfigError."""
+
+    def __init__(self, path: str, *, where: str | None = None, device=None, dtype=None, batch_size=None, **options):
         self.where = where or f"precomputed:{path}"
         if options:
             raise ConfigError(self.where, f"precomputed takes no options, got {', '.join(sorted(options))}")

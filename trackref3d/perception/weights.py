@@ -22,9 +22,9 @@ WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json", "pytorch_mo
 
 def resolve_model_dir(path: str | os.PathLike, *, where: str) -> Path:
     """The local directory holding a model. ``where`` names the spec in errors."""
-    text = str(path)
+    text = "" if path is None else str(path)
     if not text:
-        raise ConfigError(where, "needs a local model directory (e.g. florence2:/models/Florence-2-large)")
+        raise ConfigError(where, "needs a local model directory (NAME:/path/to/model)")
     if "://" in text and not text.startswith("file://"):
         raise ConfigError(where, f"model weights must be on the local filesystem, not {text} (copy or mount them first)")
     p = Path(text.removeprefix("file://")).expanduser()
