@@ -90,6 +90,8 @@ class HFTextEncoder:
     def encode_sentences(self, texts: Sequence[str]):
         """L2-normalised mean-pooled embeddings, float32 ``(B, D)``, in batches of ``batch_size``."""
         torch = self._torch
+        if isinstance(texts, str):
+            raise TypeError("texts must be a sequence of strings, not one string")
         texts = list(texts)
         if not texts:
             return torch.zeros((0, self.dim), dtype=torch.float32, device=self.device)
