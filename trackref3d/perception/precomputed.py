@@ -125,10 +125,10 @@ def _segmentation(seg: object, h: int, w: int, where: str, what: str) -> RLE | N
     if seg is None:
         return None
     if isinstance(seg, dict):
-        rle = from_coco(seg, f"{where} ({what})")
-        if rle.size != (h, w):
-            raise FormatError(where, f"{what}: the RLE mask is {rle.width}x{rle.height} but its image is {w}x{h}")
-        return rle
+        size = seg.get("size")
+        if isinstance(size, list) and len(size) == 2 and list(size) != [h, w]:
+            raise FormatError(where, f"{what}: the RLE mask is {size[1]}x{size[0]} but its image is {w}x{h}")
+        return from_coco(seg, f"{where} ({what})")
     if isinstance(seg, list):
         try:
             return encode(polygons_to_mask(seg, h, w))
