@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from perception_models import build_florence2, build_sam2
-from sample_data import sample
 from trackref3d.errors import ConfigError
 from trackref3d.perception import load_captioner, load_detector, load_segmenter
 from trackref3d.perception.florence2 import detections_from_parsed, quantize_box
 from trackref3d.perception.sam2 import preprocess_image, scale_boxes, upsample_masks
 from trackref3d.scene import load_scene
+
+from perception_models import build_florence2, build_sam2
+from sample_data import sample
 
 # Seed 1: the random tiny Florence-2 emits "<phrase><loc_a><loc_b><loc_c><loc_d>" on the fox
 # images, so the full parse path yields boxes (most seeds generate only unparseable tokens).
@@ -203,7 +204,11 @@ def test_segmenter_outputs_and_best_iou(segmenter, sam_dir, fox):
     m2, iou2 = multi.predict(images[0], boxes)
     pv = preprocess_image(images[0], multi.input_size)[None]
     with torch.no_grad():
-        raw = multi.model(pixel_values=pv, input_boxes=torch.from_numpy(scale_boxes(boxes, (FOX_H, FOX_W), multi.input_size))[None], multimask_output=True)
+        raw = multi.model(
+            pixel_values=pv,
+            input_boxes=torch.from_numpy(scale_boxes(boxes, (FOX_H, FOX_W), multi.input_size))[None],
+            multimask_output=True,
+        )
     best = raw.iou_scores[0].argmax(1)
     assert raw.pred_masks.shape[2] == 3
     assert np.allclose(iou2, raw.iou_scores[0, [0, 1], best].numpy(), atol=1e-5)

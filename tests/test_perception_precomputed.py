@@ -7,13 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from sample_data import sample
 from trackref3d import storage
 from trackref3d.dataset.rle import encode
 from trackref3d.errors import ConfigError, FormatError
 from trackref3d.perception import load_detector, to_table
 from trackref3d.perception.records import ViewDetections
 from trackref3d.scene import load_scene
+
+from sample_data import sample
 
 H, W = 480, 270
 
@@ -39,8 +40,20 @@ def _coco():
             {"id": 8, "file_name": "0002.png", "width": W, "height": H},
         ],
         "annotations": [
-            {"image_id": 7, "category_id": 1, "bbox": [10, 20, 100, 200], "score": 0.9, "segmentation": r1.to_coco(compressed=True)},
-            {"image_id": 7, "category_id": 2, "bbox": [50, 60, 40, 40], "score": 0.4, "segmentation": r2.to_coco(compressed=False)},
+            {
+                "image_id": 7,
+                "category_id": 1,
+                "bbox": [10, 20, 100, 200],
+                "score": 0.9,
+                "segmentation": r1.to_coco(compressed=True),
+            },
+            {
+                "image_id": 7,
+                "category_id": 2,
+                "bbox": [50, 60, 40, 40],
+                "score": 0.4,
+                "segmentation": r2.to_coco(compressed=False),
+            },
             # the same rectangles as polygons, on the second image
             {"image_id": 8, "category_id": 1, "bbox": [10, 20, 100, 200], "segmentation": [[10, 20, 110, 20, 110, 220, 10, 220]]},
             {"image_id": 8, "category_id": 2, "segmentation": [[50, 60, 90, 60, 90, 100, 50, 100]]},
@@ -102,7 +115,10 @@ def _broken(mutate):
         (lambda d: d.pop("categories"), "has no 'categories'"),
         (lambda d: d["annotations"][0].update(category_id=9), r"annotations\[0\]: unknown category_id 9"),
         (lambda d: d["annotations"][0].update(image_id=99), "image_id 99 is not in images"),
-        (lambda d: d["annotations"][0]["segmentation"].update(size=[H, W + 1]), "the RLE mask is 271x480 but its image is 270x480"),
+        (
+            lambda d: d["annotations"][0]["segmentation"].update(size=[H, W + 1]),
+            "the RLE mask is 271x480 but its image is 270x480",
+        ),
         (lambda d: d["annotations"][1]["segmentation"].update(counts=[5, 5]), "sum to 10"),
         (lambda d: d["annotations"][2].update(segmentation=[[1, 2]]), "bad polygon"),
         (lambda d: d["annotations"][2].pop("segmentation"), "some annotations have a segmentation and others do not"),

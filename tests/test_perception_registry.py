@@ -11,10 +11,11 @@ import textwrap
 
 import pytest
 
-from perception_models import build_florence2, build_sam2
-from sample_data import sample
 from trackref3d.errors import ConfigError
 from trackref3d.perception import known, load_detector, load_segmenter, parse_spec, register, select_device
+
+from perception_models import build_florence2, build_sam2
+from sample_data import sample
 
 
 def test_parse_spec():
@@ -107,7 +108,13 @@ def test_no_torchvision_and_no_download(tmp_path_factory, tmp_path):
         print("OK", len(d))
         """
     )
-    env = {**os.environ, "HF_HOME": str(hf_home), "HF_HUB_CACHE": str(hf_home / "hub"), "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    env = {
+        **os.environ,
+        "HF_HOME": str(hf_home),
+        "HF_HUB_CACHE": str(hf_home / "hub"),
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+    }
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.strip().startswith("OK")

@@ -7,9 +7,10 @@ import shutil
 import pytest
 import torch
 
-from perception_models import build_bert
 from trackref3d.errors import ConfigError
 from trackref3d.perception import load_text_encoder
+
+from perception_models import build_bert
 
 
 @pytest.fixture(scope="module")
