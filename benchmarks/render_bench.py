@@ -22,6 +22,7 @@ import resource
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +133,7 @@ def main() -> None:
             f = torch.rand(n, 1)
             c = contributions(cloud, cam)
             entries = composite(project_gaussians(cloud, cam), cloud.opacities, w, h)
-            t_full, t_cached = best_of([lambda: rasterize(cloud, cam, features=f), lambda: render_cached(c, f)], args.repeats)
+            t_full, t_cached = best_of([partial(rasterize, cloud, cam, features=f), partial(render_cached, c, f)], args.repeats)
             full_times[(n, w, h)] = (t_full, entries.stats)
             ratio = t_full / t_cached
             size_mb = len(c.to_bytes()) / 2**20
@@ -150,7 +151,9 @@ def main() -> None:
         f = torch.rand(n, 1)
         ours = rasterize(cloud, cam, features=f).features
         naive = naive_dense(cloud, cam, f)
-        t_full, t_naive = best_of([lambda: rasterize(cloud, cam, features=f), lambda: naive_dense(cloud, cam, f)], max(1, args.repeats - 1))
+        t_full, t_naive = best_of(
+            [partial(rasterize, cloud, cam, features=f), partial(naive_dense, cloud, cam, f)], max(1, args.repeats - 1)
+        )
         diff = float((ours - naive).abs().max())
         print(f"{w}x{h:<5} {n:>9} {t_full * 1e3:>8.0f}ms {t_naive * 1e3:>7.0f}ms {t_naive / t_full:>6.1f}x  {diff:.1e}  "
               f"{'ok' if t_naive / t_full >= 10 else 'BELOW TARGET 10x'}")  # fmt: skip
@@ -162,7 +165,9 @@ def main() -> None:
               f"{st['evaluated'] / t / 1e6:7.1f} M/s computed incl. padding, {st['steps']} steps")  # fmt: skip
 
     if not args.quick:
-        out = subprocess.run([sys.executable, __file__, "--_peak", "150000", "320", "240"], capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--_peak", "150000", "320", "240"], capture_output=True, text=True, check=True
+        )
         mem = json.loads(out.stdout.strip().splitlines()[-1])
         peak_gib, delta_gib = mem["peak_kib"] / 2**20, (mem["peak_kib"] - mem["baseline_kib"]) / 2**20
         print(f"\npeak memory, rasterize 320x240, 150k Gaussians: process peak {peak_gib:.2f} GiB "
