@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -102,12 +101,23 @@ def best_of(fns: list, repeats: int) -> list[float]:
     return best
 
 
+def _status_kib(field: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
 def peak_memory_child(n: int, width: int, height: int) -> None:
     cloud, cam = garden_scene(n, width, height)
     feature = torch.rand(n, 1)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Reset the peak-RSS counter (VmHWM) so the scene's own set-up does not count.
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    base = _status_kib("VmRSS")
     rasterize(cloud, cam, features=feature)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = _status_kib("VmHWM")
     print(json.dumps({"baseline_kib": base, "peak_kib": peak}))
 
 
@@ -170,8 +180,8 @@ def main() -> None:
         )
         mem = json.loads(out.stdout.strip().splitlines()[-1])
         peak_gib, delta_gib = mem["peak_kib"] / 2**20, (mem["peak_kib"] - mem["baseline_kib"]) / 2**20
-        print(f"\npeak memory, rasterize 320x240, 150k Gaussians: process peak {peak_gib:.2f} GiB "
-              f"({delta_gib:.2f} GiB above the loaded scene)  {'ok' if peak_gib < 4 else 'ABOVE TARGET 4 GiB'}")  # fmt: skip
+        print(f"\npeak memory, rasterize 320x240, 150k Gaussians: process peak {peak_gib:.2f} GiB, "
+              f"{delta_gib:.2f} GiB above the loaded scene and torch  {'ok' if peak_gib < 4 else 'ABOVE TARGET 4 GiB'}")  # fmt: skip
 
 
 if __name__ == "__main__":
