@@ -1,4 +1,4 @@
-"""Tiny, randomly initialised Florence-2, SAM-2 and BERT models built in-process (no download),
+"""Tiny, randomly initialised Florence-2, SAM-2, Idefics3 (SmolVLM) and BERT models built in-process (no download),
 saved like real checkpoints so tests load them through the public specs.
 
 Configs follow ../shared/docs/ENV-NOTES.md ("Models"). Each builder is cached per session
@@ -132,5 +132,80 @@ def build_bert(directory: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     cfg = BertConfig(vocab_size=30522, hidden_size=24, num_hidden_layers=1, num_attention_heads=2, intermediate_size=48)
     BertModel(cfg).save_pretrained(directory)
+    _built[key] = directory
+    return directory
+
+
+# SmolVLM-Instruct's chat template (HuggingFaceTB/SmolVLM-Instruct, an Idefics3 model).
+SMOLVLM_CHAT_TEMPLATE = (
+    "<|im_start|>{% for message in messages %}{{message['role'] | capitalize}}"
+    "{% if message['content'][0]['type'] == 'image' %}{{':'}}{% else %}{{': '}}{% endif %}"
+    "{% for line in message['content'] %}{% if line['type'] == 'text' %}{{line['text']}}"
+    "{% elif line['type'] == 'image' %}{{ '<image>' }}{% endif %}{% endfor %}<end_of_utterance>\n{% endfor %}"
+    "{% if add_generation_prompt %}{{ 'Assistant:' }}{% endif %}"
+)
+IDEFICS3_SPECIAL_TOKENS = ["<|im_start|>", "<end_of_utterance>", "<fake_token_around_image>", "<image>", "<global-img>"] + [
+    f"<row_{i}_col_{j}>" for i in range(1, 7) for j in range(1, 7)
+]
+
+
+def idefics3_tokenizer():
+    """A byte-level BPE tokenizer (no merges: one token per byte) with Idefics3's image tokens.
+    Like Llama tokenizers it prepends its BOS (``<|im_start|>``) when adding special tokens,
+    which is also where the chat template starts: a caller must not add it twice."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {"<|endoftext|>": 0, "<unk>": 1}
+    for ch in sorted(pre_tokenizers.ByteLevel.alphabet()):
+        vocab[ch] = len(vocab)
+    for t in IDEFICS3_SPECIAL_TOKENS:
+        vocab[t] = len(vocab)
+    tk = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>"))
+    tk.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tk.decoder = decoders.ByteLevel()
+    tk.post_processor = processors.TemplateProcessing(
+        single="<|im_start|> $A", pair="<|im_start|> $A $B", special_tokens=[("<|im_start|>", vocab["<|im_start|>"])]
+    )
+    tok = PreTrainedTokenizerFast(
+        tokenizer_object=tk, bos_token="<|im_start|>", eos_token="<end_of_utterance>", pad_token="<|endoftext|>",
+        unk_token="<unk>",
+    )  # fmt: skip
+    tok.add_special_tokens({"additional_special_tokens": IDEFICS3_SPECIAL_TOKENS})
+    return tok
+
+
+def build_idefics3(directory: Path, seed: int = 0) -> Path:
+    """A tiny Idefics3 (the architecture of SmolVLM-Instruct): SigLIP-style vision tower on 32 px
+    tiles with 16 px patches, pixel-shuffle connector (scale 2, so one ``<image>`` token per
+    tile), a 1-layer Llama; the PIL image processor (images up to 64 px, split into 32 px
+    tiles plus a global tile), no torchvision."""
+    import torch
+    from transformers import Idefics3Config, Idefics3ForConditionalGeneration, Idefics3Processor
+    from transformers.models.idefics3.image_processing_pil_idefics3 import Idefics3ImageProcessorPil
+
+    key = f"idefics3:{directory}"
+    if key in _built:
+        return _built[key]
+    tok = idefics3_tokenizer()
+    image_processor = Idefics3ImageProcessorPil(size={"longest_edge": 64}, max_image_size={"longest_edge": 32})
+    processor = Idefics3Processor(
+        image_processor=image_processor, tokenizer=tok, image_seq_len=1, chat_template=SMOLVLM_CHAT_TEMPLATE
+    )
+    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=32, patch_size=16)
+    text = dict(
+        model_type="llama", vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+        num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=512,
+        pad_token_id=tok.pad_token_id, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
+    )  # fmt: skip
+    config = Idefics3Config(
+        vision_config=vision, text_config=text, scale_factor=2, image_token_id=tok.convert_tokens_to_ids("<image>"),
+        pad_token_id=tok.pad_token_id,
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    model = Idefics3ForConditionalGeneration(config)
+    directory.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(directory)
+    processor.save_pretrained(directory)
     _built[key] = directory
     return directory

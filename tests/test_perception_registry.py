@@ -14,7 +14,7 @@ import pytest
 from trackref3d.errors import ConfigError
 from trackref3d.perception import known, load_detector, load_segmenter, parse_spec, register, select_device
 
-from perception_models import build_florence2, build_sam2
+from perception_models import build_florence2, build_idefics3, build_sam2
 from sample_data import sample
 
 
@@ -80,6 +80,7 @@ def test_no_torchvision_and_no_download(tmp_path_factory, tmp_path):
     base = tmp_path_factory.getbasetemp() / "models"
     florence = build_florence2(base / "florence2", seed=1)
     sam = build_sam2(base / "sam2")
+    vlm = build_idefics3(base / "idefics3")
     hf_home = tmp_path / "hf-home"
     script = textwrap.dedent(
         f"""
@@ -102,6 +103,8 @@ def test_no_torchvision_and_no_download(tmp_path_factory, tmp_path):
         masks = seg.segment(img, d.boxes)
         cap = load_captioner("florence2:{florence}?max_new_tokens=8")
         cap.describe(img, masks[0] if len(masks) else img[..., 0] > 100)
+        vlm = load_captioner("vlm:{vlm}?max_new_tokens=4")
+        assert vlm.describe(img, img[..., 0] > 100, context="fox")[0] == "fox"
         enc = load_text_encoder("minilm")
         enc.encode_sentences(["cup"])
         assert "torchvision" not in sys.modules, sorted(m for m in sys.modules if "torchvision" in m)

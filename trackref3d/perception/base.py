@@ -148,3 +148,11 @@ def context_crop(
     x0, x1 = max(0, int(np.floor(cx - half_w))), min(w, int(np.ceil(cx + half_w)))
     y0, y1 = max(0, int(np.floor(cy - half_h))), min(h, int(np.ceil(cy + half_h)))
     return image[y0:y1, x0:x1], (x0, y0, x1, y1)
+
+
+def ordered_descriptions(context: str | None, texts: Sequence[str]) -> list[str]:
+    """What a captioner returns: ``context`` first (when given), then the other non-empty texts,
+    stripped, without repeats (nor the context again), sorted short to long (stable)."""
+    first = [context.strip()] if context and context.strip() else []
+    rest = dict.fromkeys(t for t in (str(t).strip() for t in texts) if t and t not in first)
+    return first + sorted(rest, key=len)

@@ -4,8 +4,14 @@ Loaded with ``AutoProcessor`` + ``AutoModelForImageTextToText`` from local files
 only when a path is given. The object is shown as a context crop around its mask
 (``context_scale`` times its box); the prompt goes through the processor's chat template.
 ``prompt`` may contain ``{label}``, replaced by the ``context`` passed to ``describe`` (or
-"object"). The answer is split into lines (list markers removed), one description per line,
-and returned short to long.
+"object"). The answer is split into lines (list markers removed), one description per line;
+the result is the context (when given) followed by the descriptions, short to long.
+
+The processor must be a multimodal one with a tokenizer and a chat template (checked at
+load). The rendered chat is tokenised without the tokenizer's own special tokens when it
+already starts with the BOS token (as ``apply_chat_template(tokenize=True)`` does), so
+Llama-style tokenizers do not get a second BOS. Floating inputs (``pixel_values``) are cast
+to the model's dtype. Decoder-only models return the prompt before the answer; it is cut off.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.perception.base import check_image, context_crop, select_device
+from trackref3d.perception.base import check_image, context_crop, ordered_descriptions, select_device
 from trackref3d.perception.weights import CONFIG, PROCESSOR, WEIGHTS, require_files, resolve_model_dir
 
 DEFAULT_PROMPT = (
@@ -61,6 +67,23 @@ class VlmCaptioner:
             model = AutoModelForImageTextToText.from_pretrained(str(self.model_dir), local_files_only=True, dtype=self.dtype)
         except (OSError, ValueError, KeyError, TypeError, ImportError) as exc:
             raise ConfigError(self.where, f"cannot load an image-text-to-text model from {self.model_dir}: {exc}") from exc
+        tokenizer = getattr(self.processor, "tokenizer", None)
+        if tokenizer is None or not callable(getattr(self.processor, "apply_chat_template", None)):
+            raise ConfigError(
+                self.where,
+                f"{self.model_dir}: {type(self.processor).__name__} is not a multimodal processor with a tokenizer "
+                "(needs processor_config.json and the tokenizer files)",
+            )
+        if not (getattr(self.processor, "chat_template", None) or getattr(tokenizer, "chat_template", None)):
+            raise ConfigError(
+                self.where,
+                f"{self.model_dir}: the processor has no chat template (chat_template.jinja or chat_template in "
+                "processor_config.json / tokenizer_config.json); a vlm captioner needs an instruction-tuned model",
+            )
+        if getattr(model.config, "is_encoder_decoder", False):
+            raise ConfigError(
+                self.where, f"{self.model_dir}: {type(model).__name__} is encoder-decoder; vlm needs a chat (decoder-only) model"
+            )
         self.model = model.to(self.device).eval()
         self._torch = torch
 
@@ -75,16 +98,25 @@ class VlmCaptioner:
             if mask.shape != image.shape[:2]:
                 raise ValueError(f"{self.where}: mask {mask.shape} does not match image {image.shape[:2]}")
             crop, _ = context_crop(image, mask, self.context_scale)
-            text = self.prompt.replace("{label}", context or "object")
-            messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": text}]}]
-            chat = self.processor.apply_chat_template(messages, add_generation_prompt=True)
-            inputs = self.processor(text=chat, images=[crop], return_tensors="pt")
-            inputs = {
-                k: (v.to(self.device, self.dtype) if v.is_floating_point() else v.to(self.device)) for k, v in inputs.items()
-            }
+            inputs = self.model_inputs(crop, self.prompt.replace("{label}", context or "object"))
             with self._torch.inference_mode():
                 ids = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
             answer = self.processor.batch_decode(ids[:, inputs["input_ids"].shape[1] :], skip_special_tokens=True)[0]
-            found = ([context] if context else []) + split_descriptions(answer)
-            out.append(sorted(dict.fromkeys(found), key=len))
+            out.append(ordered_descriptions(context, split_descriptions(answer)))
         return out
+
+    def model_inputs(self, crop: np.ndarray, text: str) -> dict:
+        """Processor outputs for one image and one user message, on the model's device (floats in its dtype)."""
+        messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": text}]}]
+        try:
+            chat = self.processor.apply_chat_template(messages, add_generation_prompt=True, tokenize=False)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ConfigError(self.where, f"{self.model_dir}: cannot apply the chat template: {exc}") from exc
+        bos = getattr(self.processor.tokenizer, "bos_token", None)
+        kwargs = {"add_special_tokens": False} if bos and chat.startswith(bos) else {}
+        inputs = self.processor(text=chat, images=[crop], return_tensors="pt", **kwargs)
+        return {
+            k: (v.to(self.device, self.dtype) if v.is_floating_point() else v.to(self.device))
+            for k, v in inputs.items()
+            if hasattr(v, "is_floating_point")
+        }
