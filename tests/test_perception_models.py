@@ -11,7 +11,8 @@ import torch
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception import load_captioner, load_detector, load_segmenter
-from trackref3d.perception.florence2 import detections_from_parsed, quantize_box
+from trackref3d.perception.base import ordered_descriptions
+from trackref3d.perception.florence2 import CAPTION_TASKS, caption_text, detections_from_parsed, quantize_box
 from trackref3d.perception.sam2 import preprocess_image, scale_boxes, upsample_masks
 from trackref3d.scene import load_scene
 
@@ -107,15 +108,56 @@ def test_detector_options_are_checked(florence_dir):
     assert ovd.prompt == "<OPEN_VOCABULARY_DETECTION>a fox"
 
 
-def test_captioner_short_to_long(florence_dir, fox):
+def test_caption_parsing_of_a_known_token_string(detector):
+    # A generation as the pipeline decodes it (special tokens kept), through the tokenizer and back.
+    fl = detector.florence
+    ids = fl.processor.tokenizer("</s><s>a red fox<loc_12><loc_3> on grass</s><pad><pad>", add_special_tokens=False)
+    text = fl.processor.batch_decode([ids["input_ids"]], skip_special_tokens=False)[0]
+    for task in CAPTION_TASKS:
+        assert caption_text(fl.parse(text, task, (FOX_H, FOX_W))) == "a red fox on grass"
+    assert caption_text("<pad></s>") == ""
+
+
+def test_captioner_prompts_generations_and_order(florence_dir, fox):
     _, images = fox
     cap = load_captioner(f"florence2:{florence_dir}?max_new_tokens=12")
+    calls = []
+    real = cap.florence.model.generate
+
+    def generate(**kwargs):  # records what reaches the real model, then runs it
+        ids = real(**kwargs)
+        calls.append((kwargs, ids))
+        return ids
+
+    cap.florence.model.generate = generate
     mask = np.zeros((FOX_H, FOX_W), bool)
-    mask[100:300, 50:200] = True
+    mask[100:300, 50:200] = True  # box [50, 100, 200, 300] in the 270x480 image
     out = cap.describe(images[0], mask, context="fox")
+    # One batched generation: region on the whole image, then caption and detailed caption of the crop.
+    assert len(calls) == 1
+    kwargs, ids = calls[0]
+    prompts = cap.florence.processor.batch_decode(kwargs["input_ids"], skip_special_tokens=True)
+    bins = [int(50 / (FOX_W / 1000)), int(100 / (FOX_H / 1000)), int(200 / (FOX_W / 1000)), int(300 / (FOX_H / 1000))]
+    assert bins == [185, 208, 740, 625] == quantize_box([50, 100, 200, 300], (FOX_H, FOX_W))
+    assert [p.strip() for p in prompts] == [
+        "What does the region <loc_185><loc_208><loc_740><loc_625> describe?",
+        "What does the image describe?",
+        "Describe in detail what is shown in the image.",
+    ]
+    pv = kwargs["pixel_values"]
+    assert pv.shape[0] == 3 and torch.equal(pv[1], pv[2]) and not torch.equal(pv[0], pv[1])
+    # Rows 1-2 show the context crop: 2x the 150x200 box around its centre (125, 200), clipped to the image.
+    crop = images[0][0:400, 0:270]
+    assert torch.allclose(
+        pv[1], cap.florence.processor(text=["<CAPTION>"], images=[crop], return_tensors="pt")["pixel_values"][0]
+    )
+    # The result is the parsed real generations, context first, then short to long.
+    texts = cap.florence.processor.batch_decode(ids, skip_special_tokens=False)
+    expected = [caption_text(cap.florence.parse(t, task, (FOX_H, FOX_W))) for t, task in zip(texts, CAPTION_TASKS)]
+    assert out == ordered_descriptions("fox", expected)
     assert out[0] == "fox" and all(isinstance(t, str) and t for t in out)
-    assert [len(t) for t in out] == sorted(len(t) for t in out)
-    assert not any("<loc_" in t for t in out)
+    assert [len(t) for t in out[1:]] == sorted(len(t) for t in out[1:])
+    assert not any("<loc_" in t or "<pad>" in t for t in out)
     with pytest.raises(ValueError, match="does not match"):
         cap.describe(images[0], mask[:10])
 

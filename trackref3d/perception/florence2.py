@@ -25,13 +25,20 @@ from collections.abc import Sequence
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.perception.base import check_image, context_crop, mask_box, select_device
+from trackref3d.perception.base import check_image, context_crop, mask_box, ordered_descriptions, select_device
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.weights import CONFIG, PROCESSOR, TOKENIZER, WEIGHTS, require_files, resolve_model_dir
 
+CAPTION_TASKS = ("<REGION_TO_DESCRIPTION>", "<CAPTION>", "<DETAILED_CAPTION>")
 DETECTION_TASKS = ("<OD>", "<DENSE_REGION_CAPTION>", "<OPEN_VOCABULARY_DETECTION>")
 LOC_BINS = 1000
 _TOKEN_RE = re.compile(r"<loc_\d+>|<pad>|</?s>")
+
+
+def caption_text(answer: object) -> str:
+    """A parsed Florence-2 caption answer as plain text: location and special tokens removed,
+    whitespace collapsed."""
+    return " ".join(_TOKEN_RE.sub(" ", str(answer)).split())
 
 
 def normalize_task(task: str, where: str) -> str:
@@ -194,8 +201,8 @@ class Florence2Captioner:
     2. ``<CAPTION>`` and 3. ``<DETAILED_CAPTION>`` of a context crop around the mask
        (``context_scale`` times the box size).
 
-    The given ``context`` (e.g. the canonical label) is put first. Empty and repeated texts
-    are dropped; the result is sorted by length.
+    The given ``context`` (e.g. the canonical label) is put first, then the descriptions
+    short to long; empty and repeated texts are dropped.
     """
 
     def __init__(
@@ -221,14 +228,12 @@ class Florence2Captioner:
             box = mask_box(mask) or (0.0, 0.0, float(image.shape[1]), float(image.shape[0]))
             crop, _ = context_crop(image, mask, self.context_scale)
             images += [image, crop, crop]
-            prompts += ["<REGION_TO_DESCRIPTION>" + loc_tokens(box, image.shape[:2]), "<CAPTION>", "<DETAILED_CAPTION>"]
+            prompts += [CAPTION_TASKS[0] + loc_tokens(box, image.shape[:2]), *CAPTION_TASKS[1:]]
         texts = self.florence.generate(images, prompts) if images else []
         out = []
         for k, (_, _, context) in enumerate(items):
-            found = [context] if context else []
-            for text, task in zip(texts[3 * k : 3 * k + 3], ("<REGION_TO_DESCRIPTION>", "<CAPTION>", "<DETAILED_CAPTION>")):
-                answer = self.florence.parse(text, task, images[3 * k].shape[:2])
-                found.append(" ".join(_TOKEN_RE.sub(" ", str(answer)).split()))
-            unique = list(dict.fromkeys(t for t in found if t))
-            out.append(sorted(unique, key=len))
+            found = []
+            for text, task in zip(texts[3 * k : 3 * k + 3], CAPTION_TASKS):
+                found.append(caption_text(self.florence.parse(text, task, images[3 * k].shape[:2])))
+            out.append(ordered_descriptions(context, found))
         return out
