@@ -5,6 +5,7 @@
 Prints, for the garden point cloud (real, non-uniform; replicated with jitter for 150k)
 rendered as small anisotropic Gaussians through its own camera:
   (a) render_cached vs rasterize for a 1-channel feature (target: cached >= 20x faster),
+      and what capping the lists at k contributors per pixel costs in accuracy,
   (b) rasterize vs a naive dense compositor (every pixel x every visible Gaussian, sorted by
       depth, cumulative product; chunked over pixels so it fits) (target: >= 10x at 30k),
   (c) Gaussian-pixel evaluations per second of rasterize on this CPU,
@@ -152,6 +153,17 @@ def main() -> None:
                 f"{t_full * 1e3:>8.0f}ms {t_cached * 1e3:>7.1f}ms {ratio:>6.0f}x  {size_mb:.1f} MB  "
                 f"{'ok' if ratio >= 20 else 'BELOW TARGET 20x'}"
             )
+
+    print("\n(a') capped lists vs complete, 1-channel feature in [0, 1], 160x120, 30k Gaussians")
+    print(f"{'k':>6} {'entries/px':>10} {'residual>=1e-3':>15} {'err>1e-4':>9} {'err>1e-3':>9} {'max err':>8}")
+    cloud, cam = garden_scene(30_000, 160, 120)
+    f = torch.rand(30_000, 1)
+    full = rasterize(cloud, cam, features=f).features
+    for k in (16, 32, 64, 128, None):
+        c = contributions(cloud, cam, k=k)
+        err = (render_cached(c, f) - full).abs().reshape(-1)
+        print(f"{str(k):>6} {c.num_entries / c.num_pixels:>10.1f} {float((c.residual >= 1e-3).float().mean()):>15.1%} "
+              f"{float((err > 1e-4).float().mean()):>9.1%} {float((err > 1e-3).float().mean()):>9.1%} {float(err.max()):>8.1e}")  # fmt: skip
 
     print("\n(b) rasterize vs naive dense compositor (all pixels x all visible Gaussians)")
     print(f"{'size':>9} {'gaussians':>9} {'rasterize':>10} {'naive':>9} {'ratio':>7}  max |diff|")
