@@ -277,6 +277,23 @@ def test_render_cached_gradients(dense_view):
     assert torch.autograd.gradcheck(lambda v: render_cached(c, v, pixels=pixels[:20]), (probe,), fast_mode=True)
 
 
+def test_backproject_is_the_transpose(dense_view):
+    g, cam = dense_view
+    c = contributions(g, cam)
+    dense = torch.zeros(c.num_pixels, len(g), dtype=torch.float64)
+    dense.index_put_((c_rows(c), c.ids), c.weights.double(), accumulate=True)
+    mask = torch.zeros(cam.height, cam.width, dtype=torch.bool)
+    mask[10:30, 20:40] = True
+    support = c.backproject(mask)
+    assert support.shape == (len(g),)
+    torch.testing.assert_close(support.double(), dense.T @ mask.reshape(-1).double(), rtol=1e-5, atol=1e-6)
+    total = c.backproject(torch.ones(c.num_pixels, 2))
+    assert total.shape == (len(g), 2)
+    torch.testing.assert_close(total[:, 0].double(), dense.sum(0), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="expected"):
+        c.backproject(torch.ones(7))
+
+
 def c_rows(c: Contributions) -> torch.Tensor:
     return torch.repeat_interleave(torch.arange(c.num_pixels), c.counts)
 

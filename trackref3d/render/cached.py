@@ -172,6 +172,26 @@ class Contributions:
             self._transposes[dtype] = _transpose_csr(self.offsets, self.ids, self.weights.to(dtype), self.num_gaussians)
         return self._transposes[dtype]
 
+    def backproject(self, pixel_values: Tensor) -> Tensor:
+        """(N,) / (N, C) ``sum_p w_pg v_p``: how much of each Gaussian lands on weighted pixels.
+
+        ``pixel_values`` is (H, W), (H, W, C), (P,) or (P, C) (e.g. a mask as floats); the
+        transpose of :func:`render_cached`. With a mask it gives the mask's Gaussian support,
+        with ones each Gaussian's total weight in the view.
+        """
+        if tuple(pixel_values.shape[:2]) == (self.height, self.width):
+            channels = tuple(pixel_values.shape[2:])
+        elif pixel_values.shape[0] == self.num_pixels:
+            channels = tuple(pixel_values.shape[1:])
+        else:
+            raise ValueError(
+                f"pixel_values has shape {tuple(pixel_values.shape)}; expected ({self.height}, {self.width}, ...) or ({self.num_pixels}, ...)"
+            )
+        flat = pixel_values.reshape(self.num_pixels, -1).to(self.device)
+        if not flat.is_floating_point():
+            flat = flat.float()
+        return (self.transpose(flat.dtype) @ flat).reshape((self.num_gaussians,) + channels)
+
     def render(self, values: Tensor, *, pixels: Tensor | None = None, background: Tensor | float | None = None) -> Tensor:
         """Shorthand for :func:`render_cached`."""
         return render_cached(self, values, pixels=pixels, background=background)
