@@ -27,7 +27,7 @@ import numpy as np
 from trackref3d.errors import ConfigError
 from trackref3d.perception.base import check_image, context_crop, mask_box, ordered_descriptions, select_device
 from trackref3d.perception.records import ViewDetections
-from trackref3d.perception.weights import CONFIG, PROCESSOR, TOKENIZER, WEIGHTS, require_files, resolve_model_dir
+from trackref3d.perception.weights import CONFIG, PROCESSOR, TOKENIZER, WEIGHTS, from_local, require_files, resolve_model_dir
 
 CAPTION_TASKS = ("<REGION_TO_DESCRIPTION>", "<CAPTION>", "<DETAILED_CAPTION>")
 DETECTION_TASKS = ("<OD>", "<DENSE_REGION_CAPTION>", "<OPEN_VOCABULARY_DETECTION>")
@@ -82,13 +82,10 @@ class Florence2Model:
         if int(num_beams) < 1 or int(max_new_tokens) < 1:
             raise ConfigError(self.where, "num_beams and max_new_tokens must be >= 1")
         self.num_beams, self.max_new_tokens = int(num_beams), int(max_new_tokens)
-        try:
-            self.processor = Florence2Processor.from_pretrained(str(self.model_dir), local_files_only=True)
-            model = Florence2ForConditionalGeneration.from_pretrained(
-                str(self.model_dir), local_files_only=True, dtype=self.dtype
-            )
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ConfigError(self.where, f"cannot load Florence-2 from {self.model_dir}: {exc}") from exc
+        self.processor = from_local(Florence2Processor, self.model_dir, where=self.where, what="Florence-2")
+        model = from_local(
+            Florence2ForConditionalGeneration, self.model_dir, where=self.where, what="Florence-2", dtype=self.dtype
+        )
         if getattr(self.processor, "post_processor_config", None) is None:
             raise ConfigError(
                 self.where, f"{self.model_dir}: the processor config has no post_processor_config (needed to parse outputs)"

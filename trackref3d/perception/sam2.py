@@ -26,7 +26,7 @@ import numpy as np
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception.base import check_boxes, check_image, select_device
-from trackref3d.perception.weights import CONFIG, WEIGHTS, require_files, resolve_model_dir
+from trackref3d.perception.weights import CONFIG, WEIGHTS, from_local, require_files, resolve_model_dir
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -107,10 +107,7 @@ class Sam2Segmenter:
         self.multimask_output = bool(multimask_output)
         self.mask_threshold = float(mask_threshold)
         self.batch_size, self.box_batch_size = int(batch_size), int(box_batch_size)
-        try:
-            model = Sam2Model.from_pretrained(str(self.model_dir), local_files_only=True, dtype=self.dtype)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ConfigError(self.where, f"cannot load SAM-2 from {self.model_dir}: {exc}") from exc
+        model = from_local(Sam2Model, self.model_dir, where=self.where, what="SAM-2", dtype=self.dtype)
         self.model = model.to(self.device).eval()
         self.input_size, self.mean, self.std = self._input_config(model.config)
         self._torch = torch

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception.base import select_device
-from trackref3d.perception.weights import CONFIG, TOKENIZER, WEIGHTS, require_files, resolve_model_dir
+from trackref3d.perception.weights import CONFIG, TOKENIZER, WEIGHTS, from_local, require_files, resolve_model_dir
 
 
 def packaged_minilm_dir() -> Path:
@@ -54,11 +54,8 @@ class HFTextEncoder:
         if int(batch_size) < 1:
             raise ConfigError(self.where, "batch_size must be >= 1")
         self.batch_size = int(batch_size)
-        try:
-            self.tokenizer = AutoTokenizer.from_pretrained(str(self.model_dir), local_files_only=True)
-            model = AutoModel.from_pretrained(str(self.model_dir), local_files_only=True, dtype=self.dtype)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ConfigError(self.where, f"cannot load a text encoder from {self.model_dir}: {exc}") from exc
+        self.tokenizer = from_local(AutoTokenizer, self.model_dir, where=self.where, what="a text encoder")
+        model = from_local(AutoModel, self.model_dir, where=self.where, what="a text encoder", dtype=self.dtype)
         self.model = model.to(self.device).eval()
         self.dim = int(model.config.hidden_size)
         limit = int(getattr(model.config, "max_position_embeddings", 512))

@@ -23,7 +23,7 @@ import numpy as np
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception.base import check_image, context_crop, ordered_descriptions, select_device
-from trackref3d.perception.weights import CONFIG, PROCESSOR, WEIGHTS, require_files, resolve_model_dir
+from trackref3d.perception.weights import CONFIG, PROCESSOR, WEIGHTS, from_local, require_files, resolve_model_dir
 
 DEFAULT_PROMPT = (
     "Describe the {label} in the centre of this image at three levels of detail, one per line: "
@@ -62,11 +62,9 @@ class VlmCaptioner:
             raise ConfigError(self.where, "max_new_tokens must be >= 1 and context_scale >= 1")
         self.prompt, self.max_new_tokens, self.context_scale = str(prompt), int(max_new_tokens), float(context_scale)
         self.device, self.dtype = select_device(device, dtype, where=self.where)
-        try:
-            self.processor = AutoProcessor.from_pretrained(str(self.model_dir), local_files_only=True)
-            model = AutoModelForImageTextToText.from_pretrained(str(self.model_dir), local_files_only=True, dtype=self.dtype)
-        except (OSError, ValueError, KeyError, TypeError, ImportError) as exc:
-            raise ConfigError(self.where, f"cannot load an image-text-to-text model from {self.model_dir}: {exc}") from exc
+        what = "an image-text-to-text model"
+        self.processor = from_local(AutoProcessor, self.model_dir, where=self.where, what=what)
+        model = from_local(AutoModelForImageTextToText, self.model_dir, where=self.where, what=what, dtype=self.dtype)
         tokenizer = getattr(self.processor, "tokenizer", None)
         if tokenizer is None or not callable(getattr(self.processor, "apply_chat_template", None)):
             raise ConfigError(

@@ -73,3 +73,13 @@ CONFIG = ("config.json", ("config.json",))
 WEIGHTS = ("weights", WEIGHT_FILES)
 TOKENIZER = ("tokenizer", ("tokenizer.json", "vocab.json", "vocab.txt", "tokenizer.model"))
 PROCESSOR = ("processor config", ("processor_config.json", "preprocessor_config.json"))
+
+
+def from_local(loader, model_dir: Path, *, where: str, what: str, **kwargs):
+    """``loader.from_pretrained(model_dir, local_files_only=True, **kwargs)``: the one place every
+    backend loads weights, tokenizers and processors, so none can reach the hub. A folder that
+    transformers cannot load is a :class:`ConfigError` naming it and ``what`` was being loaded."""
+    try:
+        return loader.from_pretrained(str(model_dir), local_files_only=True, **kwargs)
+    except (OSError, ValueError, KeyError, TypeError, ImportError) as exc:
+        raise ConfigError(where, f"cannot load {what} from {model_dir}: {exc}") from exc
