@@ -25,6 +25,7 @@ from torch import Tensor
 
 from ..errors import FormatError
 from .composite import Entries
+from .csr import offsets_from_counts, rows_of
 
 FORMAT_VERSION = 1
 
@@ -56,9 +57,8 @@ def weighted_sum(offsets: Tensor, ids: Tensor, weights: Tensor, values: Tensor, 
     """
     rows = len(offsets) - 1
     if weights.requires_grad and torch.is_grad_enabled():
-        row_of = torch.repeat_interleave(torch.arange(rows, device=offsets.device), offsets[1:] - offsets[:-1])
         out = torch.zeros(rows, values.shape[1], dtype=values.dtype, device=values.device)
-        return out.index_add(0, row_of, weights[:, None].to(values.dtype) * values[ids])
+        return out.index_add(0, rows_of(offsets), weights[:, None].to(values.dtype) * values[ids])
     w = weights.to(values.dtype)
     matrix = _csr(offsets, ids, w, (rows, num_gaussians))
     if not (values.requires_grad and torch.is_grad_enabled()):
@@ -72,21 +72,17 @@ def weighted_sum(offsets: Tensor, ids: Tensor, weights: Tensor, values: Tensor, 
 
 
 def _transpose_csr(offsets: Tensor, ids: Tensor, weights: Tensor, num_gaussians: int) -> Tensor:
-    rows = len(offsets) - 1
-    row_of = torch.repeat_interleave(torch.arange(rows, device=offsets.device), offsets[1:] - offsets[:-1])
     order = torch.argsort(ids, stable=True)
-    t_offsets = torch.zeros(num_gaussians + 1, dtype=torch.int64, device=offsets.device)
-    t_offsets[1:] = torch.cumsum(torch.bincount(ids, minlength=num_gaussians), 0)
-    return _csr(t_offsets, row_of[order], weights[order], (num_gaussians, rows))
+    t_offsets = offsets_from_counts(torch.bincount(ids, minlength=num_gaussians))
+    return _csr(t_offsets, rows_of(offsets)[order], weights[order], (num_gaussians, len(offsets) - 1))
 
 
 def _take_rows(offsets: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
     """CSR offsets of the selected rows and the entry indices that make them up."""
     starts, counts = offsets[pixels], offsets[pixels + 1] - offsets[pixels]
-    sub = torch.zeros(len(pixels) + 1, dtype=torch.int64, device=offsets.device)
-    sub[1:] = torch.cumsum(counts, 0)
-    within = torch.arange(int(sub[-1]), device=offsets.device) - torch.repeat_interleave(sub[:-1], counts)
-    return sub, torch.repeat_interleave(starts, counts) + within
+    sub = offsets_from_counts(counts)
+    row = rows_of(sub)
+    return sub, starts[row] + torch.arange(len(row), device=offsets.device) - sub[row]
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,9 +128,7 @@ class Contributions:
             keep = torch.zeros(len(ids), dtype=torch.bool, device=offsets.device)
             keep[by_row[rank < k]] = True
             dropped = dropped.index_add(0, rows[~keep], weights[~keep])
-            counts = torch.bincount(rows[keep], minlength=len(offsets) - 1)
-            offsets = torch.zeros_like(offsets)
-            offsets[1:] = torch.cumsum(counts, 0)
+            offsets = offsets_from_counts(torch.bincount(rows[keep], minlength=len(offsets) - 1))
             ids, weights = ids[keep], weights[keep]
         return cls(entries.width, entries.height, int(num_gaussians), offsets, ids, weights,
                    entries.transmittance.detach().float(), dropped, k)  # fmt: skip
@@ -238,10 +232,8 @@ class Contributions:
             problems.append(f"Gaussian ids outside [0, {n})")
         if problems:
             raise FormatError(where, "corrupt contributions: " + "; ".join(problems))
-        offsets = np.zeros(w * h + 1, dtype=np.int64)
-        np.cumsum(counts, out=offsets[1:])
         t = torch.from_numpy
-        return cls(w, h, n, t(offsets), t(ids), t(arrays["weights"].astype(np.float32)),
+        return cls(w, h, n, offsets_from_counts(t(counts)), t(ids), t(arrays["weights"].astype(np.float32)),
                    t(arrays["transmittance"].astype(np.float32)), t(arrays["dropped"].astype(np.float32)), meta["k"])  # fmt: skip
 
     def save(self, uri: str) -> None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from .csr import offsets_from_counts, rows_of
 from .projection import EXTENT_SIGMAS, Projection
 
 TILE_SIZE = 16
@@ -64,8 +65,7 @@ class Entries:
     @property
     def rows(self) -> Tensor:
         """(E,) int64 pixel index of every entry."""
-        counts = self.offsets[1:] - self.offsets[:-1]
-        return torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts)
+        return rows_of(self.offsets)
 
 
 def tile_lists(
@@ -102,17 +102,15 @@ def tile_lists(
     rank = torch.empty_like(ids)
     rank[torch.argsort(proj.depths[ids], stable=True)] = torch.arange(len(ids), device=device)
 
-    owner = torch.repeat_interleave(torch.arange(len(ids), device=device), per_gaussian)
-    start = torch.cumsum(per_gaussian, 0) - per_gaussian
-    local = torch.arange(len(owner), device=device) - start[owner]
+    # One (Gaussian, tile) pair per tile of each box, enumerated row-major within the box.
+    starts = offsets_from_counts(per_gaussian)
+    owner = rows_of(starts)
+    local = torch.arange(len(owner), device=device) - starts[owner]
     tx = x0[owner] + local % nx[owner]
     ty = y0[owner] + local // nx[owner]
     tile = ty * tiles_x + tx
     order = torch.argsort(tile * len(ids) + rank[owner])
-    counts = torch.bincount(tile, minlength=n_tiles)
-    offsets = torch.zeros(n_tiles + 1, dtype=torch.int64, device=device)
-    offsets[1:] = torch.cumsum(counts, 0)
-    return ids[owner[order]], offsets, tiles_x
+    return ids[owner[order]], offsets_from_counts(torch.bincount(tile, minlength=n_tiles)), tiles_x
 
 
 @torch.no_grad()
@@ -199,8 +197,7 @@ def composite(
     else:
         pixel = gid = torch.zeros(0, dtype=torch.int64, device=device)
         weight = falloff = torch.zeros(0, dtype=dtype, device=device)
-    offsets = torch.zeros(n_pixels + 1, dtype=torch.int64, device=device)
-    offsets[1:] = torch.cumsum(torch.bincount(pixel, minlength=n_pixels), 0)
+    offsets = offsets_from_counts(torch.bincount(pixel, minlength=n_pixels))
     per_pixel_t = torch.ones(n_pixels, dtype=dtype, device=device)
     per_pixel_t[pixel_ids[inside]] = transmittance[inside]
     stats = {"visible": int((proj.visible & (opacities >= alpha_min)).sum()), "intersections": len(sorted_ids),
