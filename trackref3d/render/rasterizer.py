@@ -117,8 +117,8 @@ def rasterize(
         flat = None if features is None else features.reshape(n, -1)
         rgb, depth, alpha, feats = rasterize_gsplat(gaussians, camera, features=flat, sh_degree=degree, background=bg,
                                                     near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, tile_size=tile_size)  # fmt: skip
-        if feats is not None and features.ndim == 1:
-            feats = feats[..., 0]
+        if feats is not None:  # the same shape as the torch backend gives: (H, W) + features.shape[1:]
+            feats = feats.reshape((camera.height, camera.width) + tuple(features.shape[1:]))
         return RenderOutput(rgb, depth, alpha, feats, "gsplat")
 
     entries, proj = _entries(gaussians, camera, alpha_max=alpha_max, tile_size=tile_size,
