@@ -139,7 +139,7 @@ def test_malformed_coco_names_the_file_and_problem(tmp_path, mutate, message):
 def test_other_mistakes(tmp_path, fox):
     images, ids = fox
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(FormatError, match="not valid JSON"):
+    with pytest.raises(FormatError, match="bad.json: invalid JSON at line 1, column 2"):
         load_detector(f"precomputed:{tmp_path / 'bad.json'}")
     with pytest.raises(ConfigError, match="does not exist"):
         load_detector(f"precomputed:{tmp_path / 'missing.json'}")

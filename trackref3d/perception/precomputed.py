@@ -20,7 +20,6 @@ problem. ``detect`` checks that each view's recorded size matches its image.
 
 from __future__ import annotations
 
-import json
 import posixpath
 from collections.abc import Sequence
 
@@ -137,14 +136,6 @@ def _segmentation(seg: object, h: int, w: int, where: str, what: str) -> RLE | N
     raise FormatError(where, f"{what}: segmentation must be an RLE object or a list of polygons")
 
 
-def _read_json(uri: str):
-    data = storage.read_bytes(uri)
-    try:
-        return json.loads(data)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise FormatError(uri, f"not valid JSON ({exc})") from exc
-
-
 def read_precomputed(path: str, where: str | None = None) -> dict[str, ViewDetections]:
     """All views of a Parquet file, COCO JSON file or folder of per-view COCO files."""
     where = where or f"precomputed:{path}"
@@ -159,11 +150,11 @@ def read_precomputed(path: str, where: str | None = None) -> dict[str, ViewDetec
         out: dict[str, ViewDetections] = {}
         for name in files:
             uri = storage.join(path, name)
-            out.update(parse_coco(_read_json(uri), uri, single_view=_stem(name)))
+            out.update(parse_coco(storage.read_json(uri), uri, single_view=_stem(name)))
         return out
     if path.lower().endswith(".parquet"):
         return from_table(storage.read_parquet(path), path)
-    return parse_coco(_read_json(path), path)
+    return parse_coco(storage.read_json(path), path)
 
 
 class PrecomputedDetections:
