@@ -129,7 +129,7 @@ def detect(
         raise TrackRef3DError(out_uri, "--out must name a .parquet file")
     if storage.exists(out_uri) and not overwrite:
         raise TrackRef3DError(out_uri, "already exists (pass --overwrite to replace it)")
-    s = load_scene(scene)
+    s = load_scene(scene, load_gaussians=False)  # detection reads images only; the .ply can be large
     views = [v for v in s.views if v.image_uri is not None]
     if not views:
         raise TrackRef3DError(s.uri, "the scene has no views with images")
