@@ -113,7 +113,7 @@ def check_image(image: object, where: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def check_boxes(boxes: object, image_size: tuple[int, int], where: str) -> np.ndarray:
+def check_boxes(boxes: object, where: str) -> np.ndarray:
     """Float32 ``(N, 4)`` boxes; ValueError if not finite or not ``x2 >= x1, y2 >= y1``."""
     arr = np.asarray(boxes, dtype=np.float32)
     if arr.size == 0:

@@ -30,6 +30,7 @@ import numpy as np
 
 from trackref3d.dataset.rle import RLE, decode, encode
 from trackref3d.errors import FormatError
+from trackref3d.perception.base import check_boxes
 
 VIEWS_METADATA_KEY = b"trackref3d.views"
 PARQUET_COLUMNS = ("view_id", "det_id", "label", "score", "x1", "y1", "x2", "y2", "rle_counts", "height", "width")
@@ -59,16 +60,15 @@ class ViewDetections:
         h, w = (int(v) for v in self.image_size)
         if h <= 0 or w <= 0:
             raise ValueError(f"view {self.view_id!r}: image_size must be positive (height, width), got {self.image_size}")
-        boxes = np.asarray(self.boxes, dtype=np.float32).reshape(-1, 4) if np.size(self.boxes) else np.zeros((0, 4), np.float32)
+        where = f"view {self.view_id!r}"
+        boxes = check_boxes(np.asarray(self.boxes, dtype=np.float32).reshape(-1, 4), where)
         labels = tuple(str(v) for v in self.labels)
         scores = np.asarray(self.scores, dtype=np.float32).reshape(-1)
         n = boxes.shape[0]
         if len(labels) != n or scores.shape[0] != n:
             raise ValueError(f"view {self.view_id!r}: {n} boxes but {len(labels)} labels and {scores.shape[0]} scores")
-        if not np.isfinite(boxes).all() or not np.isfinite(scores).all():
-            raise ValueError(f"view {self.view_id!r}: boxes and scores must be finite")
-        if n and ((boxes[:, 2] < boxes[:, 0]).any() or (boxes[:, 3] < boxes[:, 1]).any()):
-            raise ValueError(f"view {self.view_id!r}: boxes must be [x1, y1, x2, y2] with x2 >= x1 and y2 >= y1")
+        if not np.isfinite(scores).all():
+            raise ValueError(f"{where}: scores must be finite")
         masks = self.masks
         if masks is not None:
             masks = tuple(masks)

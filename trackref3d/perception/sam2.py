@@ -156,7 +156,7 @@ class Sam2Segmenter:
         if len(images) != len(boxes):
             raise ValueError(f"{self.where}: {len(images)} images but {len(boxes)} box arrays")
         images = [check_image(im, f"{self.where} image {i}") for i, im in enumerate(images)]
-        boxes = [check_boxes(b, im.shape[:2], f"{self.where} boxes {i}") for i, (b, im) in enumerate(zip(boxes, images))]
+        boxes = [check_boxes(b, f"{self.where} boxes {i}") for i, b in enumerate(boxes)]
         out: list[tuple[np.ndarray, np.ndarray]] = []
         for start in range(0, len(images), self.batch_size):
             chunk = [i for i in range(start, min(start + self.batch_size, len(images))) if len(boxes[i])]
