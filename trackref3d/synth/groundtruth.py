@@ -243,10 +243,12 @@ def load_synthref(uri: str, *, load_gaussians: bool = True) -> SynthRef:
     uri = storage.normalize(uri)
     meta_uri = storage.join(uri, GT_DIR, SCENE_JSON)
     if not storage.exists(meta_uri):
-        raise SceneFormatError(uri, f"not a SynthRef scene: {GT_DIR}/{SCENE_JSON} is missing (make one with `trackref3d synth make`)")
+        raise SceneFormatError(
+            uri, f"not a SynthRef scene: {GT_DIR}/{SCENE_JSON} is missing (make one with `trackref3d synth make`)"
+        )
     meta = storage.read_json(meta_uri)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise SceneFormatError(meta_uri, f"not a SynthRef scene description (expected \"format\": \"{FORMAT}\")")
+        raise SceneFormatError(meta_uri, f'not a SynthRef scene description (expected "format": "{FORMAT}")')
     if meta.get("version") != FORMAT_VERSION:
         raise SceneFormatError(meta_uri, f"SynthRef format version {meta.get('version')!r}; this reader knows {FORMAT_VERSION}")
     scene = load_scene(uri, format="transforms", load_gaussians=load_gaussians, missing_images="error")
