@@ -112,3 +112,14 @@ def s3_bucket(s3_server: str) -> Iterator[str]:
     client = boto3.client("s3", endpoint_url=s3_server, region_name="us-east-1")
     client.create_bucket(Bucket=name)
     yield f"s3://{name}"
+
+
+@pytest.fixture(scope="session")
+def synthref_scene(tmp_path_factory) -> str:
+    """One SynthRef scene at the issue's benchmark size (seed 0, 6 objects, 48 views, 160x120),
+    generated once per test session (~30 s on 2 cores) and shared, read-only, by the tests."""
+    from trackref3d.synth.generate import SceneParams, make_scene
+
+    out = str(tmp_path_factory.mktemp("synthref") / "seed0")
+    make_scene(out, SceneParams(seed=0, objects=6, views=48, width=160, height=120))
+    return out

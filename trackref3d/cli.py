@@ -32,6 +32,8 @@ app = typer.Typer(
 )
 scene_app = typer.Typer(help="Inspect captures (transforms.json, COLMAP, LLFF, 3DGS .ply).", no_args_is_help=True)
 app.add_typer(scene_app, name="scene")
+synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact ground truth.", no_args_is_help=True)
+app.add_typer(synth_app, name="synth")
 
 _state = {"debug": False}
 out = Console(soft_wrap=True)
@@ -157,6 +159,40 @@ def detect(
     err.print(
         f"wrote {n} detections ({with_masks} with masks) in {len(results)} views to {escape(out_uri)} "
         f"({elapsed / len(results):.2f} s/view)",
+        highlight=False,
+    )
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    try:
+        if not sep:
+            raise ValueError
+        return int(w), int(h)
+    except ValueError:
+        raise TrackRef3DError("--size", f"expected WIDTHxHEIGHT such as 160x120, got {text!r}") from None
+
+
+@synth_app.command("make")
+def synth_make(
+    out_uri: Annotated[str, typer.Option("--out", help="Scene folder to publish (local path, file:// or s3:// URI).")],
+    seed: Annotated[int, typer.Option("--seed", help="Random seed: the scene is a function of it and the options.")] = 0,
+    objects: Annotated[int, typer.Option("--objects", help="Objects on the table (1-40).")] = 6,
+    views: Annotated[int, typer.Option("--views", help="Cameras along the orbit, in capture order.")] = 48,
+    size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT.")] = "160x120",
+    test_every: Annotated[int, typer.Option("--test-every", help="Every n-th view is a test view (0: none).")] = 8,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
+) -> None:
+    """Generate a SynthRef tabletop scene: images, cameras, Gaussians and ground truth."""
+    from trackref3d.synth.generate import SceneParams, make_scene
+
+    width, height = _parse_size(size)
+    params = SceneParams(seed=seed, objects=objects, views=views, width=width, height=height, test_every=test_every)
+    with _progress("rendering views") as advance:
+        summary = make_scene(out_uri, params, overwrite=overwrite, progress=advance)
+    err.print(
+        f"wrote {summary['objects']} objects, {summary['views']} views, {summary['gaussians']:,} Gaussians "
+        f"to {escape(summary['uri'])} in {summary['seconds']:.1f} s",
         highlight=False,
     )
 

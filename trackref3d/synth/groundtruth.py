@@ -113,9 +113,9 @@ class SynthObject:
                 descriptions=tuple(str(t) for t in d.get("descriptions", [])),
             )  # fmt: skip
         except KeyError as exc:
-            raise FormatError(where, f"object {d.get('id', '?')} has no field {exc}") from exc
+            raise SceneFormatError(where, f"object {d.get('id', '?')} has no field {exc}") from exc
         except (TypeError, ValueError) as exc:
-            raise FormatError(where, f"object {d.get('id', '?')}: {exc}") from exc
+            raise SceneFormatError(where, f"object {d.get('id', '?')}: {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,7 @@ class Visibility:
                 None if bbox is None else tuple(float(x) for x in bbox),  # type: ignore[arg-type]
             )  # fmt: skip
         except (KeyError, TypeError, ValueError) as exc:
-            raise FormatError(where, f"bad visibility record {d!r}: {exc}") from exc
+            raise SceneFormatError(where, f"bad visibility record {d!r}: {exc}") from exc
 
 
 @dataclass

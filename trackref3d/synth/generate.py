@@ -1,0 +1,253 @@
+"""``make_scene``: build, render and publish one SynthRef scene.
+
+The scene is composed (:mod:`trackref3d.synth.compose`), turned into Gaussians (background
+first, then each object's contiguous range), rendered from every camera with the project's
+rasterizer, and written with its ground truth in the layout of
+:mod:`trackref3d.synth.groundtruth`, atomically (a reader never sees half a scene).
+Everything is a function of the seed and the parameters: equal inputs give equal bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from trackref3d import __version__, storage
+from trackref3d.errors import ConfigError, StorageError
+from trackref3d.render import rasterize
+from trackref3d.scene.camera import Camera
+from trackref3d.scene.gaussians import GaussianCloud
+from trackref3d.scene.ply import ply_bytes
+from trackref3d.scene.transforms import transforms_dict
+from trackref3d.synth.categories import CATEGORIES, PALETTE
+from trackref3d.synth.compose import background_surfels, choose_objects, orbit_cameras, place_objects, split_views
+from trackref3d.synth.groundtruth import (
+    FORMAT,
+    FORMAT_VERSION,
+    GT_DIR,
+    INSTANCES_DIR,
+    SCENE_JSON,
+    SPLIT_KEY,
+    VISIBILITY_JSON,
+    SynthObject,
+    Visibility,
+)
+from trackref3d.synth.surfels import shade, to_gaussians
+
+INSTANCE_THRESHOLD = 0.5
+BACKGROUND_RGB = (0.62, 0.64, 0.66)
+#: The amodal canvas extends the image by this fraction of its size on every side.
+AMODAL_MARGIN = 0.5
+MAX_OBJECTS = 40
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """What ``synth make`` builds. Distances in metres, sizes in pixels.
+
+    Attributes:
+        seed: the only source of randomness.
+        objects: number of objects on the table (1-40).
+        views: number of cameras along the orbit.
+        width, height: image size.
+        spacing: surfel spacing on objects (Gaussians are ~0.6x this wide).
+        test_every: every n-th view is a test view (0 or 1: no test views).
+        fov_x_deg: horizontal field of view.
+    """
+
+    seed: int = 0
+    objects: int = 6
+    views: int = 48
+    width: int = 160
+    height: int = 120
+    spacing: float = 0.005
+    test_every: int = 8
+    fov_x_deg: float = 60.0
+
+    def check(self) -> None:
+        where = "synth make"
+        if not 1 <= self.objects <= MAX_OBJECTS:
+            raise ConfigError(where, f"--objects must be 1-{MAX_OBJECTS}, got {self.objects}")
+        if self.views < 1:
+            raise ConfigError(where, f"--views must be at least 1, got {self.views}")
+        if not (8 <= self.width <= 4096 and 8 <= self.height <= 4096):
+            raise ConfigError(where, f"--size must be between 8x8 and 4096x4096, got {self.width}x{self.height}")
+        if not 0.001 <= self.spacing <= 0.05:
+            raise ConfigError(where, f"spacing must be 0.001-0.05 m, got {self.spacing}")
+        if not 10.0 <= self.fov_x_deg <= 120.0:
+            raise ConfigError(where, f"fov_x_deg must be 10-120, got {self.fov_x_deg}")
+
+
+@dataclass
+class BuiltScene:
+    """A composed scene in memory: Gaussians, objects (ground truth without descriptions), cameras."""
+
+    gaussians: GaussianCloud
+    objects: list[SynthObject]
+    cameras: list[Camera]
+    splits: list[str]
+    table_size: tuple[float, float]
+
+
+def build_scene(params: SceneParams) -> BuiltScene:
+    """Compose the scene of ``params`` and turn it into Gaussians (nothing is rendered yet)."""
+    params.check()
+    rng = np.random.default_rng(params.seed)
+    picks = choose_objects(rng, params.objects)
+    models = [(cat, color, size, CATEGORIES[cat].make(rng, size, params.spacing, color)) for cat, color, size in picks]
+    layout = place_objects(rng, models)
+    bg, bg_rgb = background_surfels(rng, layout.table_size)
+    parts = [to_gaussians(bg, shade(bg_rgb, bg.normals, ambient=0.8), normal_scale=0.004)]
+    start = len(bg)
+    objects = []
+    for o in layout.objects:
+        parts.append(to_gaussians(o.surfels, shade(o.rgb, o.surfels.normals)))
+        lo, hi = o.bbox
+        stop = start + len(o.surfels)
+        objects.append(SynthObject(
+            id=o.id, category=o.category, color=o.color, rgb=PALETTE[o.color],
+            centroid=tuple(float(v) for v in (lo + hi) / 2), size=tuple(float(v) for v in hi - lo),
+            bbox_min=tuple(float(v) for v in lo), bbox_max=tuple(float(v) for v in hi),
+            yaw_deg=round(o.yaw_deg, 4), gaussians=(start, stop),
+        ))  # fmt: skip
+        start = stop
+    cloud = GaussianCloud(*(torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in
+                            ("means", "quats", "log_scales", "opacity_logits", "sh")))  # fmt: skip
+    cameras = orbit_cameras(rng, params.views, params.width, params.height, layout.table_size, fov_x_deg=params.fov_x_deg)
+    return BuiltScene(cloud, objects, cameras, split_views(params.views, params.test_every), layout.table_size)
+
+
+@dataclass(frozen=True)
+class RenderedView:
+    """One view's image and ground truth."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    instances: np.ndarray  # (H, W) uint16
+    visibility: dict[int, Visibility]
+    alpha: np.ndarray  # (H, W) float32, the whole scene's accumulated opacity
+    object_alpha: np.ndarray  # (H, W) float32, the objects' share of it
+
+
+def _extended(camera: Camera, margin: float) -> Camera:
+    """The same camera with its canvas grown by ``margin`` of the image size on every side."""
+    mx, my = int(math.ceil(camera.width * margin)), int(math.ceil(camera.height * margin))
+    return Camera(camera.fx, camera.fy, camera.cx + mx, camera.cy + my, camera.width + 2 * mx, camera.height + 2 * my,
+                  camera.world_to_camera)  # fmt: skip
+
+
+def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANCE_THRESHOLD) -> RenderedView:
+    """Render a view and derive its instance map and per-object visibility (module docs of groundtruth)."""
+    g = built.gaussians
+    k = len(built.objects)
+    onehot = torch.zeros(len(g), max(k, 1), dtype=torch.float32)
+    for o in built.objects:
+        onehot[o.gaussians[0] : o.gaussians[1], o.id - 1] = 1.0
+    with torch.no_grad():
+        out = rasterize(g, camera, features=onehot, background=BACKGROUND_RGB, backend="torch")
+    weights = out.features[..., :k].numpy()  # (H, W, K) blend weight of each object
+    best = weights.argmax(axis=2) if k else np.zeros(out.alpha.shape, np.int64)
+    owned = np.take_along_axis(weights, best[..., None], axis=2)[..., 0] >= threshold if k else np.zeros(out.alpha.shape, bool)
+    instances = np.where(owned, best + 1, 0).astype(np.uint16)
+    ext = _extended(camera, AMODAL_MARGIN)
+    visibility = {}
+    for o in built.objects:
+        visible = instances == o.id
+        n_vis = int(visible.sum())
+        sub = g.subset(torch.arange(o.gaussians[0], o.gaussians[1]))
+        with torch.no_grad():
+            alone = rasterize(sub, ext, backend="torch").alpha.numpy() >= threshold
+        n_amodal = int(alone.sum())
+        bbox = None
+        if n_vis:
+            rows, cols = np.flatnonzero(visible.any(axis=1)), np.flatnonzero(visible.any(axis=0))
+            bbox = (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+        # The object alone covers at least what it shows, up to anti-aliasing at the silhouette.
+        n_amodal = max(n_amodal, n_vis)
+        visibility[o.id] = Visibility(n_vis, n_amodal, round(n_vis / n_amodal, 6) if n_amodal else 0.0, bbox)
+    rgb = (out.rgb.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+    return RenderedView(
+        rgb, instances, visibility, out.alpha.numpy(), weights.sum(axis=2) if k else np.zeros_like(out.alpha.numpy())
+    )
+
+
+def _descriptions(objects: list[SynthObject], table_size: tuple[float, float]) -> list[SynthObject]:
+    from dataclasses import replace
+
+    try:  # TEMPORARY until the referring branch merges
+        from trackref3d.synth.referring import ObjectFacts, referring_expressions
+    except ImportError:
+        return objects
+
+    facts = [ObjectFacts(o.id, o.category, o.color, o.centroid, o.size) for o in objects]
+    found = referring_expressions(facts, table_extent=table_size)
+    return [replace(o, descriptions=tuple(found.get(o.id, ()))) for o in objects]
+
+
+def make_scene(
+    out_uri: str,
+    params: SceneParams = SceneParams(),
+    *,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Build, render and publish a SynthRef scene at ``out_uri`` (local path, ``file://`` or ``s3://``).
+
+    Returns a summary (``objects``, ``views``, ``gaussians``, ``seconds``, ``uri``).
+
+    Raises:
+        ConfigError: invalid parameters, or the objects do not fit on the table.
+        StorageError: ``out_uri`` is already a published scene (and not ``overwrite``), or cannot be written.
+    """
+    t0 = time.perf_counter()
+    params.check()
+    out_uri = storage.normalize(out_uri)
+    if storage.is_published(out_uri) and not overwrite:
+        raise StorageError(out_uri, "already holds a published scene (pass --overwrite to replace it)")
+    built = build_scene(params)
+    objects = _descriptions(built.objects, built.table_size)
+    view_ids = [f"{i:04d}" for i in range(len(built.cameras))]
+    done = 0
+    if progress:
+        progress(0, len(view_ids))
+    with storage.publish(out_uri, overwrite=overwrite, marker={"format": FORMAT, "version": FORMAT_VERSION}) as stage:
+        visibility: dict[str, dict] = {}
+        for view_id, cam in zip(view_ids, built.cameras):
+            r = render_view(built, cam)
+            storage.write_image(stage.path("images", f"{view_id}.png"), r.rgb)
+            storage.write_image(stage.path(GT_DIR, INSTANCES_DIR, f"{view_id}.png"), r.instances)
+            visibility[view_id] = {str(k): v.to_dict() for k, v in r.visibility.items()}
+            done += 1
+            if progress:
+                progress(done, len(view_ids))
+        tf = transforms_dict([(f"images/{v}.png", c) for v, c in zip(view_ids, built.cameras)])
+        for frame, split in zip(tf["frames"], built.splits):
+            frame[SPLIT_KEY] = split
+        storage.write_json(stage.path("transforms.json"), tf)
+        storage.write_bytes(stage.path("gaussians.ply"), ply_bytes(built.gaussians))
+        storage.write_json(stage.path(GT_DIR, VISIBILITY_JSON), {"views": visibility}, indent=None)
+        meta = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "generator": f"trackref3d {__version__}",
+            "seed": params.seed,
+            "params": {**params.__dict__, "num_gaussians": len(built.gaussians)},
+            "frame": "metres; origin at the centre of the table top; +z up; +x right, -x left, "
+            "-y in front (towards a viewer at the table's front edge), +y behind",
+            "table": {"size": list(built.table_size), "top_z": 0.0},
+            "instance_threshold": INSTANCE_THRESHOLD,
+            "split": {s: [v for v, t in zip(view_ids, built.splits) if t == s] for s in ("train", "test")},
+            "objects": [o.to_dict() for o in objects],
+        }
+        storage.write_json(stage.path(GT_DIR, SCENE_JSON), meta)
+    return {
+        "uri": out_uri,
+        "objects": len(objects),
+        "views": len(view_ids),
+        "gaussians": len(built.gaussians),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
