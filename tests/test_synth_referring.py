@@ -52,8 +52,16 @@ def _members(objs, domain):
     return [o for o in objs if (cat is None or o.category == cat) and (col is None or o.color == col)]
 
 
-def _clearly_more(a: float, b: float, ratio: float, loose: bool) -> bool:
-    return a >= b if loose else (a >= ratio * b and a > b)
+def _clearly_more(a: ObjectFacts, b: ObjectFacts, measure: str, loose: bool) -> bool:
+    """a clearly above b; across categories a volume lead also needs footprint area and height not below."""
+    va, vb = (a.height, b.height) if measure == "height" else (a.volume, b.volume)
+    if loose:
+        return va >= vb
+    ratio = TH.height_ratio if measure == "height" else (TH.volume_ratio if a.category == b.category else TH.cross_volume_ratio)
+    dominated = (
+        measure == "volume" and a.category != b.category and (np.prod(a.size[:2]) < np.prod(b.size[:2]) or a.height < b.height)
+    )
+    return va > vb and va >= ratio * vb and not dominated
 
 
 def _rests_on(x: ObjectFacts, r: ObjectFacts, loose: bool) -> bool:
@@ -87,12 +95,8 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
     if p == "on_top_of":
         return _rests_on(x, refs[0], loose)
     if p in ("larger_than", "smaller_than", "taller_than", "shorter_than"):
-        r = refs[0]
-        q = TH.volume_ratio if x.category == r.category else TH.cross_volume_ratio
-        a, b, ratio = (x.volume, r.volume, q) if p in ("larger_than", "smaller_than") else (x.height, r.height, TH.height_ratio)
-        if p in ("smaller_than", "shorter_than"):
-            a, b = b, a
-        return a > b if loose else (a > b and a >= ratio * b)
+        a, b = (x, refs[0]) if p in ("larger_than", "taller_than") else (refs[0], x)
+        return _clearly_more(a, b, "volume" if p in ("larger_than", "smaller_than") else "height", loose)
     if p == "between":
         a, b = (_xy(r) for r in refs)
         ab, ax = b - a, _xy(x) - a
@@ -124,17 +128,10 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
             u = np.array(_UNIT[c.value], dtype=float)
             lead = min(float((_xy(x) - _xy(z)) @ u) for z in others)
             return lead >= (0.0 if loose else TH.position_margin)
-        q = TH.volume_ratio if c.domain[0] is not None else TH.cross_volume_ratio
-        key = {
-            "largest": (lambda o: o.volume, 1, q),
-            "smallest": (lambda o: o.volume, -1, q),
-            "tallest": (lambda o: o.height, 1, TH.height_ratio),
-            "shortest": (lambda o: o.height, -1, TH.height_ratio),
-        }
-        f, sign, ratio = key[c.value]  # fmt: skip
-        if sign > 0:
-            return all(_clearly_more(f(x), f(z), ratio, loose) for z in others)
-        return all(_clearly_more(f(z), f(x), ratio, loose) for z in others)
+        measure = "volume" if c.value in ("largest", "smallest") else "height"
+        if c.value in ("largest", "tallest"):
+            return all(_clearly_more(x, z, measure, loose) for z in others)
+        return all(_clearly_more(z, x, measure, loose) for z in others)
     if p in ("closest_to", "farthest_from"):
         r = refs[0]
         dom = [z for z in _members(objs, c.domain) if z.id != r.id]
@@ -154,7 +151,7 @@ _WORDS = {
     "smaller_than": ["smaller"], "taller_than": ["taller"], "shorter_than": ["shorter"], "between": ["between"],
     "leftmost": ["left"], "rightmost": ["right"], "frontmost": ["front"], "backmost": ["back"],
     "largest": ["larger", "bigger", "largest", "biggest"], "smallest": ["small"], "tallest": ["tall"],
-    "shortest": ["short", "lowest"], "closest_to": ["closest", "nearest"], "farthest_from": ["farthest", "furthest"],
+    "shortest": ["short", "least tall"], "closest_to": ["closest", "nearest"], "farthest_from": ["farthest", "furthest"],
 }  # fmt: skip
 
 
@@ -363,6 +360,14 @@ def test_predicate_thresholds_by_hand():
     assert lay.holds(Clause("taller_than", references=(Mention(1, "mug"),)), 3)  # 1.4 >= 1.15
     assert lay.holds(Clause("extreme", "largest", domain=("mug", None)), 2)
     assert not lay.holds(Clause("extreme", "largest", domain=(None, None)), 2)
+    # A plate has less box volume than a bottle, but a larger footprint: neither is called larger.
+    plate = ObjectFacts(1, "plate", None, (0.0, 0.0, 0.005), (0.22, 0.22, 0.011))
+    bottle = ObjectFacts(2, "bottle", None, (0.3, 0.0, 0.13), (0.077, 0.077, 0.266))
+    lay = Layout([plate, bottle], TABLE, TH)
+    assert bottle.volume > 2.5 * plate.volume
+    assert not lay.holds(Clause("smaller_than", references=(Mention(2, "bottle"),)), 1)
+    assert not lay.holds(Clause("larger_than", references=(Mention(1, "plate"),)), 2)
+    assert lay.holds(Clause("shorter_than", references=(Mention(2, "bottle"),)), 1)
 
 
 def test_on_top_of_and_between():

@@ -126,7 +126,7 @@ _EXTREMES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
         "tallest": (("the taller {d}", "the tall {d}", "the taller of the two {ds}"),
                     ("the tallest {d}", "the tallest of the {n} {ds}")),
         "shortest": (("the shorter {d}", "the short {d}", "the shorter of the two {ds}"),
-                     ("the shortest {d}", "the lowest {d}", "the shortest of the {n} {ds}")),
+                     ("the shortest {d}", "the least tall {d}", "the shortest of the {n} {ds}")),
     },
     "paraphrase": {
         "leftmost": (("of the two {ds}, the one on the left", "the {d} further to the left"),
@@ -142,9 +142,9 @@ _EXTREMES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
         "smallest": (("of the two {ds}, the smaller one", "the {d} that is smaller", "the little {d}"),
                      ("of all the {ds}, the smallest one", "the most compact {d}")),
         "tallest": (("of the two {ds}, the taller one", "the {d} that stands taller"),
-                    ("of all the {ds}, the tallest one", "the highest {d}")),
+                    ("of all the {ds}, the tallest one", "the {d} that stands tallest")),
         "shortest": (("of the two {ds}, the shorter one", "the {d} that is less tall"),
-                     ("of all the {ds}, the shortest one", "the least tall {d}")),
+                     ("of all the {ds}, the shortest one", "the {d} with the least height")),
     },
 }  # fmt: skip
 

@@ -97,7 +97,7 @@ class Thresholds:
     loose_next_to_gap: float = 0.15  # a distractor counts as next to the reference within this gap
     on_top_tolerance: float = 0.02  # "on": |bottom - reference top| at most this (loose: twice)
     volume_ratio: float = 1.3  # "the larger mug", "the largest mug": volume at least this many times (same category)
-    cross_volume_ratio: float = 2.0  # "larger than the bowl", "the largest object": categories may differ
+    cross_volume_ratio: float = 2.0  # ... across categories (and footprint area and height not smaller)
     height_ratio: float = 1.15  # "taller", "the tallest": height at least this many times
     distance_margin: float = 0.05  # "the X closest to Y": nearer than every other X by this much
     between_span: tuple[float, float] = (0.2, 0.8)  # "between A and B": projection on AB within this span
@@ -289,21 +289,37 @@ def _rests_on(layout: Layout, x: ObjectFacts, r: ObjectFacts, loose: bool) -> bo
     return x.centroid[2] > r.centroid[2] and abs(x.bottom - r.top) <= tol and over
 
 
+def _exceeds(layout: Layout, a: ObjectFacts, b: ObjectFacts, measure: str, loose: bool) -> bool:
+    """Whether ``a`` is clearly above ``b`` in ``measure`` (``"volume"`` or ``"height"``).
+
+    Height: h_a >= height_ratio * h_b and h_a > h_b. Volume (bounding boxes), same category:
+    V_a >= volume_ratio * V_b and V_a > V_b. Volume across categories (shapes differ, so volume alone
+    misleads: a plate has less box volume than a bottle): V_a >= cross_volume_ratio * V_b and V_a > V_b,
+    and neither a's footprint area nor its height is below b's. Loose: a >= b in the measure."""
+    if measure == "height":
+        va, vb, ratio = a.height, b.height, layout.th.height_ratio
+    else:
+        va, vb = a.volume, b.volume
+        ratio = layout.th.volume_ratio if a.category == b.category else layout.th.cross_volume_ratio
+    if loose:
+        return va >= vb
+    if not (va > vb and va >= ratio * vb):
+        return False
+    if measure == "volume" and a.category != b.category:
+        return a.size[0] * a.size[1] >= b.size[0] * b.size[1] and a.height >= b.height
+    return True
+
+
 def _comparison(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
-    """larger than r: V_x >= q * V_r and V_x > V_r (bounding-box volumes; q = volume_ratio when x and r
-    share a category, else cross_volume_ratio: volumes of different shapes need a clear gap);
-    smaller: V_x * q <= V_r and V_x < V_r; taller / shorter alike on heights with height_ratio.
-    Loose: the bare comparison (V_x > V_r, ...)."""
+    """larger than r: x clearly exceeds r in volume (:func:`_exceeds`); smaller than: r clearly exceeds
+    x; taller / shorter alike in height. Loose: the bare comparison, ties included."""
     r = _ref(layout, x, c)
     if r is None:
         return False
-    size = c.predicate in ("larger_than", "smaller_than")
-    a, b = (x.volume, r.volume) if size else (x.height, r.height)
+    measure = "volume" if c.predicate in ("larger_than", "smaller_than") else "height"
     if c.predicate in ("smaller_than", "shorter_than"):
-        a, b = b, a  # now: is a clearly above b
-    q = layout.th.volume_ratio if x.category == r.category else layout.th.cross_volume_ratio
-    ratio = 1.0 if loose else (q if size else layout.th.height_ratio)
-    return a > b and a >= ratio * b
+        return _exceeds(layout, r, x, measure, loose)
+    return _exceeds(layout, x, r, measure, loose)
 
 
 def _between(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
@@ -356,10 +372,9 @@ def _table_edge(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
 
 def _extreme(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
     """Within D = the objects of ``domain`` (|D| >= 2, x in D), for every other z in D: leftmost
-    x_x <= x_z - position_margin (rightmost, frontmost (-y), backmost (+y) alike); largest
-    V_x >= q * V_z and V_x > V_z (q = volume_ratio within a category, cross_volume_ratio over all
-    objects), smallest the reverse; tallest / shortest alike with heights and height_ratio.
-    Loose: no margin, ties count (x_x <= x_z, V_x >= V_z, ...)."""
+    x_x <= x_z - position_margin (rightmost, frontmost (-y), backmost (+y) alike); largest: x clearly
+    exceeds z in volume (:func:`_exceeds`), smallest: z clearly exceeds x; tallest / shortest alike in
+    height. Loose: no margin, ties count (x_x <= x_z, V_x >= V_z, ...)."""
     dom = layout.domain(*c.domain)
     others = [z for z in dom if z.id != x.id]
     if len(dom) < 2 or len(others) == len(dom):
@@ -368,16 +383,10 @@ def _extreme(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
         axis, sign = _POSITION_KEY[c.value]
         m = 0.0 if loose else layout.th.position_margin
         return all(sign * (x.centroid[axis] - z.centroid[axis]) >= m for z in others)
-    size = c.value in ("largest", "smallest")
-    q = layout.th.volume_ratio if c.domain[0] is not None else layout.th.cross_volume_ratio
-    ratio = 1.0 if loose else (q if size else layout.th.height_ratio)
-    for z in others:
-        a, b = (x.volume, z.volume) if size else (x.height, z.height)
-        if c.value in ("smallest", "shortest"):
-            a, b = b, a
-        if not (a >= ratio * b and (loose or a > b)):
-            return False
-    return True
+    measure = "volume" if c.value in ("largest", "smallest") else "height"
+    if c.value in ("largest", "tallest"):
+        return all(_exceeds(layout, x, z, measure, loose) for z in others)
+    return all(_exceeds(layout, z, x, measure, loose) for z in others)
 
 
 def _closest(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
