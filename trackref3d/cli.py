@@ -197,6 +197,54 @@ def synth_make(
     )
 
 
+@synth_app.command("sheet")
+def synth_sheet(
+    scene: Annotated[str, typer.Option("--scene", help="A SynthRef scene (local path, file:// or s3:// URI).")],
+    out_uri: Annotated[str, typer.Option("--out", help="Contact sheet PNG to write.")],
+    views: Annotated[
+        Optional[str], typer.Option("--views", help="Comma-separated view ids (default: COUNT views spread along the path).")
+    ] = None,
+    count: Annotated[int, typer.Option("--count", min=1, help="How many views when --views is not given.")] = 4,
+    detector: Annotated[
+        Optional[str],
+        typer.Option(
+            "--detector",
+            help="Detector spec for the lower row ('simulated?profile=paper-like' uses this scene); 'none': ground truth only.",
+        ),
+    ] = "simulated?profile=paper-like",
+    scale: Annotated[int, typer.Option("--scale", min=1, max=8, help="Upscaling of each view (labels stay legible).")] = 3,
+) -> None:
+    """Draw views with their ground truth (top) and a detector's output (bottom) into one PNG."""
+    from dataclasses import replace
+
+    from trackref3d import storage
+    from trackref3d.perception import load_detector, parse_spec
+    from trackref3d.synth import load_synthref
+    from trackref3d.synth.sheet import contact_sheet
+
+    if not out_uri.lower().endswith(".png"):
+        raise TrackRef3DError(out_uri, "--out must name a .png file")
+    synth = load_synthref(scene, load_gaussians=False)
+    all_ids = synth.view_ids
+    if views:
+        chosen = [v.strip() for v in views.split(",") if v.strip()]
+        unknown = [v for v in chosen if v not in all_ids]
+        if unknown:
+            raise TrackRef3DError(synth.uri, f"no view(s) {', '.join(unknown)} (views are {all_ids[0]}..{all_ids[-1]})")
+    else:
+        step = max(1, len(all_ids) // count)
+        chosen = all_ids[::step][:count]
+    found = None
+    if detector and detector != "none":
+        spec = parse_spec(detector)
+        if spec.name == "simulated" and spec.path is None:
+            spec = replace(spec, path=synth.uri)
+        det = load_detector(spec)
+        found = det.detect([synth.scene.load_image(v) for v in chosen], chosen)
+    storage.write_image(out_uri, contact_sheet(synth, chosen, found, scale=scale))
+    err.print(f"wrote a contact sheet of {len(chosen)} views to {escape(out_uri)}", highlight=False)
+
+
 def _print_summary(s: dict) -> None:
     t = Table(show_header=False, box=None, pad_edge=False)
     t.add_column(style="bold cyan")

@@ -31,6 +31,7 @@ from trackref3d.synth.surfels import Surfels, box, plane, yaw_matrix
 
 TABLE_HEIGHT = 0.75
 TABLE_THICKNESS = 0.035
+TOP_INSET = 0.003
 TABLE_COLOR = (0.74, 0.56, 0.36)
 ROOM_HALF = 2.2
 ROOM_HEIGHT = 2.6
@@ -151,7 +152,9 @@ def background_surfels(rng: np.random.Generator, table_size: tuple[float, float]
     """The table (textured top, edges, legs) and the room (tiled floor, tinted walls), with colours."""
     w, d = table_size
     items: list[tuple[Surfels, np.ndarray]] = []
-    top = plane((-w / 2, -d / 2, 0.0), (w, 0, 0), (0, d, 0), 0.008, rng)
+    # The top's Gaussians lie just below z = 0 so that objects' bottoms (at z = 0) are in front
+    # of them seen from above: coplanar surfels would z-fight through bowls and mugs.
+    top = plane((-w / 2, -d / 2, -TOP_INSET), (w, 0, 0), (0, d, 0), 0.008, rng)
     items.append((top, wood_texture(top.points, rng)))
     edge_color = np.asarray(TABLE_COLOR) * 0.8
     for origin, u in (((-w / 2, -d / 2, -TABLE_THICKNESS), (w, 0, 0)), ((-w / 2, d / 2, -TABLE_THICKNESS), (w, 0, 0)),

@@ -20,6 +20,7 @@ import torch
 from trackref3d import __version__, storage
 from trackref3d.errors import ConfigError, StorageError
 from trackref3d.render import rasterize
+from trackref3d.render.projection import NEAR_PLANE
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.gaussians import GaussianCloud
 from trackref3d.scene.ply import ply_bytes
@@ -140,6 +141,22 @@ def _extended(camera: Camera, margin: float) -> Camera:
                   camera.world_to_camera)  # fmt: skip
 
 
+def _crop_to(camera: Camera, bbox_min, bbox_max, pad: int = 8) -> Camera | None:
+    """``camera`` (an extended canvas) cut down to the pixels a 3D box can cover, plus ``pad``;
+    the pixel grid is unchanged (integer shifts). None when the box is wholly outside."""
+    corners = np.array([[x, y, z] for x in (bbox_min[0], bbox_max[0]) for y in (bbox_min[1], bbox_max[1])
+                        for z in (bbox_min[2], bbox_max[2])])  # fmt: skip
+    uv, depth = camera.project(corners)
+    if (depth <= NEAR_PLANE).any():
+        return camera  # straddles the camera plane: keep the whole canvas
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - pad
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + pad
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, camera.width), min(v1, camera.height)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return Camera(camera.fx, camera.fy, camera.cx - u0, camera.cy - v0, u1 - u0, v1 - v0, camera.world_to_camera)
+
+
 def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANCE_THRESHOLD) -> RenderedView:
     """Render a view and derive its instance map and per-object visibility (module docs of groundtruth)."""
     g = built.gaussians
@@ -158,10 +175,12 @@ def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANC
     for o in built.objects:
         visible = instances == o.id
         n_vis = int(visible.sum())
-        sub = g.subset(torch.arange(o.gaussians[0], o.gaussians[1]))
-        with torch.no_grad():
-            alone = rasterize(sub, ext, backend="torch").alpha.numpy() >= threshold
-        n_amodal = int(alone.sum())
+        crop = _crop_to(ext, o.bbox_min, o.bbox_max)
+        n_amodal = 0
+        if crop is not None:
+            sub = g.subset(torch.arange(o.gaussians[0], o.gaussians[1]))
+            with torch.no_grad():
+                n_amodal = int((rasterize(sub, crop, backend="torch").alpha >= threshold).sum())
         bbox = None
         if n_vis:
             rows, cols = np.flatnonzero(visible.any(axis=1)), np.flatnonzero(visible.any(axis=0))
@@ -178,10 +197,7 @@ def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANC
 def _descriptions(objects: list[SynthObject], table_size: tuple[float, float]) -> list[SynthObject]:
     from dataclasses import replace
 
-    try:  # TEMPORARY until the referring branch merges
-        from trackref3d.synth.referring import ObjectFacts, referring_expressions
-    except ImportError:
-        return objects
+    from trackref3d.synth.referring import ObjectFacts, referring_expressions
 
     facts = [ObjectFacts(o.id, o.category, o.color, o.centroid, o.size) for o in objects]
     found = referring_expressions(facts, table_extent=table_size)
