@@ -30,7 +30,7 @@ def six_objects() -> list[ObjectFacts]:
 
 
 # ---------------------------------------------------------------------------------------------
-# An independent evaluator of the documented semantics (docs/synthref-referring.md), written
+# An independent evaluator of the documented semantics (docs/synthref.md, "Referring expressions"), written
 # with numpy vectors rather than the engine's per-predicate functions.
 
 
