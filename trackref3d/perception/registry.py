@@ -2,17 +2,18 @@
 
 Syntax: ``NAME[:PATH][?KEY=VALUE&KEY=VALUE...]``
 
-- ``NAME`` picks the backend (``florence2``, ``sam2``, ``vlm``, ``minilm``, ``bert``, ``precomputed``,
-  and whatever :func:`register` added, e.g. ``simulated``).
+- ``NAME`` picks the backend (``florence2``, ``sam2``, ``vlm``, ``minilm``, ``bert``, ``precomputed``, ``simulated``,
+  and whatever :func:`register` added).
 - ``PATH`` is a local model directory (or Hugging Face cache folder), or for ``precomputed``
-  the detections file or folder (local, ``file://`` or ``s3://``). Everything after the first
+  the detections file or folder, for ``simulated`` the SynthRef scene (local, ``file://`` or ``s3://``). Everything after the first
   ``:`` up to ``?`` is the path, so ``s3://bucket/x`` works.
 - Options are backend keyword arguments, ``%``-escaped as in URLs (``prompt=a%20photo``); values
   are parsed as int, float or ``true``/``false`` when they look like one.
 
 Examples: ``florence2:/models/Florence-2-large?task=<OD>&num_beams=3``,
 ``sam2:/models/sam2.1-hiera-large``, ``minilm``, ``bert:/models/bert-base-uncased``,
-``precomputed:s3://bucket/scene/detections.json``.
+``precomputed:s3://bucket/scene/detections.json``, ``simulated:/data/synthref/s0?profile=paper-like&seed=3``
+(a SynthRef scene's ground truth through a noise model, :mod:`trackref3d.synth.simulated`).
 
 ``device``/``dtype``/``batch_size`` may be given in the spec or as keyword arguments of the
 ``load_*`` functions (keyword arguments win).
@@ -177,9 +178,23 @@ def _precomputed(path, **kw):
     return PrecomputedDetections(path, **kw)
 
 
+def _simulated_detector(path, **kw):
+    from trackref3d.synth.simulated import SimulatedDetector
+
+    return SimulatedDetector(path, **kw)
+
+
+def _simulated_segmenter(path, **kw):
+    from trackref3d.synth.simulated import SimulatedSegmenter
+
+    return SimulatedSegmenter(path, **kw)
+
+
 register("detector", "florence2", _florence2_detector)
 register("detector", "precomputed", _precomputed)
+register("detector", "simulated", _simulated_detector)
 register("segmenter", "sam2", _sam2)
+register("segmenter", "simulated", _simulated_segmenter)
 register("captioner", "florence2", _florence2_captioner)
 register("captioner", "vlm", _vlm)
 register("text_encoder", "minilm", _minilm)
