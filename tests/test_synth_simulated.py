@@ -22,7 +22,7 @@ from trackref3d.synth.noise import (
     label_distribution,
 )
 from trackref3d.synth.simulated import SimulatedDetector, SimulatedSegmenter, boundary_noise, ellipse_in_box
-from trackref3d.synth.stats import assign_objects, noise_statistics
+from trackref3d.synth.stats import PAPER_LIKE_TARGETS, assign_objects, noise_statistics, target_misses
 
 from synth_fixtures import make_tiny_synthref
 
@@ -113,10 +113,10 @@ def test_detection_probability():
     prof = NoiseProfile()
     fractions = [0.05, 0.2, 0.35, 0.5, 0.8, 1.0]
     ps = [detection_probability(prof, f, 400) for f in fractions]
-    assert ps == sorted(ps) and ps[0] < 0.1 and ps[-1] > 0.95
+    assert ps == sorted(ps) and ps[0] < 0.1 and ps[-1] > 0.9
     areas = [5, 15, 40, 150, 1000]
     ps = [detection_probability(prof, 1.0, a) for a in areas]
-    assert ps == sorted(ps) and ps[0] < 0.1 and ps[-1] > 0.95
+    assert ps == sorted(ps) and ps[0] < 0.1 and ps[-1] > 0.9
     assert detection_probability(prof, 1.0, 0) == 0.0 and detection_probability(prof, 0.01, 500) == 0.0
     clean = NoiseProfile.preset("clean")
     assert detection_probability(clean, 0.1, 5) == 1.0 and detection_probability(clean, 0.09, 500) == 0.0
@@ -309,3 +309,121 @@ def test_statistics_definitions(tiny):
     assert s["merge_rate"] == pytest.approx(1 / 3)
     assert s["wrong_label_repeat"] == 1.0  # the bowl's "coffee mug" repeats in view 1
     assert math.isnan(noise_statistics(tiny, [])["label_accuracy"])
+
+
+# --------------------------------------------------------------------------- on a generated scene
+
+
+@pytest.fixture(scope="module")
+def generated(synthref_scene):
+    """The session's generated scene (conftest: seed 0, 6 objects, 48 views, 160x120)."""
+    return load_synthref(synthref_scene, load_gaussians=False)
+
+
+def _stats(sr, profile: str, seeds=range(6), **overrides) -> list[dict]:
+    out = []
+    for seed in seeds:
+        det = SimulatedDetector(sr, profile=profile, seed=seed, **overrides)
+        out.append(noise_statistics(sr, _all(det)))
+    return out
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(np.nanmean([r[key] for r in rows]))
+
+
+def test_clean_on_a_generated_scene(generated):
+    (s,) = _stats(generated, "clean", seeds=[0])
+    assert s["label_accuracy"] == 1.0 and s["recall"] == 1.0 and s["mean_mask_iou"] == 1.0
+    assert s["false_positives_per_view"] == 0 and s["merge_rate"] == 0 and s["mean_distinct_labels"] == 1
+
+
+def test_paper_like_meets_the_calibration_targets(generated):
+    """The issue's Done-when bands (the benchmark checks them over 5 scenes; here 6 detector seeds on one)."""
+    rows = _stats(generated, "paper-like")
+    means = {k: _mean(rows, k) for k in PAPER_LIKE_TARGETS}
+    assert not target_misses(means), means
+    assert 0.55 <= means["label_accuracy"] <= 0.70 and 0.88 <= means["recall"] <= 0.97
+    assert 0.02 < _mean(rows, "false_positives_per_view") < 0.5
+    assert 0.8 < _mean(rows, "mean_mask_iou") < 0.97  # boundary noise, but masks stay the object's
+    assert 0 < _mean(rows, "merge_rate") < 0.1
+    hard = _stats(generated, "hard")
+    assert _mean(hard, "label_accuracy") < means["label_accuracy"] - 0.15
+    assert _mean(hard, "recall") < means["recall"] - 0.1
+    assert _mean(hard, "false_positives_per_view") > 2 * _mean(rows, "false_positives_per_view")
+    assert _mean(hard, "mean_mask_iou") < _mean(rows, "mean_mask_iou")
+
+
+def test_wrong_labels_persist_along_the_path(generated):
+    rows = _stats(generated, "paper-like")
+    repeat, wrong = _mean(rows, "wrong_label_repeat"), _mean(rows, "wrong_label_rate")
+    # Independent draws would repeat a wrong label with the probability of that label (~0.05).
+    independent = _mean(_stats(generated, "paper-like", label_persistence=0.0), "wrong_label_repeat")
+    assert repeat > wrong + 0.2 and repeat > 0.55 and independent < 0.2
+
+    # Runs of one label along the path are several times longer than with independent draws.
+    def mean_run(persistence: float) -> float:
+        runs = []
+        for seed in range(6):
+            det = SimulatedDetector(generated, seed=seed, label_persistence=persistence)
+            runs += [len(run) for o in generated.objects for run in _runs(det.label_path(o.id))]
+        return float(np.mean(runs))
+
+    assert mean_run(0.7) > 2.5 * mean_run(0.0)
+
+
+def _runs(labels: list[str]) -> list[list[str]]:
+    out: list[list[str]] = []
+    for label in labels:
+        if out and out[-1][-1] == label:
+            out[-1].append(label)
+        else:
+            out.append([label])
+    return out
+
+
+def test_misses_grow_with_occlusion_and_scores_follow_visibility(generated):
+    seen, scored = [], []  # (visible fraction, detected), (visible fraction, label correct, score)
+    for seed in range(6):
+        det = SimulatedDetector(generated, seed=seed)
+        for vid in generated.view_ids:
+            d = det.detect_view(vid)
+            obj, _ = assign_objects(generated, d)
+            vis = generated.visibility[vid]
+            for oid, v in vis.items():
+                if v.visible_pixels:
+                    seen.append((v.visible_fraction, oid in obj))
+            for i, oid in enumerate(obj.tolist()):
+                if oid:
+                    scored.append((vis[oid].visible_fraction, d.labels[i] == generated.object(oid).category, d.scores[i]))
+    f, hit = np.array(seen).T
+    rates = [hit[(f >= lo) & (f < hi)].mean() for lo, hi in [(0, 0.3), (0.3, 0.6), (0.6, 1.01)]]
+    assert min(((f >= 0) & (f < 0.3)).sum(), ((f >= 0.3) & (f < 0.6)).sum()) >= 20  # enough occluded samples
+    assert rates[0] < rates[1] < rates[2] and rates[0] < 0.5 and rates[2] > 0.85
+    vf, correct, score = np.array(scored).T
+    assert score[correct == 1].mean() > score[correct == 0].mean() + 0.05
+    assert np.corrcoef(vf, score)[0, 1] > 0.2
+    assert ((score > 0) & (score < 1)).all()
+
+
+def test_detect_through_the_cli(tiny, tmp_path):
+    from typer.testing import CliRunner
+
+    from trackref3d.cli import app
+    from trackref3d.perception.records import from_table
+    from trackref3d.storage import read_parquet
+
+    out = tmp_path / "dets.parquet"
+    spec = f"simulated:{tiny.uri}?profile=paper-like&seed=4"
+    result = CliRunner().invoke(app, ["detect", "--scene", tiny.uri, "--detector", spec, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    got = from_table(read_parquet(str(out)), str(out))
+    assert [got[v] for v in tiny.view_ids] == _all(SimulatedDetector(tiny, seed=4))
+    # With the simulated segmenter the masks are the matched objects' (clean: exact) masks.
+    seg = f"simulated:{tiny.uri}?profile=clean"
+    result = CliRunner().invoke(
+        app, ["detect", "--scene", tiny.uri, "--detector", spec, "--segmenter", seg, "--out", str(out), "--overwrite"]
+    )
+    assert result.exit_code == 0, result.output
+    got = from_table(read_parquet(str(out)), str(out))
+    assert sum(len(d) for d in got.values()) == sum(len(d) for d in _all(SimulatedDetector(tiny, seed=4)))

@@ -175,7 +175,7 @@ class NoiseProfile:
     confusable_weight: float = 0.09
     rare_weight: float = 0.04
     label_persistence: float = 0.7
-    detect_max: float = 0.97
+    detect_max: float = 0.95
     visibility_midpoint: float = 0.25
     visibility_slope: float = 14.0
     area_midpoint: float = 25.0
@@ -184,7 +184,7 @@ class NoiseProfile:
     min_visible_pixels: int = 4
     boundary_noise: float = 0.5
     boundary_max_px: int = 1
-    merge_prob: float = 0.08
+    merge_prob: float = 0.15
     false_positives: float = 0.15
     fp_min_radius: float = 0.03
     fp_max_radius: float = 0.07
@@ -267,9 +267,9 @@ PRESETS: dict[str, NoiseProfile] = {
     # A weak detector on a cluttered scene.
     "hard": NoiseProfile(
         canonical_weight=0.40, variant_weight=0.22, hypernym_weight=0.14, confusable_weight=0.16, rare_weight=0.08,
-        label_persistence=0.8, detect_max=0.92, visibility_midpoint=0.4, visibility_slope=10.0,
-        area_midpoint=60.0, area_slope=1.5, min_visible_fraction=0.05, boundary_noise=0.8, boundary_max_px=2,
-        merge_prob=0.25, false_positives=0.6, fp_max_radius=0.1, fp_score=0.4, score_noise=0.1,
+        label_persistence=0.8, detect_max=0.9, visibility_midpoint=0.5, visibility_slope=10.0,
+        area_midpoint=80.0, area_slope=1.5, min_visible_fraction=0.05, boundary_noise=0.8, boundary_max_px=2,
+        merge_prob=0.4, false_positives=0.6, fp_max_radius=0.1, fp_score=0.4, score_noise=0.1,
     ),
 }  # fmt: skip
 

@@ -144,3 +144,22 @@ def noise_statistics(
         "wrong_label_repeat": repeat / wrong if wrong else nan,
         "recall_by_visibility": {f"{lo:g}-{hi:g}": (h / n if n else nan) for (lo, (h, n)), hi in zip(bins.items(), edges[1:])},
     }
+
+
+#: The issue's calibration targets for ``paper-like`` (means over >= 5 seeds of 6-object,
+#: 48-view, 160x120 scenes): statistic -> (lowest, highest) accepted value.
+PAPER_LIKE_TARGETS: dict[str, tuple[float, float]] = {
+    "label_accuracy": (0.50, 0.75),
+    "mean_distinct_labels": (3.0, float("inf")),
+    "recall": (0.85, 1.0),
+}
+
+
+def target_misses(stats: Mapping[str, float], targets: Mapping[str, tuple[float, float]] = PAPER_LIKE_TARGETS) -> list[str]:
+    """One line per statistic of ``stats`` outside its ``(lowest, highest)`` band (NaN is outside); empty when all hold."""
+    out = []
+    for key, (lo, hi) in targets.items():
+        value = float(stats[key])
+        if not lo <= value <= hi:  # also catches NaN
+            out.append(f"{key} = {value:.3f} is outside [{lo:g}, {hi:g}]")
+    return out
