@@ -59,9 +59,12 @@ def test_presets_and_overrides():
         ({"detect_max": "high"}, "detect_max must be a number"),
         ({"fp_min_radius": 0.2, "fp_max_radius": 0.1}, "fp_min_radius 0.2 exceeds"),
         ({"canonical_weight": 0, "variant_weight": 0, "hypernym_weight": 0}, "some categories have no other labels"),
+        ({"area_midpoint": 0}, "area_midpoint must be > 0 pixels"),
     ]:
         with pytest.raises(ConfigError, match=why):
             NoiseProfile.preset("paper-like", where="simulated:x", **bad)
+    with pytest.raises(ConfigError, match="noise profile: min_visible_pixels must be a whole number"):
+        NoiseProfile(min_visible_pixels=4.5)
 
 
 def test_vocabulary_is_consistent():
@@ -161,6 +164,8 @@ def test_protocols_and_spec(tiny):
     assert seg.profile == NoiseProfile() and seg.seed == 0
     with pytest.raises(ConfigError, match=r"simulated:.*needs the SynthRef scene"):
         load_detector("simulated")
+    with pytest.raises(ConfigError, match="needs the SynthRef scene"):
+        SimulatedSegmenter(None)
     with pytest.raises(ConfigError, match="unknown noise profile 'loud'; choose from clean, paper-like, hard"):
         load_detector(f"simulated:{uri}?profile=loud")
     with pytest.raises(ConfigError, match=r"unknown noise profile field\(s\) jitter"):

@@ -202,6 +202,8 @@ class NoiseProfile:
                 raise ConfigError(where, f"{f.name} must be a finite number, got {value!r}")
             if value < 0:
                 raise ConfigError(where, f"{f.name} must be >= 0, got {value}")
+            if f.type in (int, "int") and not isinstance(value, int):
+                raise ConfigError(where, f"{f.name} must be a whole number, got {value!r}")
         probabilities = ("label_persistence", "detect_max", "min_visible_fraction", "boundary_noise", "merge_prob", "fp_score")
         for name in probabilities:
             if getattr(self, name) > 1:

@@ -79,8 +79,9 @@ def _disc(radius: int) -> np.ndarray:
 
 
 def boundary_noise(mask: np.ndarray, profile: NoiseProfile, rng: np.random.Generator) -> np.ndarray:
-    """``mask`` (bool ``(H, W)``) eroded or dilated by 1..``boundary_max_px`` px with probability
-    ``boundary_noise``; an erosion that would remove more than half the mask is skipped.
+    """``mask`` (bool ``(H, W)``) eroded or dilated by a disc of radius 1..``boundary_max_px`` px
+    with probability ``boundary_noise``; an erosion that would remove more than half the mask is
+    skipped, and the image border does not erode (a truncated object keeps its edge on the border).
     Draws exactly three numbers from ``rng`` whatever happens."""
     apply, dilate = rng.random() < profile.boundary_noise, rng.random() < 0.5
     radius = int(rng.integers(1, max(1, profile.boundary_max_px) + 1))
@@ -149,8 +150,8 @@ class _SimulatedScene:
         batch_size=None,
         **overrides,
     ):
-        self.where = where or f"simulated:{scene if isinstance(scene, str) else scene.uri}"
-        if scene is None or (isinstance(scene, str) and not scene.strip()):
+        self.where = where or f"simulated:{scene.uri if isinstance(scene, SynthRef) else scene or ''}"
+        if not isinstance(scene, (str, SynthRef)) or (isinstance(scene, str) and not scene.strip()):
             raise ConfigError(self.where, "needs the SynthRef scene: simulated:<scene uri>")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ConfigError(self.where, f"seed must be a non-negative integer, got {seed!r}")
