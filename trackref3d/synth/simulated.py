@@ -225,16 +225,16 @@ class SimulatedDetector(_SimulatedScene):
 
     def __init__(self, scene: str | SynthRef, **kwargs):
         super().__init__(scene, **kwargs)
-        self.chains: dict[int, tuple[tuple[str, ...], tuple[str, ...], np.ndarray]] = {}
+        self._chains: dict[int, tuple[tuple[str, ...], tuple[str, ...], np.ndarray]] = {}
         n = len(self.view_index)
         for obj in self.synthref.objects:
             labels, kinds, p = label_distribution(obj.category, self.profile)
-            self.chains[obj.id] = (labels, kinds, label_chain(p, n, self.profile.label_persistence, self._rng(_CHAIN, obj.id)))
+            self._chains[obj.id] = (labels, kinds, label_chain(p, n, self.profile.label_persistence, self._rng(_CHAIN, obj.id)))
         self._fp_categories = sorted(VOCABULARY)
 
     def label_path(self, object_id: int) -> list[str]:
         """The object's label in every view, in capture order (whether or not it is detected there)."""
-        labels, _, chain = self.chains[object_id]
+        labels, _, chain = self._chains[object_id]
         return [labels[i] for i in chain]
 
     def detect(self, images: Sequence[np.ndarray], view_ids: Sequence[str] | None = None) -> list[ViewDetections]:
@@ -269,7 +269,7 @@ class SimulatedDetector(_SimulatedScene):
             if not hit or not gt.any():
                 continue
             mask = boundary_noise(gt, prof, rng)
-            labels, kinds, chain = self.chains[obj.id]
+            labels, kinds, chain = self._chains[obj.id]
             q = LABEL_QUALITY[kinds[chain[t]]]
             score = prof.score_base + prof.score_visibility_gain * vis.visible_fraction + prof.score_label_gain * q
             score += prof.score_noise * rng.standard_normal()
