@@ -69,13 +69,14 @@ def main() -> int:
         NoiseProfile.preset(p)  # fail early on a typo
     root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="synth-noise-bench-"))
     try:
-        scenes = []
+        scenes, generation = [], []
         for seed in range(args.seeds):
             uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
             if not storage.is_published(uri):
                 t = time.perf_counter()
                 make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
-                print(f"generated scene {seed} in {time.perf_counter() - t:.1f} s: {uri}", flush=True)
+                generation.append(time.perf_counter() - t)
+                print(f"generated scene {seed} in {generation[-1]:.1f} s: {uri}", flush=True)
             scenes.append(load_synthref(uri, load_gaussians=False))
         means: dict[str, dict] = {}
         for preset in presets:
@@ -90,6 +91,10 @@ def main() -> int:
             mean = {k: _nanmean([r[k] for r in rows]) for k in (*(c for c, _ in COLUMNS), "detections", "views")}
             means[preset] = mean
             print(_row("mean", mean))
+        if generation:
+            # Issue 4: a 6-object, 48-view, 160x120 scene in under 60 s on the 2-core machine.
+            print(f"\nsynth make: {min(generation):.1f}-{max(generation):.1f} s per scene "
+                  f"(mean {np.mean(generation):.1f} s; the bound for 6 objects, 48 views, 160x120 is 60 s)")  # fmt: skip
         if "paper-like" not in means:
             return 0
         if args.seeds < 5:

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError, FormatError, SceneFormatError, StorageError
@@ -66,20 +67,15 @@ def test_objects_do_not_intersect_and_rest_on_the_table():
         for o in objs:
             assert abs(o.bbox_min[2]) < 2e-3, "objects stand on the table top"
             assert -w / 2 < o.bbox_min[0] and o.bbox_max[0] < w / 2 and -d / 2 < o.bbox_min[1] and o.bbox_max[1] < d / 2
-        # Gaussians of two objects never mingle: every Gaussian of A is farther from B's centre
-        # axis than B's widest extent (the footprint circles are disjoint).
+        # Footprints are disjoint: seen from above, every Gaussian of one object is more than
+        # a centimetre from every Gaussian of another.
         means = built.gaussians.means.numpy()
+        trees = {o.id: cKDTree(means[o.gaussians[0] : o.gaussians[1], :2]) for o in objs}
         for a in objs:
-            pa = means[a.gaussians[0] : a.gaussians[1], :2]
-            ca = pa.mean(axis=0)
             for b in objs:
-                if b.id <= a.id:
-                    continue
-                pb = means[b.gaussians[0] : b.gaussians[1], :2]
-                ra = np.linalg.norm(pa - ca, axis=1).max()
-                assert np.linalg.norm(pb - ca, axis=1).min() > 0.0 and np.linalg.norm(pb - ca, axis=1).min() > ra * 0.5
-                dist = np.sqrt(((pa[:, None, :] - pb[None, ::7, :]) ** 2).sum(-1)).min()
-                assert dist > 0.01, f"seed {seed}: {a.category} and {b.category} touch"
+                if b.id > a.id:
+                    dist, _ = trees[a.id].query(means[b.gaussians[0] : b.gaussians[1], :2])
+                    assert dist.min() > 0.01, f"seed {seed}: {a.category} and {b.category} touch"
 
 
 def test_most_scenes_repeat_a_category_with_another_colour_or_size():
@@ -286,3 +282,35 @@ def test_scene_on_s3_round_trips(s3_bucket):
     s = load_synthref(uri)
     assert len(s.scene.views) == 4 and s.instance_map("0002").dtype == np.uint16
     assert storage.is_published(uri)
+
+
+def test_cli_synth_sheet(synthref_scene, tmp_path):
+    """Ground truth over detections, one column per view; a copy lands in build/test-output/synth."""
+    cli = Path(sys.executable).with_name("trackref3d")
+    out = tmp_path / "sheet.png"
+    done = subprocess.run(
+        [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--views", "0000,0024", "--scale", "2"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    sheet = storage.read_image(str(out))
+    assert sheet.shape == (2 * (2 * 120 + 4), 2 * (2 * 160 + 4), 3)
+    keep = Path(os.environ.get("TRACKREF3D_TEST_OUTPUT", Path(__file__).resolve().parents[1] / "build" / "test-output")) / "synth"
+    keep.mkdir(parents=True, exist_ok=True)
+    (keep / "sheet.png").write_bytes(out.read_bytes())
+    # The ground-truth row tints exactly the objects' pixels of view 0000.
+    s = load_synthref(synthref_scene)
+    gt_row = sheet[2 : 2 + 240, 2 : 2 + 320]
+    image = np.repeat(np.repeat(s.scene.load_image("0000"), 2, 0), 2, 1)
+    changed = (gt_row != image).any(-1)
+    objects = np.repeat(np.repeat(s.instance_map("0000") > 0, 2, 0), 2, 1)
+    assert changed[objects].mean() > 0.95 and changed[~objects].mean() < 0.05
+    only_gt = subprocess.run(
+        [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--count", "3", "--detector", "none"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert only_gt.returncode == 0 and storage.read_image(str(out)).shape == (3 * 120 + 4, 3 * (3 * 160 + 4), 3)
+    for args, message in ((["--views", "0000,9999"], "no view(s) 9999"), (["--out", str(tmp_path / "x.jpg")], ".png")):
+        bad = subprocess.run([str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert bad.returncode == 2 and message in bad.stderr, bad.stderr

@@ -3,8 +3,33 @@ simulated-perception backend whose errors behave like those of real open-vocabul
 
 See ``docs/synthref.md``; the on-disk layout and the canonical frame are documented in
 :mod:`trackref3d.synth.groundtruth`.
+
+- :func:`make_scene` / :class:`SceneParams`: generate and publish a scene (``trackref3d synth make``).
+- :func:`load_synthref`: a scene and its ground truth (:class:`SynthRef`, :class:`SynthObject`, :class:`Visibility`).
+- :class:`SimulatedDetector`, :class:`SimulatedSegmenter`, :class:`NoiseProfile`: the ``simulated`` backends.
+- :func:`noise_statistics`: how noisy detections are against the ground truth.
+- :func:`referring_expressions` over :class:`ObjectFacts`: true, unambiguous descriptions.
 """
 
+from trackref3d.synth.generate import SceneParams, make_scene
 from trackref3d.synth.groundtruth import SynthObject, SynthRef, Visibility, is_synthref, load_synthref
+from trackref3d.synth.noise import NoiseProfile
+from trackref3d.synth.referring import ObjectFacts, referring_expressions
+from trackref3d.synth.simulated import SimulatedDetector, SimulatedSegmenter
+from trackref3d.synth.stats import noise_statistics
 
-__all__ = ["SynthObject", "SynthRef", "Visibility", "is_synthref", "load_synthref"]
+__all__ = [
+    "NoiseProfile",
+    "ObjectFacts",
+    "SceneParams",
+    "SimulatedDetector",
+    "SimulatedSegmenter",
+    "SynthObject",
+    "SynthRef",
+    "Visibility",
+    "is_synthref",
+    "load_synthref",
+    "make_scene",
+    "noise_statistics",
+    "referring_expressions",
+]
