@@ -123,6 +123,10 @@ def test_scene_round_trip_through_the_scene_readers(synthref_scene):
         means = scene.gaussians.means[o.gaussians[0] : o.gaussians[1]].numpy()
         assert np.allclose(means.min(0), o.bbox_min, atol=1e-5) and np.allclose(means.max(0), o.bbox_max, atol=1e-5)
         assert np.allclose(o.centroid, (np.array(o.bbox_min) + o.bbox_max) / 2, atol=1e-6)
+    # Several descriptions per object, none shared by two objects; the held-out paraphrases share none.
+    texts = [t for o in s.objects for t in o.descriptions]
+    assert all(len(o.descriptions) >= 3 and len(o.paraphrases) >= 3 for o in s.objects)
+    assert len(texts) == len(set(texts)) and not set(texts) & {t for o in s.objects for t in o.paraphrases}
     # Re-rendering from what the readers loaded gives the stored images and instance maps.
     built = build_scene(SceneParams(seed=0))
     assert built.gaussians.equal(scene.gaussians)

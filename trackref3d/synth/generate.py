@@ -201,7 +201,8 @@ def _descriptions(objects: list[SynthObject], table_size: tuple[float, float]) -
 
     facts = [ObjectFacts(o.id, o.category, o.color, o.centroid, o.size) for o in objects]
     found = referring_expressions(facts, table_extent=table_size)
-    return [replace(o, descriptions=tuple(found.get(o.id, ()))) for o in objects]
+    held_out = referring_expressions(facts, table_extent=table_size, style="paraphrase")
+    return [replace(o, descriptions=tuple(found[o.id]), paraphrases=tuple(held_out[o.id])) for o in objects]
 
 
 def make_scene(

@@ -66,6 +66,9 @@ class SynthObject:
         yaw_deg: rotation about +z applied to the object's model.
         gaussians: ``(start, stop)``: the object's Gaussians are ``start <= i < stop`` in the ``.ply``.
         descriptions: referring expressions that pick out this object alone in the scene, short to long.
+        paraphrases: more such expressions, worded with other templates and nouns and sharing no
+            string with any object's ``descriptions``: a held-out set for measuring how a referring
+            field generalises to phrasings it was not trained on.
     """
 
     id: int
@@ -79,6 +82,7 @@ class SynthObject:
     yaw_deg: float
     gaussians: tuple[int, int]
     descriptions: tuple[str, ...] = ()
+    paraphrases: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -91,6 +95,7 @@ class SynthObject:
             "centroid": list(self.centroid), "size": list(self.size),
             "bbox_min": list(self.bbox_min), "bbox_max": list(self.bbox_max),
             "yaw_deg": self.yaw_deg, "gaussians": list(self.gaussians), "descriptions": list(self.descriptions),
+            "paraphrases": list(self.paraphrases),
         }  # fmt: skip
 
     @classmethod
@@ -111,6 +116,7 @@ class SynthObject:
                 centroid=vec("centroid"), size=vec("size"), bbox_min=vec("bbox_min"), bbox_max=vec("bbox_max"),
                 yaw_deg=float(d.get("yaw_deg", 0.0)), gaussians=(start, stop),
                 descriptions=tuple(str(t) for t in d.get("descriptions", [])),
+                paraphrases=tuple(str(t) for t in d.get("paraphrases", [])),
             )  # fmt: skip
         except KeyError as exc:
             raise SceneFormatError(where, f"object {d.get('id', '?')} has no field {exc}") from exc
