@@ -1,5 +1,50 @@
-"""The consensus dataset: masks as COCO-compatible run-length encodings (``rle``)."""
+"""The consensus dataset: records, Parquet publishing and reading, COCO / Ref-LERF exports, and
+masks as COCO-compatible run-length encodings (``rle``).
 
+See :mod:`trackref3d.dataset.store` for the layout on disk or S3.
+"""
+
+from trackref3d.dataset.export import to_coco, write_coco, write_ref_lerf
+from trackref3d.dataset.records import (
+    DEFAULT_DATASET,
+    ConsensusDataset,
+    MaskRecord,
+    TrackRecord,
+    ViewRecord,
+    build_dataset,
+)
 from trackref3d.dataset.rle import RLE, decode, encode, polygons_to_mask
+from trackref3d.dataset.store import (
+    SCHEMA_VERSION,
+    NotPublishedError,
+    dataset_tables,
+    list_scenes,
+    read_dataset,
+    read_manifest,
+    scene_uri,
+    write_dataset,
+)
 
-__all__ = ["RLE", "decode", "encode", "polygons_to_mask"]
+__all__ = [
+    "DEFAULT_DATASET",
+    "RLE",
+    "SCHEMA_VERSION",
+    "ConsensusDataset",
+    "MaskRecord",
+    "NotPublishedError",
+    "TrackRecord",
+    "ViewRecord",
+    "build_dataset",
+    "dataset_tables",
+    "decode",
+    "encode",
+    "list_scenes",
+    "polygons_to_mask",
+    "read_dataset",
+    "read_manifest",
+    "scene_uri",
+    "to_coco",
+    "write_coco",
+    "write_dataset",
+    "write_ref_lerf",
+]
