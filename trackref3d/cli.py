@@ -21,6 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from trackref3d import __version__
+from trackref3d.cli_dataset import dataset_app
 from trackref3d.errors import TrackRef3DError
 
 app = typer.Typer(
@@ -34,6 +35,7 @@ scene_app = typer.Typer(help="Inspect captures (transforms.json, COLMAP, LLFF, 3
 app.add_typer(scene_app, name="scene")
 synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact ground truth.", no_args_is_help=True)
 app.add_typer(synth_app, name="synth")
+app.add_typer(dataset_app, name="dataset")
 
 _state = {"debug": False}
 out = Console(soft_wrap=True)
@@ -72,6 +74,26 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
             bar.update(task, completed=done, total=total)
 
         yield advance
+
+
+@contextlib.contextmanager
+def _stage_progress(labels: dict[str, str]) -> Iterator[Callable[[str, int, int], None]]:
+    """``report(stage, done, total)`` showing one :func:`_progress` bar per stage, one after another."""
+    state: dict = {"stage": None, "bar": None, "advance": None}
+
+    def report(stage: str, done: int, total: int) -> None:
+        if state["stage"] != stage:
+            if state["bar"] is not None:
+                state["bar"].__exit__(None, None, None)
+            state["stage"], state["bar"] = stage, _progress(labels.get(stage, stage))
+            state["advance"] = state["bar"].__enter__()
+        state["advance"](done, total)
+
+    try:
+        yield report
+    finally:
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
 
 
 def _fmt_vec(v) -> str:
@@ -159,6 +181,61 @@ def detect(
     err.print(
         f"wrote {n} detections ({with_masks} with masks) in {len(results)} views to {escape(out_uri)} "
         f"({elapsed / len(results):.2f} s/view)",
+        highlight=False,
+    )
+
+
+@app.command("label")
+def label(
+    scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
+    out_uri: Annotated[str, typer.Option("--out", help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).")],
+    detector: Annotated[
+        str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large; 'simulated' on SynthRef.")
+    ],
+    dataset: Annotated[str, typer.Option("--dataset", help="Dataset name (a folder under --out).")] = "default",
+    segmenter: Annotated[
+        Optional[str],
+        typer.Option(
+            "--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."
+        ),
+    ] = None,
+    captioner: Annotated[
+        Optional[str],
+        typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from the scene's geometry."),
+    ] = None,
+    tracker: Annotated[str, typer.Option("--tracker", help="gaussian (needs the 3DGS model), flow or none.")] = "gaussian",
+    text_encoder: Annotated[str, typer.Option("--text-encoder", help="Text encoder spec for synonym clustering.")] = "minilm",
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Views per detector batch.")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
+) -> None:
+    """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset."""
+    from trackref3d import storage
+    from trackref3d.dataset import scene_uri, write_dataset
+    from trackref3d.labeling import TRACKERS, label_scene
+    from trackref3d.scene import load_scene
+
+    if tracker not in TRACKERS:
+        raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+    s = load_scene(scene, load_gaussians=tracker == "gaussian")
+    dest = scene_uri(out_uri, dataset, s.scene_id)
+    if storage.is_published(dest) and not overwrite:
+        raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")
+    stages = {"detect": "detecting", "track": f"tracking ({tracker})", "consensus": "consensus + descriptions"}
+    with _stage_progress(stages) as report:
+        result = label_scene(
+            s, detector=detector, segmenter=None if segmenter in (None, "none") else segmenter,
+            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            batch_size=batch_size, device=device, progress=report,
+        )  # fmt: skip
+    ds = result.to_dataset(dataset)
+    uri = write_dataset(ds, out_uri, overwrite=overwrite)
+    c = ds.counts()
+    agreement = sum(t.agreement for t in ds.tracks) / max(1, len(ds.tracks))
+    err.print(
+        f"labeled {c['views']} views: {c['detections']} masks -> {c['tracks']} tracks, {c['canonical_labels']} labels "
+        f"(mean agreement {agreement:.2f}), {c['descriptions']} descriptions in {result.timings['total']:.1f} s; "
+        f"wrote {escape(uri)}",
         highlight=False,
     )
 

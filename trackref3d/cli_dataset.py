@@ -1,0 +1,120 @@
+"""``trackref3d dataset ...``: inspect consensus datasets (registered by :mod:`trackref3d.cli`)."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+dataset_app = typer.Typer(help="Consensus datasets written by `trackref3d label`.", no_args_is_help=True)
+out = Console(soft_wrap=True)
+
+
+def _clip(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def _backend(b) -> str:
+    if isinstance(b, dict):
+        return str(b.get("name") or b.get("path") or b)
+    return "-" if b in (None, "") else str(b)
+
+
+@dataset_app.command("show")
+def show(
+    uri: Annotated[str, typer.Argument(help="A published scene (<root>/<dataset>/<scene>) or a dataset folder; local or s3://.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+    descriptions: Annotated[int, typer.Option("--descriptions", min=0, help="Descriptions shown per track.")] = 2,
+) -> None:
+    """Summarise a consensus dataset: tracks (least certain first), counts and backends."""
+    from trackref3d import storage
+    from trackref3d.dataset import list_scenes, read_dataset, read_manifest
+    from trackref3d.dataset.store import is_dataset_scene
+    from trackref3d.dataset.summary import summarize
+    from trackref3d.errors import StorageError
+
+    uri = storage.normalize(uri)
+    if not is_dataset_scene(uri) and storage.is_dir(uri) and not storage.exists(storage.join(uri, "manifest.json")):
+        scenes = list_scenes(uri)
+        if not scenes:
+            raise StorageError(uri, "holds no published scene (expected <root>/<dataset>/<scene>/ with a _SUCCESS marker)")
+        if len(scenes) > 1:
+            _show_scenes(uri, scenes, as_json)
+            return
+        uri = storage.join(uri, scenes[0])
+    summary = summarize(read_dataset(uri), read_manifest(uri), uri)
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    _print(summary, descriptions)
+
+
+def _show_scenes(uri: str, scenes: list[str], as_json: bool) -> None:
+    from trackref3d import storage
+    from trackref3d.dataset import read_manifest
+
+    rows = []
+    for name in scenes:
+        m = read_manifest(storage.join(uri, name))
+        rows.append(
+            {"scene": name, "uri": storage.join(uri, name), "counts": m.get("counts", {}), "content_hash": m["content_hash"]}
+        )
+    if as_json:
+        print(json.dumps({"uri": uri, "scenes": rows}, indent=2))
+        return
+    t = Table(title=f"{len(rows)} scenes in {escape(uri)}", title_justify="left")
+    for col in ("scene", "views", "masks", "tracks", "labels", "content"):
+        t.add_column(col, justify="right" if col in ("views", "masks", "tracks", "labels") else "left")
+    for r in rows:
+        c = r["counts"]
+        t.add_row(
+            escape(r["scene"]), str(c.get("views", "")), str(c.get("detections", "")), str(c.get("tracks", "")),
+            str(c.get("canonical_labels", "")), r["content_hash"][:12],
+        )  # fmt: skip
+    out.print(t)
+
+
+def _print(s: dict, n_desc: int) -> None:
+    head = Table(show_header=False, box=None, pad_edge=False)
+    head.add_column(style="bold cyan")
+    head.add_column()
+    head.add_row("scene", f"{escape(s['scene']['id'])}  [dim]{escape(s['uri'])}[/dim]")
+    head.add_row("dataset", f"{escape(s['dataset'])} (schema {s['schema_version']}, trackref3d {s['trackref3d_version']})")
+    head.add_row("content", f"{s['content_hash'][:16]}  [dim]scene {s['scene']['content_hash'][:16]}[/dim]")
+    c = s["counts"]
+    head.add_row(
+        "counts",
+        f"{c['views']} views ({c['views_with_detections']} with detections), {c['detections']} masks "
+        f"({c['untracked_masks']} untracked), {c['tracks']} tracks, {c['canonical_labels']} labels "
+        f"from {c['raw_labels']} raw, {c['descriptions']} descriptions, {c['aliases']} aliases",
+    )
+    if s["mean_agreement"] is not None:
+        head.add_row("agreement", f"mean {s['mean_agreement']:.2f}")
+    b = s["backends"]
+    for key in ("detector", "segmenter", "captioner", "describer", "text_encoder"):
+        if key in b:
+            head.add_row(key.replace("_", " "), escape(_backend(b[key])))
+    head.add_row("tracker", escape(str(s["tracker"] or b.get("tracker") or "-")))
+    cfg = {k: v for k, v in s["consensus"].items() if not isinstance(v, (dict, list))}
+    if cfg:
+        head.add_row("consensus", escape(", ".join(f"{k}={v}" for k, v in cfg.items())))
+    if s["timings"]:
+        head.add_row("timings", ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items() if isinstance(v, (int, float))))
+    out.print(head)
+    t = Table(title="tracks, least certain first", title_justify="left")
+    for col, just in (("track", "right"), ("label", "left"), ("agreement", "right"), ("views", "right"),
+                      ("keyframe", "left"), ("aliases", "left"), ("descriptions", "left")):  # fmt: skip
+        t.add_column(col, justify=just)
+    for r in s["tracks"]:
+        desc = " | ".join(_clip(d, 48) for d in r["descriptions"][:n_desc])
+        more = len(r["descriptions"]) - n_desc
+        t.add_row(
+            str(r["track_id"]), escape(r["canonical_label"]), f"{r['agreement']:.2f}", str(r["n_views"]),
+            escape(r["keyframe_view"]), escape(", ".join(r["aliases"]) or "-"),
+            escape(desc + (f" (+{more})" if more > 0 else "")),
+        )  # fmt: skip
+    out.print(t)

@@ -1,0 +1,38 @@
+"""What ``trackref3d dataset show`` prints: a plain-dict summary of a published scene."""
+
+from __future__ import annotations
+
+from trackref3d.dataset.records import ConsensusDataset
+
+
+def summarize(ds: ConsensusDataset, manifest: dict, uri: str) -> dict:
+    """The scene's identity, counts, backends, consensus settings and timings, and its tracks
+    sorted least certain first (ascending agreement, then fewer views, then track id)."""
+    tracks = sorted(ds.tracks, key=lambda t: (t.agreement, t.n_views, t.track_id))
+    return {
+        "uri": uri,
+        "dataset": ds.name,
+        "scene": {"id": ds.scene_id, "content_hash": ds.scene_hash, "uri": ds.scene_uri},
+        "schema_version": manifest.get("schema_version"),
+        "trackref3d_version": manifest.get("trackref3d_version"),
+        "content_hash": manifest.get("content_hash"),
+        "counts": ds.counts(),
+        "backends": ds.backends,
+        "consensus": ds.consensus,
+        "tracker": ds.tracking.get("tracker"),
+        "timings": ds.timings,
+        "mean_agreement": sum(t.agreement for t in ds.tracks) / len(ds.tracks) if ds.tracks else None,
+        "tracks": [
+            {
+                "track_id": t.track_id,
+                "canonical_label": t.canonical_label,
+                "agreement": t.agreement,
+                "n_views": t.n_views,
+                "keyframe_view": t.keyframe_view,
+                "aliases": list(t.aliases),
+                "descriptions": list(t.descriptions),
+                "label_histogram": dict(sorted(t.label_histogram.items(), key=lambda kv: (-kv[1], kv[0]))),
+            }
+            for t in tracks
+        ],
+    }

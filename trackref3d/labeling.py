@@ -1,0 +1,244 @@
+"""Label one scene in one process: discovery per view, tracking, consensus and descriptions.
+
+:func:`label_scene` is the pure, Ray-free driver behind ``trackref3d label`` (the distributed
+version runs the same stages in actor pools). Stages, each reported to ``progress(stage, done,
+total)``:
+
+1. ``detect``: the detector (and the segmenter, when given) on every view with an image, in
+   batches of ``batch_size`` views, in capture order.
+2. ``track``: :func:`trackref3d.tracking.track_scene` with the chosen tracker.
+3. ``consensus``: :func:`trackref3d.consensus.run_consensus`: synonym clustering, voting,
+   keyframes, aliases and descriptions (a ``CaptionerDescriber`` when a captioner is given,
+   else the offline ``GeometryDescriber``).
+
+Backends are spec strings (see :mod:`trackref3d.perception.registry`) or objects already
+built; on a SynthRef scene ``simulated`` without a path means the scene being labelled.
+:meth:`LabelResult.to_dataset` turns the result into a
+:class:`~trackref3d.dataset.ConsensusDataset`, which :func:`write_dataset` publishes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+from trackref3d import __version__
+from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
+from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.perception.records import ViewDetections
+from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, parse_spec
+
+__all__ = ["LabelResult", "NothingToLabelError", "SceneImages", "label_scene", "resolve_spec", "write_dataset"]
+
+Progress = Callable[[str, int, int], None]
+STAGES = ("detect", "track", "consensus")
+TRACKERS = ("gaussian", "flow", "none")
+#: Packages whose versions a dataset's manifest records.
+VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-python-headless", "pyarrow")
+
+
+class NothingToLabelError(TrackRef3DError):
+    """The scene gives the consensus nothing to work on (no views with images, no detections)."""
+
+
+def resolve_spec(spec: str | Spec, scene_uri: str) -> Spec:
+    """``spec`` parsed; ``simulated`` without a path is the scene being labelled."""
+    s = spec if isinstance(spec, Spec) else parse_spec(spec)
+    if s.name == "simulated" and s.path is None:
+        _, sep, query = s.text.partition("?")
+        s = replace(s, path=scene_uri, text=f"simulated:{scene_uri}{sep}{query}")
+    return s
+
+
+def _describe_backend(backend: Any) -> str | None:
+    if backend is None:
+        return None
+    if isinstance(backend, Spec):
+        return backend.text
+    return str(getattr(backend, "where", None) or getattr(backend, "name", None) or type(backend).__name__)
+
+
+def package_versions() -> dict[str, str]:
+    out = {"trackref3d": __version__}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+class SceneImages(Mapping):
+    """The scene's images by view id, read when asked for (the last ``keep`` stay in memory)."""
+
+    def __init__(self, scene, keep: int = 8):
+        self.scene = scene
+        self.ids = [v.view_id for v in scene.views if v.image_uri is not None]
+        self.keep = keep
+        self._cache: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, view_id: str) -> np.ndarray:
+        if view_id not in self._cache:
+            if view_id not in self.ids:
+                raise KeyError(view_id)
+            if len(self._cache) >= self.keep:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[view_id] = self.scene.load_image(view_id)
+        return self._cache[view_id]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass
+class LabelResult:
+    """What :func:`label_scene` produces.
+
+    Attributes:
+        scene: the labelled scene.
+        detections: per view id (views without images are not listed).
+        tracks: the TrackSet.
+        consensus: the Consensus (canonical labels, keyframes, aliases, descriptions).
+        timings: seconds per stage (``detect``, ``track``, ``consensus``) and ``total``.
+        backends: the specs (or names) of the backends used, the tracker and package versions.
+        scene_hash: ``scene.content_hash()``.
+    """
+
+    scene: Any
+    detections: dict[str, ViewDetections]
+    tracks: Any
+    consensus: Any
+    timings: dict[str, float]
+    backends: dict = field(default_factory=dict)
+    scene_hash: str | None = None
+
+    def to_dataset(self, name: str = DEFAULT_DATASET) -> ConsensusDataset:
+        return build_dataset(
+            self.scene, self.detections, self.tracks, self.consensus,
+            name=name, backends=self.backends, timings=self.timings, scene_hash=self.scene_hash,
+        )  # fmt: skip
+
+
+def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict[str, ViewDetections]:
+    out: dict[str, ViewDetections] = {}
+    progress("detect", 0, len(views))
+    for first in range(0, len(views), batch_size):
+        chunk = views[first : first + batch_size]
+        images = [scene.load_image(v) for v in chunk]
+        found = det.detect(images, [v.view_id for v in chunk])
+        if seg is not None:
+            batched = getattr(seg, "segment_batch", None)
+            boxes = [d.boxes for d in found]
+            masks = batched(images, boxes) if batched else [seg.segment(im, b) for im, b in zip(images, boxes)]
+            found = [d.with_masks(m) for d, m in zip(found, masks)]
+        for v, d in zip(chunk, found):
+            if d.view_id != v.view_id:
+                raise ConfigError(_describe_backend(det) or "detector", f"returned view {d.view_id!r} for view {v.view_id!r}")
+            out[v.view_id] = d
+        progress("detect", len(out), len(views))
+    return out
+
+
+def label_scene(
+    scene,
+    *,
+    detector: str | Spec | Any,
+    segmenter: str | Spec | Any | None = None,
+    captioner: str | Spec | Any | None = None,
+    tracker: str = "gaussian",
+    text_encoder: str | Spec | Any = "minilm",
+    config=None,
+    tracker_options: Mapping[str, Any] | None = None,
+    batch_size: int | None = None,
+    device: str | None = None,
+    progress: Progress | None = None,
+) -> LabelResult:
+    """Discovery, tracking, consensus and descriptions for one scene (see the module docstring).
+
+    Args:
+        scene: a :class:`~trackref3d.scene.Scene` (with its Gaussians for ``tracker="gaussian"``).
+        detector, segmenter, captioner, text_encoder: spec strings or built backends; ``segmenter``
+            None keeps the detector's masks, ``captioner`` None describes with scene geometry.
+        tracker: ``gaussian`` (Gaussian-ID association), ``flow`` (optical flow, DEVA-like) or
+            ``none`` (the no-tracking ablation: every mask its own track).
+        config: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
+        tracker_options: keyword arguments of the tracker.
+        batch_size: views per detector call (default: the detector's ``batch_size``, else 4).
+        device: for backends built here from specs (``cpu``, ``cuda``; default: CUDA if available).
+        progress: ``progress(stage, done, total)`` after each step of each stage.
+
+    Raises:
+        NothingToLabelError: no view has an image, or the detector found nothing in any view.
+        ConfigError: an unknown tracker, a backend spec that does not load, masks missing.
+    """
+    from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
+    from trackref3d.tracking import track_scene
+
+    report: Progress = progress or (lambda stage, done, total: None)
+    if tracker not in TRACKERS:
+        raise ConfigError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+    if tracker == "gaussian" and scene.gaussians is None:
+        raise ConfigError(
+            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
+        )
+    views = [v for v in scene.views if v.image_uri is not None]
+    if not views:
+        raise NothingToLabelError(scene.uri, "the scene has no views with images")
+    options = {"device": device, "batch_size": batch_size}
+
+    def build(backend, loader):
+        if backend is None or not isinstance(backend, (str, Spec)):
+            return backend, _describe_backend(backend)
+        spec = resolve_spec(backend, scene.uri)
+        return loader(spec, **options), spec.text
+
+    det, det_name = build(detector, load_detector)
+    seg, seg_name = build(segmenter, load_segmenter)
+    cap, cap_name = build(captioner, load_captioner)
+    start = time.perf_counter()
+    timings: dict[str, float] = {}
+    dets = _detect(scene, views, det, seg, batch_size or getattr(det, "batch_size", None) or 4, report)
+    timings["detect"] = time.perf_counter() - start
+    n = sum(len(d) for d in dets.values())
+    if n == 0:
+        raise NothingToLabelError(scene.uri, f"the detector ({det_name}) found no objects in any of the {len(dets)} views")
+    unmasked = [d.view_id for d in dets.values() if d.masks is None and len(d)]
+    if unmasked:
+        raise ConfigError(det_name or "detector", f"gives no masks (views {', '.join(unmasked[:3])}...): pass a segmenter")
+
+    t0 = time.perf_counter()
+    report("track", 0, 1)
+    tracks = track_scene(scene, dets, tracker=tracker, **dict(tracker_options or {}))
+    report("track", 1, 1)
+    timings["track"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("consensus", 0, 1)
+    encoder = text_encoder if not isinstance(text_encoder, (str, Spec)) else load_text_encoder(text_encoder, device=device)
+    describer = CaptionerDescriber(cap) if cap is not None else GeometryDescriber()
+    consensus = run_consensus(
+        tracks, dets, encoder=encoder, describer=describer, images=SceneImages(scene), config=config or ConsensusConfig()
+    )
+    report("consensus", 1, 1)
+    timings["consensus"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - start
+
+    backends = {
+        "detector": det_name,
+        "segmenter": seg_name,
+        "captioner": cap_name,
+        "describer": "captioner" if cap is not None else "geometry",
+        "text_encoder": getattr(encoder, "config", lambda: None)() or _describe_backend(encoder),
+        "tracker": tracker,
+        "tracker_options": dict(tracker_options or {}),
+        "versions": package_versions(),
+    }
+    return LabelResult(scene, dets, tracks, consensus, timings, backends, scene.content_hash())
