@@ -7,10 +7,14 @@ majority vote), so these tests exercise only the dataset module.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -313,3 +317,19 @@ def test_round_trip_s3(s3_bucket, labelled):
     assert sum(len(v) for v in read_precomputed(coco).values()) == sum(1 for m in ds.masks if m.tracked)
     write_ref_lerf(ds, f"{s3_bucket}/exports/ref")
     assert storage.is_published(f"{s3_bucket}/exports/ref")
+
+
+def test_dataset_show_lists_the_scenes_of_a_dataset(tmp_path, labelled):
+    *_, ds = labelled
+    for scene_id in ("kitchen", "ramen"):
+        write_dataset(dataclasses.replace(ds, scene_id=scene_id), str(tmp_path / "out"))
+    (tmp_path / "out" / "v1" / "ramen" / "_SUCCESS").unlink()  # unpublished: not listed
+    write_dataset(dataclasses.replace(ds, scene_id="teatime"), str(tmp_path / "out"))
+    cli = Path(sys.executable).with_name("trackref3d")
+    r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1"), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    listed = json.loads(r.stdout)["scenes"]
+    assert [s["scene"] for s in listed] == ["kitchen", "teatime"]
+    assert all(s["counts"]["tracks"] == len(ds.tracks) for s in listed)
+    r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1")], capture_output=True, text=True)
+    assert r.returncode == 0 and "2 scenes" in r.stdout and "kitchen" in r.stdout and "ramen" not in r.stdout

@@ -1,0 +1,152 @@
+"""``trackref3d label`` and ``trackref3d dataset show`` as a user runs them (subprocesses), end to end
+on a small generated SynthRef scene with simulated perception and the geometry describer."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trackref3d import storage
+from trackref3d.dataset import read_dataset, read_manifest
+from trackref3d.perception import to_table
+from trackref3d.perception.records import ViewDetections
+from trackref3d.synth import SimulatedDetector, load_synthref
+from trackref3d.synth.generate import SceneParams, make_scene
+from trackref3d.synth.stats import assign_objects
+
+CLI = Path(sys.executable).with_name("trackref3d")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(CLI), *args], capture_output=True, text=True, timeout=300, env=ENV)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> str:
+    out = str(tmp_path_factory.mktemp("synth") / "s0")
+    make_scene(out, SceneParams(seed=0, objects=4, views=16, width=96, height=72))
+    return out
+
+
+@pytest.fixture(scope="module")
+def labelled(scene, tmp_path_factory) -> tuple[str, subprocess.CompletedProcess]:
+    root = str(tmp_path_factory.mktemp("datasets"))
+    r = run("label", "--scene", scene, "--out", root, "--dataset", "t6", "--detector", "simulated?profile=paper-like&seed=1")
+    return root, r
+
+
+def accuracy(synth, ds, which: str) -> float:
+    """Share of tracked masks whose ``which`` label is their object's category."""
+    ok = n = 0
+    for vid in synth.view_ids:
+        rows = [m for m in ds.masks_in(vid) if m.tracked]
+        if not rows:
+            continue
+        det = ViewDetections(vid, (72, 96), [m.bbox for m in rows], [m.raw_label for m in rows], [m.score for m in rows])
+        obj, _ = assign_objects(synth, det.with_masks([m.rle for m in rows]))
+        for m, o in zip(rows, obj):
+            if o > 0:
+                n += 1
+                ok += getattr(m, which) == synth.object(int(o)).category
+    return ok / n
+
+
+def test_label_end_to_end(scene, labelled):
+    root, r = labelled
+    assert r.returncode == 0, r.stderr
+    assert "labeled 16 views" in r.stderr and "tracks" in r.stderr and "\x1b[" not in r.stderr
+    uri = storage.join(root, "t6", "s0")
+    assert uri in r.stderr
+    ds = read_dataset(uri)
+    synth = load_synthref(scene, load_gaussians=False)
+    m = read_manifest(uri)
+    assert m["scene"]["content_hash"] == synth.scene.content_hash()
+    assert m["backends"]["detector"] == f"simulated:{synth.uri}?profile=paper-like&seed=1"
+    assert m["backends"]["tracker"] == "gaussian" and m["backends"]["describer"] == "geometry"
+    assert m["consensus"] and set(m["timings"]) >= {"detect", "track", "consensus", "total"}
+    assert [v.view_id for v in ds.views] == synth.view_ids and ds.tracks
+    # The consensus repairs labels: canonical labels beat the raw per-view ones.
+    raw, final = accuracy(synth, ds, "raw_label"), accuracy(synth, ds, "canonical_label")
+    assert final > raw and final >= 0.8, (raw, final)
+    for t in ds.tracks:
+        views = [x.view_id for x in ds.masks_of(t.track_id)]
+        assert len(views) == t.n_views == len(set(views)) and t.keyframe_view in views
+        assert t.descriptions and t.centroid is not None and t.support_size
+        assert sum(t.label_histogram.values()) == t.n_views
+
+
+def test_dataset_show(labelled):
+    root, r = labelled
+    assert r.returncode == 0, r.stderr
+    uri = storage.join(root, "t6", "s0")
+    shown = run("dataset", "show", uri)
+    assert shown.returncode == 0, shown.stderr
+    ds = read_dataset(uri)
+    assert "least certain first" in shown.stdout and "simulated:" in shown.stdout and "gaussian" in shown.stdout
+    for t in ds.tracks:
+        assert t.canonical_label in shown.stdout
+    js = run("dataset", "show", storage.join(root, "t6"), "--json")  # a dataset folder with one scene
+    assert js.returncode == 0, js.stderr
+    s = json.loads(js.stdout)
+    agreements = [t["agreement"] for t in s["tracks"]]
+    assert agreements == sorted(agreements) and len(agreements) == len(ds.tracks)
+    assert s["counts"]["tracks"] == len(ds.tracks) and s["backends"]["tracker"] == "gaussian"
+    # Labelling again into a published scene is refused before any work.
+    again = run("label", "--scene", s["scene"]["uri"], "--out", root, "--dataset", "t6", "--detector", "simulated")
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--overwrite" in again.stderr
+
+
+@pytest.fixture(scope="module")
+def detections(scene) -> dict[str, ViewDetections]:
+    synth = load_synthref(scene, load_gaussians=False)
+    det = SimulatedDetector(synth, profile="paper-like", seed=1)
+    return {d.view_id: d for d in det.detect([synth.scene.load_image(v) for v in synth.view_ids], synth.view_ids)}
+
+
+def test_no_detections_at_all_is_an_error(scene, detections, tmp_path):
+    empty = tmp_path / "empty.parquet"
+    storage.write_parquet(str(empty), to_table(ViewDetections.empty(v, d.image_size) for v, d in detections.items()))
+    r = run("label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", f"precomputed:{empty}", "--tracker", "flow")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert "found no objects in any of the 16 views" in r.stderr
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("_SUCCESS"))
+
+
+def test_a_view_without_detections_is_labelled(scene, detections, tmp_path):
+    dets = dict(detections)
+    dets["0003"] = ViewDetections.empty("0003", dets["0003"].image_size).with_masks(np.zeros((0, 72, 96), bool))
+    src = tmp_path / "dets.parquet"
+    storage.write_parquet(str(src), to_table(dets.values()))
+    r = run("label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", f"precomputed:{src}", "--tracker", "flow")
+    assert r.returncode == 0, r.stderr
+    ds = read_dataset(str(tmp_path / "out" / "default" / "s0"))
+    assert "0003" in [v.view_id for v in ds.views] and ds.masks_in("0003") == []
+    assert len(ds.masks) == sum(len(d) for d in dets.values()) and ds.tracking["tracker"] == "flow"
+    assert all(t.centroid is None for t in ds.tracks)  # no geometry without the gaussian tracker
+
+
+def test_bad_input_is_one_line(scene, tmp_path):
+    out = str(tmp_path / "out")
+    cases = [
+        (["--detector", "simulated", "--tracker", "bogus"], "unknown tracker 'bogus'"),
+        (["--detector", "yolo:/x"], "unknown detector 'yolo'"),
+        (["--detector", "simulated", "--dataset", "../up"], "not a usable name"),
+    ]
+    for extra, message in cases:
+        r = run("label", "--scene", scene, "--out", out, *extra)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, (extra, r.stderr)
+    r = run("label", "--scene", str(tmp_path / "missing"), "--out", out, "--detector", "simulated")
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    (tmp_path / "half" / "d" / "s").mkdir(parents=True)
+    (tmp_path / "half" / "d" / "s" / "manifest.json").write_text("{}")
+    r = run("dataset", "show", str(tmp_path / "half" / "d" / "s"))
+    assert r.returncode == 2 and "not a published dataset" in r.stderr and r.stderr.count("\n") == 1
+    r = run("dataset", "show", str(tmp_path / "half"))
+    assert r.returncode == 2 and "holds no published scene" in r.stderr
