@@ -20,12 +20,10 @@ built; on a SynthRef scene ``simulated`` without a path means the scene being la
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 from typing import Any
-
-import numpy as np
 
 from trackref3d import __version__
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
@@ -33,7 +31,7 @@ from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, parse_spec
 
-__all__ = ["LabelResult", "NothingToLabelError", "SceneImages", "label_scene", "resolve_spec", "write_dataset"]
+__all__ = ["LabelResult", "NothingToLabelError", "label_scene", "resolve_spec", "write_dataset"]
 
 Progress = Callable[[str, int, int], None]
 STAGES = ("detect", "track", "consensus")
@@ -71,31 +69,6 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             continue
     return out
-
-
-class SceneImages(Mapping):
-    """The scene's images by view id, read when asked for (the last ``keep`` stay in memory)."""
-
-    def __init__(self, scene, keep: int = 8):
-        self.scene = scene
-        self.ids = [v.view_id for v in scene.views if v.image_uri is not None]
-        self.keep = keep
-        self._cache: dict[str, np.ndarray] = {}
-
-    def __getitem__(self, view_id: str) -> np.ndarray:
-        if view_id not in self._cache:
-            if view_id not in self.ids:
-                raise KeyError(view_id)
-            if len(self._cache) >= self.keep:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[view_id] = self.scene.load_image(view_id)
-        return self._cache[view_id]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.ids)
-
-    def __len__(self) -> int:
-        return len(self.ids)
 
 
 @dataclass
@@ -225,7 +198,7 @@ def label_scene(
     encoder = text_encoder if not isinstance(text_encoder, (str, Spec)) else load_text_encoder(text_encoder, device=device)
     describer = CaptionerDescriber(cap) if cap is not None else GeometryDescriber()
     consensus = run_consensus(
-        tracks, dets, encoder=encoder, describer=describer, images=SceneImages(scene), config=config or ConsensusConfig()
+        tracks, dets, encoder=encoder, describer=describer, images=scene.load_image, config=config or ConsensusConfig()
     )
     report("consensus", 1, 1)
     timings["consensus"] = time.perf_counter() - t0
