@@ -1,0 +1,334 @@
+"""Gaussian-ID association: masks of any two views compared through the Gaussians that render
+into them (ARCHITECTURE.md, "Gaussian-ID association").
+
+The rules, with ``s_m`` a mask's support (:mod:`trackref3d.tracking.supports`, shares in [0, 1]
+over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t``:
+
+1. **Accumulated support.** A track ``k`` keeps, per Gaussian g, the sum of its masks' supports
+   and the number ``n_k(g)`` of its views in which g was visible. Its support is the mean over
+   those views, ``b_k(g) = sum s_m(g) / n_k(g)``: a Gaussian hidden in some of the track's views
+   is not diluted by them. g is **seen** by the track when ``n_k(g) > 0``.
+2. **Similarity** of mask m (view t) and track k: a weighted Jaccard index restricted to the
+   Gaussians visible in both, i.e. ``D = V_t`` intersected with those seen by k:
+   ``J = sum_D min(s_m, b_k) / sum_D max(s_m, b_k)``. Parts of the object hidden or out of frame
+   in either view do not count against the match, so any two views compare (re-entry after an
+   occlusion or after leaving the frame keeps the identity). When less than ``min_common`` of
+   the mask's support mass lies in ``D`` (the track never saw most of what the mask shows), the
+   evidence is too thin and ``J = 0``.
+3. **Assignment.** Views are taken in capture order; each view's masks are matched against every
+   open track (not only the previous view's) by the Hungarian algorithm
+   (:func:`scipy.optimize.linear_sum_assignment`) on ``J``, pairs with ``J >= match_threshold``
+   kept: at most one mask per track per view. Unmatched masks open tracks; masks with an empty
+   support (empty masks, or masks over pixels no Gaussian renders) stay :data:`UNTRACKED`.
+4. **Merging.** Tracks that never co-occur in a view and whose accumulated supports agree
+   (the same ``J`` between ``b_k`` and ``b_l`` on the Gaussians both have seen,
+   ``>= merge_threshold``, with at least ``min_common`` of the smaller support's mass in that
+   common domain) are merged, most similar pairs first, repeated until nothing merges.
+
+Each track reports its support (Gaussian ids and ``b_k`` above ``min_support``), its centroid
+(support-weighted mean of the Gaussian means) and its extent (weighted 5th to 95th percentile
+per axis). Memory: two float32 arrays of (tracks x Gaussians in any mask's support).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from scipy import sparse
+from scipy.optimize import linear_sum_assignment
+
+from trackref3d.perception.records import ViewDetections
+from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet
+from trackref3d.tracking.store import SupportStore, locate
+from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, scene_supports
+
+_INFEASIBLE = 1e6
+
+
+def weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The ``q``-quantile (0..1) of ``values`` under non-negative ``weights`` (inverted CDF)."""
+    order = np.argsort(values, kind="stable")
+    cdf = np.cumsum(weights[order])
+    return float(values[order][min(int(np.searchsorted(cdf, q * cdf[-1])), len(values) - 1)])
+
+
+def support_geometry(means: np.ndarray, support: GaussianSupport) -> tuple[tuple, tuple] | tuple[None, None]:
+    """``(centroid, extent)`` of a support over Gaussian ``means`` (N, 3): the weighted mean and the
+    weighted 5th-95th percentile span per axis; ``(None, None)`` for an empty support."""
+    if len(support) == 0 or float(support.weights.sum()) <= 0:
+        return None, None
+    pts = np.asarray(means, dtype=np.float64)[support.ids]
+    w = support.weights.astype(np.float64)
+    centroid = tuple(float(v) for v in (pts * w[:, None]).sum(0) / w.sum())
+    extent = tuple(weighted_percentile(pts[:, a], w, 0.95) - weighted_percentile(pts[:, a], w, 0.05) for a in range(3))
+    return centroid, extent
+
+
+class GaussianIdTracker:
+    """Associate masks across views through their Gaussian supports (module docstring).
+
+    Args:
+        match_threshold: least similarity ``J`` (weighted Jaccard, 0..1) for a mask to join a
+            track; a pair must also share a Gaussian (``J > 0``).
+        merge_threshold: least ``J`` between two never co-occurring tracks to merge them.
+        min_common: least share of a support's mass that must lie on Gaussians both sides have
+            seen for a comparison to count (0..1).
+        min_support: track support entries (mean share) below this are left out of the reported
+            support, centroid and extent.
+        merge: run the merge pass (rule 4).
+        max_candidates: each mask is compared with at most this many tracks: those it shares the most
+            weight with (a bound on the work per mask when many tracks, e.g. of false positives,
+            overlap; the true track shares the most in practice).
+        prune_below: a track forgets a Gaussian whose mean support is below this once it has been
+            visible in 4 of the track's views (:mod:`~trackref3d.tracking.store`); 0 keeps everything.
+    """
+
+    def __init__(
+        self,
+        *,
+        match_threshold: float = 0.3,
+        merge_threshold: float = 0.4,
+        min_common: float = 0.3,
+        min_support: float = 0.2,
+        merge: bool = True,
+        max_candidates: int = 8,
+        prune_below: float = 0.05,
+    ):
+        for name, value in (("match_threshold", match_threshold), ("merge_threshold", merge_threshold),
+                            ("min_common", min_common), ("min_support", min_support), ("prune_below", prune_below)):  # fmt: skip
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"GaussianIdTracker: {name} must be a number in [0, 1], got {value!r}")
+        self.match_threshold = float(match_threshold)
+        self.merge_threshold = float(merge_threshold)
+        self.min_common = float(min_common)
+        self.min_support = float(min_support)
+        self.merge = bool(merge)
+        self.prune_below = float(prune_below)
+        if isinstance(max_candidates, bool) or not isinstance(max_candidates, int) or max_candidates < 1:
+            raise ValueError(f"GaussianIdTracker: max_candidates must be a positive integer, got {max_candidates!r}")
+        self.max_candidates = max_candidates
+
+    def params(self) -> dict:
+        return {"match_threshold": self.match_threshold, "merge_threshold": self.merge_threshold,
+                "min_common": self.min_common, "min_support": self.min_support, "merge": self.merge,
+                "max_candidates": self.max_candidates, "prune_below": self.prune_below}  # fmt: skip
+
+    # ---- entry points
+    def track_scene(
+        self,
+        scene,
+        detections: Mapping[str, ViewDetections],
+        *,
+        min_weight: float = MIN_WEIGHT,
+        min_visible: float = MIN_VISIBLE,
+        progress=None,
+    ) -> TrackSet:
+        """Render every view's contributions from ``scene`` (a Scene with Gaussians), compute the
+        supports (:func:`~trackref3d.tracking.supports.scene_supports`) and track."""
+        view_ids = [v.view_id for v in scene.views]
+        _check_views(view_ids, detections)
+        t0 = time.perf_counter()
+        supports = scene_supports(scene, detections, min_weight=min_weight, min_visible=min_visible, progress=progress)
+        seconds = time.perf_counter() - t0
+        out = self.track(view_ids, detections, supports, means=scene.gaussians.means.detach().cpu().numpy())
+        out.stats["supports_s"] = seconds
+        return out
+
+    def track(
+        self,
+        view_ids: Sequence[str],
+        detections: Mapping[str, ViewDetections],
+        supports: Mapping[str, ViewSupports],
+        *,
+        means: np.ndarray | None = None,
+    ) -> TrackSet:
+        """Tracks of ``detections`` given each view's :class:`ViewSupports`.
+
+        Args:
+            view_ids: every view, in capture order.
+            detections: view id -> detections (views missing here, or without detections, hold no masks).
+            supports: view id -> supports of that view's detections (one per detection) and its
+                visible Gaussians; needed for every view with detections.
+            means: optional (N, 3) Gaussian means (world units) for each track's centroid and extent.
+        """
+        t0 = time.perf_counter()
+        view_ids = [str(v) for v in view_ids]
+        _check_views(view_ids, detections)
+        views = _view_inputs(view_ids, detections, supports)
+        compact = np.unique(np.concatenate([ids for _, masks, _ in views for ids, _ in masks] + [np.zeros(0, np.int64)]))
+        store = SupportStore(len(compact), len(view_ids), prune_below=self.prune_below)
+        assignment = {vid: np.full(len(detections[vid]) if vid in detections else 0, UNTRACKED, np.int64) for vid in view_ids}
+        empty = 0
+        for t, (vid, masks, visible) in enumerate(views):
+            if not masks:
+                continue
+            pos, hit = locate(compact, visible)
+            store.set_view(t, pos[hit])
+            live = [i for i, (ids, _) in enumerate(masks) if len(ids)]
+            empty += len(masks) - len(live)
+            rows = [(np.searchsorted(compact, masks[i][0]), masks[i][1].astype(np.float64)) for i in live]
+            matched = dict(self._match(store, rows)) if store.n else {}
+            for r, (ids, w) in enumerate(rows):
+                k = matched[r] if r in matched else store.new()
+                store.add(k, ids, w)
+                assignment[vid][live[r]] = k
+        opened = store.n
+        groups = self._merge(store) if self.merge and store.n > 1 else list(range(store.n))
+        stats = {"opened": opened, "merged": opened - len(set(groups)), "empty_supports": empty}
+        out = self._finish(view_ids, assignment, store, groups, compact, means)
+        out.stats.update(stats, seconds=time.perf_counter() - t0, params=self.params())
+        return out
+
+    # ---- rules 2-3
+    def similarity(self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+        """``(sim, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares; current view)
+        against the C tracks that share a Gaussian with any of them (0 where they share none)."""
+        # J <= shared / mass_a and mass_a >= min_common * total_a is required: tracks on which the mask
+        # puts less than match_threshold * min_common of its weight cannot match and are not compared;
+        # of the others, the max_candidates with the most shared weight are.
+        cands = []
+        for (_, a), (ks, shared) in zip(rows, store.candidates(rows)):
+            ok = np.flatnonzero(shared >= self.match_threshold * self.min_common * a.sum())
+            if len(ok) > self.max_candidates:
+                ok = ok[np.lexsort((ks[ok], -shared[ok]))[: self.max_candidates]]
+            cands.append(np.sort(ks[ok]))
+        tracks = np.unique(np.concatenate(cands + [np.zeros(0, np.int64)]))
+        sim = np.zeros((len(rows), len(tracks)))
+        if not len(tracks):
+            return sim, tracks
+        # the candidate tracks' mean supports and seen bits on the view's masked Gaussians, densely
+        union = np.unique(np.concatenate([ids for ids, _ in rows]))
+        parts = [store.mean(k) for k in tracks.tolist()]
+        ids_cat = np.concatenate([ids for ids, _ in parts])
+        b_cat = np.concatenate([b for _, b in parts])
+        row = np.repeat(np.arange(len(tracks)), [len(ids) for ids, _ in parts])
+        mass_b = np.bincount(row, weights=b_cat * store.visible_now(ids_cat), minlength=len(tracks))
+        b = np.zeros((len(tracks), len(union)))
+        pos, hit = locate(union, ids_cat)
+        b[row[hit], pos[hit]] = b_cat[hit]
+        seen = store.seen_by(tracks, union)
+        for r, ((ids, a), ks) in enumerate(zip(rows, cands)):
+            if not len(ks):
+                continue
+            j, p = np.searchsorted(tracks, ks), np.searchsorted(union, ids)
+            num = np.minimum(a[None, :], b[j][:, p]).sum(1)
+            mass_a = (seen[j][:, p] * a[None, :]).sum(1)
+            den = mass_a + mass_b[j] - num
+            ok = (num > 0) & (den > 0) & (mass_a >= self.min_common * a.sum())
+            sim[r, j] = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
+        return sim, tracks
+
+    def _match(self, store: SupportStore, rows) -> list[tuple[int, int]]:
+        sim, tracks = self.similarity(store, rows)
+        if not len(tracks):
+            return []
+        ok = (sim >= self.match_threshold) & (sim > 0)
+        r, c = linear_sum_assignment(np.where(ok, 1.0 - sim, _INFEASIBLE))
+        return [(int(i), int(tracks[j])) for i, j in zip(r, c) if ok[i, j]]
+
+    # ---- rule 4
+    def _merge(self, store: SupportStore) -> list[int]:
+        """Group of each track (the index of the track it was merged into, or its own) after merging."""
+        group = np.arange(store.n)
+        while True:
+            merged_now: set[int] = set()
+            for _, k, other in self._merge_candidates(store):
+                if k in merged_now or other in merged_now or not _disjoint(store.views[k], store.views[other]):
+                    continue
+                store.absorb(k, other)
+                group[group == other] = k
+                merged_now.update((k, other))
+            if not merged_now:
+                return group.tolist()
+
+    def _merge_candidates(self, store: SupportStore) -> list[tuple[float, int, int]]:
+        """Pairs of never co-occurring tracks with ``J >= merge_threshold``, most similar first."""
+        alive = [k for k in range(store.n) if len(store.ids[k])]
+        if len(alive) < 2:
+            return []
+        lens = [len(store.ids[k]) for k in alive]
+        presence = sparse.csr_matrix(
+            (np.ones(sum(lens)), np.concatenate([store.ids[k] for k in alive]), np.concatenate([[0], np.cumsum(lens)])),
+            shape=(len(alive), store.num_gaussians),
+        )
+        shared = sparse.triu(presence @ presence.T, k=1).tocoo()
+        means = {k: store.mean(k) for k in alive}
+        total = {k: float(means[k][1].sum()) for k in alive}
+        tau, mc = self.merge_threshold, self.min_common
+        out = []
+        for i, j, n_shared in zip(shared.row, shared.col, shared.data):
+            k, other = alive[i], alive[j]
+            # sum_min <= shared count (shares <= 1), and J >= tau with both common masses >= mc * total needs
+            # sum_min >= tau * mc * (total_k + total_other) / (1 + tau): skip pairs that cannot reach it
+            if n_shared < tau * mc * (total[k] + total[other]) / (1 + tau) or not _disjoint(store.views[k], store.views[other]):
+                continue
+            sim = self._pair_similarity(store, k, other, means[k], means[other])
+            if sim >= tau and sim > 0:
+                out.append((sim, k, other))
+        out.sort(key=lambda x: (-x[0], x[1], x[2]))
+        return out
+
+    def _pair_similarity(self, store: SupportStore, k: int, other: int, mk, mo) -> float:
+        (ids_k, b_k), (ids_o, b_o) = mk, mo
+        common_k = b_k[store.seen_by(other, ids_k)].sum()  # k's support on Gaussians the other track has seen
+        common_o = b_o[store.seen_by(k, ids_o)].sum()
+        if common_k < self.min_common * b_k.sum() or common_o < self.min_common * b_o.sum():
+            return 0.0
+        pos, hit = locate(ids_k, ids_o)
+        num = float(np.minimum(b_o[hit], b_k[pos[hit]]).sum())
+        den = common_k + common_o - num
+        return num / den if den > 0 else 0.0
+
+    # ---- output
+    def _finish(self, view_ids, assignment, store: SupportStore, groups, compact, means) -> TrackSet:
+        renumber: dict[int, int] = {}
+        for vid in view_ids:  # ids in order of first appearance (capture order, then det id)
+            for k in assignment[vid]:
+                if k != UNTRACKED and groups[k] not in renumber:
+                    renumber[groups[k]] = len(renumber)
+        final = {vid: np.array([renumber[groups[k]] if k != UNTRACKED else UNTRACKED for k in a], np.int64)
+                 for vid, a in assignment.items()}  # fmt: skip
+        fields = {}
+        for g, tid in renumber.items():
+            ids, b = store.mean(g)
+            keep = b >= max(self.min_support, 1e-12)
+            support = GaussianSupport(compact[ids[keep]], b[keep])
+            centroid, extent = support_geometry(means, support) if means is not None else (None, None)
+            fields[tid] = {"support": support, "centroid": centroid, "extent": extent}
+        return TrackSet.from_assignment(view_ids, final, "gaussian", fields)
+
+
+def _disjoint(a: list[int], b: list[int]) -> bool:
+    return not set(a).intersection(b)
+
+
+def _check_views(view_ids: Sequence[str], detections: Mapping[str, ViewDetections]) -> None:
+    if len(set(view_ids)) != len(view_ids):
+        raise ValueError("view_ids must be unique")
+    known = set(view_ids)
+    unknown = [v for v in detections if v not in known]
+    if unknown:
+        raise ValueError(f"detections of views the scene lacks: {sorted(unknown)[:5]}")
+
+
+def _view_inputs(view_ids, detections, supports):
+    """Per view in capture order: ``(view_id, [(ids, shares) per detection], visible ids)``."""
+    out = []
+    for vid in view_ids:
+        det = detections.get(vid)
+        n = len(det) if det is not None else 0
+        sup = supports.get(vid)
+        if n and sup is None:
+            raise ValueError(f"view {vid!r}: {n} detections but no supports")
+        if sup is not None and len(sup) != n:
+            raise ValueError(f"view {vid!r}: {n} detections but {len(sup)} supports")
+        masks = [(s.ids, s.weights) for s in sup.supports] if sup is not None else []
+        visible = sup.visible.ids if sup is not None else np.zeros(0, np.int64)
+        if masks:
+            every = np.concatenate([ids for ids, _ in masks])
+            if len(every) and not np.isin(every, visible).all():
+                raise ValueError(f"view {vid!r}: a mask's support holds Gaussians that are not visible in the view")
+        out.append((vid, masks, visible))
+    return out
