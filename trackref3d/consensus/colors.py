@@ -6,8 +6,11 @@ surface's colour by a factor (SynthRef bakes ``0.62 .. 1``), which leaves hue an
 unchanged and scales the value, so:
 
 1. **Pixels.** The mask is eroded by one pixel when enough of it survives (boundary pixels blend
-   with the background); of its pixels (RGB in [0, 1]) the brighter half by value V = max(R, G, B)
-   is kept (shadowed pixels and dark blends out); the robust colour is their per-channel median.
+   with the background). When at least ``chromatic_share`` (a quarter) of its pixels (RGB in [0, 1])
+   are chromatic (saturation >= ``achromatic_saturation``, value >= ``black_value``), only those are
+   kept: an object is named by its coloured body, not by a metal lid, a cap or page edges. Of the
+   pixels kept, the brighter half by value V = max(R, G, B) is kept (shadowed pixels and dark blends
+   out); the robust colour is their per-channel median.
 2. **HSV** of the robust colour: hue h (degrees), saturation s, value v.
 3. **Black, white, gray** are handled apart: v < ``black_value`` is black whatever the hue;
    s < ``achromatic_saturation`` picks the achromatic palette entry (s < 0.15) whose *value band*
@@ -43,6 +46,8 @@ class ColorNamer:
         black_value: value below which a colour is black.
         achromatic_saturation: saturation below which a colour is white, gray or black.
         hue_scale, saturation_scale, value_scale: units of the chromatic distance's terms.
+        chromatic_share: when at least this share of the pixels is chromatic (saturation and value above
+            the thresholds), only those are used: an orange can with a metal lid is orange.
         min_pixels: fewer pixels than this name no colour (None).
     """
 
@@ -53,6 +58,7 @@ class ColorNamer:
     hue_scale: float = 30.0
     saturation_scale: float = 0.25
     value_scale: float = 0.35
+    chromatic_share: float = 0.25
     min_pixels: int = 4
 
     def __post_init__(self) -> None:
@@ -107,6 +113,10 @@ class ColorNamer:
         if px.shape[0] < max(1, self.min_pixels):
             return None
         value = px.max(axis=1)
+        saturation = (value - px.min(axis=1)) / np.maximum(value, 1e-6)
+        chromatic = (saturation >= self.achromatic_saturation) & (value >= self.black_value)
+        if chromatic.mean() >= self.chromatic_share:  # a coloured body with a metal lid, a cap, page edges
+            px, value = px[chromatic], value[chromatic]
         bright = px[value >= np.median(value)]
         return np.median(bright, axis=0)
 

@@ -1,0 +1,306 @@
+"""Supervision label accuracy of the Trajectory-aware Semantic Consensus on SynthRef, with its ablation.
+
+    .venv/bin/python benchmarks/consensus_bench.py [--seeds 5] [--objects 6] [--views 48] [--size 160x120]
+                                                   [--profile paper-like] [--workdir DIR] [--tracker oracle|gaussian]
+
+Per seed: a SynthRef scene (generated into ``--workdir`` and reused there, or a temporary folder),
+``simulated`` detections with the profile (detector seed = scene seed), tracks, then
+:func:`trackref3d.consensus.run_consensus` in four configurations: raw per-view labels (no clustering,
+no voting), clustering only, voting only, and clustering + voting (full).
+
+**Tracks.** ``oracle`` (default): each detection's ground-truth object by
+:func:`trackref3d.synth.stats.assign_objects`; the detections of one object form one track (if a view
+had two, the one covering more of the object's pixels; the other becomes a track of its own), each
+false positive its own track; object tracks carry the object's ground-truth bounding-box centre and
+size as centroid and extent. ``gaussian``: ``trackref3d.tracking.track_scene`` (once the trackers land).
+
+**Supervision label accuracy.** Over the *object masks* (detections whose ground-truth object is not
+0; false positives have no correct label): the share whose final label (``MaskLabel.canonical_label``)
+is correct. With phi the configuration's cluster map (the identity after normalisation without
+clustering) and ``c`` the object's category: correct iff the final label equals ``phi(c)`` when ``c`` is
+among the scene's raw labels (normalised), else equals ``c``. So a cluster named "mug" holding "mugs"
+and "coffee mug" is right for a mug, and a mask labelled "mugs" is wrong without clustering.
+
+Targets (issue 6, means over >= 5 seeds): full >= 0.95 and raw <= clustering only < voting only < full;
+exit code 1 if they fail. Also printed: keyframe statistics per strategy (full consensus), alias
+statistics (aliases per object track; share of aliases that are synonyms of the object's category per
+``trackref3d.synth.noise.VOCABULARY``: the category or one of its variants), colour naming accuracy
+(keyframe colour vs ground truth, and on ground-truth masks) and descriptions per track.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from trackref3d import storage
+from trackref3d.consensus import ConsensusConfig, GeometryDescriber, normalize_label, run_consensus
+from trackref3d.consensus.colors import ColorNamer
+from trackref3d.perception import load_text_encoder
+from trackref3d.synth import load_synthref
+from trackref3d.synth.generate import SceneParams, make_scene
+from trackref3d.synth.groundtruth import GT_DIR, SCENE_JSON
+from trackref3d.synth.noise import VOCABULARY
+from trackref3d.synth.simulated import SimulatedDetector
+from trackref3d.synth.stats import assign_objects
+from trackref3d.tracking.records import TrackSet
+
+ABLATION = {
+    "raw": dict(clustering=False, voting=False),
+    "clustering": dict(clustering=True, voting=False),
+    "voting": dict(clustering=False, voting=True),
+    "full": dict(clustering=True, voting=True),
+}
+# (row name, strategy, sigma): the paper's strategies, and the weighting with sigma scaled to these small images.
+KEYFRAMES = (
+    ("weighted", "weighted", 100.0), ("median", "median", 100.0), ("random", "random", 100.0),
+    ("max", "max", 100.0), ("min", "min", 100.0), ("weighted s=15", "weighted", 15.0),
+)  # fmt: skip
+
+
+def oracle_tracks(sr, dets: dict) -> tuple[TrackSet, dict[tuple[str, int], int]]:
+    """Ground-truth tracks (see the module docstring) and each detection's object id (0: false positive)."""
+    objects = {o.id: o for o in sr.objects}
+    next_id = max(objects, default=0) + 1
+    assignment, obj_of = {}, {}
+    for vid in sr.view_ids:
+        det = dets[vid]
+        obj, counts = assign_objects(sr, det)
+        a = np.full(len(det), -1, np.int64)
+        for k in sorted(set(obj.tolist()) - {0}):
+            rows = np.flatnonzero(obj == k)
+            best = rows[np.argmax(counts[rows, k])]  # lowest index among equals
+            a[best] = k
+        for i in range(len(det)):
+            obj_of[(vid, i)] = int(obj[i])
+            if a[i] == -1:
+                a[i] = next_id
+                next_id += 1
+        assignment[vid] = a
+    fields = {o.id: {"centroid": tuple(o.centroid), "extent": tuple(o.size)} for o in sr.objects}
+    return TrackSet.from_assignment(sr.view_ids, assignment, "oracle", fields), obj_of
+
+
+def real_tracks(sr, dets: dict, tracker: str) -> TrackSet:
+    try:
+        from trackref3d.tracking import track_scene  # type: ignore[attr-defined]
+    except ImportError as exc:
+        raise SystemExit(f"--tracker {tracker}: trackref3d.tracking.track_scene is not available yet ({exc})") from exc
+    return track_scene(sr.scene, dets, tracker=tracker)
+
+
+def accuracy(cons, sr, obj_of: dict, raw_labels: set[str]) -> float:
+    categories = {o.id: o.category for o in sr.objects}
+    ok = n = 0
+    for m in cons.masks:
+        oid = obj_of[(m.view_id, m.det_id)]
+        if oid == 0:
+            continue
+        c = categories[oid]
+        target = cons.clusters.get(c, normalize_label(c)) if c in raw_labels else c
+        ok += m.canonical_label == target
+        n += 1
+    return ok / n if n else float("nan")
+
+
+def keyframe_stats(cons, sr, dets, obj_of, namer: ColorNamer) -> dict:
+    """Over object tracks: the object's visible fraction in the keyframe view, the keyframe mask's IoU
+    with the object's visible mask, the share of merged keyframes (the mask covers half of another
+    visible object) and of keyframe colours named right."""
+    objects = {o.id: o for o in sr.objects}
+    vis, ious, merged, colour_ok, n = [], [], 0, 0, 0
+    for t in cons.tracks.values():
+        d = next(i for v, i in ((m.view_id, m.det_id) for m in cons.masks if m.track_id == t.track_id) if v == t.keyframe_view)
+        oid = obj_of[(t.keyframe_view, d)]
+        if oid == 0:
+            continue
+        inst = sr.instance_map(t.keyframe_view)
+        mask = dets[t.keyframe_view].masks[d].decode()
+        gt = inst == oid
+        vis.append(sr.visibility[t.keyframe_view][oid].visible_fraction)
+        ious.append((mask & gt).sum() / max(1, (mask | gt).sum()))
+        merged += any(
+            k != oid and 2 * (mask & (inst == k)).sum() >= max(1, (inst == k).sum()) for k in objects if (inst == k).any()
+        )
+        colour_ok += namer.of_mask(sr.scene.load_image(t.keyframe_view), mask) == objects[oid].color
+        n += 1
+    return {"visible": float(np.mean(vis)), "iou": float(np.mean(ious)), "merged": merged / n, "colour": colour_ok / n}
+
+
+def track_objects(cons, obj_of) -> dict[int, int]:
+    """Each track's ground-truth object: the most frequent object among its masks (ties: the smaller id; 0: false positive)."""
+    votes: dict[int, Counter] = {}
+    for m in cons.masks:
+        votes.setdefault(m.track_id, Counter())[obj_of[(m.view_id, m.det_id)]] += 1
+    return {tid: min(c, key=lambda k: (-c[k], k)) for tid, c in votes.items()}
+
+
+def alias_kind(alias: str, category: str) -> str:
+    """What ``alias`` is to ``category`` in the simulated detector's vocabulary."""
+    vocab = VOCABULARY.get(category, {})
+    if alias == category or alias in vocab.get("variants", ()):
+        return "synonym"
+    for kind in ("hypernyms", "confusable", "rare"):
+        if alias in vocab.get(kind, ()):
+            return kind
+    return "other"
+
+
+def alias_stats(cons, sr, obj_of) -> tuple[list[int], Counter]:
+    """Aliases per object track, and the object tracks' aliases by :func:`alias_kind`."""
+    categories = {o.id: o.category for o in sr.objects}
+    owner = track_objects(cons, obj_of)
+    per_track, kinds = [], Counter()
+    for tid, t in cons.tracks.items():
+        if owner[tid] == 0:
+            continue
+        per_track.append(len(t.aliases))
+        kinds.update(alias_kind(a, categories[owner[tid]]) for a in t.aliases)
+    return per_track, kinds
+
+
+def description_stats(cons, sr, obj_of) -> list[int]:
+    owner = track_objects(cons, obj_of)
+    return [len(t.descriptions) for tid, t in cons.tracks.items() if owner[tid] != 0]
+
+
+def gt_colour_accuracy(sr, namer: ColorNamer, min_pixels: int = 20) -> tuple[int, int]:
+    """Colour naming on the ground-truth visible masks (objects with >= ``min_pixels`` pixels), every view."""
+    ok = n = 0
+    for v in sr.view_ids:
+        inst, image = sr.instance_map(v), sr.scene.load_image(v)
+        for o in sr.objects:
+            m = inst == o.id
+            if m.sum() >= min_pixels:
+                ok += namer.of_mask(image, m) == o.color
+                n += 1
+    return ok, n
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--objects", type=int, default=6)
+    ap.add_argument("--views", type=int, default=48)
+    ap.add_argument("--size", default="160x120", help="WxH")
+    ap.add_argument("--profile", default="paper-like")
+    ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
+    ap.add_argument("--tracker", default="oracle", choices=("oracle", "gaussian"))
+    ap.add_argument("--alias-min-share", type=float, default=ConsensusConfig.alias_min_share)
+    ap.add_argument("--alias-min-similarity", type=float, default=ConsensusConfig.alias_min_similarity)
+    args = ap.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="consensus-bench-"))
+    encoder = load_text_encoder("minilm")
+    namer = ColorNamer()
+    try:
+        rows = []
+        for seed in range(args.seeds):
+            uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
+            if not storage.is_published(uri):
+                t = time.perf_counter()
+                make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
+                print(f"generated scene {seed} in {time.perf_counter() - t:.1f} s: {uri}", flush=True)
+            sr = load_synthref(uri, load_gaussians=args.tracker != "oracle")
+            table = storage.read_json(storage.join(uri, GT_DIR, SCENE_JSON))["table"]["size"]
+            detector = SimulatedDetector(sr, profile=args.profile, seed=seed)
+            dets = {v: detector.detect_view(v) for v in sr.view_ids}
+            oracle, obj_of = oracle_tracks(sr, dets)
+            tracks = oracle if args.tracker == "oracle" else real_tracks(sr, dets, args.tracker)
+            raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
+            row = {"seed": seed}
+            for name, switches in ABLATION.items():
+                cfg = ConsensusConfig(**switches, descriptions=False, aliases=False)
+                row[name] = accuracy(run_consensus(tracks, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels)
+            t = time.perf_counter()
+            describer = GeometryDescriber(table_extent=tuple(table))
+            cfg = ConsensusConfig(alias_min_share=args.alias_min_share, alias_min_similarity=args.alias_min_similarity)
+            full = run_consensus(tracks, dets, encoder=encoder, describer=describer, images=sr.scene.load_image, config=cfg)
+            row["seconds"] = time.perf_counter() - t
+            row["full_consensus"] = full
+            row["keyframes"] = {}
+            for name, strategy, sigma in KEYFRAMES:
+                cfg = ConsensusConfig(keyframe=strategy, sigma=sigma, descriptions=False, aliases=False, seed=seed)
+                cons = run_consensus(tracks, dets, encoder=encoder, config=cfg)
+                row["keyframes"][name] = keyframe_stats(cons, sr, dets, obj_of, namer)
+            per_track, kinds = alias_stats(full, sr, obj_of)
+            categories = {o.id: o.category for o in sr.objects}
+            owner = track_objects(full, obj_of)
+            row.update(
+                masks=len(full.masks), tracks=len(full.tracks), aliases_per_track=per_track, alias_kinds=kinds,
+                alias_examples=[f"{categories[owner[t]]}: {', '.join(c.aliases)}" for t, c in full.tracks.items()
+                                if owner[t] and c.aliases],
+                descriptions=description_stats(full, sr, obj_of), gt_colour=gt_colour_accuracy(sr, namer),
+            )  # fmt: skip
+            del row["full_consensus"]
+            rows.append(row)
+            print(f"seed {seed}: " + "  ".join(f"{k} {row[k]:.3f}" for k in ABLATION) + f"  ({row['seconds']:.1f} s)", flush=True)
+        return report(rows, args)
+    finally:
+        if not args.workdir:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def report(rows, args) -> int:
+    names = list(ABLATION)
+    print(f"\nsupervision label accuracy ({args.tracker} tracks, {args.profile}; {len(rows)} scenes of {args.objects} objects, "
+          f"{args.views} views, {args.size})")  # fmt: skip
+    print(f"{'seed':>6}  " + "  ".join(f"{n:>10}" for n in names) + f"  {'masks':>6}  {'tracks':>6}")
+    for r in rows:
+        print(f"{r['seed']:>6}  " + "  ".join(f"{r[n]:>10.3f}" for n in names) + f"  {r['masks']:>6}  {r['tracks']:>6}")
+    mean = {n: float(np.mean([r[n] for r in rows])) for n in names}
+    print(f"{'mean':>6}  " + "  ".join(f"{mean[n]:>10.3f}" for n in names))
+
+    print(
+        "\nkeyframes (full consensus, object tracks): object's visible fraction, mask IoU with the object, merged, colour named right"
+    )
+    print(f"{'strategy':>14}  {'visible':>8}  {'IoU':>6}  {'merged':>7}  {'colour':>7}")
+    for s, _, _ in KEYFRAMES:
+        k = {key: float(np.mean([r["keyframes"][s][key] for r in rows])) for key in ("visible", "iou", "merged", "colour")}
+        print(f"{s:>14}  {k['visible']:>8.3f}  {k['iou']:>6.3f}  {k['merged']:>7.3f}  {k['colour']:>7.3f}")
+
+    per_track = [n for r in rows for n in r["aliases_per_track"]]
+    kinds = sum((r["alias_kinds"] for r in rows), Counter())
+    total = sum(kinds.values())
+    print(f"\naliases (full consensus): {np.mean(per_track):.2f} per object track (max {max(per_track, default=0)}); "
+          f"{total} aliases: " + ", ".join(f"{k} {kinds[k]} ({kinds[k] / max(1, total):.0%})"
+                                           for k in ("synonym", "hypernyms", "confusable", "rare", "other")))  # fmt: skip
+    examples = sorted({a for r in rows for a in r["alias_examples"]})
+    print("  examples (category: aliases): " + "; ".join(examples[:12]))
+
+    desc = [n for r in rows for n in r["descriptions"]]
+    print(f"\ndescriptions (geometry describer): {np.mean(desc):.1f} per object track (min {min(desc)}, "
+          f"share with >= 8: {np.mean([n >= 8 for n in desc]):.2f})")  # fmt: skip
+    ok, n = (sum(r["gt_colour"][i] for r in rows) for i in (0, 1))
+    print(f"colour naming on ground-truth masks (>= 20 px, every view): {ok}/{n} = {ok / max(1, n):.3f}")
+    print(f"consensus with descriptions: {np.mean([r['seconds'] for r in rows]):.2f} s per scene (mean)")
+
+    if len(rows) < 5:
+        print(f"\nnote: the targets are stated over at least 5 seeds; this run has {len(rows)}")
+    misses = []
+    if not mean["full"] >= 0.95:
+        misses.append(f"full = {mean['full']:.3f} < 0.95")
+    if not mean["raw"] <= mean["clustering"]:
+        misses.append(f"raw {mean['raw']:.3f} > clustering only {mean['clustering']:.3f}")
+    if not mean["clustering"] < mean["voting"]:
+        misses.append(f"clustering only {mean['clustering']:.3f} >= voting only {mean['voting']:.3f}")
+    if not mean["voting"] < mean["full"]:
+        misses.append(f"voting only {mean['voting']:.3f} >= full {mean['full']:.3f}")
+    if misses:
+        print("\ntargets (full >= 0.95; raw <= clustering only < voting only < full) NOT met:\n  " + "\n  ".join(misses))
+        return 1
+    print("\ntargets met (full >= 0.95; raw <= clustering only < voting only < full)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
