@@ -432,3 +432,9 @@ def test_detect_through_the_cli(tiny, tmp_path):
     assert result.exit_code == 0, result.output
     got = from_table(read_parquet(str(out)), str(out))
     assert sum(len(d) for d in got.values()) == sum(len(d) for d in _all(SimulatedDetector(tiny, seed=4)))
+    # A bare 'simulated' spec means the scene being processed.
+    result = CliRunner().invoke(
+        app, ["detect", "--scene", tiny.uri, "--detector", "simulated?seed=4", "--out", str(out), "--overwrite"]
+    )
+    assert result.exit_code == 0, result.output
+    assert [from_table(read_parquet(str(out)), str(out))[v] for v in tiny.view_ids] == _all(SimulatedDetector(tiny, seed=4))

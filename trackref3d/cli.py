@@ -74,6 +74,18 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
         yield advance
 
 
+def _spec_for_scene(text: str, scene_uri: str):
+    """The parsed spec, with ``simulated`` (no path) pointed at the scene being processed."""
+    from dataclasses import replace
+
+    from trackref3d.perception import parse_spec
+
+    spec = parse_spec(text)
+    if spec.name == "simulated" and spec.path is None:
+        spec = replace(spec, path=scene_uri)
+    return spec
+
+
 def _fmt_vec(v) -> str:
     return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
 
@@ -103,7 +115,13 @@ def scene_info(
 @app.command("detect")
 def detect(
     scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
-    detector: Annotated[str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large.")],
+    detector: Annotated[
+        str,
+        typer.Option(
+            "--detector",
+            help="Detector spec, e.g. florence2:/models/Florence-2-large ('simulated' on a SynthRef scene: that scene).",
+        ),
+    ],
     out_uri: Annotated[str, typer.Option("--out", help="Output Parquet file (local path, file:// or s3:// URI).")],
     segmenter: Annotated[
         Optional[str],
@@ -136,8 +154,8 @@ def detect(
     if not views:
         raise TrackRef3DError(s.uri, "the scene has no views with images")
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
-    det = load_detector(detector, **options)
-    seg = None if segmenter in (None, "none") else load_segmenter(segmenter, **options)
+    det = load_detector(_spec_for_scene(detector, s.uri), **options)
+    seg = None if segmenter in (None, "none") else load_segmenter(_spec_for_scene(segmenter, s.uri), **options)
     views_per_step = batch_size or getattr(det, "batch_size", None) or 4
     results = []
     start = time.perf_counter()
@@ -215,10 +233,8 @@ def synth_sheet(
     scale: Annotated[int, typer.Option("--scale", min=1, max=8, help="Upscaling of each view (labels stay legible).")] = 3,
 ) -> None:
     """Draw views with their ground truth (top) and a detector's output (bottom) into one PNG."""
-    from dataclasses import replace
-
     from trackref3d import storage
-    from trackref3d.perception import load_detector, parse_spec
+    from trackref3d.perception import load_detector
     from trackref3d.synth import load_synthref
     from trackref3d.synth.sheet import contact_sheet
 
@@ -236,10 +252,7 @@ def synth_sheet(
         chosen = all_ids[::step][:count]
     found = None
     if detector and detector != "none":
-        spec = parse_spec(detector)
-        if spec.name == "simulated" and spec.path is None:
-            spec = replace(spec, path=synth.uri)
-        det = load_detector(spec)
+        det = load_detector(_spec_for_scene(detector, synth.uri))
         found = det.detect([synth.scene.load_image(v) for v in chosen], chosen)
     storage.write_image(out_uri, contact_sheet(synth, chosen, found, scale=scale))
     err.print(f"wrote a contact sheet of {len(chosen)} views to {escape(out_uri)}", highlight=False)
