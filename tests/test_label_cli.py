@@ -65,7 +65,7 @@ def test_label_end_to_end(scene, labelled):
     uri = storage.join(root, "t6", "s0")
     assert uri in r.stderr
     ds = read_dataset(uri)
-    synth = load_synthref(scene, load_gaussians=False)
+    synth = load_synthref(scene)
     m = read_manifest(uri)
     assert m["scene"]["content_hash"] == synth.scene.content_hash()
     assert m["backends"]["detector"] == f"simulated:{synth.uri}?profile=paper-like&seed=1"
@@ -132,21 +132,32 @@ def test_a_view_without_detections_is_labelled(scene, detections, tmp_path):
     assert all(t.centroid is None for t in ds.tracks)  # no geometry without the gaussian tracker
 
 
-def test_bad_input_is_one_line(scene, tmp_path):
+def main_exit(capsys, *args: str) -> tuple[int, str]:
+    """Run the real command in this process (the subprocesses above cover the installed entry point)."""
+    from trackref3d.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    return exc.value.code, capsys.readouterr().err
+
+
+def test_bad_input_is_one_line(scene, tmp_path, capsys):
     out = str(tmp_path / "out")
+    r = run("label", "--scene", str(tmp_path / "missing"), "--out", out, "--detector", "simulated")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "does not exist" in r.stderr and "Traceback" not in r.stderr
     cases = [
         (["--detector", "simulated", "--tracker", "bogus"], "unknown tracker 'bogus'"),
         (["--detector", "yolo:/x"], "unknown detector 'yolo'"),
         (["--detector", "simulated", "--dataset", "../up"], "not a usable name"),
+        (["--detector", "simulated?profile=nope"], "nope"),
     ]
     for extra, message in cases:
-        r = run("label", "--scene", scene, "--out", out, *extra)
-        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, (extra, r.stderr)
-    r = run("label", "--scene", str(tmp_path / "missing"), "--out", out, "--detector", "simulated")
-    assert r.returncode == 2 and "does not exist" in r.stderr
+        code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", out, *extra)
+        assert code == 2 and stderr.count("\n") == 1 and message in stderr, (extra, stderr)
+    assert not (tmp_path / "out").exists()
     (tmp_path / "half" / "d" / "s").mkdir(parents=True)
     (tmp_path / "half" / "d" / "s" / "manifest.json").write_text("{}")
-    r = run("dataset", "show", str(tmp_path / "half" / "d" / "s"))
-    assert r.returncode == 2 and "not a published dataset" in r.stderr and r.stderr.count("\n") == 1
-    r = run("dataset", "show", str(tmp_path / "half"))
-    assert r.returncode == 2 and "holds no published scene" in r.stderr
+    code, stderr = main_exit(capsys, "dataset", "show", str(tmp_path / "half" / "d" / "s"))
+    assert code == 2 and "not a published dataset" in stderr and stderr.count("\n") == 1
+    code, stderr = main_exit(capsys, "dataset", "show", str(tmp_path / "half"))
+    assert code == 2 and "holds no published scene" in stderr

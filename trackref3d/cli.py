@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 import traceback
 from collections.abc import Callable, Iterator
@@ -221,13 +222,17 @@ def label(
         Optional[str],
         typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from the scene's geometry."),
     ] = None,
-    tracker: Annotated[str, typer.Option("--tracker", help="gaussian (needs the 3DGS model), flow or none.")] = "gaussian",
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).")
+    ] = "gaussian",
     text_encoder: Annotated[str, typer.Option("--text-encoder", help="Text encoder spec for synonym clustering.")] = "minilm",
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Views per detector batch.")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
 ) -> None:
     """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset."""
+    if not err.is_terminal:  # like our own bars: no Hugging Face progress bars in pipes and logs
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     from trackref3d import storage
     from trackref3d.dataset import scene_uri, write_dataset
     from trackref3d.labeling import TRACKERS, label_scene
@@ -235,7 +240,8 @@ def label(
 
     if tracker not in TRACKERS:
         raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    s = load_scene(scene, load_gaussians=tracker == "gaussian")
+    # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
+    s = load_scene(scene)
     dest = scene_uri(out_uri, dataset, s.scene_id)
     if storage.is_published(dest) and not overwrite:
         raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")

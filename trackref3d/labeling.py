@@ -26,16 +26,17 @@ from importlib import metadata
 from typing import Any
 
 from trackref3d import __version__
+from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, parse_spec
+from trackref3d.tracking import TRACKERS, track_scene
 
 __all__ = ["LabelResult", "NothingToLabelError", "label_scene", "resolve_spec", "write_dataset"]
 
 Progress = Callable[[str, int, int], None]
 STAGES = ("detect", "track", "consensus")
-TRACKERS = ("gaussian", "flow", "none")
 #: Packages whose versions a dataset's manifest records.
 VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-python-headless", "pyarrow")
 
@@ -140,8 +141,8 @@ def label_scene(
         scene: a :class:`~trackref3d.scene.Scene` (with its Gaussians for ``tracker="gaussian"``).
         detector, segmenter, captioner, text_encoder: spec strings or built backends; ``segmenter``
             None keeps the detector's masks, ``captioner`` None describes with scene geometry.
-        tracker: ``gaussian`` (Gaussian-ID association), ``flow`` (optical flow, DEVA-like) or
-            ``none`` (the no-tracking ablation: every mask its own track).
+        tracker: ``gaussian`` (Gaussian-ID association), ``flow`` (optical flow, DEVA-like),
+            ``none`` (the no-tracking ablation: every mask its own track) or ``oracle`` (SynthRef ground truth).
         config: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
         tracker_options: keyword arguments of the tracker.
         batch_size: views per detector call (default: the detector's ``batch_size``, else 4).
@@ -152,9 +153,6 @@ def label_scene(
         NothingToLabelError: no view has an image, or the detector found nothing in any view.
         ConfigError: an unknown tracker, a backend spec that does not load, masks missing.
     """
-    from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
-    from trackref3d.tracking import track_scene
-
     report: Progress = progress or (lambda stage, done, total: None)
     if tracker not in TRACKERS:
         raise ConfigError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
@@ -188,9 +186,15 @@ def label_scene(
         raise ConfigError(det_name or "detector", f"gives no masks (views {', '.join(unmasked[:3])}...): pass a segmenter")
 
     t0 = time.perf_counter()
-    report("track", 0, 1)
-    tracks = track_scene(scene, dets, tracker=tracker, **dict(tracker_options or {}))
-    report("track", 1, 1)
+    topts = dict(tracker_options or {})
+    if tracker == "gaussian" and "progress" not in topts:  # per view: rendering contributions dominates
+        report("track", 0, len(scene.views))
+        topts["progress"] = lambda done, total: report("track", done, total)
+    else:
+        report("track", 0, 1)
+    tracks = track_scene(scene, dets, tracker=tracker, **topts)
+    if "progress" not in topts:
+        report("track", 1, 1)
     timings["track"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
