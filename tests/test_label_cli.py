@@ -9,7 +9,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from trackref3d import storage
@@ -119,17 +118,34 @@ def test_no_detections_at_all_is_an_error(scene, detections, tmp_path):
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("_SUCCESS"))
 
 
-def test_a_view_without_detections_is_labelled(scene, detections, tmp_path):
-    dets = dict(detections)
-    dets["0003"] = ViewDetections.empty("0003", dets["0003"].image_size).with_masks(np.zeros((0, 72, 96), bool))
-    src = tmp_path / "dets.parquet"
-    storage.write_parquet(str(src), to_table(dets.values()))
-    r = run("label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", f"precomputed:{src}", "--tracker", "flow")
-    assert r.returncode == 0, r.stderr
-    ds = read_dataset(str(tmp_path / "out" / "default" / "s0"))
+class WithoutView:
+    """A detector that passes on another's detections except in one view, where it finds nothing."""
+
+    def __init__(self, inner, view_id: str):
+        self.inner, self.view_id, self.where = inner, view_id, f"{inner.where} without view {view_id}"
+
+    def detect(self, images, view_ids):
+        found = self.inner.detect(images, view_ids)
+        return [d if d.view_id != self.view_id else ViewDetections.empty(d.view_id, d.image_size).with_masks([]) for d in found]
+
+
+def test_a_view_without_detections_is_labelled(scene, tmp_path):
+    from trackref3d.labeling import label_scene, write_dataset
+    from trackref3d.scene import load_scene
+
+    s = load_scene(scene)
+    det = WithoutView(SimulatedDetector(scene, profile="paper-like", seed=1), "0003")
+    calls = []
+    result = label_scene(s, detector=det, tracker="flow", batch_size=5, progress=lambda *a: calls.append(a))
+    assert [c for c in calls if c[0] == "detect"] == [("detect", n, 16) for n in (0, 5, 10, 15, 16)]
+    assert [c[0] for c in calls] == ["detect"] * 5 + ["track"] * 2 + ["consensus"] * 2
+    assert set(result.timings) == {"load", "detect", "track", "consensus", "total"}
+    assert result.backends["detector"] == det.where and result.backends["tracker"] == "flow"
+    ds = read_dataset(write_dataset(result.to_dataset("api"), str(tmp_path)))
     assert "0003" in [v.view_id for v in ds.views] and ds.masks_in("0003") == []
-    assert len(ds.masks) == sum(len(d) for d in dets.values()) and ds.tracking["tracker"] == "flow"
+    assert len(ds.masks) == sum(len(d) for d in result.detections.values()) and ds.tracking["tracker"] == "flow"
     assert all(t.centroid is None for t in ds.tracks)  # no geometry without the gaussian tracker
+    assert [t.descriptions for t in ds.tracks] == [tuple(result.consensus.tracks[t.track_id].descriptions) for t in ds.tracks]
 
 
 def main_exit(capsys, *args: str) -> tuple[int, str]:

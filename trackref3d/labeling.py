@@ -81,7 +81,8 @@ class LabelResult:
         detections: per view id (views without images are not listed).
         tracks: the TrackSet.
         consensus: the Consensus (canonical labels, keyframes, aliases, descriptions).
-        timings: seconds per stage (``detect``, ``track``, ``consensus``) and ``total``.
+        timings: seconds per stage (``load`` of the backends built from specs, ``detect``, ``track``,
+            ``consensus`` including the text encoder's load) and ``total``.
         backends: the specs (or names) of the backends used, the tracker and package versions.
         scene_hash: ``scene.content_hash()``.
     """
@@ -155,7 +156,7 @@ def label_scene(
     """
     report: Progress = progress or (lambda stage, done, total: None)
     if tracker not in TRACKERS:
-        raise ConfigError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+        raise ConfigError("tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
     if tracker == "gaussian" and scene.gaussians is None:
         raise ConfigError(
             scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
@@ -171,19 +172,23 @@ def label_scene(
         spec = resolve_spec(backend, scene.uri)
         return loader(spec, **options), spec.text
 
+    start = time.perf_counter()
     det, det_name = build(detector, load_detector)
     seg, seg_name = build(segmenter, load_segmenter)
     cap, cap_name = build(captioner, load_captioner)
-    start = time.perf_counter()
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {"load": time.perf_counter() - start}
+    t0 = time.perf_counter()
     dets = _detect(scene, views, det, seg, batch_size or getattr(det, "batch_size", None) or 4, report)
-    timings["detect"] = time.perf_counter() - start
+    timings["detect"] = time.perf_counter() - t0
     n = sum(len(d) for d in dets.values())
     if n == 0:
         raise NothingToLabelError(scene.uri, f"the detector ({det_name}) found no objects in any of the {len(dets)} views")
     unmasked = [d.view_id for d in dets.values() if d.masks is None and len(d)]
     if unmasked:
-        raise ConfigError(det_name or "detector", f"gives no masks (views {', '.join(unmasked[:3])}...): pass a segmenter")
+        raise ConfigError(
+            det_name or "detector",
+            f"gives no masks (views {', '.join(unmasked[:3])}{', ...' if len(unmasked) > 3 else ''}): pass a segmenter",
+        )
 
     t0 = time.perf_counter()
     topts = dict(tracker_options or {})
