@@ -20,14 +20,18 @@ over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t
    (:func:`scipy.optimize.linear_sum_assignment`) on ``J``, pairs with ``J >= match_threshold``
    kept: at most one mask per track per view. Unmatched masks open tracks; masks with an empty
    support (empty masks, or masks over pixels no Gaussian renders) stay :data:`UNTRACKED`.
+   Only tracks a mask shares Gaussians with can score ``J > 0``: candidates come from an inverted
+   index (Gaussian -> tracks), those the bound ``J <= shared / (min_common * mask mass)`` rules
+   out are skipped, and at most ``max_candidates`` (those sharing the most weight) are compared.
 4. **Merging.** Tracks that never co-occur in a view and whose accumulated supports agree
    (the same ``J`` between ``b_k`` and ``b_l`` on the Gaussians both have seen,
-   ``>= merge_threshold``, with at least ``min_common`` of the smaller support's mass in that
-   common domain) are merged, most similar pairs first, repeated until nothing merges.
+   ``>= merge_threshold``, with at least ``min_common`` of each support's mass in that common
+   domain) are merged, most similar pairs first, repeated until nothing merges.
 
 Each track reports its support (Gaussian ids and ``b_k`` above ``min_support``), its centroid
 (support-weighted mean of the Gaussian means) and its extent (weighted 5th to 95th percentile
-per axis). Memory: two float32 arrays of (tracks x Gaussians in any mask's support).
+per axis). The state is sparse (:mod:`~trackref3d.tracking.store`): time and memory grow with
+the number of masks and the size of their supports, not with tracks x Gaussians.
 """
 
 from __future__ import annotations
@@ -91,7 +95,7 @@ class GaussianIdTracker:
         match_threshold: float = 0.3,
         merge_threshold: float = 0.4,
         min_common: float = 0.3,
-        min_support: float = 0.2,
+        min_support: float = 0.5,
         merge: bool = True,
         max_candidates: int = 8,
         prune_below: float = 0.05,
@@ -182,7 +186,7 @@ class GaussianIdTracker:
         return out
 
     # ---- rules 2-3
-    def similarity(self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    def _similarity(self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
         """``(sim, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares; current view)
         against the C tracks that share a Gaussian with any of them (0 where they share none)."""
         # J <= shared / mass_a and mass_a >= min_common * total_a is required: tracks on which the mask
@@ -221,7 +225,7 @@ class GaussianIdTracker:
         return sim, tracks
 
     def _match(self, store: SupportStore, rows) -> list[tuple[int, int]]:
-        sim, tracks = self.similarity(store, rows)
+        sim, tracks = self._similarity(store, rows)
         if not len(tracks):
             return []
         ok = (sim >= self.match_threshold) & (sim > 0)

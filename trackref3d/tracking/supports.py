@@ -17,6 +17,10 @@ meaningful:
 - ``min_weight`` (default 0.05): support entries below it are dropped. Such a Gaussian puts less
   than 5 % of its weight inside the mask: it only grazes the mask boundary (or a mask dilated
   by a pixel). Dropping them removes most boundary entries and changes no association.
+
+A Gaussian seen only through an object (the table under a plate's surfels, measured on SynthRef:
+up to a fifth of a plate's support mass) has all its weight inside the object's mask and
+belongs to its support, consistently from every view; the track's centroid barely moves.
 """
 
 from __future__ import annotations

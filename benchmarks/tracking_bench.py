@@ -1,0 +1,151 @@
+"""Tracking quality on SynthRef and the Gaussian-ID tracker's running time at scale.
+
+    .venv/bin/python benchmarks/tracking_bench.py [--seeds 5] [--objects 6] [--views 48] [--size 160x120]
+                                                  [--workdir DIR] [--scale 250,500,1000] [--skip-scenes | --skip-scale]
+
+1. **Quality.** One SynthRef scene per seed (generated into a temporary folder, or ``--workdir``,
+   where published scenes are reused; about 25-45 s each), ``simulated`` detections with the
+   ``paper-like`` profile (detector seed = scene seed), then :class:`GaussianIdTracker` (supports
+   rendered from the scene's Gaussians) and :class:`FlowTracker` on the same detections. Prints
+   per seed and on average IDF1, ID switches, purity and fragmentation
+   (:mod:`trackref3d.tracking.metrics`), with the oracle's IDF1 (ground-truth tracks, false
+   positives as singletons: the ceiling the detections allow). States whether the Gaussian
+   tracker's mean IDF1 is at least 0.9 and above the flow tracker's (issue 6); exit code 1 if not.
+2. **Scale.** :func:`~trackref3d.tracking.synthetic.synthetic_supports` with 20 objects and 20
+   masks per view for each ``--scale`` view count; times ``GaussianIdTracker.track`` alone on one
+   core (the supports are inputs) and prints the time ratios between consecutive sizes (about 2
+   for doubling when the time grows linearly). The issue's bound, tracking plus consensus for
+   1000 views x 20 masks, is 60 s; this aims at under 20 s for tracking.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before numpy and torch load their thread pools
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import shutil  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from trackref3d import storage  # noqa: E402
+from trackref3d.synth import SimulatedDetector, load_synthref  # noqa: E402
+from trackref3d.synth.generate import SceneParams, make_scene  # noqa: E402
+from trackref3d.tracking import FlowTracker, GaussianIdTracker, oracle_tracks, synthref_ground_truth, tracking_metrics  # noqa: E402
+from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
+
+IDF1_TARGET = 0.9
+SCALE_AIM_S = 20.0
+COLUMNS = (("idf1", "IDF1", ".3f"), ("id_switches", "IDsw", "d"), ("purity", "purity", ".3f"),
+           ("fragmentation", "frag", ".2f"), ("tracks", "tracks", "d"))  # fmt: skip
+
+
+def _cells(m: dict) -> str:
+    return "  ".join(f"{m[k]:>{max(len(h), 6)}{'.2f' if isinstance(m[k], float) and f == 'd' else f}}" for k, h, f in COLUMNS)
+
+
+def _header() -> str:
+    one = "  ".join(f"{h:>{max(len(h), 6)}}" for _, h, _ in COLUMNS)
+    return f"{'seed':>6}  {'gaussian: ' + one}   |  {'flow: ' + one}  |  {'oracle':>6}  {'support s':>9}  {'track s':>7}"
+
+
+def _mean(rows: list[dict]) -> dict:
+    return {k: float(np.nanmean([r[k] for r in rows])) for k, _, _ in COLUMNS}
+
+
+def quality(args, root: Path) -> bool:
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    print(f"quality: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
+          f"paper-like detections\n{_header()}")  # fmt: skip
+    gauss_rows, flow_rows, oracle, wins = [], [], [], 0
+    for seed in range(args.seeds):
+        uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
+        if not storage.is_published(uri):
+            t = time.perf_counter()
+            make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
+            print(f"  (generated scene {seed} in {time.perf_counter() - t:.1f} s: {uri})", flush=True)
+        sr = load_synthref(uri)
+        detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
+        dets = {v: detector.detect_view(v) for v in sr.view_ids}
+        gt = synthref_ground_truth(sr, dets)
+        g = GaussianIdTracker().track_scene(sr.scene, dets)
+        f = FlowTracker().track(sr.view_ids, dets, sr.scene)
+        o = oracle_tracks(sr.view_ids, dets, gt)
+        mg, mf = tracking_metrics(g, gt), tracking_metrics(f, gt)
+        gauss_rows.append(mg)
+        flow_rows.append(mf)
+        oracle.append(tracking_metrics(o, gt)["idf1"])
+        wins += mg["idf1"] > mf["idf1"]
+        print(f"{seed:>6}  {'':>10}{_cells(mg)}   |  {'':>6}{_cells(mf)}  |  {oracle[-1]:>6.3f}  "
+              f"{g.stats['supports_s']:>9.1f}  {g.stats['seconds']:>7.2f}", flush=True)  # fmt: skip
+    mg, mf = _mean(gauss_rows), _mean(flow_rows)
+    print(f"{'mean':>6}  {'':>10}{_cells(mg)}   |  {'':>6}{_cells(mf)}  |  {np.mean(oracle):>6.3f}")
+    ok = mg["idf1"] >= IDF1_TARGET and mg["idf1"] > mf["idf1"]
+    verdict = "met" if ok else "NOT met"
+    print(f"\nGaussianIdTracker mean IDF1 {mg['idf1']:.3f} (target >= {IDF1_TARGET}), FlowTracker {mf['idf1']:.3f}; "
+          f"Gaussian better on {wins}/{args.seeds} seeds: target {verdict}")  # fmt: skip
+    if args.seeds < 5:
+        print(f"note: the target is stated over at least 5 seeds; this run has {args.seeds}")
+    return ok
+
+
+def scale(args) -> None:
+    torch.set_num_threads(1)
+    sizes = [int(v) for v in args.scale.split(",") if v.strip()]
+    print(f"\nscale: GaussianIdTracker.track on synthetic supports (20 objects, 20 masks per view), one core "
+          f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')})")  # fmt: skip
+    print(f"{'views':>6}  {'masks':>6}  {'tracks':>6}  {'seconds':>8}  {'ratio':>6}  {'IDF1':>6}  {'purity':>6}")
+    times = []
+    for n in sizes:
+        s = synthetic_supports(objects=20, views=n, masks_per_view=20, seed=0)
+        t = time.perf_counter()
+        ts = GaussianIdTracker().track(s.view_ids, s.detections, s.supports, means=s.means)
+        times.append(time.perf_counter() - t)
+        m = tracking_metrics(ts, s.ground_truth)
+        ratio = f"{times[-1] / times[-2]:.2f}" if len(times) > 1 else "-"
+        masks = sum(len(d) for d in s.detections.values())
+        print(
+            f"{n:>6}  {masks:>6}  {len(ts):>6}  {times[-1]:>8.2f}  {ratio:>6}  {m['idf1']:>6.3f}  {m['purity']:>6.3f}", flush=True
+        )
+    if len(sizes) > 1:
+        growth = math.log(times[-1] / times[0]) / math.log(sizes[-1] / sizes[0])
+        print(f"time ~ views^{growth:.2f} from {sizes[0]} to {sizes[-1]} views (1.00 is linear)")
+    if 1000 in sizes:
+        t = times[sizes.index(1000)]
+        print(
+            f"1000 views x 20 masks: {t:.1f} s (aim < {SCALE_AIM_S:g} s for tracking: {'met' if t < SCALE_AIM_S else 'NOT met'})"
+        )
+    print("(IDF1 here is capped by the false positives that fill each view to 20 masks, about 3 per view, each tracked)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=5, help="scenes 0..N-1 (at least 5 for the target)")
+    ap.add_argument("--objects", type=int, default=6)
+    ap.add_argument("--views", type=int, default=48)
+    ap.add_argument("--size", default="160x120", help="WxH")
+    ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
+    ap.add_argument("--scale", default="250,500,1000", help="view counts of the scale part")
+    ap.add_argument("--skip-scenes", action="store_true", help="only the scale part")
+    ap.add_argument("--skip-scale", action="store_true", help="only the quality part")
+    args = ap.parse_args()
+    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="tracking-bench-"))
+    try:
+        ok = True if args.skip_scenes else quality(args, root)
+        if not args.skip_scale:
+            scale(args)
+        return 0 if ok else 1
+    finally:
+        if not args.workdir:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
