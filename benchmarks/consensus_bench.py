@@ -185,6 +185,58 @@ def gt_colour_accuracy(sr, namer: ColorNamer, min_pixels: int = 20) -> tuple[int
     return ok, n
 
 
+def synthetic_detections(n_views: int, per_view: int, seed: int = 0, size: tuple[int, int] = (120, 160)):
+    """``n_views`` views of ``per_view`` masks (object ``i`` is detection ``i`` of every view, a block of pixels),
+    labels drawn independently from the ``paper-like`` label distribution of a category per object; and
+    the oracle tracks (one per object, with a centroid and extent)."""
+    from trackref3d.dataset.rle import encode
+    from trackref3d.perception.records import ViewDetections
+    from trackref3d.synth.categories import CATEGORIES
+    from trackref3d.synth.noise import NoiseProfile, label_distribution
+
+    rng = np.random.default_rng(seed)
+    names = sorted(CATEGORIES)
+    cats = [names[i % len(names)] for i in range(per_view)]
+    dists = [label_distribution(c, NoiseProfile.preset("paper-like"))[::2] for c in cats]
+    h, w = size
+    masks = []
+    for i in range(per_view):
+        m = np.zeros((h, w), bool)
+        r, c = divmod(i, 5)
+        m[r * 24 : r * 24 + 12 + i % 7, c * 30 : c * 30 + 14 + i % 5] = True
+        masks.append(encode(m))
+    dets, view_ids = {}, [f"{t:05d}" for t in range(n_views)]
+    boxes = np.array([[0, 0, w, h]] * per_view, np.float32)
+    for vid in view_ids:
+        labels = tuple(lab[rng.choice(len(lab), p=p)] for lab, p in dists)
+        dets[vid] = ViewDetections(vid, size, boxes, labels, rng.uniform(0.3, 0.95, per_view).astype(np.float32), tuple(masks))
+    assignment = {v: np.arange(per_view, dtype=np.int64) for v in view_ids}
+    fields = {
+        i: {"centroid": (0.1 * (i % 5) - 0.2, 0.1 * (i // 5) - 0.2, 0.05), "extent": (0.06, 0.06, 0.1)} for i in range(per_view)
+    }
+    return dets, TrackSet.from_assignment(view_ids, assignment, "oracle", fields)
+
+
+def timing(encoder, per_view: int = 20) -> None:
+    """Consensus time (full, with geometry descriptions and colours) for 250 / 500 / 1000 views x ``per_view`` masks."""
+    image = np.full((120, 160, 3), 128, np.uint8)
+    print(f"\nconsensus time, synthetic detections ({per_view} masks per view, 20 oracle tracks; one process, OMP_NUM_THREADS=1)")
+    dets, tracks = synthetic_detections(10, per_view)
+    run_consensus(tracks, dets, encoder=encoder, images=lambda v: image)  # imports and the encoder's first call
+    times = {}
+    for n in (250, 500, 1000):
+        dets, tracks = synthetic_detections(n, per_view)
+        t = time.perf_counter()
+        cons = run_consensus(tracks, dets, encoder=encoder, images=lambda v: image)
+        times[n] = time.perf_counter() - t
+        t = time.perf_counter()
+        single = run_consensus(TrackSet.singletons(tracks.view_ids, dets), dets, encoder=encoder, images=lambda v: image)
+        t_single = time.perf_counter() - t
+        print(f"  {n:>5} views: {times[n]:6.2f} s ({len(cons.masks)} masks, {len(cons.clusters)} labels); "
+              f"no-tracking ablation ({len(single.tracks)} tracks): {t_single:6.2f} s")  # fmt: skip
+    print(f"  ratio 500/250 = {times[500] / times[250]:.2f}, 1000/500 = {times[1000] / times[500]:.2f} (linear: 2.0)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=5)
@@ -194,6 +246,7 @@ def main() -> int:
     ap.add_argument("--profile", default="paper-like")
     ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
     ap.add_argument("--tracker", default="oracle", choices=("oracle", "gaussian"))
+    ap.add_argument("--timing", action="store_true", help="only time the consensus on synthetic 250/500/1000-view sets")
     ap.add_argument("--alias-min-share", type=float, default=ConsensusConfig.alias_min_share)
     ap.add_argument("--alias-min-similarity", type=float, default=ConsensusConfig.alias_min_similarity)
     args = ap.parse_args()
@@ -201,6 +254,9 @@ def main() -> int:
     width, height = (int(v) for v in args.size.lower().split("x"))
     root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="consensus-bench-"))
     encoder = load_text_encoder("minilm")
+    if args.timing:
+        timing(encoder)
+        return 0
     namer = ColorNamer()
     try:
         rows = []

@@ -371,6 +371,24 @@ def test_descriptions_without_geometry_are_attributes_only():
     assert no_image[1] == [] and "the bowl" in no_image[3]  # without colours the two mugs cannot be told apart
 
 
+def test_attribute_descriptions_of_many_tracks_match_the_engine_on_all_of_them():
+    # The describer runs the engine on two tracks per (label, colour); the result must be the engine's on all.
+    rng = np.random.default_rng(0)
+    combos = [("mug", "red"), ("mug", "blue"), ("bowl", "green"), ("cup", "white"), ("vase", "teal"), ("book", "black")]
+    picks = [combos[i] for i in rng.integers(0, 3, 20)] + combos[3:]  # many mugs and bowls, one cup, vase and book
+    subjects, facts = [], []
+    for tid, (label, colour) in enumerate(picks):
+        image = np.full((8, 8, 3), (np.asarray(PALETTE[colour]) * 0.9 * 255).astype(np.uint8), np.uint8)
+        subjects.append(Subject(tid, label, "v", np.ones((8, 8), bool), image))
+        facts.append(ObjectFacts(tid, label, colour, (0, 0, 0), (0, 0, 0)))
+    got = GeometryDescriber().describe(subjects)
+    records = referring_records(facts, max_per_object=64)
+    for tid, (label, _) in enumerate(picks):
+        expected = [r.text for r in records[tid] if r.kind in ("category", "color")]
+        assert got[tid] == sorted(set(expected) - {label}, key=lambda t: (len(t.split()), len(t), t)), tid
+    assert got[len(picks) - 1] and "the black object" in got[len(picks) - 1]
+
+
 def test_tracks_without_geometry_or_colour_block_descriptions_they_could_match():
     subjects = painted_subjects()
     flat_mug = Subject(9, "mug", "0009", None, None)  # a third mug: no geometry, no colour

@@ -119,19 +119,13 @@ def scene_aliases(
     tracks' canonical labels taken from ``tracks``), then rule 4: an alias kept by tracks of two or
     more canonical labels is dropped from all of them."""
     canonicals = {tid: t.canonical for tid, t in tracks.items()}
-    found = {
-        tid: select_aliases(
-            t.label_histogram,
-            t.canonical,
-            phi,
-            embeddings,
-            other_canonicals=[c for k, c in canonicals.items() if k != tid],
-            min_views=min_views,
-            min_share=min_share,
-            min_similarity=min_similarity,
+    labels = {normalize_label(c) for c in canonicals.values()}  # select_aliases ignores the track's own label
+    found = {}
+    for tid, t in tracks.items():
+        found[tid] = select_aliases(
+            t.label_histogram, t.canonical, phi, embeddings, other_canonicals=labels,
+            min_views=min_views, min_share=min_share, min_similarity=min_similarity,
         )  # fmt: skip
-        for tid, t in tracks.items()
-    }
     owners: dict[str, set[str]] = {}
     for tid, names in found.items():
         for a in names:

@@ -161,9 +161,10 @@ class GeometryDescriber:
             records = run(facts, max_per_object=self.max_per_track + 1, table_extent=self.table_extent)
             pools = {tid: [r for r in recs if _colour_safe(r, lay)] for tid, recs in records.items()}
         else:
-            every = self._facts(geo, colors, False) + flat
+            every = _representatives(self._facts(geo, colors, False) + flat, 2)
+            flat = _representatives(flat, 1)
             lay = Layout(every, None, th)
-            attributes = run(every, max_per_object=_POOL, table_extent=None)
+            attributes = run(every, max_per_object=_POOL, table_extent=None, max_references=0)  # no relations: cheap
             pools = {
                 tid: [r for r in recs if r.kind in ATTRIBUTE_KINDS and _colour_safe(r, lay)] for tid, recs in attributes.items()
             }
@@ -172,9 +173,9 @@ class GeometryDescriber:
                 lay = Layout(facts, self.table_extent, th)
                 spatial = run(facts, max_per_object=_POOL, table_extent=self.table_extent)
                 for tid, recs in spatial.items():
-                    pools[tid] += [
+                    pools.setdefault(tid, []).extend(
                         r for r in recs if r.kind not in ATTRIBUTE_KINDS and not _blocked(r, flat) and _colour_safe(r, lay)
-                    ]
+                    )
         labels = {s.track_id: s.label for s in labelled}
         for tid, pool in pools.items():
             out[tid] = order_texts(_round_robin(pool, self.max_per_track + 1), exclude=[labels[tid]])[: self.max_per_track]
@@ -182,6 +183,22 @@ class GeometryDescriber:
 
 
 _POOL = 64  # expressions asked of the engine per track before filtering (mixed scenes)
+
+
+def _representatives(facts: Sequence[ObjectFacts], keep: int) -> list[ObjectFacts]:
+    """At most ``keep`` facts (lowest ids) per (category, colour). The attribute forms only ask whether a
+    category, a colour or both are unique, and a flat track blocks by its category and colour alone, so
+    two members (one, for blocking) answer as all would: the no-tracking ablation's thousands of tracks
+    reduce to a few dozen. The tracks left out share category and colour with another, so no attribute
+    form could pick them out anyway."""
+    seen: dict[tuple[str, str | None], int] = {}
+    out = []
+    for f in sorted(facts, key=lambda f: f.id):
+        key = (f.category, f.color)
+        if seen.get(key, 0) < keep:
+            seen[key] = seen.get(key, 0) + 1
+            out.append(f)
+    return out
 
 
 def _round_robin(records: Sequence[ReferringExpression], limit: int) -> list[str]:
