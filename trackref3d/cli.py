@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 import traceback
 from collections.abc import Callable, Iterator
@@ -21,6 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from trackref3d import __version__
+from trackref3d.cli_dataset import dataset_app
 from trackref3d.errors import TrackRef3DError
 
 app = typer.Typer(
@@ -34,6 +36,7 @@ scene_app = typer.Typer(help="Inspect captures (transforms.json, COLMAP, LLFF, 3
 app.add_typer(scene_app, name="scene")
 synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact ground truth.", no_args_is_help=True)
 app.add_typer(synth_app, name="synth")
+app.add_typer(dataset_app, name="dataset")
 
 _state = {"debug": False}
 out = Console(soft_wrap=True)
@@ -74,6 +77,38 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
         yield advance
 
 
+@contextlib.contextmanager
+def _stage_progress(labels: dict[str, str]) -> Iterator[Callable[[str, int, int], None]]:
+    """``report(stage, done, total)`` showing one :func:`_progress` bar per stage, one after another."""
+    state: dict = {"stage": None, "bar": None, "advance": None}
+
+    def report(stage: str, done: int, total: int) -> None:
+        if state["stage"] != stage:
+            if state["bar"] is not None:
+                state["bar"].__exit__(None, None, None)
+            state["stage"], state["bar"] = stage, _progress(labels.get(stage, stage))
+            state["advance"] = state["bar"].__enter__()
+        state["advance"](done, total)
+
+    try:
+        yield report
+    finally:
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
+
+
+def _spec_for_scene(text: str, scene_uri: str):
+    """The parsed spec, with ``simulated`` (no path) pointed at the scene being processed."""
+    from dataclasses import replace
+
+    from trackref3d.perception import parse_spec
+
+    spec = parse_spec(text)
+    if spec.name == "simulated" and spec.path is None:
+        spec = replace(spec, path=scene_uri)
+    return spec
+
+
 def _fmt_vec(v) -> str:
     return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
 
@@ -103,7 +138,13 @@ def scene_info(
 @app.command("detect")
 def detect(
     scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
-    detector: Annotated[str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large.")],
+    detector: Annotated[
+        str,
+        typer.Option(
+            "--detector",
+            help="Detector spec, e.g. florence2:/models/Florence-2-large ('simulated' on a SynthRef scene: that scene).",
+        ),
+    ],
     out_uri: Annotated[str, typer.Option("--out", help="Output Parquet file (local path, file:// or s3:// URI).")],
     segmenter: Annotated[
         Optional[str],
@@ -136,8 +177,8 @@ def detect(
     if not views:
         raise TrackRef3DError(s.uri, "the scene has no views with images")
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
-    det = load_detector(detector, **options)
-    seg = None if segmenter in (None, "none") else load_segmenter(segmenter, **options)
+    det = load_detector(_spec_for_scene(detector, s.uri), **options)
+    seg = None if segmenter in (None, "none") else load_segmenter(_spec_for_scene(segmenter, s.uri), **options)
     views_per_step = batch_size or getattr(det, "batch_size", None) or 4
     results = []
     start = time.perf_counter()
@@ -159,6 +200,66 @@ def detect(
     err.print(
         f"wrote {n} detections ({with_masks} with masks) in {len(results)} views to {escape(out_uri)} "
         f"({elapsed / len(results):.2f} s/view)",
+        highlight=False,
+    )
+
+
+@app.command("label")
+def label(
+    scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
+    out_uri: Annotated[str, typer.Option("--out", help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).")],
+    detector: Annotated[
+        str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large; 'simulated' on SynthRef.")
+    ],
+    dataset: Annotated[str, typer.Option("--dataset", help="Dataset name (a folder under --out).")] = "default",
+    segmenter: Annotated[
+        Optional[str],
+        typer.Option(
+            "--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."
+        ),
+    ] = None,
+    captioner: Annotated[
+        Optional[str],
+        typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from the scene's geometry."),
+    ] = None,
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).")
+    ] = "gaussian",
+    text_encoder: Annotated[str, typer.Option("--text-encoder", help="Text encoder spec for synonym clustering.")] = "minilm",
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Views per detector batch.")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
+) -> None:
+    """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset."""
+    if not err.is_terminal:  # like our own bars: no Hugging Face progress bars in pipes and logs
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    from trackref3d import storage
+    from trackref3d.dataset import scene_uri, write_dataset
+    from trackref3d.labeling import TRACKERS, label_scene
+    from trackref3d.scene import load_scene
+
+    if tracker not in TRACKERS:
+        raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+    # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
+    s = load_scene(scene)
+    dest = scene_uri(out_uri, dataset, s.scene_id)
+    if storage.is_published(dest) and not overwrite:
+        raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")
+    stages = {"detect": "detecting", "track": f"tracking ({tracker})", "consensus": "consensus + descriptions"}
+    with _stage_progress(stages) as report:
+        result = label_scene(
+            s, detector=detector, segmenter=None if segmenter in (None, "none") else segmenter,
+            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            batch_size=batch_size, device=device, progress=report,
+        )  # fmt: skip
+    ds = result.to_dataset(dataset)
+    uri = write_dataset(ds, out_uri, overwrite=overwrite)
+    c = ds.counts()
+    agreement = sum(t.agreement for t in ds.tracks) / max(1, len(ds.tracks))
+    err.print(
+        f"labeled {c['views']} views: {c['detections']} masks -> {c['tracks']} tracks, {c['canonical_labels']} labels "
+        f"(mean agreement {agreement:.2f}), {c['descriptions']} descriptions in {result.timings['total']:.1f} s; "
+        f"wrote {escape(uri)}",
         highlight=False,
     )
 
@@ -215,10 +316,8 @@ def synth_sheet(
     scale: Annotated[int, typer.Option("--scale", min=1, max=8, help="Upscaling of each view (labels stay legible).")] = 3,
 ) -> None:
     """Draw views with their ground truth (top) and a detector's output (bottom) into one PNG."""
-    from dataclasses import replace
-
     from trackref3d import storage
-    from trackref3d.perception import load_detector, parse_spec
+    from trackref3d.perception import load_detector
     from trackref3d.synth import load_synthref
     from trackref3d.synth.sheet import contact_sheet
 
@@ -236,10 +335,7 @@ def synth_sheet(
         chosen = all_ids[::step][:count]
     found = None
     if detector and detector != "none":
-        spec = parse_spec(detector)
-        if spec.name == "simulated" and spec.path is None:
-            spec = replace(spec, path=synth.uri)
-        det = load_detector(spec)
+        det = load_detector(_spec_for_scene(detector, synth.uri))
         found = det.detect([synth.scene.load_image(v) for v in chosen], chosen)
     storage.write_image(out_uri, contact_sheet(synth, chosen, found, scale=scale))
     err.print(f"wrote a contact sheet of {len(chosen)} views to {escape(out_uri)}", highlight=False)
