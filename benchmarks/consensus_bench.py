@@ -21,6 +21,9 @@ clustering) and ``c`` the object's category: correct iff the final label equals 
 among the scene's raw labels (normalised), else equals ``c``. So a cluster named "mug" holding "mugs"
 and "coffee mug" is right for a mug, and a mask labelled "mugs" is wrong without clustering.
 
+A fifth column, ``untracked``, is the full consensus on ``TrackSet.singletons`` (the no-tracking
+ablation: every mask its own track, so voting changes nothing and it equals clustering only).
+
 Targets (issue 6, means over >= 5 seeds): full >= 0.95 and raw <= clustering only < voting only < full;
 exit code 1 if they fail. Also printed: keyframe statistics per strategy (full consensus), alias
 statistics (aliases per object track; share of aliases that are synonyms of the object's category per
@@ -277,6 +280,9 @@ def main() -> int:
             for name, switches in ABLATION.items():
                 cfg = ConsensusConfig(**switches, descriptions=False, aliases=False)
                 row[name] = accuracy(run_consensus(tracks, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels)
+            singles = TrackSet.singletons(sr.view_ids, dets)  # the no-tracking ablation: full consensus, every mask alone
+            cfg = ConsensusConfig(descriptions=False, aliases=False)
+            row["untracked"] = accuracy(run_consensus(singles, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels)
             t = time.perf_counter()
             describer = GeometryDescriber(table_extent=tuple(table))
             cfg = ConsensusConfig(alias_min_share=args.alias_min_share, alias_min_similarity=args.alias_min_similarity)
@@ -307,7 +313,7 @@ def main() -> int:
 
 
 def report(rows, args) -> int:
-    names = list(ABLATION)
+    names = [*ABLATION, "untracked"]
     print(f"\nsupervision label accuracy ({args.tracker} tracks, {args.profile}; {len(rows)} scenes of {args.objects} objects, "
           f"{args.views} views, {args.size})")  # fmt: skip
     print(f"{'seed':>6}  " + "  ".join(f"{n:>10}" for n in names) + f"  {'masks':>6}  {'tracks':>6}")

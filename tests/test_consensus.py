@@ -655,3 +655,12 @@ def test_synthref_colour_naming_on_ground_truth_masks(small_synthref):
                 hits.append(namer.of_mask(image, inst == o.id) == o.color)
     # measured 59/61: the misses are views that show only a can's metal lid (1412/1412 on the benchmark's scenes)
     assert len(hits) >= 30 and np.mean(hits) >= 0.9, (len(hits), np.mean(hits))
+
+
+def test_describer_and_namer_options_are_checked():
+    with pytest.raises(ConfigError, match="max_per_track"):
+        GeometryDescriber(max_per_track=-1)
+    with pytest.raises(ConfigError, match="shade_min"):
+        ColorNamer(shade_min=0.0)
+    with pytest.raises(ConfigError, match="palette"):
+        ColorNamer(palette={})

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trackref3d.errors import ConfigError
 from trackref3d.synth.categories import PALETTE
 
 
@@ -64,15 +65,15 @@ class ColorNamer:
     def __post_init__(self) -> None:
         palette = dict(PALETTE if self.palette is None else self.palette)
         if not palette:
-            raise ValueError("ColorNamer: the palette is empty")
+            raise ConfigError("colour namer", "the palette is empty")
         for name, rgb in palette.items():
             if len(rgb) != 3 or not all(0.0 <= float(c) <= 1.0 for c in rgb):
-                raise ValueError(f"ColorNamer: palette colour {name!r} must be 3 numbers in [0, 1], got {rgb}")
+                raise ConfigError("colour namer", f"palette colour {name!r} must be 3 numbers in [0, 1], got {rgb}")
         if not 0.0 < self.shade_min <= 1.0:
-            raise ValueError(f"ColorNamer: shade_min must be in (0, 1], got {self.shade_min}")
+            raise ConfigError("colour namer", f"shade_min must be in (0, 1], got {self.shade_min}")
         for name in ("hue_scale", "saturation_scale", "value_scale"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"ColorNamer: {name} must be > 0")
+                raise ConfigError("colour namer", f"{name} must be > 0")
         object.__setattr__(self, "palette", palette)
         hsv = {n: _hsv(np.asarray(c, np.float64)) for n, c in palette.items()}
         object.__setattr__(self, "_hsv", hsv)

@@ -15,7 +15,9 @@ knows about the scene's tracks (:class:`Subject`) into referring texts, short to
 front, +y behind, +z up, horizontal relations on x and y. SynthRef captures are in that canonical
 frame (table top at z = 0, centred on the origin). For other captures the words are only as right
 as the world frame; ``table_extent`` (width along x, depth along y, centred on the origin) is None
-unless known, and then nothing is said about places on the table.
+unless known, and then nothing is said about places on the table. The engine's thresholds
+(:class:`~trackref3d.synth.predicates.Thresholds`: 4 cm margins, 10 cm "next to", ...) are metres;
+for a capture in other units pass ``thresholds`` scaled to them.
 
 **Without geometry**: a track that lacks ``centroid`` or ``extent`` (a flow tracker, the no-tracking
 ablation, a false positive of the oracle) is described by attributes only: the engine's category and
@@ -42,6 +44,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from trackref3d.consensus.colors import ColorNamer
+from trackref3d.errors import ConfigError
 from trackref3d.perception.base import Captioner
 from trackref3d.synth.predicates import Layout
 from trackref3d.synth.referring import KINDS, ObjectFacts, ReferringExpression, Thresholds, referring_records
@@ -122,7 +125,7 @@ class GeometryDescriber:
         max_references: int = 3,
     ):
         if isinstance(max_per_track, bool) or not isinstance(max_per_track, int) or max_per_track < 0:
-            raise ValueError(f"GeometryDescriber: max_per_track must be a whole number >= 0, got {max_per_track!r}")
+            raise ConfigError("geometry describer", f"max_per_track must be a whole number >= 0, got {max_per_track!r}")
         self.max_per_track = max_per_track
         self.table_extent = table_extent
         self.namer = namer or ColorNamer()

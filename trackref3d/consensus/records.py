@@ -14,8 +14,10 @@ class TrackConsensus:
 
     Attributes:
         track_id: the track (as in the TrackSet).
-        canonical_label: the identity voted for (a cluster name), which replaces every mask's label.
-        agreement: share of the track's masks whose cluster name is ``canonical_label``, in (0, 1].
+        canonical_label: the identity voted for (a cluster name), which replaces every mask's label;
+            ``""`` when every mask of the track had an empty label.
+        agreement: share of the track's masks whose cluster name is ``canonical_label``, in (0, 1]
+            (0 when ``canonical_label`` is ``""``).
         label_histogram: raw label -> number of the track's masks carrying it.
         cluster_histogram: cluster name -> number of the track's masks whose label maps to it.
         aliases: other labels the track collected that may serve as extra positive texts
