@@ -118,6 +118,13 @@ def test_scene_supports_select_the_objects_gaussians(small_scene):
         # Gaussians seen only through the object (under a plate's surfels): all their weight is in the mask
         assert mass[k] >= 0.75 * mass.sum() and np.delete(mass, [0, k]).sum() <= 0.02 * mass.sum()
     assert np.isin(np.concatenate([s.ids for s in sup.supports]), sup.visible.ids).all()
+    # a view without detections and a view with none still get their visible Gaussians
+    a, b = sr.view_ids[:2]
+    out = scene_supports(sr.scene, {a: ViewDetections.empty(a, inst.shape)}, view_ids=[a, b])
+    assert len(out[a]) == len(out[b]) == 0 and len(out[a].visible) > 1000
+    no_masks = {a: ViewDetections(a, inst.shape, np.zeros((1, 4)), ("x",), np.ones(1))}
+    with pytest.raises(ValueError, match=f"view '{a}': detections have no masks"):
+        scene_supports(sr.scene, no_masks, view_ids=[a])
 
 
 # --------------------------------------------------------------------------- Gaussian-ID tracker rules

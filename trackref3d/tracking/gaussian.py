@@ -129,12 +129,15 @@ class GaussianIdTracker:
         min_visible: float = MIN_VISIBLE,
         progress=None,
     ) -> TrackSet:
-        """Render every view's contributions from ``scene`` (a Scene with Gaussians), compute the
-        supports (:func:`~trackref3d.tracking.supports.scene_supports`) and track."""
+        """Render the contributions of every view with detections from ``scene`` (a Scene with
+        Gaussians), compute the supports (:func:`~trackref3d.tracking.supports.scene_supports`) and track."""
         view_ids = [v.view_id for v in scene.views]
         _check_views(view_ids, detections)
         t0 = time.perf_counter()
-        supports = scene_supports(scene, detections, min_weight=min_weight, min_visible=min_visible, progress=progress)
+        needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
+        supports = scene_supports(
+            scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=needed, progress=progress
+        )
         seconds = time.perf_counter() - t0
         out = self.track(view_ids, detections, supports, means=scene.gaussians.means.detach().cpu().numpy())
         out.stats["supports_s"] = seconds

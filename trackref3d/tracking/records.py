@@ -26,7 +26,7 @@ class GaussianSupport:
         ids: int64 ``(S,)`` Gaussian ids, sorted ascending, unique.
         weights: float32 ``(S,)`` non-negative weights (for a mask: ``sum_p w_pg`` over its pixels,
             normalised by the Gaussian's total weight in that view, so in [0, 1]; for a track:
-            the mean over its masks).
+            the mean over its masks, counting only the views in which the Gaussian is visible).
     """
 
     ids: np.ndarray
