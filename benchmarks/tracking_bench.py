@@ -101,18 +101,20 @@ def scale(args) -> None:
     sizes = [int(v) for v in args.scale.split(",") if v.strip()]
     print(f"\nscale: GaussianIdTracker.track on synthetic supports (20 objects, 20 masks per view), one core "
           f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')})")  # fmt: skip
-    print(f"{'views':>6}  {'masks':>6}  {'tracks':>6}  {'seconds':>8}  {'ratio':>6}  {'IDF1':>6}  {'purity':>6}")
-    times = []
+    print(f"{'views':>6}  {'masks':>6}  {'tracks':>6}  {'seconds':>8}  {'ratio':>6}  {'cpu s':>6}  {'IDF1':>6}  {'purity':>6}")
+    times, cpu = [], []
     for n in sizes:
         s = synthetic_supports(objects=20, views=n, masks_per_view=20, seed=0)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         ts = GaussianIdTracker().track(s.view_ids, s.detections, s.supports, means=s.means)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
         m = tracking_metrics(ts, s.ground_truth)
         ratio = f"{times[-1] / times[-2]:.2f}" if len(times) > 1 else "-"
         masks = sum(len(d) for d in s.detections.values())
         print(
-            f"{n:>6}  {masks:>6}  {len(ts):>6}  {times[-1]:>8.2f}  {ratio:>6}  {m['idf1']:>6.3f}  {m['purity']:>6.3f}", flush=True
+            f"{n:>6}  {masks:>6}  {len(ts):>6}  {times[-1]:>8.2f}  {ratio:>6}  {cpu[-1]:>6.2f}  {m['idf1']:>6.3f}  {m['purity']:>6.3f}",
+            flush=True,
         )
     if len(sizes) > 1:
         growth = math.log(times[-1] / times[0]) / math.log(sizes[-1] / sizes[0])
@@ -122,6 +124,7 @@ def scale(args) -> None:
         print(
             f"1000 views x 20 masks: {t:.1f} s (aim < {SCALE_AIM_S:g} s for tracking: {'met' if t < SCALE_AIM_S else 'NOT met'})"
         )
+    print("(seconds: wall clock; cpu s: this process's CPU time, less sensitive to other load on a shared machine)")
     print("(IDF1 here is capped by the false positives that fill each view to 20 masks, about 3 per view, each tracked)")
 
 

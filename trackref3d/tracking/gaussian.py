@@ -45,7 +45,7 @@ from scipy.optimize import linear_sum_assignment
 
 from trackref3d.perception.records import ViewDetections
 from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet
-from trackref3d.tracking.store import SupportStore, locate
+from trackref3d.tracking.store import SupportStore, locate, sorted_unique
 from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, scene_supports
 
 _INFEASIBLE = 1e6
@@ -201,12 +201,12 @@ class GaussianIdTracker:
             if len(ok) > self.max_candidates:
                 ok = ok[np.lexsort((ks[ok], -shared[ok]))[: self.max_candidates]]
             cands.append(np.sort(ks[ok]))
-        tracks = np.unique(np.concatenate(cands + [np.zeros(0, np.int64)]))
+        tracks = sorted_unique(np.concatenate(cands + [np.zeros(0, np.int64)]))
         sim = np.zeros((len(rows), len(tracks)))
         if not len(tracks):
             return sim, tracks
         # the candidate tracks' mean supports and seen bits on the view's masked Gaussians, densely
-        union = np.unique(np.concatenate([ids for ids, _ in rows]))
+        union = sorted_unique(np.concatenate([ids for ids, _ in rows]))
         parts = [store.mean(k) for k in tracks.tolist()]
         ids_cat = np.concatenate([ids for ids, _ in parts])
         b_cat = np.concatenate([b for _, b in parts])
@@ -220,8 +220,9 @@ class GaussianIdTracker:
             if not len(ks):
                 continue
             j, p = np.searchsorted(tracks, ks), np.searchsorted(union, ids)
-            num = np.minimum(a[None, :], b[j][:, p]).sum(1)
-            mass_a = (seen[j][:, p] * a[None, :]).sum(1)
+            grid = np.ix_(j, p)
+            num = np.minimum(a[None, :], b[grid]).sum(1)
+            mass_a = (seen[grid] * a[None, :]).sum(1)
             den = mass_a + mass_b[j] - num
             ok = (num > 0) & (den > 0) & (mass_a >= self.min_common * a.sum())
             sim[r, j] = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)

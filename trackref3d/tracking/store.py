@@ -149,17 +149,21 @@ class SupportStore:
         if len(pend_g) and rows:
             near = np.isin(pend_g, np.concatenate([ids for ids, _ in rows]))
             pend_g, pend_k = pend_g[near], pend_k[near]
-        out = []
-        for ids, weights in rows:
-            starts, lens = self._indptr[ids], self._indptr[ids + 1] - self._indptr[ids]
-            idx = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
-            found, w = self._tracks[idx], np.repeat(weights, lens)
-            if len(pend_g):
-                pos, hit = locate(ids, pend_g)
-                found, w = np.concatenate([found, pend_k[hit]]), np.concatenate([w, weights[pos[hit]]])
-            tracks, inverse = np.unique(found, return_inverse=True)
-            out.append((tracks, np.bincount(inverse, weights=w, minlength=len(tracks))))
-        return out
+        if not rows:
+            return []
+        sizes = np.array([len(ids) for ids, _ in rows])
+        ids, weights = np.concatenate([i for i, _ in rows]), np.concatenate([w for _, w in rows])
+        mask = np.repeat(np.arange(len(rows)), sizes)
+        found, owner, w = _expand(self._indptr[ids], self._indptr[ids + 1], self._tracks, mask, weights)
+        if len(pend_g):  # pending entries (g, k): every mask entry holding g
+            order = np.argsort(ids, kind="stable")
+            lo, hi = np.searchsorted(ids[order], pend_g, "left"), np.searchsorted(ids[order], pend_g, "right")
+            entry, k_rep, _ = _expand(lo, hi, order, pend_k, np.zeros(len(pend_k)))
+            found, owner, w = np.r_[found, k_rep], np.r_[owner, mask[entry]], np.r_[w, weights[entry]]
+        key, inverse = np.unique(owner * (self.n + 1) + found, return_inverse=True)
+        shared = np.bincount(inverse.reshape(-1), weights=w, minlength=len(key))
+        cuts = np.searchsorted(key // (self.n + 1), np.arange(len(rows) + 1))
+        return [(key[a:b] % (self.n + 1), shared[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
 
     def _rebuild(self) -> None:
         g = np.concatenate(self.ids) if self.ids else np.zeros(0, np.int64)
@@ -168,6 +172,20 @@ class SupportStore:
         self._tracks = k[order]
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=self.num_gaussians))])
         self._pend_g, self._pend_k, self._pending = [], [], 0
+
+
+def _expand(starts: np.ndarray, stops: np.ndarray, values: np.ndarray, tag: np.ndarray, weights: np.ndarray):
+    """For ranges ``[starts[i], stops[i])`` of ``values``: the values in them, and ``tag[i]`` and
+    ``weights[i]`` repeated alongside (CSR row expansion)."""
+    lens = stops - starts
+    idx = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
+    return values[idx], np.repeat(tag, lens), np.repeat(weights, lens)
+
+
+def sorted_unique(values: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of an int array (``np.unique`` without its hashing overhead on small arrays)."""
+    v = np.sort(values)
+    return v[np.r_[True, v[1:] != v[:-1]]] if len(v) else v
 
 
 def locate(sorted_ids: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
