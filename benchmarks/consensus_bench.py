@@ -1,6 +1,6 @@
 """Supervision label accuracy of the Trajectory-aware Semantic Consensus on SynthRef, with its ablation.
 
-    .venv/bin/python benchmarks/consensus_bench.py [--seeds 5] [--objects 6] [--views 48] [--size 160x120]
+    .venv/bin/python benchmarks/consensus_bench.py [--seeds 20] [--objects 6] [--views 48] [--size 160x120]
                                                    [--profile paper-like] [--workdir DIR] [--tracker oracle|gaussian]
 
 Per seed: a SynthRef scene (generated into ``--workdir`` and reused there, or a temporary folder),
@@ -242,7 +242,10 @@ def timing(encoder, per_view: int = 20) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=5)
+    # 20 seeds, not 5: on paper-like, voting alone already gets ~96% of the masks right, and the
+    # gap to clustering + voting (tracks whose plurality is a surface variant, e.g. "mugs") shows
+    # in about one object in thirty: 5 seeds (30 objects) often contain none.
+    ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--objects", type=int, default=6)
     ap.add_argument("--views", type=int, default=48)
     ap.add_argument("--size", default="160x120", help="WxH")
