@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError, FormatError, SceneFormatError, StorageError
-from trackref3d.render import contributions, render_cached
+from trackref3d.render import contributions, rasterize, render_cached
 from trackref3d.scene import load_scene
 from trackref3d.synth import load_synthref
 from trackref3d.synth.categories import CATEGORIES
@@ -196,10 +196,7 @@ def test_visible_fraction_counts_occlusion_and_truncation(synthref_scene):
     for o in s.objects:
         vis = s.visibility[view.view_id][o.id]
         ext = _extended(view.camera, 0.5)
-        sub = built.gaussians.subset(torch.arange(*o.gaussians))
-        from trackref3d.render import rasterize
-
-        alone = rasterize(sub, ext).alpha.numpy() >= 0.5
+        alone = rasterize(built.object_clouds[o.id], ext).alpha.numpy() >= 0.5
         assert int(alone.sum()) == vis.amodal_pixels or vis.amodal_pixels == vis.visible_pixels
         my, mx = (ext.height - view.camera.height) // 2, (ext.width - view.camera.width) // 2
         in_frame = alone[my : my + view.camera.height, mx : mx + view.camera.width]

@@ -12,13 +12,15 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import torch
 
 from trackref3d import __version__, storage
 from trackref3d.errors import ConfigError, StorageError
+from trackref3d.perception.base import mask_box
 from trackref3d.render import rasterize
 from trackref3d.render.projection import NEAR_PLANE
 from trackref3d.scene.camera import Camera
@@ -38,6 +40,7 @@ from trackref3d.synth.groundtruth import (
     SynthObject,
     Visibility,
 )
+from trackref3d.synth.referring import ObjectFacts, referring_expressions
 from trackref3d.synth.surfels import shade, to_gaussians
 
 INSTANCE_THRESHOLD = 0.5
@@ -94,6 +97,19 @@ class BuiltScene:
     splits: list[str]
     table_size: tuple[float, float]
 
+    @cached_property
+    def indicator(self) -> torch.Tensor:
+        """float32 ``(N, K)``: 1 where Gaussian n belongs to object k + 1 (the same for every view)."""
+        onehot = torch.zeros(len(self.gaussians), len(self.objects), dtype=torch.float32)
+        for o in self.objects:
+            onehot[o.gaussians[0] : o.gaussians[1], o.id - 1] = 1.0
+        return onehot
+
+    @cached_property
+    def object_clouds(self) -> dict[int, GaussianCloud]:
+        """Each object's Gaussians alone, by object id (rendered for the amodal silhouettes)."""
+        return {o.id: self.gaussians.subset(torch.arange(o.gaussians[0], o.gaussians[1])) for o in self.objects}
+
 
 def build_scene(params: SceneParams) -> BuiltScene:
     """Compose the scene of ``params`` and turn it into Gaussians (nothing is rendered yet)."""
@@ -130,8 +146,6 @@ class RenderedView:
     rgb: np.ndarray  # (H, W, 3) uint8
     instances: np.ndarray  # (H, W) uint16
     visibility: dict[int, Visibility]
-    alpha: np.ndarray  # (H, W) float32, the whole scene's accumulated opacity
-    object_alpha: np.ndarray  # (H, W) float32, the objects' share of it
 
 
 def _extended(camera: Camera, margin: float) -> Camera:
@@ -159,16 +173,11 @@ def _crop_to(camera: Camera, bbox_min, bbox_max, pad: int = 8) -> Camera | None:
 
 def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANCE_THRESHOLD) -> RenderedView:
     """Render a view and derive its instance map and per-object visibility (module docs of groundtruth)."""
-    g = built.gaussians
-    k = len(built.objects)
-    onehot = torch.zeros(len(g), max(k, 1), dtype=torch.float32)
-    for o in built.objects:
-        onehot[o.gaussians[0] : o.gaussians[1], o.id - 1] = 1.0
     with torch.no_grad():
-        out = rasterize(g, camera, features=onehot, background=BACKGROUND_RGB, backend="torch")
-    weights = out.features[..., :k].numpy()  # (H, W, K) blend weight of each object
-    best = weights.argmax(axis=2) if k else np.zeros(out.alpha.shape, np.int64)
-    owned = np.take_along_axis(weights, best[..., None], axis=2)[..., 0] >= threshold if k else np.zeros(out.alpha.shape, bool)
+        out = rasterize(built.gaussians, camera, features=built.indicator, background=BACKGROUND_RGB, backend="torch")
+    weights = out.features.numpy()  # (H, W, K) blend weight of each object
+    best = weights.argmax(axis=2)
+    owned = np.take_along_axis(weights, best[..., None], axis=2)[..., 0] >= threshold
     instances = np.where(owned, best + 1, 0).astype(np.uint16)
     ext = _extended(camera, AMODAL_MARGIN)
     visibility = {}
@@ -178,27 +187,16 @@ def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANC
         crop = _crop_to(ext, o.bbox_min, o.bbox_max)
         n_amodal = 0
         if crop is not None:
-            sub = g.subset(torch.arange(o.gaussians[0], o.gaussians[1]))
             with torch.no_grad():
-                n_amodal = int((rasterize(sub, crop, backend="torch").alpha >= threshold).sum())
-        bbox = None
-        if n_vis:
-            rows, cols = np.flatnonzero(visible.any(axis=1)), np.flatnonzero(visible.any(axis=0))
-            bbox = (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+                n_amodal = int((rasterize(built.object_clouds[o.id], crop, backend="torch").alpha >= threshold).sum())
         # The object alone covers at least what it shows, up to anti-aliasing at the silhouette.
         n_amodal = max(n_amodal, n_vis)
-        visibility[o.id] = Visibility(n_vis, n_amodal, round(n_vis / n_amodal, 6) if n_amodal else 0.0, bbox)
+        visibility[o.id] = Visibility(n_vis, n_amodal, round(n_vis / n_amodal, 6) if n_amodal else 0.0, mask_box(visible))
     rgb = (out.rgb.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-    return RenderedView(
-        rgb, instances, visibility, out.alpha.numpy(), weights.sum(axis=2) if k else np.zeros_like(out.alpha.numpy())
-    )
+    return RenderedView(rgb, instances, visibility)
 
 
 def _descriptions(objects: list[SynthObject], table_size: tuple[float, float]) -> list[SynthObject]:
-    from dataclasses import replace
-
-    from trackref3d.synth.referring import ObjectFacts, referring_expressions
-
     facts = [ObjectFacts(o.id, o.category, o.color, o.centroid, o.size) for o in objects]
     found = referring_expressions(facts, table_extent=table_size)
     held_out = referring_expressions(facts, table_extent=table_size, style="paraphrase")
