@@ -81,23 +81,29 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
 
 def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix (Shepperd's method)."""
-    r = np.asarray(r, dtype=np.float64)
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    if trace > 0:
-        s = math.sqrt(trace + 1.0) * 2
-        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    return rotmats_to_quats(np.asarray(r, dtype=np.float64)[None])[0]
+
+
+def rotmats_to_quats(m: np.ndarray) -> np.ndarray:
+    """(M, 4) unit quaternions ``(w, x, y, z)``, ``w >= 0``, of (M, 3, 3) rotation matrices (Shepperd's method)."""
+    m = np.asarray(m, dtype=np.float64)
+    d0, d1, d2 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    sx, sy, sz = m[:, 2, 1] + m[:, 1, 2], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 0] + m[:, 0, 1]
+    ax, ay, az = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    # Candidate k is 4 q_k q (unnormalised); its k-th entry is 4 q_k^2. Use the one with the largest.
+    cand = np.stack(
+        [
+            np.stack([1 + (d0 + d1 + d2), ax, ay, az], 1),
+            np.stack([ax, 1 + d0 - d1 - d2, sz, sy], 1),
+            np.stack([ay, sz, 1 - d0 + d1 - d2, sx], 1),
+            np.stack([az, sy, sx, 1 - d0 - d1 + d2], 1),
+        ],
+        axis=1,
+    )
+    k = np.arange(4)
+    q = cand[np.arange(len(m)), np.argmax(cand[:, k, k], axis=1)]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, :1] < 0, -q, q)
 
 
 #: Multiply a camera-to-world matrix on the right by this to swap OpenGL camera axes

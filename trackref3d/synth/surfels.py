@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trackref3d.scene.camera import rotmats_to_quats
 from trackref3d.scene.gaussians import SH_C0
 
 #: Gaussian standard deviation along the surface, as a fraction of the sampling spacing.
@@ -204,50 +205,6 @@ def normals_to_quats(normals: np.ndarray) -> np.ndarray:
     t2 = np.cross(n, t1)
     r = np.stack([t1, t2, n], axis=2)  # columns: the local x, y, z axes
     return rotmats_to_quats(r)
-
-
-def rotmats_to_quats(r: np.ndarray) -> np.ndarray:
-    """(M, 4) unit quaternions ``(w, x, y, z)``, ``w >= 0``, of (M, 3, 3) rotation matrices."""
-    m = r
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack(
-        [
-            np.stack([1 + tr, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], 1),
-            np.stack(
-                [
-                    m[:, 2, 1] - m[:, 1, 2],
-                    1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                    m[:, 0, 1] + m[:, 1, 0],
-                    m[:, 0, 2] + m[:, 2, 0],
-                ],
-                1,
-            ),
-            np.stack(
-                [
-                    m[:, 0, 2] - m[:, 2, 0],
-                    m[:, 0, 1] + m[:, 1, 0],
-                    1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                    m[:, 1, 2] + m[:, 2, 1],
-                ],
-                1,
-            ),
-            np.stack(
-                [
-                    m[:, 1, 0] - m[:, 0, 1],
-                    m[:, 0, 2] + m[:, 2, 0],
-                    m[:, 1, 2] + m[:, 2, 1],
-                    1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
-                ],
-                1,
-            ),
-        ],
-        axis=1,
-    )  # (M, 4 candidates, 4): Shepperd's method, pick the numerically largest
-    diag = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], 1)  # fmt: skip
-    q = cand[np.arange(len(m)), np.argmax(diag, axis=1)]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return np.where(q[:, :1] < 0, -q, q)
 
 
 def shade(rgb: np.ndarray, normals: np.ndarray, *, ambient: float = 0.62) -> np.ndarray:
