@@ -131,6 +131,7 @@ class _Candidate:
     label: str
     score: float
     visible_pixels: int
+    visible: np.ndarray | None = None  # the object's ground-truth visible pixels (None for a false positive)
 
 
 class _SimulatedScene:
@@ -273,9 +274,9 @@ class SimulatedDetector(_SimulatedScene):
             q = LABEL_QUALITY[kinds[chain[t]]]
             score = prof.score_base + prof.score_visibility_gain * vis.visible_fraction + prof.score_label_gain * q
             score += prof.score_noise * rng.standard_normal()
-            cands.append(_Candidate(obj.id, mask, labels[chain[t]], float(np.clip(score, 0.01, 0.99)), int(gt.sum())))
+            cands.append(_Candidate(obj.id, mask, labels[chain[t]], float(np.clip(score, 0.01, 0.99)), int(gt.sum()), gt))
         view_rng = self._rng(_VIEW, t)
-        dets = self._merge(cands, inst, view_rng) + self._false_positives(inst, view_rng)
+        dets = self._merge(cands, view_rng) + self._false_positives(inst, view_rng)
         dets.sort(key=lambda d: (-d.score, d.object_id))
         boxes = np.array([mask_box(d.mask) for d in dets], dtype=np.float32).reshape(-1, 4)
         return ViewDetections(
@@ -287,7 +288,7 @@ class SimulatedDetector(_SimulatedScene):
             tuple(encode(d.mask) for d in dets),
         )
 
-    def _merge(self, cands: list[_Candidate], inst: np.ndarray, rng: np.random.Generator) -> list[_Candidate]:
+    def _merge(self, cands: list[_Candidate], rng: np.random.Generator) -> list[_Candidate]:
         """Merge touching detected objects (one draw per touching pair, in object-id order)."""
         if self.profile.merge_prob <= 0 or len(cands) < 2:
             return cands
@@ -299,10 +300,10 @@ class SimulatedDetector(_SimulatedScene):
                 i = parent[i]
             return i
 
-        grown = [cv2.dilate((inst == c.object_id).astype(np.uint8), kernel).astype(bool) for c in cands]
+        grown = [cv2.dilate(c.visible.astype(np.uint8), kernel).astype(bool) for c in cands]
         for i in range(len(cands)):
             for j in range(i + 1, len(cands)):
-                if (grown[i] & (inst == cands[j].object_id)).any() and rng.random() < self.profile.merge_prob:
+                if (grown[i] & cands[j].visible).any() and rng.random() < self.profile.merge_prob:
                     parent[root(j)] = root(i)
         groups: dict[int, list[_Candidate]] = {}
         for i, c in enumerate(cands):
@@ -312,7 +313,7 @@ class SimulatedDetector(_SimulatedScene):
             lead = max(members, key=lambda c: (c.visible_pixels, -c.object_id))
             if len(members) > 1:
                 union = np.logical_or.reduce([c.mask for c in members])
-                lead = _Candidate(lead.object_id, union, lead.label, lead.score, lead.visible_pixels)
+                lead = _Candidate(lead.object_id, union, lead.label, lead.score, lead.visible_pixels, lead.visible)
             out.append(lead)
         return out
 
