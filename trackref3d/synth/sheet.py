@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from trackref3d.perception.base import mask_box
 from trackref3d.perception.records import ViewDetections
 from trackref3d.synth.groundtruth import SynthRef
 
@@ -54,8 +55,8 @@ def ground_truth_overlay(synth: SynthRef, view_id: str, scale: int = 3) -> np.nd
             continue
         color = OVERLAY[o.id % len(OVERLAY)]
         _tint(big, m, color)
-        ys, xs = np.nonzero(m)
-        _label(big, f"{o.id} {o.category}", (int(xs.min()), int(ys.min()) - 11), color)
+        x1, y1, _, _ = mask_box(m)
+        _label(big, f"{o.id} {o.category}", (int(x1), int(y1) - 11), color)
     return big
 
 
