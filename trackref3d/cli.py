@@ -97,18 +97,6 @@ def _stage_progress(labels: dict[str, str]) -> Iterator[Callable[[str, int, int]
             state["bar"].__exit__(None, None, None)
 
 
-def _spec_for_scene(text: str, scene_uri: str):
-    """The parsed spec, with ``simulated`` (no path) pointed at the scene being processed."""
-    from dataclasses import replace
-
-    from trackref3d.perception import parse_spec
-
-    spec = parse_spec(text)
-    if spec.name == "simulated" and spec.path is None:
-        spec = replace(spec, path=scene_uri)
-    return spec
-
-
 def _fmt_vec(v) -> str:
     return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
 
@@ -165,7 +153,7 @@ def detect(
     import time
 
     from trackref3d import storage
-    from trackref3d.perception import load_detector, load_segmenter, to_table
+    from trackref3d.perception import load_detector, load_segmenter, spec_for_scene, to_table
     from trackref3d.scene import load_scene
 
     if not out_uri.lower().endswith(".parquet"):
@@ -177,8 +165,8 @@ def detect(
     if not views:
         raise TrackRef3DError(s.uri, "the scene has no views with images")
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
-    det = load_detector(_spec_for_scene(detector, s.uri), **options)
-    seg = None if segmenter in (None, "none") else load_segmenter(_spec_for_scene(segmenter, s.uri), **options)
+    det = load_detector(spec_for_scene(detector, s.uri), **options)
+    seg = None if segmenter in (None, "none") else load_segmenter(spec_for_scene(segmenter, s.uri), **options)
     views_per_step = batch_size or getattr(det, "batch_size", None) or 4
     results = []
     start = time.perf_counter()
@@ -317,7 +305,7 @@ def synth_sheet(
 ) -> None:
     """Draw views with their ground truth (top) and a detector's output (bottom) into one PNG."""
     from trackref3d import storage
-    from trackref3d.perception import load_detector
+    from trackref3d.perception import load_detector, spec_for_scene
     from trackref3d.synth import load_synthref
     from trackref3d.synth.sheet import contact_sheet
 
@@ -335,7 +323,7 @@ def synth_sheet(
         chosen = all_ids[::step][:count]
     found = None
     if detector and detector != "none":
-        det = load_detector(_spec_for_scene(detector, synth.uri))
+        det = load_detector(spec_for_scene(detector, synth.uri))
         found = det.detect([synth.scene.load_image(v) for v in chosen], chosen)
     storage.write_image(out_uri, contact_sheet(synth, chosen, found, scale=scale))
     err.print(f"wrote a contact sheet of {len(chosen)} views to {escape(out_uri)}", highlight=False)

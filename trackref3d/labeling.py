@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
 
@@ -30,10 +30,10 @@ from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDe
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.records import ViewDetections
-from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, parse_spec
+from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
 from trackref3d.tracking import TRACKERS, track_scene
 
-__all__ = ["LabelResult", "NothingToLabelError", "label_scene", "resolve_spec", "write_dataset"]
+__all__ = ["LabelResult", "NothingToLabelError", "label_scene", "write_dataset"]
 
 Progress = Callable[[str, int, int], None]
 STAGES = ("detect", "track", "consensus")
@@ -43,15 +43,6 @@ VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-
 
 class NothingToLabelError(TrackRef3DError):
     """The scene gives the consensus nothing to work on (no views with images, no detections)."""
-
-
-def resolve_spec(spec: str | Spec, scene_uri: str) -> Spec:
-    """``spec`` parsed; ``simulated`` without a path is the scene being labelled."""
-    s = spec if isinstance(spec, Spec) else parse_spec(spec)
-    if s.name == "simulated" and s.path is None:
-        _, sep, query = s.text.partition("?")
-        s = replace(s, path=scene_uri, text=f"simulated:{scene_uri}{sep}{query}")
-    return s
 
 
 def _describe_backend(backend: Any) -> str | None:
@@ -169,7 +160,7 @@ def label_scene(
     def build(backend, loader):
         if backend is None or not isinstance(backend, (str, Spec)):
             return backend, _describe_backend(backend)
-        spec = resolve_spec(backend, scene.uri)
+        spec = spec_for_scene(backend, scene.uri)
         return loader(spec, **options), spec.text
 
     start = time.perf_counter()

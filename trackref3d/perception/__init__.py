@@ -15,6 +15,7 @@ from trackref3d.perception.registry import (
     load_text_encoder,
     parse_spec,
     register,
+    spec_for_scene,
 )
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "load_text_encoder",
     "parse_spec",
     "register",
+    "spec_for_scene",
     "select_device",
     "to_table",
 ]

@@ -22,7 +22,7 @@ Examples: ``florence2:/models/Florence-2-large?task=<OD>&num_beams=3``,
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 from urllib.parse import unquote
 
@@ -83,6 +83,16 @@ def parse_spec(text: str) -> Spec:
 
 Factory = Callable[..., Any]
 _REGISTRY: dict[str, dict[str, Factory]] = {kind: {} for kind in KINDS}
+
+
+def spec_for_scene(spec: str | Spec, scene_uri: str) -> Spec:
+    """``spec`` parsed, with a bare ``simulated`` (no path) pointed at the scene being processed: the
+    simulated backends read that scene's ground truth (``trackref3d label``, ``detect``, ``synth sheet``)."""
+    s = spec if isinstance(spec, Spec) else parse_spec(spec)
+    if s.name == "simulated" and s.path is None:
+        _, sep, query = s.text.partition("?")
+        s = replace(s, path=scene_uri, text=f"simulated:{scene_uri}{sep}{query}")
+    return s
 
 
 def register(kind: str, name: str, factory: Factory, *, replace: bool = False) -> None:
