@@ -1,0 +1,228 @@
+"""``trackref3d eval``: score a referring field (or the rendering ceiling) on a scene's views.
+
+The typer command is a thin shell over :func:`plan_eval` and :func:`run_eval`, which take any
+:class:`~trackref3d.eval.MaskPredictor`; the field behind ``--field`` is loaded by
+:func:`load_field_predictor` (``trackref3d.field`` is imported only there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from trackref3d.errors import ConfigError
+
+PROTOCOLS = ("referring", "lerf-ovs", "3d-ovs")
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+
+def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None):
+    """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``)."""
+    try:
+        from trackref3d.field import load_predictor
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("trackref3d.field", "trackref3d"):
+            raise
+        raise ConfigError("--field", "this installation has no referring field (trackref3d.field); use --oracle") from exc
+    return load_predictor(field_uri, scene_uri=scene_uri, device=device)
+
+
+@dataclass
+class EvalOptions:
+    """What ``trackref3d eval`` was asked (all optional but the protocol)."""
+
+    protocol: str = "referring"
+    queries: str | None = None
+    gt: str | None = None
+    views: list[str] | None = None
+    groups: tuple[str, ...] = ("category", "description", "paraphrase")
+    threshold: float = 0.5
+    background_threshold: float = 0.5
+    out: str | None = None
+    overlays: int | None = 32
+    overwrite: bool = False
+
+
+@dataclass
+class EvalPlan:
+    """The queries (referring, LERF-OVS) or the closed set (3D-OVS) to evaluate."""
+
+    protocol: str
+    queries: list | None = None
+    classes: list[str] | None = None
+    truth: dict | None = None
+
+    def object_targets(self) -> dict[str, tuple[int, ...]]:
+        """``text -> object ids`` of the queries with SynthRef targets (what the oracle must be told)."""
+        return {q.text: q.objects for q in self.queries or () if q.objects}
+
+
+def plan_eval(opts: EvalOptions, scene, synth=None) -> EvalPlan:
+    """Resolve the options against the scene: queries and their views, or the closed set."""
+    from trackref3d.eval import read_3dovs, read_lerf_ovs, read_query_file, synthref_closed_set, synthref_queries
+
+    if opts.protocol not in PROTOCOLS:
+        raise ConfigError("--protocol", f"unknown protocol {opts.protocol!r} (choose from {', '.join(PROTOCOLS)})")
+    if opts.protocol == "3d-ovs":
+        if opts.gt is not None:
+            classes, truth = read_3dovs(opts.gt, scene)
+        elif synth is not None:
+            classes, truth = synthref_closed_set(synth, opts.views)
+        else:
+            raise ConfigError("--gt", "the 3d-ovs protocol needs --gt (a segmentations folder) or a SynthRef scene")
+        return EvalPlan("3d-ovs", classes=classes, truth=truth)
+    if opts.protocol == "lerf-ovs":
+        if opts.gt is None:
+            raise ConfigError("--gt", "the lerf-ovs protocol needs --gt, the folder of frame_XXXXX.json files")
+        return EvalPlan("lerf-ovs", queries=read_lerf_ovs(opts.gt, scene))
+    if opts.queries is not None:
+        queries = read_query_file(opts.queries, scene, synth)
+    elif synth is not None:
+        queries = synthref_queries(synth, opts.groups)
+    else:
+        raise ConfigError("--queries", "the scene is not a SynthRef scene: give a query file with ground truth")
+    if not opts.views:  # queries without views of their own: the SynthRef test views
+        lacking = [q for q in queries if q.views is None and q.masks is None]
+        if lacking and synth is None:
+            raise ConfigError(lacking[0].source or "--queries", "the query names no views: give --views or 'views'")
+        if lacking:
+            test = tuple(synth.split["test"])
+            queries = [dataclasses.replace(q, views=test) if q.views is None and q.masks is None else q for q in queries]
+    return EvalPlan("referring", queries=queries)
+
+
+def run_eval(predictor, plan: EvalPlan, opts: EvalOptions, *, synth=None, progress: Callable[[int, int], None] | None = None):
+    """Evaluate ``predictor`` on the plan; write the report when ``opts.out`` is set. Returns ``(Evaluation, out_uri)``."""
+    from trackref3d.eval import evaluate, evaluate_closed_set, write_report
+
+    keep = opts.out is not None and opts.overlays != 0
+    if plan.protocol == "3d-ovs":
+        ev = evaluate_closed_set(predictor, plan.classes, plan.truth, views=opts.views or None,
+                                 background_threshold=opts.background_threshold, keep_masks=keep, progress=progress)  # fmt: skip
+    else:
+        ev = evaluate(predictor, plan.queries, views=opts.views or None, instances=None if synth is None else synth.instance_map,
+                      threshold=opts.threshold, keep_masks=keep, protocol=plan.protocol, progress=progress)  # fmt: skip
+    written = None
+    if opts.out is not None:
+        written = write_report(ev, opts.out, load_image=_image_loader(predictor.scene), overlays=opts.overlays,
+                               overwrite=opts.overwrite)  # fmt: skip
+    return ev, written
+
+
+def _image_loader(scene):
+    def load(view_id: str):
+        return scene.load_image(view_id)
+
+    return load if all(v.image_uri for v in scene.views) else None
+
+
+def _split(values: Sequence[str] | None) -> list[str] | None:
+    if not values:
+        return None
+    return [v.strip() for text in values for v in text.split(",") if v.strip()]
+
+
+def _overlays(text: str) -> int | None:
+    if text == "all":
+        return None
+    if text == "none":
+        return 0
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise ConfigError("--overlays", f"expected a number of tiles per view, 'all' or 'none', got {text!r}")
+    return n
+
+
+def print_tables(ev, title: str) -> None:
+    """The per-group mIoU table and, with categories, the per-category table (rich, stdout)."""
+    from trackref3d.eval import summary
+    from trackref3d.eval.summary import fmt
+
+    s = summary(ev)
+    t = Table(title=title, title_justify="left")
+    for col in ("group", "queries", "pairs", "skipped", "mIoU"):
+        t.add_column(col, justify="left" if col == "group" else "right")
+    for g, c in s["groups"].items():
+        t.add_row(escape(g), str(c["queries"]), str(c["pairs"]), str(c["skipped"]), fmt(c["miou"]))
+    a = s["all"]
+    t.add_row("[bold]all[/bold]", str(a["queries"]), str(a["pairs"]), str(a["skipped"]), f"[bold]{fmt(a['miou'])}[/bold]")
+    out.print(t)
+    if s["by_category"] and len(ev.groups) > 0:
+        c = Table(title="mIoU by category", title_justify="left")
+        c.add_column("category")
+        for g in (*ev.groups, "all"):
+            c.add_column(g, justify="right")
+        for name, row in s["by_category"].items():
+            c.add_row(escape(name), *(fmt(row[g]["miou"]) if g in row else "" for g in (*ev.groups, "all")))
+        out.print(c)
+
+
+def eval_command(
+    scene: Annotated[Optional[str], typer.Option("--scene", help="The scene (default: the field's own scene).")] = None,
+    field: Annotated[Optional[str], typer.Option("--field", help="A trained referring field (local path or s3:// URI).")] = None,
+    oracle: Annotated[
+        bool, typer.Option("--oracle", help="Evaluate the rendering ceiling instead of a field (SynthRef: true object labels).")
+    ] = False,
+    queries: Annotated[Optional[str], typer.Option("--queries", help="Query file (JSON, see docs/eval.md).")] = None,
+    protocol: Annotated[str, typer.Option("--protocol", help="referring, lerf-ovs or 3d-ovs.")] = "referring",
+    gt: Annotated[
+        Optional[str], typer.Option("--gt", help="Ground truth: LERF-OVS frame JSON folder or 3D-OVS segmentations folder.")
+    ] = None,
+    views: Annotated[Optional[list[str]], typer.Option("--views", help="View ids (comma-separated or repeated).")] = None,
+    groups: Annotated[str, typer.Option("--groups", help="SynthRef query groups.")] = "category,description,paraphrase",
+    out_uri: Annotated[Optional[str], typer.Option("--out", help="Report folder: report.json, report.md, overlays/.")] = None,
+    overlays: Annotated[str, typer.Option("--overlays", help="Overlay tiles per view: a number, 'all' or 'none'.")] = "32",
+    threshold: Annotated[float, typer.Option("--threshold", help="Mask = probability >= this.")] = 0.5,
+    background_threshold: Annotated[
+        float, typer.Option("--background-threshold", help="3d-ovs: background where the best class is below this.")
+    ] = 0.5,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON instead of tables.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
+) -> None:
+    """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
+    from trackref3d.cli import _progress
+    from trackref3d.eval import GaussianLabelPredictor, summary
+    from trackref3d.synth import is_synthref, load_synthref
+
+    if oracle == (field is not None):
+        raise ConfigError("--field / --oracle", "give exactly one: --field URI (a trained field) or --oracle (the ceiling)")
+    opts = EvalOptions(protocol=protocol, queries=queries, gt=gt, views=_split(views), out=out_uri,
+                       groups=tuple(_split([groups]) or ()), threshold=threshold, background_threshold=background_threshold,
+                       overlays=_overlays(overlays), overwrite=overwrite)  # fmt: skip
+    if oracle:
+        if scene is None or not is_synthref(scene):
+            raise ConfigError("--oracle", "the rendering ceiling needs --scene, a SynthRef scene (it reads the true labels)")
+        synth = load_synthref(scene)
+        plan = plan_eval(opts, synth.scene, synth)
+        if any(q.masks is not None for q in plan.queries or ()):
+            raise ConfigError("--oracle", "the ceiling answers SynthRef object targets only, not masks or polygons")
+        predictor = GaussianLabelPredictor.from_synthref(synth, extra=plan.object_targets(), device=device)
+        title = "mIoU: rendering ceiling (true object per Gaussian), not a method"
+    else:
+        predictor = load_field_predictor(field, scene, device)
+        uri = scene or predictor.scene.uri
+        synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
+        plan = plan_eval(opts, predictor.scene, synth)
+        title = f"mIoU: {field}"
+    with _progress("evaluating views") as advance:
+        ev, written = run_eval(predictor, plan, opts, synth=synth, progress=advance)
+    if as_json:
+        print(json.dumps({"protocol": ev.protocol, **ev.meta, "views": ev.views, "summary": summary(ev)}, indent=2))
+    else:
+        print_tables(ev, f"{title} ({ev.protocol}, {len(ev.views)} views)")
+    secs = ev.meta["seconds"]
+    note = f"; wrote {escape(written)}" if written else ""
+    err.print(f"evaluated {len(ev.pairs)} (view, query) pairs in {secs['total']:.1f} s{note}", highlight=False)
