@@ -142,6 +142,10 @@ def test_cli_oracle(scene_uri, evaluation, tmp_path, capsys):
     assert storage.is_published(str(tmp_path / "r")) and (tmp_path / "r" / "overlays" / "0007.png").exists()
     code, out, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--views", "0007", "--groups", "category")
     assert code == 0 and "rendering ceiling" in out and "category" in out and "paraphrase" not in out
+    code, out, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--protocol", "3d-ovs", "--json")
+    s = json.loads(out)
+    assert code == 0 and s["protocol"] == "3d-ovs" and s["background_threshold"] == 0.5
+    assert set(s["summary"]["groups"]) == {"class"} and s["summary"]["all"]["miou"] >= 0.99
 
 
 def test_cli_field_goes_through_the_loader(scene_uri, synth, tmp_path, capsys, monkeypatch):
@@ -172,6 +176,10 @@ def test_cli_errors(scene_uri, tmp_path, capsys, monkeypatch):
     bad.write_text(json.dumps([{"text": "mug", "objects": [1]}, {"text": "cup", "objects": "two"}]))
     code, _, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--queries", str(bad))
     assert code == 2 and str(bad) in err and "queries[1] ('cup')" in err
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps([{"text": "that one", "objects": [1]}, {"text": "that one", "objects": [2]}]))
+    code, _, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--queries", str(twice))
+    assert code == 2 and "queries[1] ('that one')" in err and "two targets" in err
     code, _, err = cli(capsys, "eval", "--oracle", "--field", "x", "--scene", scene_uri)
     assert code == 2 and "exactly one" in err
     monkeypatch.setitem(__import__("sys").modules, "trackref3d.field", None)  # a build without the field

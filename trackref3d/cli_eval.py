@@ -62,8 +62,15 @@ class EvalPlan:
     truth: dict | None = None
 
     def object_targets(self) -> dict[str, tuple[int, ...]]:
-        """``text -> object ids`` of the queries with SynthRef targets (what the oracle must be told)."""
-        return {q.text: q.objects for q in self.queries or () if q.objects}
+        """``text -> object ids`` of the queries with SynthRef targets (what the oracle must be told).
+
+        The oracle answers per text, so one text with two different targets is a ConfigError.
+        """
+        out: dict[str, tuple[int, ...]] = {}
+        for q in self.queries or ():
+            if q.objects and out.setdefault(q.text, q.objects) != q.objects:
+                raise ConfigError(q.source or "--queries", f"the text {q.text!r} has two targets: the ceiling cannot answer both")
+        return out
 
 
 def plan_eval(opts: EvalOptions, scene, synth=None) -> EvalPlan:
@@ -90,6 +97,8 @@ def plan_eval(opts: EvalOptions, scene, synth=None) -> EvalPlan:
         queries = synthref_queries(synth, opts.groups)
     else:
         raise ConfigError("--queries", "the scene is not a SynthRef scene: give a query file with ground truth")
+    if not queries:
+        raise ConfigError("--groups", "no queries to evaluate")
     if not opts.views:  # queries without views of their own: the SynthRef test views
         lacking = [q for q in queries if q.views is None and q.masks is None]
         if lacking and synth is None:
