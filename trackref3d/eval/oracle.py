@@ -36,7 +36,7 @@ class GaussianLabelPredictor:
         k: keep each pixel's ``k`` largest contributions (None: complete lists, the default);
             a cap lowers the ceiling, which measures what the cap costs.
         cache_size: views whose contributions are kept (least recently used dropped first).
-        wrong: a label for what the predictor is (``"ceiling"`` in reports).
+        label: what the predictor is, as reports name it (default ``"rendering ceiling"``).
     """
 
     def __init__(self, scene: Scene, labels: np.ndarray, vocabulary: Mapping[str, Sequence[int]], *,
