@@ -15,8 +15,11 @@ export TRANSFORMERS_OFFLINE = 1
 
 .PHONY: demo test
 
+# The main job on one generated SynthRef scene: label, train, query, evaluate, report
+# (about 5 minutes on 2 CPU cores). DEMO_ARGS passes options, e.g. DEMO_ARGS="--seed 3".
+DEMO_OUT ?= demo-out
 demo: $(VENV)/.installed
-	$(BIN)/trackref3d scene info $(DATA)/fox
+	$(BIN)/trackref3d demo --out $(DEMO_OUT) $(DEMO_ARGS)
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

@@ -23,6 +23,7 @@ from rich.table import Table
 
 from trackref3d import __version__
 from trackref3d.cli_dataset import dataset_app
+from trackref3d.cli_demo import demo_command
 from trackref3d.cli_eval import eval_command
 from trackref3d.errors import TrackRef3DError
 
@@ -39,6 +40,7 @@ synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact g
 app.add_typer(synth_app, name="synth")
 app.add_typer(dataset_app, name="dataset")
 app.command("eval")(eval_command)
+app.command("demo")(demo_command)
 
 _state = {"debug": False}
 out = Console(soft_wrap=True)

@@ -1,0 +1,69 @@
+"""``trackref3d demo``: the main job on one generated scene (:mod:`trackref3d.demo`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
+
+STAGE_LABELS = {
+    "scene": "generating the SynthRef scene",
+    "detect": "simulated detection + segmentation",
+    "track": "tracking (Gaussian IDs)",
+    "consensus": "consensus + descriptions",
+    "contributions": "caching contributions",
+    "train": "training the field (HTS)",
+    "queries": "example queries",
+    "eval": "evaluating the test views",
+}
+
+
+def demo_command(
+    out_uri: Annotated[
+        str, typer.Option("--out", help="Output folder (local path or s3:// URI); a re-run replaces it.")
+    ] = "demo-out",
+    seed: Annotated[int, typer.Option("--seed", help="Scene, detector and training seed.")] = 0,
+    objects: Annotated[int, typer.Option("--objects", min=1, help="Objects on the table.")] = 6,
+    views: Annotated[int, typer.Option("--views", min=2, help="Views along the orbit (every 8th is a test view).")] = 48,
+    size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT.")] = "160x120",
+    profile: Annotated[
+        str, typer.Option("--profile", help="Simulated perception noise: clean, paper-like, hard.")
+    ] = "paper-like",
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Training epochs (default: the trainer's).")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+) -> None:
+    """Generate a scene, label it, train a referring field, query it, evaluate it and write a report."""
+    import os
+
+    from trackref3d.cli import _parse_size, _stage_progress
+    from trackref3d.demo import DemoConfig, run_demo
+
+    if not err.is_terminal:
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    width, height = _parse_size(size)
+    config = DemoConfig(seed=seed, objects=objects, views=views, width=width, height=height, profile=profile,
+                        epochs=epochs, device=device)  # fmt: skip
+    with _stage_progress(STAGE_LABELS) as report:
+        last = {"stage": None}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage != last["stage"] and not err.is_terminal:  # a line per stage in logs, bars on a terminal
+                err.print(f"[demo] {STAGE_LABELS.get(stage, stage)} ...", highlight=False)
+            last["stage"] = stage
+            report(stage, done, total)
+
+        result = run_demo(out_uri, config, progress=progress)
+    table = Table(title="mIoU on the test views (held-out paraphrases are never trained on)")
+    for name in result.miou:
+        table.add_column(name, justify="right")
+    table.add_row(*("-" if v is None else f"{v:.3f}" for v in result.miou.values()))
+    out.print(table)
+    times = ", ".join(f"{k} {v:.0f} s" for k, v in result.timings.items() if k != "total")
+    err.print(f"demo finished in {result.timings['total']:.0f} s ({times})", highlight=False)
+    out.print(f"report: {escape(result.report_html)}  (markdown: {escape(result.report_md)})", highlight=False)

@@ -1,0 +1,194 @@
+"""The main job, end to end on one generated scene (``make demo`` / ``trackref3d demo``).
+
+1. **Scene**: a SynthRef tabletop (:func:`trackref3d.synth.make_scene`): images, cameras, the 3DGS
+   model and the ground truth, which only steps 5 and 6 read.
+2. **Labeling**: simulated perception with the ``paper-like`` noise (detector and segmenter), the
+   Gaussian-ID tracker, the Trajectory-aware Semantic Consensus and geometry descriptions
+   (:func:`trackref3d.labeling.label_scene`), published as a consensus dataset.
+3. **Field**: a referring field trained on that dataset with the Hybrid Training Strategy
+   (:func:`trackref3d.field.train_field`) on the training views only.
+4. **Queries**: a few short and long texts answered on test views.
+5. **Evaluation**: the referring protocol on the test views (category names, the ground-truth
+   descriptions and the held-out paraphrases the trainer never saw).
+6. **Report**: ``report.html`` and ``report.md`` (tracks table, query overlays, mIoU table).
+
+Everything lands under one output folder, each stage published atomically; a re-run replaces it.
+Nothing here is specific to the demo but the choice of inputs: every step is the library call a
+user would make.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from trackref3d import storage
+from trackref3d.errors import ConfigError
+
+#: ``progress(stage, done, total)``; stages: scene, label, contributions, train, queries, eval.
+Progress = Callable[[str, int, int], None]
+STAGES = ("scene", "label", "train", "queries", "eval", "report")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What the demo builds (the defaults take about 5 minutes on a 2-core CPU).
+
+    Attributes:
+        seed: the scene's seed (and the detector's and the trainer's).
+        objects, views, width, height: the SynthRef scene (6 objects, 48 views, 160x120).
+        profile: the simulated perception's noise profile (``clean``, ``paper-like``, ``hard``).
+        epochs: training epochs (None: the trainer's default).
+        device: ``cpu``, ``cuda`` (None: CUDA when available).
+    """
+
+    seed: int = 0
+    objects: int = 6
+    views: int = 48
+    width: int = 160
+    height: int = 120
+    profile: str = "paper-like"
+    epochs: int | None = None
+    device: str | None = None
+
+
+@dataclass
+class DemoResult:
+    """Where everything went, the headline numbers and the time of each stage (seconds)."""
+
+    out: str
+    scene_uri: str
+    dataset_uri: str
+    field_uri: str
+    eval_uri: str
+    report_html: str
+    report_md: str
+    miou: dict[str, float | None]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ExampleQuery:
+    """One answered query: the text, the view, the predicted mask, its ground truth and IoU."""
+
+    text: str
+    kind: str
+    view_id: str
+    pred: np.ndarray
+    gt: np.ndarray
+    probability_max: float
+
+    @property
+    def iou(self) -> float | None:
+        union = int((self.pred | self.gt).sum())
+        return None if union == 0 else int((self.pred & self.gt).sum()) / union
+
+
+def example_texts(synth) -> list[tuple[str, str]]:
+    """``(text, kind)``: two short queries (a repeated category first, where the scene has one) and
+    two long ones (held-out paraphrases of other objects), all of which the scene can answer."""
+    cats: dict[str, int] = {}
+    for o in synth.objects:
+        cats[o.category] = cats.get(o.category, 0) + 1
+    short = sorted(cats, key=lambda c: (-cats[c], c))[:2]
+    out = [(c, "short") for c in short]
+    others = [o for o in synth.objects if o.category not in short] or list(synth.objects)
+    for o in others[:2]:
+        texts = list(o.paraphrases) or list(o.descriptions)
+        if texts:
+            out.append((max(texts, key=len), "long"))
+    return out
+
+
+def answer_examples(predictor, synth, texts: list[tuple[str, str]], view_ids: list[str]) -> list[ExampleQuery]:
+    """Each text on each view, with its ground truth from the SynthRef instance maps."""
+    by_text: dict[str, tuple[int, ...]] = {}
+    for o in synth.objects:
+        for t in (o.category, *o.descriptions, *o.paraphrases):
+            ids = by_text.setdefault(t, ())
+            if o.id not in ids and (t == o.category or not ids):
+                by_text[t] = ids + (o.id,)
+    out = []
+    for vid in view_ids:
+        probs = predictor.predict(synth.scene.view(vid).camera, [t for t, _ in texts])
+        inst = synth.instance_map(vid)
+        for (text, kind), p in zip(texts, probs):
+            gt = np.isin(inst, by_text.get(text, ()))
+            out.append(ExampleQuery(text, kind, vid, p >= 0.5, gt, float(p.max())))
+    return out
+
+
+def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress | None = None) -> DemoResult:
+    """Run the six steps of the module docstring into ``out`` (local path or storage URI).
+
+    Returns a :class:`DemoResult`; the report's location is ``result.report_html``.
+    """
+    from trackref3d.cli_eval import EvalOptions, plan_eval, run_eval
+    from trackref3d.dataset import read_dataset, write_dataset
+    from trackref3d.demo_report import write_demo_report
+    from trackref3d.field import TrainConfig, load_predictor, train_field
+    from trackref3d.labeling import label_scene
+    from trackref3d.synth import SceneParams, load_synthref, make_scene
+
+    if config.profile not in ("clean", "paper-like", "hard"):
+        raise ConfigError("--profile", f"unknown noise profile {config.profile!r} (clean, paper-like, hard)")
+    report: Progress = progress or (lambda stage, done, total: None)
+    out = storage.normalize(out)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    scene_uri = storage.join(out, "scene")
+    params = SceneParams(seed=config.seed, objects=config.objects, views=config.views, width=config.width, height=config.height)
+    make_scene(scene_uri, params, overwrite=True, progress=lambda d, n: report("scene", d, n))
+    synth = load_synthref(scene_uri)
+    timings["scene"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    spec = f"simulated:{scene_uri}?profile={config.profile}&seed={config.seed}"
+    result = label_scene(synth.scene, detector=spec, segmenter=f"simulated:{scene_uri}", device=config.device,
+                         progress=report)  # fmt: skip
+    dataset_uri = write_dataset(result.to_dataset("demo"), storage.join(out, "datasets"), overwrite=True)
+    dataset = read_dataset(dataset_uri)
+    timings["label"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    field_uri = storage.join(out, "field", "field.pt")
+    overrides = {} if config.epochs is None else {"epochs": config.epochs}
+    train_config = TrainConfig(seed=config.seed, **overrides)
+    if storage.exists(field_uri):
+        storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
+    train_field(dataset_uri, field_uri, train_config, scene_uri=scene_uri, device=config.device,
+                progress=lambda stage, d, n, _rec: report(stage, d, n))  # fmt: skip
+    timings["train"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    predictor = load_predictor(field_uri, scene_uri=scene_uri, device=config.device)
+    test_views = list(synth.split.get("test", ()))
+    if not test_views:
+        raise ConfigError(scene_uri, "the scene has no test views to query and evaluate")
+    shown = test_views[:: max(1, len(test_views) // 2)][:2]
+    report("queries", 0, len(shown))
+    examples = answer_examples(predictor, synth, example_texts(synth), shown)
+    report("queries", len(shown), len(shown))
+    timings["queries"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    eval_uri = storage.join(out, "eval")
+    opts = EvalOptions(out=eval_uri, overwrite=True, views=test_views)
+    ev, _ = run_eval(predictor, plan_eval(opts, synth.scene, synth), opts, synth=synth,
+                     progress=lambda d, n: report("eval", d, n))  # fmt: skip
+    timings["eval"] = time.perf_counter() - t
+    miou = {"all": ev.miou(), **{g: ev.miou(g) for g in ev.groups}}
+
+    t = time.perf_counter()
+    timings["total"] = time.perf_counter() - t0
+    html, md = write_demo_report(
+        out, synth=synth, dataset=dataset, examples=examples, evaluation=ev, config=config, train_config=train_config,
+        timings=timings, links={"scene": scene_uri, "dataset": dataset_uri, "field": field_uri, "eval": eval_uri},
+    )  # fmt: skip
+    timings["report"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    return DemoResult(out, scene_uri, dataset_uri, field_uri, eval_uri, html, md, miou, timings)
