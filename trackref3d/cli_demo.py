@@ -54,7 +54,7 @@ def demo_command(
 
         def progress(stage: str, done: int, total: int) -> None:
             if stage != last["stage"] and not err.is_terminal:  # a line per stage in logs, bars on a terminal
-                err.print(f"[demo] {STAGE_LABELS.get(stage, stage)} ...", highlight=False)
+                err.print(f"demo: {STAGE_LABELS.get(stage, stage)} ...", highlight=False, markup=False)
             last["stage"] = stage
             report(stage, done, total)
 

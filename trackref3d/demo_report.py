@@ -29,7 +29,7 @@ def keyframe_thumbnail(dataset, track, image: np.ndarray, size: int = THUMB_PX) 
     """A ``(size, size, 3)`` crop of the keyframe around the track's mask (the mask outlined)."""
     import cv2
 
-    from trackref3d.dataset import mask_array
+    from trackref3d.dataset.store import mask_array
 
     rows = [m for m in dataset.masks if m.view_id == track.keyframe_view and m.track_id == track.track_id]
     if not rows:
