@@ -140,7 +140,7 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 
-    scene_uri = storage.join(out, "scene")
+    scene_uri = storage.join(out, "scenes", f"synthref-s{config.seed}")  # the folder name is the scene id
     params = SceneParams(seed=config.seed, objects=config.objects, views=config.views, width=config.width, height=config.height)
     make_scene(scene_uri, params, overwrite=True, progress=lambda d, n: report("scene", d, n))
     synth = load_synthref(scene_uri)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
+import textwrap
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -119,7 +120,9 @@ def write_demo_report(
     figures = []
     for i, q in enumerate(examples):
         iou = q.iou
-        caption = [q.text[:60], f"[{q.kind}] view {q.view_id}  IoU {'-' if iou is None else f'{iou:.3f}'}"]
+        width_chars = max(8, synth.scene.view(q.view_id).camera.width * QUERY_SCALE // 6)  # PIL's bitmap font: 6 px a character
+        caption = textwrap.wrap(q.text, width_chars)[:3] or [""]
+        caption.append(f"[{q.kind}] view {q.view_id}  IoU {'-' if iou is None else f'{iou:.3f}'}")
         name = f"queries/query_{i:02d}.png"
         images[name] = overlay_tile(frame(q.view_id), q.pred, q.gt, caption, scale=QUERY_SCALE)
         figures.append((name, q, iou))
@@ -143,7 +146,7 @@ def write_demo_report(
         "Groups: `category` = short category names (ground truth: every instance), `description` = the scene's "
         "ground-truth descriptions, `paraphrase` = held-out phrasings no training text uses.", "",
         "## Example queries", "", legend, "",
-        *(f"![{html.escape(q.text)}]({name})" for name, q, _ in figures), "",
+        *(f"![{q.text.replace('[', '(').replace(']', ')')}]({name})" for name, q, _ in figures), "",
         "## Tracks (least certain first)", "", _md_table(track_header, track_rows_md), "",
         "## Scene objects (ground truth)", "", _md_table(["id", "name", "category"], objects), "",
         "## Timings", "", _md_table(["stage", "time"], run_rows), "",
