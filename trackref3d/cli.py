@@ -23,6 +23,7 @@ from rich.table import Table
 
 from trackref3d import __version__
 from trackref3d.cli_dataset import dataset_app
+from trackref3d.cli_field import register as register_field_commands
 from trackref3d.errors import TrackRef3DError
 
 app = typer.Typer(
@@ -37,6 +38,7 @@ app.add_typer(scene_app, name="scene")
 synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact ground truth.", no_args_is_help=True)
 app.add_typer(synth_app, name="synth")
 app.add_typer(dataset_app, name="dataset")
+register_field_commands(app)
 
 _state = {"debug": False}
 out = Console(soft_wrap=True)

@@ -1,0 +1,156 @@
+"""Training the referring field on the tiny scene: training texts and their targets, exact
+resume from a checkpoint, and a trained field that segments the object a query names."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from field_fixtures import TEST_VIEWS, make_tiny_dataset, make_tiny_scene
+
+from trackref3d.dataset import read_dataset
+from trackref3d.errors import ConfigError, FormatError
+from trackref3d.field import FieldPredictor, TrainConfig, Trainer, load_checkpoint, load_predictor, train_field, training_texts
+from trackref3d.field.losses import positive_pairs
+from trackref3d.perception import load_text_encoder
+from trackref3d.scene import load_scene
+
+from perception_models import build_bert
+
+FAST = dict(texts_per_step=6, width=32, hidden=32, attn_dim=16, mlp_lr=3e-3, feature_lr=1e-2)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("field")
+    scene_uri = make_tiny_scene(root / "scene")
+    ds_uri, maps = make_tiny_dataset(scene_uri, root / "datasets")
+    bert = build_bert(tmp_path_factory.getbasetemp() / "models" / "bert")
+    return {"root": root, "scene": scene_uri, "dataset": ds_uri, "maps": maps, "bert": f"bert:{bert}",
+            "encoder": load_text_encoder(f"bert:{bert}")}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trained(tiny):
+    cfg = TrainConfig(epochs=30, text_encoder=tiny["bert"], **FAST)
+    out = str(tiny["root"] / "field.pt")
+    trainer = train_field(tiny["dataset"], out, cfg, encoder=tiny["encoder"])
+    return trainer, out
+
+
+def _targets(data, view_id: str) -> dict[str, np.ndarray]:
+    v = next(v for v in data.views if v.view_id == view_id)
+    tg = v.targets(torch.arange(len(v.text_ids))).bool().numpy()
+    return {data.texts[int(t)]: tg[i] for i, t in enumerate(v.text_ids)}
+
+
+def test_training_texts_targets_and_positives(tiny):
+    ds = read_dataset(tiny["dataset"])
+    views = [v.view_id for v in ds.views if v.view_id not in TEST_VIEWS]
+    hts = training_texts(ds, views, "hts")
+    assert {"mug", "cup", "ball", "sphere", "the red mug", "the green ball"} <= set(hts.texts)
+    inst = tiny["maps"]["0000"].reshape(-1)
+    tg = _targets(hts, "0000")
+    # A text two tracks share targets the union of their masks; a track's own text only its mask.
+    assert np.array_equal(tg["mug"], (inst == 1) | (inst == 2))
+    assert np.array_equal(tg["cup"], (inst == 1) | (inst == 2))
+    assert np.array_equal(tg["the red mug"], inst == 1)
+    assert np.array_equal(tg["the ball on the right"], inst == 3)
+
+    def pos(data, a: str, b: str) -> bool:
+        i, j = data.texts.index(a), data.texts.index(b)
+        return bool(positive_pairs(data.incidence[[i, j]])[0, 1])
+
+    # hts: positives are the track's label, aliases and descriptions; other identities are negatives.
+    assert pos(hts, "the red mug", "mug") and pos(hts, "the red mug", "cup") and pos(hts, "the red mug", "the left mug")
+    assert pos(hts, "mug", "the blue mug")  # "mug" belongs to both mug tracks
+    assert not pos(hts, "the red mug", "the blue mug") and not pos(hts, "the red mug", "ball")
+    assert not pos(hts, "sphere", "cup")
+    # descriptions-only: descriptions only, positives are texts of the same category.
+    desc = training_texts(ds, views, "descriptions-only")
+    assert set(desc.texts) == {d for t in ds.tracks for d in t.descriptions}
+    assert pos(desc, "the red mug", "the blue mug") and pos(desc, "the left mug", "the mug in the middle")
+    assert not pos(desc, "the red mug", "the green ball")
+    with pytest.raises(ConfigError, match="objective"):
+        training_texts(ds, views, "clip")
+
+
+def test_train_views_skip_test_views(tiny):
+    ds = read_dataset(tiny["dataset"])
+    trainer = Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], **FAST), encoder=tiny["encoder"])
+    assert "0007" not in trainer.view_ids and len(trainer.view_ids) == 7
+    assert trainer.steps_per_epoch == sum(-(-len(v.text_ids) // 6) for v in trainer.data.views)
+    with pytest.raises(ConfigError, match="0099"):
+        Trainer(ds, load_scene(tiny["scene"]), TrainConfig(**FAST), views=["0099"], encoder=tiny["encoder"])
+    with pytest.raises(ConfigError, match="mlp_lr"):
+        TrainConfig(mlp_lr=0)
+
+
+def test_resume_gives_identical_weights(tiny, tmp_path):
+    ds, scene = read_dataset(tiny["dataset"]), load_scene(tiny["scene"])
+    cfg = TrainConfig(epochs=2, pixels_per_step=500, text_encoder=tiny["bert"], **FAST)
+    straight = Trainer(ds, scene, cfg, encoder=tiny["encoder"])
+    n = straight.steps_per_epoch + 3  # crosses an epoch boundary after the restart
+    straight.run(n)
+    first = Trainer(ds, scene, cfg, encoder=tiny["encoder"])
+    first.run(n // 2)
+    first.save(str(tmp_path / "half.pt"))
+    second = Trainer(ds, scene, cfg, encoder=tiny["encoder"])
+    second.load_state_dict(load_checkpoint(str(tmp_path / "half.pt")))
+    assert second.step == n // 2
+    second.run(n - n // 2)
+    a, b = straight.model.state_dict(), second.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    sa, sb = straight.optimizer.state_dict()["state"], second.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert [r["loss"] for r in straight.history] == [r["loss"] for r in second.history]
+    other = Trainer(ds, scene, TrainConfig(epochs=2, text_encoder=tiny["bert"], **{**FAST, "mlp_lr": 1e-4}),
+                    encoder=tiny["encoder"])  # fmt: skip
+    with pytest.raises(ConfigError, match="mlp_lr"):
+        other.load_state_dict(load_checkpoint(str(tmp_path / "half.pt")))
+
+
+def test_checkpoint_records_provenance(tiny, trained):
+    trainer, out = trained
+    state = load_checkpoint(out)
+    ds = read_dataset(tiny["dataset"])
+    assert state["scene"]["content_hash"] == ds.scene_hash and state["scene"]["num_gaussians"] == trainer.model.num_gaussians
+    assert state["dataset"]["uri"] == tiny["dataset"] and len(state["dataset"]["content_hash"]) == 64
+    assert state["text_encoder"]["spec"].startswith(tiny["bert"]) and state["step"] == trainer.total_steps
+    assert state["config"]["objective"] == "hts" and set(state["views"]) == set(trainer.view_ids)
+    (tiny["root"] / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(FormatError, match="junk.pt"):
+        load_checkpoint(str(tiny["root"] / "junk.pt"))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_trained_field_segments_the_named_object(tiny, trained):
+    _, out = trained
+    predictor = load_predictor(out, encoder=tiny["encoder"])
+    assert isinstance(predictor, FieldPredictor)
+    camera = predictor.scene.view("0007").camera  # held out
+    inst = tiny["maps"]["0007"]
+    texts = ["the green ball", "the red mug", "the blue mug", "mug"]
+    probs = predictor.predict(camera, texts)
+    assert probs.shape == (4, camera.height, camera.width) and probs.dtype == np.float32
+    assert 0.0 <= probs.min() and probs.max() <= 1.0
+    masks = probs >= 0.5
+    truth = {"the green ball": inst == 3, "the red mug": inst == 1, "the blue mug": inst == 2, "mug": np.isin(inst, [1, 2])}
+    for text, mask in zip(texts, masks):
+        own = _iou(mask, truth[text])
+        assert own >= 0.5, (text, own)
+        for other, t in truth.items():
+            if not (t & truth[text]).any():
+                assert _iou(mask, t) < own, (text, other)
+    # Many views in one call; the per-Gaussian selection of the ball holds most of the ball's Gaussians.
+    both = predictor.predict_many([camera, predictor.scene.view("0003").camera], ["the green ball"])
+    assert both.shape == (2, 1, camera.height, camera.width)
+    chosen = predictor.select("the green ball").cpu().numpy()
+    ball = np.zeros(len(chosen), bool)
+    ball[-150:] = True  # the ball's Gaussians come last in the tiny cloud
+    precision, recall = (chosen & ball).sum() / max(1, chosen.sum()), (chosen & ball).sum() / ball.sum()
+    assert precision > 0.6 and recall > 0.8, (precision, recall)  # chance precision: 150 / 1026

@@ -1,0 +1,211 @@
+"""``trackref3d train``, ``query`` and ``select``: the referring field (registered by :mod:`trackref3d.cli`)."""
+
+from __future__ import annotations
+
+import contextlib
+import posixpath
+import time
+from collections.abc import Iterator
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from trackref3d.errors import ConfigError, FormatError, StorageError
+
+err = Console(stderr=True, soft_wrap=True)
+
+
+@contextlib.contextmanager
+def _training_progress() -> Iterator:
+    """``progress(stage, done, total, record)``: a bar with the loss terms on a terminal, one line per
+    epoch otherwise."""
+    if not err.is_terminal:
+        state = {"last": 0.0}
+
+        def report(stage, done, total, rec):
+            if stage == "train" and (done == total or time.perf_counter() - state["last"] > 30):
+                state["last"] = time.perf_counter()
+                err.print(f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
+                          highlight=False)  # fmt: skip
+
+        yield report
+        return
+    columns = (TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
+    with Progress(*columns, console=err, transient=True) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage, done, total, rec):
+            if stage not in tasks:
+                label = "contribution lists" if stage == "contributions" else "training"
+                tasks[stage] = bar.add_task(label, total=total, losses="")
+            losses = f"loss {rec['loss']:.4f} bce {rec['seg']:.4f} con {rec['con']:.4f}" if rec else ""
+            bar.update(tasks[stage], completed=done, total=total, losses=losses)
+
+        yield report
+
+
+def train(
+    dataset: Annotated[str, typer.Option("--dataset", help="A published consensus dataset scene (<root>/<dataset>/<scene>).")],
+    out_uri: Annotated[str, typer.Option("--out", help="Checkpoint to write (e.g. field.pt; local or s3://).")],
+    scene: Annotated[Optional[str], typer.Option("--scene", help="The scene (default: where the dataset says it is).")] = None,
+    objective: Annotated[
+        str, typer.Option("--objective", help="hts or descriptions-only (the ReferSplat-style baseline).")
+    ] = "hts",
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Passes over the (view, text) pairs.")] = None,
+    texts_per_step: Annotated[Optional[int], typer.Option("--texts-per-step", min=1, help="Texts of one view per step.")] = None,
+    mlp_lr: Annotated[Optional[float], typer.Option("--mlp-lr", help="Learning rate of the MLPs and attention.")] = None,
+    feature_lr: Annotated[Optional[float], typer.Option("--feature-lr", help="Learning rate of the Gaussian features.")] = None,
+    pixels: Annotated[
+        Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
+    ] = None,
+    no_aliases: Annotated[
+        bool, typer.Option("--no-aliases", help="Leave the tracks' aliases out of the training texts.")
+    ] = False,
+    text_encoder: Annotated[
+        Optional[str], typer.Option("--text-encoder", help="Frozen text encoder spec (default minilm).")
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seeds initialisation, data order and pixel sampling.")] = 0,
+    views: Annotated[
+        Optional[str], typer.Option("--views", help="Comma-separated training views (default: non-test views).")
+    ] = None,
+    cache: Annotated[
+        Optional[str], typer.Option("--cache", help="Folder to keep per-view contribution lists across runs.")
+    ] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the checkpoint at --out (same settings).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a checkpoint already at --out.")] = False,
+) -> None:
+    """Train a referring field on a consensus dataset (HTS by default) and write its checkpoint."""
+    from trackref3d import storage
+    from trackref3d.field import TrainConfig, train_field
+
+    if storage.exists(out_uri) and not (resume or overwrite):
+        raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
+    options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
+               "feature_lr": feature_lr, "pixels_per_step": pixels, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
+    config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, aliases=not no_aliases)
+    chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
+    t0 = time.perf_counter()
+    with _training_progress() as report:
+        trainer = train_field(dataset, out_uri, config, scene_uri=scene, views=chosen, device=device, cache_uri=cache,
+                              resume=resume and storage.exists(out_uri), progress=report)  # fmt: skip
+    last = trainer.history[-1] if trainer.history else {}
+    err.print(
+        f"trained {trainer.config.objective} on {len(trainer.view_ids)} views, {len(trainer.data.texts)} texts "
+        f"({trainer.data.num_pairs} pairs/epoch): {trainer.step} steps, final loss {last.get('loss', float('nan')):.4f} "
+        f"in {time.perf_counter() - t0:.1f} s; wrote {escape(out_uri)}",
+        highlight=False,
+    )
+
+
+def _camera(uri: str):
+    from trackref3d import storage
+    from trackref3d.scene.camera import Camera
+
+    obj = storage.read_json(uri)
+    if not isinstance(obj, dict):
+        raise FormatError(uri, "a camera file must hold one JSON object (fx, fy, cx, cy, width, height, world_to_camera)")
+    return Camera.from_dict(obj, where=uri)
+
+
+def _stem(out_uri: str) -> str:
+    if not out_uri.lower().endswith(".png"):
+        raise ConfigError(out_uri, "--out must name a .png file")
+    return out_uri[: -len(".png")]
+
+
+def query(
+    field: Annotated[str, typer.Option("--field", help="A field checkpoint written by `trackref3d train`.")],
+    text: Annotated[list[str], typer.Option("--text", help="A query; repeat for several.")],
+    out_uri: Annotated[
+        str,
+        typer.Option(
+            "--out",
+            help="mask.png: writes mask.png and mask-prob.png (one view, one text), "
+            "else mask-<view>-<k>.png and ...-prob.png, and mask.json listing them.",
+        ),
+    ],  # fmt: skip
+    view: Annotated[Optional[list[str]], typer.Option("--view", help="A view id of the scene; repeat for several.")] = None,
+    camera: Annotated[Optional[list[str]], typer.Option("--camera", help="A camera JSON (Camera.to_dict); repeatable.")] = None,
+    scene: Annotated[
+        Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
+    ] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+) -> None:
+    """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
+    import numpy as np
+
+    from trackref3d import storage
+    from trackref3d.field import load_predictor
+
+    texts = [t for t in text]
+    if not texts or any(not t.strip() for t in texts):
+        raise ConfigError("--text", "give at least one non-empty query")
+    if not view and not camera:
+        raise ConfigError("query", "pass --view ID or --camera camera.json (repeatable)")
+    stem = _stem(out_uri)
+    files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
+    predictor = load_predictor(field, scene_uri=scene, device=device)
+    known = {v.view_id: v for v in predictor.scene.views}
+    cameras = []
+    for vid in view or []:
+        if vid not in known:
+            ids = sorted(known)
+            raise ConfigError(f"--view {vid}", f"the scene {predictor.scene.scene_id!r} has no such view "
+                              f"({len(ids)} views: {', '.join(ids[:3])} ... {ids[-1]})")  # fmt: skip
+        cameras.append((vid, known[vid].camera))
+    cameras += files
+    single = len(cameras) == 1 and len(texts) == 1
+    listing = []
+    for name, cam in cameras:
+        probs = predictor.predict(cam, texts)
+        for k, (t, p) in enumerate(zip(texts, probs)):
+            base = stem if single else f"{stem}-{name}-{k}"
+            mask = p >= 0.5
+            storage.write_image(f"{base}.png", mask)
+            storage.write_image(f"{base}-prob.png", np.round(p * 255).astype(np.uint8))
+            listing.append({"view": name, "text": t, "mask": f"{base}.png", "probability": f"{base}-prob.png",
+                            "pixels": int(mask.sum()), "max_probability": float(p.max())})  # fmt: skip
+            err.print(f"{escape(name)} {escape(t)!r}: {int(mask.sum())} px -> {escape(base)}.png", highlight=False)
+    if not single:
+        storage.write_json(f"{stem}.json", listing)
+
+
+def select(
+    field: Annotated[str, typer.Option("--field", help="A field checkpoint written by `trackref3d train`.")],
+    text: Annotated[str, typer.Option("--text", help="The query.")],
+    out_uri: Annotated[str, typer.Option("--out", help="The 3DGS .ply to write (the selected Gaussians).")],
+    threshold: Annotated[float, typer.Option("--threshold", help="Select Gaussians with sigmoid(r_g) >= this.")] = 0.5,
+    scene: Annotated[
+        Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
+    ] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+) -> None:
+    """Export the Gaussians a query selects (sigmoid of their response >= --threshold, among those
+    the training views reached) as a standard 3DGS .ply."""
+    from trackref3d.field import load_predictor
+    from trackref3d.scene.ply import write_ply
+
+    if not text.strip():
+        raise ConfigError("--text", "the query is empty")
+    if not out_uri.lower().endswith(".ply"):
+        raise ConfigError(out_uri, "--out must name a .ply file")
+    predictor = load_predictor(field, scene_uri=scene, device=device)
+    chosen = predictor.select(text, threshold=threshold)
+    n = int(chosen.sum())
+    if n == 0:
+        raise ConfigError(f"--text {text!r}", f"selects no Gaussians at threshold {threshold} (nothing written)")
+    cloud = predictor.scene.gaussians.subset(chosen.cpu())
+    write_ply(out_uri, cloud)
+    err.print(f"{text!r} selects {n:,} of {len(chosen):,} Gaussians; wrote {escape(out_uri)}", highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``train``, ``query`` and ``select`` to the ``trackref3d`` app."""
+    app.command("train")(train)
+    app.command("query")(query)
+    app.command("select")(select)

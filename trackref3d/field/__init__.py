@@ -1,0 +1,38 @@
+"""The referring field (METHOD.md Stage 3): a learned feature per frozen Gaussian, small MLPs and
+one cross-attention block, trained with the Hybrid Training Strategy; queries render masks for
+any camera and select Gaussians in 3D.
+
+- :class:`ReferringField` (:mod:`.model`), the losses (:mod:`.losses`), the training texts
+  (:mod:`.texts`), :class:`TrainConfig`, :class:`Trainer` and :func:`train_field`,
+  checkpoints (:mod:`.checkpoint`), :class:`FieldPredictor` and :func:`load_predictor`.
+"""
+
+from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
+from trackref3d.field.config import TrainConfig
+from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
+from trackref3d.field.model import ReferringField
+from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
+from trackref3d.field.texts import OBJECTIVES, TrainingTexts, mask_texts, training_texts
+from trackref3d.field.trainer import Trainer, train_field, train_view_ids
+
+__all__ = [
+    "OBJECTIVES",
+    "FieldPredictor",
+    "ReferringField",
+    "TrainConfig",
+    "Trainer",
+    "TrainingTexts",
+    "contrastive_loss",
+    "load_checkpoint",
+    "load_field",
+    "load_predictor",
+    "mask_texts",
+    "positive_pairs",
+    "save_checkpoint",
+    "segmentation_loss",
+    "select_top",
+    "top_ratio",
+    "train_field",
+    "train_view_ids",
+    "training_texts",
+]

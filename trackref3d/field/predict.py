@@ -1,0 +1,198 @@
+"""Queries of a trained field: rendered masks for any camera, and the Gaussians a text selects.
+
+- :func:`load_field` rebuilds the :class:`ReferringField` from a checkpoint and its scene.
+- :class:`FieldPredictor`: ``predict_logits(camera, texts) -> (T, H, W)`` logits,
+  ``predict(camera, texts) -> (T, H, W)`` probabilities (``>= 0.5`` is the mask), per-Gaussian
+  ``responses(texts)`` and ``select(text)``.
+- :func:`load_predictor` is the entry point for evaluation.
+
+Rendering has no background term, so a pixel no Gaussian covers has logit 0 (probability 0.5):
+:meth:`FieldPredictor.predict` gives probability 0 where the scene's accumulated opacity is below
+``min_alpha`` (0.5: the pixel shows mostly background, which is no object).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from trackref3d.errors import ConfigError
+from trackref3d.field.checkpoint import check_scene, load_checkpoint
+from trackref3d.field.model import ReferringField
+from trackref3d.field.views import ViewCache
+from trackref3d.perception.base import select_device
+from trackref3d.scene.camera import Camera
+from trackref3d.scene.scene import Scene
+
+#: Texts per forward pass (bounds memory: Gaussians x texts x words).
+TEXT_CHUNK = 16
+#: Bytes of per-Gaussian responses kept per predictor (responses do not depend on the camera).
+RESPONSE_CACHE_BYTES = 2**27
+
+
+def build_field(state: dict, gaussians, device: torch.device, where: str) -> ReferringField:
+    """The checkpoint's field over ``gaussians`` (checked against the recorded cloud)."""
+    check_scene(state, gaussians, where)
+    spec = state["model"]
+    model = ReferringField(gaussians.means.to(device), spec["text_dim"], feature_dim=spec["feature_dim"],
+                           width=spec["width"], hidden=spec["hidden"], attn_dim=spec["attn_dim"])  # fmt: skip
+    model.load_state_dict({k: v.to(device) for k, v in state["state"].items()})
+    return model.eval()
+
+
+class FieldPredictor:
+    """A trained field ready for queries.
+
+    Args:
+        model: the field (on ``device``).
+        encoder: the frozen text encoder it was trained with.
+        scene: the scene whose Gaussians it lives on.
+        state: the checkpoint dictionary (``seen``, training metadata); optional.
+        device: where the field runs.
+        cache_uri: optional folder for contribution lists of the cameras queried.
+    """
+
+    def __init__(self, model: ReferringField, encoder, scene: Scene, *, state: dict | None = None,
+                 device: torch.device | str = "cpu", cache_uri: str | None = None) -> None:  # fmt: skip
+        self.model, self.encoder, self.scene = model, encoder, scene
+        self.state = state or {}
+        self.device = torch.device(device)
+        self.views = ViewCache(scene.gaussians.to(self.device), cache_uri)
+        self._words: dict[str, tuple[Tensor, Tensor]] = {}
+        self._responses: dict[str, Tensor] = {}
+        self._cache_limit = max(TEXT_CHUNK, RESPONSE_CACHE_BYTES // (4 * model.num_gaussians))
+
+    def _texts(self, texts: Sequence[str]):
+        if isinstance(texts, str):
+            raise TypeError("texts must be a sequence of strings, not one string")
+        texts = [str(t) for t in texts]
+        empty = [i for i, t in enumerate(texts) if not t.strip()]
+        if empty:
+            raise ConfigError("texts", f"query {empty[0]} is empty")
+        todo = [t for t in dict.fromkeys(texts) if t not in self._words]
+        if todo:
+            with torch.no_grad():
+                feats, mask = self.encoder.encode_words(todo)
+            for i, t in enumerate(todo):
+                m = mask[i].bool()
+                last = int(torch.nonzero(m).max()) + 1
+                self._words[t] = (feats[i, :last].float().to(self.device), m[:last].to(self.device))
+        longest = max(len(self._words[t][1]) for t in texts)
+        words = torch.zeros(len(texts), longest, self.model.text_dim, device=self.device)
+        mask = torch.zeros(len(texts), longest, dtype=torch.bool, device=self.device)
+        for i, t in enumerate(texts):
+            f, m = self._words[t]
+            words[i, : len(m)], mask[i, : len(m)] = f * m[:, None], m
+        return self.model.encode_texts(words, mask)
+
+    @torch.no_grad()
+    def responses(self, texts: Sequence[str], index: Tensor | None = None) -> Tensor:
+        """(n, T) per-Gaussian responses ``r`` (logits) of the Gaussians ``index`` (default all).
+
+        Responses do not depend on the camera: they are computed once per text over every
+        Gaussian and kept (up to about RESPONSE_CACHE_BYTES), so many views cost one pass per text.
+        """
+        texts = list(texts)
+        if isinstance(texts, str) or any(not isinstance(t, str) for t in texts):
+            raise TypeError("texts must be a sequence of strings")
+        todo = [t for t in dict.fromkeys(texts) if t not in self._responses]
+        fresh: dict[str, Tensor] = {}
+        for start in range(0, len(todo), TEXT_CHUNK):
+            chunk = todo[start : start + TEXT_CHUNK]
+            r = self.model.responses(self._texts(chunk)).r
+            fresh.update({t: r[:, i] for i, t in enumerate(chunk)})
+        for t, r in fresh.items():
+            if len(self._responses) >= self._cache_limit:
+                self._responses.pop(next(iter(self._responses)))
+            self._responses[t] = r
+        if not texts:
+            return torch.zeros(self.model.num_gaussians if index is None else len(index), 0, device=self.device)
+        r = torch.stack([fresh[t] if t in fresh else self._responses[t] for t in texts], dim=1)
+        return r if index is None else r[index]
+
+    @torch.no_grad()
+    def predict_logits(self, camera: Camera, texts: Sequence[str]) -> Tensor:
+        """(T, H, W) float32 rendered logits of ``texts`` in ``camera``."""
+        if isinstance(texts, str):
+            raise TypeError("texts must be a sequence of strings, not one string")
+        texts = list(texts)
+        view = self.views.get(camera)
+        if not texts:
+            return torch.zeros(0, camera.height, camera.width, device=self.device)
+        r = self.responses(texts, view.visible)
+        return view.render(r).reshape(len(texts), camera.height, camera.width)
+
+    def predict(self, camera: Camera, texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
+        """(T, H, W) float32 probabilities in [0, 1]; the mask is ``>= 0.5``.
+
+        ``sigmoid`` of the rendered logits, and 0 where the scene's accumulated opacity is below
+        ``min_alpha`` (pixels that show mostly background; their logit would be 0 for any text).
+        """
+        prob = torch.sigmoid(self.predict_logits(camera, texts))
+        if min_alpha > 0:
+            covered = (1.0 - self.views.get(camera).local.transmittance) >= min_alpha
+            prob = prob * covered.reshape(1, camera.height, camera.width).to(prob.dtype)
+        return prob.cpu().numpy().astype(np.float32)
+
+    def predict_many(self, cameras: Sequence[Camera], texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
+        """(V, T, H, W) probabilities for every camera (all of one size) and text."""
+        return np.stack([self.predict(c, texts, min_alpha=min_alpha) for c in cameras])
+
+    @property
+    def seen(self) -> Tensor:
+        """(N,) bool: Gaussians some training view reached (all True when the checkpoint does not say)."""
+        seen = self.state.get("seen")
+        if seen is None:
+            return torch.ones(self.model.num_gaussians, dtype=torch.bool, device=self.device)
+        return seen.to(self.device).bool()
+
+    def select(self, text: str, threshold: float = 0.5) -> Tensor:
+        """(N,) bool: the Gaussians ``text`` selects: ``sigmoid(r_g) >= threshold`` among the Gaussians
+        some training view reached (the others never received a gradient)."""
+        if not 0 < threshold < 1:
+            raise ConfigError("threshold", f"must be in (0, 1), got {threshold}")
+        r = self.responses([text])[:, 0]
+        return (torch.sigmoid(r) >= threshold) & self.seen
+
+
+def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None = None,
+               device: str | None = None) -> tuple[ReferringField, dict, Scene]:  # fmt: skip
+    """``(field, checkpoint state, scene)``; the scene is loaded from ``scene_uri`` or the checkpoint's record."""
+    from trackref3d.scene.scene import load_scene
+
+    state = load_checkpoint(field_uri)
+    if scene is None:
+        uri = scene_uri or state["scene"].get("uri")
+        if not uri:
+            raise ConfigError(field_uri, "the checkpoint does not record its scene: pass the scene URI")
+        scene = load_scene(uri)
+    if scene.gaussians is None:
+        raise ConfigError(scene.uri, "the scene has no 3DGS model: the field lives on its Gaussians")
+    dev, _ = select_device(device, where="device")
+    return build_field(state, scene.gaussians, dev, field_uri), state, scene
+
+
+def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, *,
+                   encoder=None, cache_uri: str | None = None) -> FieldPredictor:  # fmt: skip
+    """A :class:`FieldPredictor` for a checkpoint (any storage URI).
+
+    Args:
+        field_uri: the checkpoint written by training.
+        scene_uri: the scene (default: where the checkpoint says it was trained).
+        device: ``cpu``, ``cuda``, ... (default: CUDA when available).
+        encoder: an already built text encoder (default: rebuilt from the checkpoint's spec).
+        cache_uri: optional folder for the queried cameras' contribution lists.
+    """
+    from trackref3d.perception.registry import load_text_encoder
+
+    model, state, scene = load_field(field_uri, scene_uri=scene_uri, device=device)
+    dev = model.features.device
+    if encoder is None:
+        encoder = load_text_encoder(state["text_encoder"]["spec"], device=str(dev))
+    dim = int(getattr(encoder, "dim", model.text_dim))
+    if dim != model.text_dim:
+        raise ConfigError(field_uri, f"the text encoder gives {dim}-d words, the field was trained on {model.text_dim}-d")
+    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri)

@@ -1,0 +1,192 @@
+"""What the field trains on: every training text, its identities, and per view which texts
+target which masks (METHOD.md Stage 3, "every text of a track, short or long, is a training
+query for that track's mask").
+
+Objectives:
+
+- ``hts`` (Hybrid Training Strategy): the texts of a mask are its canonical label (the mask's
+  own label when the consensus ran without voting), the track's aliases and all its
+  descriptions; the identity of a text is the track (texts of one track are positives of each
+  other).
+- ``descriptions-only`` (the ReferSplat-style baseline): descriptions only; the identity is
+  the track's category (texts of tracks with the same canonical label are positives).
+
+A text that several masks of a view carry (the canonical label ``mug`` of two mugs) targets
+the union of those masks; a text belongs to every identity that carries it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord
+from trackref3d.dataset.store import mask_array
+from trackref3d.errors import ConfigError
+
+OBJECTIVES = ("hts", "descriptions-only")
+
+
+def check_objective(objective: str, where: str = "objective") -> str:
+    if objective not in OBJECTIVES:
+        raise ConfigError(where, f"unknown objective {objective!r} (choose from {', '.join(OBJECTIVES)})")
+    return objective
+
+
+def _clean(texts: Sequence[str | None]) -> list[str]:
+    return list(dict.fromkeys(t.strip() for t in texts if t is not None and t.strip()))
+
+
+def mask_texts(mask: MaskRecord, track: TrackRecord, objective: str, *, aliases: bool = True) -> list[str]:
+    """The training texts of one mask of ``track`` under ``objective`` (stripped, no repeats, in order)."""
+    if objective == "descriptions-only":
+        return _clean(track.descriptions)
+    label = mask.canonical_label if mask.canonical_label is not None else track.canonical_label
+    return _clean([label, *(track.aliases if aliases else ()), *track.descriptions])
+
+
+@dataclass
+class ViewTargets:
+    """The training queries of one view.
+
+    Attributes:
+        view_id: the view.
+        masks: (K, H*W) bool, the view's tracked pseudo masks (flattened, row-major).
+        text_ids: (T_v,) int64 indices into :attr:`TrainingTexts.texts` of the texts queried in this view.
+        membership: (T_v, K) bool, which masks each text targets (its target is their union).
+    """
+
+    view_id: str
+    masks: Tensor
+    text_ids: Tensor
+    membership: Tensor
+
+    def targets(self, rows: Tensor) -> Tensor:
+        """(len(rows), H*W) float targets of the view's text rows ``rows``."""
+        return (self.membership[rows].to(torch.float32) @ self.masks.to(torch.float32)).clamp_max(1.0)
+
+
+@dataclass
+class TrainingTexts:
+    """The training texts of a dataset under one objective.
+
+    Attributes:
+        objective: ``hts`` or ``descriptions-only``.
+        texts: every distinct training text; its index is the text id.
+        identities: identity names (``track:<id>`` for hts, ``category:<label>`` otherwise).
+        incidence: (len(texts), len(identities)) bool: text t belongs to identity k.
+        views: the per-view queries, in the order of the training views.
+    """
+
+    objective: str
+    texts: list[str]
+    identities: list[str]
+    incidence: Tensor
+    views: list[ViewTargets]
+
+    @property
+    def num_pairs(self) -> int:
+        """(view, text) training pairs: what one epoch goes over."""
+        return sum(len(v.text_ids) for v in self.views)
+
+
+def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str = "hts", *,
+                   aliases: bool = True) -> TrainingTexts:  # fmt: skip
+    """The queries of ``ds`` on the training views ``view_ids`` (see the module docstring).
+
+    Masks of untracked detections (track -1) and masks without an RLE are not used. Raises
+    ConfigError when the views hold no usable query.
+    """
+    check_objective(objective)
+    tracks = {t.track_id: t for t in ds.tracks}
+    index: dict[str, int] = {}
+    members: list[set[str]] = []
+    views: list[ViewTargets] = []
+    by_view: dict[str, list[MaskRecord]] = {}
+    for m in ds.masks:
+        by_view.setdefault(m.view_id, []).append(m)
+    for vid in view_ids:
+        masks, text_rows = [], {}
+        for m in by_view.get(vid, []):
+            if m.track_id < 0 or m.rle is None or m.track_id not in tracks:
+                continue
+            track = tracks[m.track_id]
+            texts = mask_texts(m, track, objective, aliases=aliases)
+            if not texts:
+                continue
+            identity = f"track:{track.track_id}" if objective == "hts" else f"category:{track.canonical_label}"
+            k = len(masks)
+            masks.append(mask_array(ds, m).reshape(-1))
+            for t in texts:
+                if t not in index:
+                    index[t] = len(index)
+                    members.append(set())
+                members[index[t]].add(identity)
+                text_rows.setdefault(index[t], set()).add(k)
+        if not masks:
+            continue
+        ids = sorted(text_rows)
+        membership = np.zeros((len(ids), len(masks)), bool)
+        for row, t in enumerate(ids):
+            membership[row, sorted(text_rows[t])] = True
+        views.append(ViewTargets(vid, torch.from_numpy(np.stack(masks)), torch.tensor(ids, dtype=torch.int64),
+                                 torch.from_numpy(membership)))  # fmt: skip
+    if not views:
+        raise ConfigError(
+            f"{ds.name}/{ds.scene_id}", f"no tracked masks with {objective} texts in the {len(view_ids)} training views"
+        )
+    identities = sorted(set().union(*members))
+    col = {name: i for i, name in enumerate(identities)}
+    incidence = torch.zeros(len(index), len(identities), dtype=torch.bool)
+    for t, ids in enumerate(members):
+        incidence[t, [col[i] for i in ids]] = True
+    return TrainingTexts(objective, list(index), identities, incidence, views)
+
+
+@dataclass
+class WordCache:
+    """Frozen word features of a list of texts, computed once.
+
+    Attributes:
+        features: (T, L, D) float32 word features (zero at padding), L the longest text.
+        mask: (T, L) bool, False at padding.
+        lengths: (T,) int64 position of each text's last token plus one.
+    """
+
+    features: Tensor
+    mask: Tensor
+    lengths: Tensor
+
+    def batch(self, ids: Tensor, device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
+        """``(words (B, L_b, D), mask (B, L_b))`` for text ids ``ids``, trimmed to their longest."""
+        ids = ids.to(self.features.device)
+        longest = int(self.lengths[ids].max()) if len(ids) else 1
+        words, mask = self.features[ids, :longest], self.mask[ids, :longest]
+        return (words, mask) if device is None else (words.to(device), mask.to(device))
+
+
+def encode_words(encoder, texts: Sequence[str], *, batch_size: int = 64, device: torch.device | str = "cpu") -> WordCache:
+    """Word features of ``texts`` from a frozen :class:`~trackref3d.perception.base.TextEncoder`."""
+    texts = list(texts)
+    if not texts:
+        raise ValueError("no texts to encode")
+    chunks = []
+    with torch.no_grad():
+        for start in range(0, len(texts), batch_size):
+            feats, mask = encoder.encode_words(texts[start : start + batch_size])
+            chunks.append((feats.detach().float().to(device), mask.detach().bool().to(device)))
+    longest = max(f.shape[1] for f, _ in chunks)
+    dim = chunks[0][0].shape[2]
+    features = torch.zeros(len(texts), longest, dim, device=device)
+    mask = torch.zeros(len(texts), longest, dtype=torch.bool, device=device)
+    row = 0
+    for f, m in chunks:
+        features[row : row + len(f), : f.shape[1]] = f * m[..., None]
+        mask[row : row + len(f), : f.shape[1]] = m
+        row += len(f)
+    positions = torch.arange(1, longest + 1, device=device)
+    return WordCache(features, mask, (mask * positions).max(dim=1).values.to(torch.int64))

@@ -1,0 +1,279 @@
+"""Training a referring field on a consensus dataset: :class:`Trainer` and :func:`train_field`.
+
+One epoch goes over every (training view, text) pair once: each view's texts are shuffled and
+cut into batches of ``texts_per_step``, and the batches of all views are shuffled. A step
+embeds only the Gaussians visible in its view, renders every text's responses through the
+view's cached contributions, and minimises ``BCE + lambda * L_con`` (:mod:`trackref3d.field.losses`).
+
+Determinism: the initialisation is seeded, the order of an epoch is a function of
+``(seed, epoch)`` and the pixels sampled at a step of ``(seed, step)``, so a run resumed from a
+checkpoint continues exactly as if it had not stopped (on CPU; CUDA kernels may differ).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from trackref3d.dataset.records import ConsensusDataset
+from trackref3d.errors import ConfigError
+from trackref3d.field.config import TrainConfig
+from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
+from trackref3d.field.model import ReferringField
+from trackref3d.field.texts import TrainingTexts, encode_words, training_texts
+from trackref3d.field.views import ViewCache
+from trackref3d.perception.base import select_device
+from trackref3d.scene.scene import Scene
+
+#: Keys of ``View.metadata`` that mark a view as held out (SynthRef writes ``synthref_split``).
+SPLIT_KEYS = ("synthref_split", "split")
+Progress = Callable[[str, int, int, dict], None]
+
+
+def train_view_ids(scene: Scene, ds: ConsensusDataset, views: Sequence[str] | None = None) -> list[str]:
+    """The dataset's views to train on: ``views`` if given, else every view of the dataset that
+    the scene does not mark as a test view (``metadata["synthref_split"|"split"] == "test"``)."""
+    known = {v.view_id for v in ds.views}
+    if views is not None:
+        unknown = [v for v in views if v not in known]
+        if unknown:
+            raise ConfigError("views", f"not views of dataset {ds.name}/{ds.scene_id}: {', '.join(map(str, unknown[:5]))}")
+        return list(dict.fromkeys(views))
+    out = []
+    for v in ds.views:
+        try:
+            meta = scene.view(v.view_id).metadata
+        except KeyError:
+            raise ConfigError(scene.uri, f"the scene has no view {v.view_id!r}, which the dataset labels") from None
+        if not any(str(meta.get(k, "")).lower() == "test" for k in SPLIT_KEYS):
+            out.append(v.view_id)
+    return out
+
+
+def encoder_spec(encoder, given: str | None = None) -> str:
+    """A spec string that rebuilds ``encoder`` (``given`` when it was built from one)."""
+    if given is not None:
+        return given
+    cfg = getattr(encoder, "config", lambda: {})() or {}
+    name = cfg.get("name") or getattr(encoder, "name", None)
+    if name is None:
+        raise ConfigError("text_encoder", f"cannot record {type(encoder).__name__} in a checkpoint: it has no name")
+    spec = name if name == "minilm" or not cfg.get("path") else f"{name}:{cfg['path']}"
+    return f"{spec}?max_length={cfg['max_length']}" if cfg.get("max_length") else spec
+
+
+class Trainer:
+    """Trains a :class:`ReferringField` for one scene.
+
+    Args:
+        dataset: the scene's consensus dataset.
+        scene: the scene, with its Gaussians (the dataset's ``scene_hash`` must match it).
+        config: the hyper-parameters.
+        views: training view ids (default: :func:`train_view_ids`).
+        device: ``cpu``, ``cuda``, ... (default: CUDA when available).
+        encoder: a built text encoder (default: built from ``config.text_encoder``).
+        cache_uri: folder for the per-view contribution lists (reused across runs), or None.
+        dataset_version: what the checkpoint records about the dataset (uri, content hash, schema).
+        check_scene: compare the scene's content hash with the dataset's.
+    """
+
+    def __init__(self, dataset: ConsensusDataset, scene: Scene, config: TrainConfig | None = None, *,
+                 views: Sequence[str] | None = None, device: str | None = None, encoder=None,
+                 cache_uri: str | None = None, dataset_version: dict | None = None, check_scene: bool = True) -> None:  # fmt: skip
+        self.config = config = config or TrainConfig()
+        if scene.gaussians is None:
+            raise ConfigError(scene.uri, "the scene has no 3DGS model: a referring field needs its Gaussians")
+        if check_scene and dataset.scene_hash != scene.content_hash():
+            raise ConfigError(scene.uri, f"is not the scene dataset {dataset.name}/{dataset.scene_id} was labelled on "
+                              "(content hashes differ)")  # fmt: skip
+        self.device, _ = select_device(device, where="device")
+        self.dataset, self.scene = dataset, scene
+        self.dataset_version = dict(dataset_version or {"name": dataset.name, "scene_id": dataset.scene_id})
+        self.view_ids = train_view_ids(scene, dataset, views)
+        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases)
+        for v in self.data.views:
+            v.masks, v.membership = v.masks.to(self.device), v.membership.to(self.device)
+        self.encoder = encoder if encoder is not None else _load_encoder(config.text_encoder, self.device)
+        self.encoder_spec = encoder_spec(self.encoder, None if encoder is not None else config.text_encoder)
+        self.words = encode_words(self.encoder, self.data.texts, device=self.device)
+        self.incidence = self.data.incidence.to(self.device)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            model = ReferringField(scene.gaussians.means, int(self.words.features.shape[2]), feature_dim=config.feature_dim,
+                                   width=config.width, hidden=config.hidden, attn_dim=config.attn_dim)  # fmt: skip
+        self.model = model.to(self.device)
+        self.optimizer = torch.optim.Adam([
+            {"params": [self.model.features], "lr": config.feature_lr},
+            {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
+        ])  # fmt: skip
+        self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri)
+        self.cameras = {vid: scene.view(vid).camera for vid in self.view_ids}
+        b = config.texts_per_step
+        self.steps_per_epoch = sum(math.ceil(len(v.text_ids) / b) for v in self.data.views)
+        self.step = 0
+        self.history: list[dict] = []
+        self._epoch_chunks: tuple[int, list] | None = None
+
+    @property
+    def total_steps(self) -> int:
+        return self.config.epochs * self.steps_per_epoch
+
+    @property
+    def epoch(self) -> float:
+        return self.step / self.steps_per_epoch
+
+    # ---- data
+    def prepare(self, progress: Progress | None = None) -> float:
+        """Compute (or read from the cache) every training view's contributions; returns seconds."""
+        t0 = time.perf_counter()
+        views = self.data.views
+        for i, v in enumerate(views):
+            self.cache.get(self.cameras[v.view_id])
+            if progress:
+                progress("contributions", i + 1, len(views), {})
+        return time.perf_counter() - t0
+
+    def seen(self) -> torch.Tensor:
+        """(N,) bool: Gaussians visible in at least one training view (what training reached)."""
+        out = torch.zeros(self.model.num_gaussians, dtype=torch.bool, device=self.device)
+        for v in self.data.views:
+            out[self.cache.get(self.cameras[v.view_id]).visible] = True
+        return out
+
+    def chunks(self, epoch: int) -> list[tuple[int, torch.Tensor]]:
+        """The epoch's steps: (index into the training views, rows of that view's texts)."""
+        if self._epoch_chunks is not None and self._epoch_chunks[0] == epoch:
+            return self._epoch_chunks[1]
+        rng = np.random.default_rng([self.config.seed, epoch])
+        out = []
+        for i, v in enumerate(self.data.views):
+            order = rng.permutation(len(v.text_ids))
+            for s in range(0, len(order), self.config.texts_per_step):
+                out.append((i, torch.from_numpy(order[s : s + self.config.texts_per_step].copy())))
+        out = [out[j] for j in rng.permutation(len(out))]
+        self._epoch_chunks = (epoch, out)
+        return out
+
+    def _pixels(self, num_pixels: int) -> torch.Tensor | None:
+        n = self.config.pixels_per_step
+        if n is None or n >= num_pixels:
+            return None
+        g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step)
+        return torch.randperm(num_pixels, generator=g)[:n].sort().values.to(self.device)
+
+    # ---- training
+    def train_step(self) -> dict:
+        """One optimiser step; returns its loss terms (floats)."""
+        cfg = self.config
+        view_index, rows = self.chunks(self.step // self.steps_per_epoch)[self.step % self.steps_per_epoch]
+        targets_of = self.data.views[view_index]
+        view = self.cache.get(self.cameras[targets_of.view_id])
+        rows = rows.to(self.device)
+        ids = targets_of.text_ids.to(self.device)[rows]
+        texts = self.model.encode_texts(*self.words.batch(ids))
+        resp = self.model.responses(texts, view.visible)
+        pixels = self._pixels(view.local.num_pixels)
+        logits = view.render(resp.r, pixels)
+        target = targets_of.targets(rows)
+        if pixels is not None:
+            target = target[:, pixels]
+        seg = segmentation_loss(logits, target)
+        ratio = top_ratio(self.step, cfg.ratio_start, cfg.ratio_decay, cfg.ratio_every, cfg.ratio_floor)
+        if cfg.lambda_con > 0:
+            fq = self.model.query_features(resp, texts, select_top(resp.r, ratio))
+            con = contrastive_loss(fq, texts.embedding, positive_pairs(self.incidence[ids]), cfg.tau)
+        else:
+            con = seg.new_zeros(())
+        loss = seg + cfg.lambda_con * con
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        loss, seg, con = loss.detach(), seg.detach(), con.detach()
+        self.optimizer.step()
+        self.step += 1
+        record = {"step": self.step, "loss": loss.item(), "seg": seg.item(), "con": con.item(), "ratio": ratio,
+                  "texts": int(len(ids)), "gaussians": int(len(view.visible))}  # fmt: skip
+        self.history.append(record)
+        return record
+
+    def run(self, steps: int | None = None, progress: Progress | None = None) -> list[dict]:
+        """Train ``steps`` more steps (default: to the end of ``config.epochs``); returns their records."""
+        end = self.total_steps if steps is None else self.step + int(steps)
+        end = max(self.step, end)
+        out = []
+        self.model.train()
+        while self.step < end:
+            rec = self.train_step()
+            out.append(rec)
+            if progress:
+                progress("train", self.step, max(end, self.total_steps), rec)
+        return out
+
+    # ---- checkpoints
+    def state_dict(self) -> dict:
+        from trackref3d.field.checkpoint import trainer_state
+
+        return trainer_state(self)
+
+    def load_state_dict(self, state: dict, where: str = "checkpoint") -> None:
+        from trackref3d.field.checkpoint import restore_trainer
+
+        restore_trainer(self, state, where)
+
+    def save(self, uri: str) -> None:
+        from trackref3d.field.checkpoint import save_checkpoint
+
+        save_checkpoint(uri, self.state_dict())
+
+
+def _load_encoder(spec: str, device):
+    from trackref3d.perception.registry import load_text_encoder
+
+    return load_text_encoder(spec, device=str(device))
+
+
+def train_field(dataset_uri: str, out_uri: str | None = None, config: TrainConfig | None = None, *,
+                scene_uri: str | None = None, views: Sequence[str] | None = None, device: str | None = None,
+                encoder=None, cache_uri: str | None = None, resume: bool = False,
+                progress: Progress | None = None) -> Trainer:  # fmt: skip
+    """Read a consensus dataset and its scene from any storage URIs, train, and save to ``out_uri``.
+
+    ``scene_uri`` defaults to the scene the dataset records. With ``resume`` and a checkpoint at
+    ``out_uri``, training continues from it (its configuration wins, except ``epochs`` from
+    ``config`` when given). Saves after every epoch and at the end. Returns the trainer.
+    """
+    from trackref3d import storage
+    from trackref3d.dataset.store import read_dataset, read_manifest
+    from trackref3d.field.checkpoint import load_checkpoint
+    from trackref3d.scene.scene import load_scene
+
+    state = None
+    if resume and out_uri is not None and storage.exists(out_uri):
+        state = load_checkpoint(out_uri)
+        saved = TrainConfig.from_dict(state["config"], where=out_uri)
+        config = TrainConfig.from_dict({**saved.to_dict(), "epochs": config.epochs if config else saved.epochs})
+    dataset_uri = storage.normalize(dataset_uri)
+    ds = read_dataset(dataset_uri)
+    manifest = read_manifest(dataset_uri)
+    version = {"uri": dataset_uri, "name": ds.name, "scene_id": ds.scene_id,
+               "schema_version": manifest["schema_version"], "content_hash": manifest["content_hash"]}  # fmt: skip
+    scene_uri = scene_uri or ds.scene_uri
+    if not scene_uri:
+        raise ConfigError(dataset_uri, "the dataset does not record its scene's location: pass the scene URI")
+    scene = load_scene(scene_uri)
+    trainer = Trainer(ds, scene, config, views=views, device=device, encoder=encoder, cache_uri=cache_uri,
+                      dataset_version=version)  # fmt: skip
+    if state is not None:
+        trainer.load_state_dict(state, where=out_uri)
+    trainer.prepare(progress)
+    while trainer.step < trainer.total_steps:
+        epoch_end = (trainer.step // trainer.steps_per_epoch + 1) * trainer.steps_per_epoch
+        trainer.run(min(epoch_end, trainer.total_steps) - trainer.step, progress)
+        if out_uri is not None:
+            trainer.save(out_uri)
+    if out_uri is not None and not trainer.history:
+        trainer.save(out_uri)
+    return trainer
