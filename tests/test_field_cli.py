@@ -1,0 +1,128 @@
+"""``trackref3d train``, ``query`` and ``select`` on the tiny scene, in process, including the
+errors a user meets: an existing checkpoint, unknown views, malformed camera files, a missing field."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from field_fixtures import make_tiny_dataset, make_tiny_scene
+
+from trackref3d import storage
+from trackref3d.cli import main
+from trackref3d.field import load_checkpoint
+from trackref3d.scene import read_ply
+
+from perception_models import build_bert
+
+
+def run(capsys, *args: str) -> tuple[int, str]:
+    capsys.readouterr()
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    captured = capsys.readouterr()
+    return code, captured.err + captured.out
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("field_cli")
+    scene = make_tiny_scene(root / "scene")
+    dataset, maps = make_tiny_dataset(scene, root / "datasets")
+    bert = build_bert(tmp_path_factory.getbasetemp() / "models" / "bert")
+    return {"root": root, "scene": scene, "dataset": dataset, "maps": maps, "bert": f"bert:{bert}"}
+
+
+@pytest.fixture(scope="module")
+def field(setup):
+    out = str(setup["root"] / "field.pt")
+    try:
+        main(["train", "--dataset", setup["dataset"], "--out", out, "--epochs", "25", "--text-encoder", setup["bert"],
+              "--texts-per-step", "6", "--mlp-lr", "3e-3", "--feature-lr", "1e-2"])  # fmt: skip
+    except SystemExit as exc:
+        assert exc.code in (0, None)
+    return out
+
+
+def test_train_writes_a_checkpoint_and_refuses_to_overwrite(setup, field, capsys):
+    state = load_checkpoint(field)
+    assert state["config"]["epochs"] == 25 and state["step"] > 0
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", field, "--text-encoder", setup["bert"])
+    assert code == 2 and "already" in text and "--resume" in text
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", str(setup["root"] / "x.pt"), "--objective", "clip")
+    assert code == 2 and "objective" in text
+
+
+def test_resume_continues_to_more_epochs(setup, field, capsys, tmp_path):
+    copy = str(tmp_path / "f.pt")
+    storage.write_bytes(copy, storage.read_bytes(field))
+    before = load_checkpoint(copy)["step"]
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", copy, "--resume", "--epochs", "26")
+    assert code == 0, text
+    after = load_checkpoint(copy)
+    assert after["config"]["epochs"] == 26 and after["step"] == before * 26 // 25
+
+
+def test_query_one_view_one_text(setup, field, capsys, tmp_path):
+    out = str(tmp_path / "ball.png")
+    code, text = run(capsys, "query", "--field", field, "--view", "0007", "--text", "the green ball", "--out", out)
+    assert code == 0, text
+    mask = storage.read_image(out) > 127
+    prob = storage.read_image(str(tmp_path / "ball-prob.png"))
+    truth = setup["maps"]["0007"] == 3
+    assert mask.shape == truth.shape and prob.dtype == np.uint8
+    assert (mask & truth).sum() / (mask | truth).sum() > 0.5
+    assert np.array_equal(mask, prob >= 128)  # the mask is the probability map at 0.5
+
+
+def test_query_many_texts_and_views(setup, field, capsys, tmp_path):
+    cam = tmp_path / "cam.json"
+    from trackref3d.scene import load_scene
+
+    cam.write_text(json.dumps(load_scene(setup["scene"]).view("0003").camera.to_dict()))
+    out = str(tmp_path / "q.png")
+    code, text = run(capsys, "query", "--field", field, "--view", "0007", "--view", "0001", "--camera", str(cam),
+                     "--text", "mug", "--text", "the green ball", "--out", out)  # fmt: skip
+    assert code == 0, text
+    listing = json.loads((tmp_path / "q.json").read_text())
+    assert [(e["view"], e["text"]) for e in listing] == [
+        (v, t) for v in ("0007", "0001", "cam") for t in ("mug", "the green ball")
+    ]
+    assert all(storage.exists(e["mask"]) and storage.exists(e["probability"]) for e in listing)
+
+
+def test_query_errors(setup, field, capsys, tmp_path):
+    code, text = run(capsys, "query", "--field", field, "--view", "0042", "--text", "mug", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "0042" in text and "no such view" in text
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    code, text = run(capsys, "query", "--field", field, "--camera", str(bad), "--text", "mug", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "bad.json" in text and "invalid JSON" in text
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps({"fx": 10, "fy": 10, "cx": 5, "cy": 5, "width": 10}))
+    code, text = run(capsys, "query", "--field", field, "--camera", str(partial), "--text", "m", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "partial.json" in text and "height" in text
+    missing = str(tmp_path / "nope.pt")
+    code, text = run(capsys, "query", "--field", missing, "--view", "0007", "--text", "mug", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "nope.pt" in text and "does not exist" in text
+    code, text = run(capsys, "query", "--field", field, "--text", "mug", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "--view" in text
+    code, text = run(capsys, "query", "--field", field, "--view", "0007", "--text", "mug", "--out", str(tmp_path / "a.jpg"))
+    assert code == 2 and ".png" in text
+
+
+def test_select_exports_a_readable_ply(setup, field, capsys, tmp_path):
+    out = str(tmp_path / "ball.ply")
+    code, text = run(capsys, "select", "--field", field, "--text", "the green ball", "--out", out)
+    assert code == 0, text
+    cloud = read_ply(out)
+    ball_centre = torch.tensor([0.35, 0.0, 0.1])
+    assert len(cloud) > 50 and (cloud.means - ball_centre).norm(dim=1).median() < 0.2
+    code, text = run(capsys, "select", "--field", field, "--text", "mug", "--out", str(tmp_path / "x.ply"), "--threshold", "1.5")
+    assert code == 2 and "threshold" in text
