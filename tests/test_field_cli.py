@@ -44,7 +44,7 @@ def field(setup):
     out = str(setup["root"] / "field.pt")
     try:
         main(["train", "--dataset", setup["dataset"], "--out", out, "--epochs", "25", "--text-encoder", setup["bert"],
-              "--texts-per-step", "6", "--mlp-lr", "3e-3", "--feature-lr", "1e-2"])  # fmt: skip
+              "--texts-per-step", "6", "--mlp-lr", "3e-3", "--feature-lr", "1e-2", "--word-dropout", "0"])  # fmt: skip
     except SystemExit as exc:
         assert exc.code in (0, None)
     return out

@@ -17,7 +17,7 @@ from trackref3d.scene import load_scene
 
 from perception_models import build_bert
 
-FAST = dict(texts_per_step=6, width=32, hidden=32, attn_dim=16, mlp_lr=3e-3, feature_lr=1e-2)
+FAST = dict(texts_per_step=6, width=32, hidden=32, attn_dim=16, mlp_lr=3e-3, feature_lr=1e-2, word_dropout=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,7 @@ def test_train_views_skip_test_views(tiny):
 
 def test_resume_gives_identical_weights(tiny, tmp_path):
     ds, scene = read_dataset(tiny["dataset"]), load_scene(tiny["scene"])
-    cfg = TrainConfig(epochs=2, pixels_per_step=500, text_encoder=tiny["bert"], **FAST)
+    cfg = TrainConfig(epochs=2, pixels_per_step=500, text_encoder=tiny["bert"], **{**FAST, "word_dropout": 0.2})
     straight = Trainer(ds, scene, cfg, encoder=tiny["encoder"])
     n = straight.steps_per_epoch + 3  # crosses an epoch boundary after the restart
     straight.run(n)
@@ -153,4 +153,4 @@ def test_trained_field_segments_the_named_object(tiny, trained):
     ball = np.zeros(len(chosen), bool)
     ball[-150:] = True  # the ball's Gaussians come last in the tiny cloud
     precision, recall = (chosen & ball).sum() / max(1, chosen.sum()), (chosen & ball).sum() / ball.sum()
-    assert precision > 0.6 and recall > 0.8, (precision, recall)  # chance precision: 150 / 1026
+    assert precision > 0.6 and recall > 0.7, (precision, recall)  # chance precision: 150 / 1026; some are never seen

@@ -62,6 +62,9 @@ def train(
     pixels: Annotated[
         Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
     ] = None,
+    word_dropout: Annotated[
+        Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0.2).")
+    ] = None,
     no_aliases: Annotated[
         bool, typer.Option("--no-aliases", help="Leave the tracks' aliases out of the training texts.")
     ] = False,
@@ -86,7 +89,7 @@ def train(
     if storage.exists(out_uri) and not (resume or overwrite):
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
     options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
-               "feature_lr": feature_lr, "pixels_per_step": pixels, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
+               "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, aliases=not no_aliases)
     chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
     t0 = time.perf_counter()

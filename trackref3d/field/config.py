@@ -21,29 +21,41 @@ class TrainConfig:
         objective: ``hts`` (canonical labels, aliases and descriptions; positives = the track's
             texts) or ``descriptions-only`` (the ReferSplat-style baseline; positives = texts of
             the same category).
-        epochs: passes over the (view, text) pairs. Paper: 5; default 5.
-        texts_per_step: texts of one view per optimiser step (the contrastive pool D).
-        feature_lr: Adam learning rate of the per-Gaussian features (paper 2.5e-3).
-        mlp_lr: Adam learning rate of the MLPs and the attention. The paper's 1e-4 does not
-            converge in the few hundred steps a scene gets here (ENV-NOTES: objects left at
-            IoU 0 after an epoch); 1e-3 converges within a few epochs, so it is the default.
+        epochs: passes over the (view, text) pairs. Paper: 5; default 3: on SynthRef scenes
+            (6 objects, 42 training views, about 4,000 pairs per epoch) short queries reach
+            their plateau after 2-3 epochs, and 5 cost two thirds more time for no gain.
+        texts_per_step: texts of one view per optimiser step (the contrastive pool D); 64 makes
+            about 2 steps per view, so the Gaussians' MLPs run once per 64 texts.
+        feature_lr: Adam learning rate of the per-Gaussian features (paper 2.5e-3; default 1e-2).
+        mlp_lr: Adam learning rate of the MLPs and the attention (paper 1e-4; default 3e-3).
+            A scene gets only about 250 steps here: with the paper's 1e-4 objects stay at IoU 0
+            after an epoch (ENV-NOTES); 1e-3 / 2.5e-3 left short queries of some scenes at
+            0.75-0.86 mIoU after 3 epochs, 3e-3 / 1e-2 reached 0.93-0.97.
         lambda_con, tau: weight and temperature of the contrastive loss (0.1, 0.1).
         ratio_start, ratio_decay, ratio_every, ratio_floor: the share of Gaussians (by response)
             whose mean ``g'`` is ``f_q``: 0.1, times 0.6 every 2000 steps, at least 0.005.
         pixels_per_step: None trains the BCE on every pixel of the view; a number samples that
             many pixels per step (shared by the step's texts).
+        weight_share: each training view keeps only the Gaussians holding this share of its blend
+            weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
+            change by 0.1 % of the image's weight) and makes every step that much cheaper.
         aliases: False leaves the aliases out of the hts texts (ablation).
-        feature_dim, width, hidden, attn_dim: sizes of the field (16, 128, 128; attention queries
-            and keys ``attn_dim`` wide, default ``width``).
+        sentence_token: give every text one more token, the encoder's mean-pooled sentence feature.
+        word_dropout: during training, each word of a text is left out with this probability
+            (at least one word stays), so that no single word decides a text's mask; 0.2 raised
+            held-out paraphrases on SynthRef seed 0 from 0.49-0.59 to 0.60-0.64 mIoU.
+        feature_dim, width, hidden, attn_dim: sizes of the field: 16-d features, the shared width
+            128, MLP hidden width 128, attention queries and keys 32-d (the attention over
+            Gaussians x words is most of a step's time; 128 costs a quarter more per step).
         text_encoder: spec of the frozen text encoder (the packaged MiniLM; the paper uses BERT).
         seed: seeds the initialisation, the order of (view, text) pairs and pixel sampling.
     """
 
     objective: str = "hts"
-    epochs: int = 5
-    texts_per_step: int = 32
-    feature_lr: float = 2.5e-3
-    mlp_lr: float = 1e-3
+    epochs: int = 3
+    texts_per_step: int = 64
+    feature_lr: float = 1e-2
+    mlp_lr: float = 3e-3
     lambda_con: float = LAMBDA_CON
     tau: float = TAU
     ratio_start: float = RATIO_START
@@ -51,11 +63,14 @@ class TrainConfig:
     ratio_every: int = RATIO_EVERY
     ratio_floor: float = RATIO_FLOOR
     pixels_per_step: int | None = None
+    weight_share: float = 0.999
     aliases: bool = True
+    sentence_token: bool = False
+    word_dropout: float = 0.2
     feature_dim: int = FEATURE_DIM
     width: int = WIDTH
     hidden: int = WIDTH
-    attn_dim: int | None = None
+    attn_dim: int | None = 32
     text_encoder: str = "minilm"
     seed: int = 0
 
@@ -72,12 +87,17 @@ class TrainConfig:
         for name in ("feature_lr", "mlp_lr", "tau"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{WHERE}.{name}", f"must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.word_dropout < 1:
+            raise ConfigError(f"{WHERE}.word_dropout", f"must be in [0, 1), got {self.word_dropout!r}")
+        if not 0 < self.weight_share <= 1:
+            raise ConfigError(f"{WHERE}.weight_share", f"must be in (0, 1], got {self.weight_share!r}")
         if not self.lambda_con >= 0:
             raise ConfigError(f"{WHERE}.lambda_con", f"must be >= 0, got {self.lambda_con!r}")
         if not (0 < self.ratio_floor <= self.ratio_start <= 1 and 0 < self.ratio_decay <= 1):
             raise ConfigError(f"{WHERE}.ratio", "need 0 < ratio_floor <= ratio_start <= 1 and 0 < ratio_decay <= 1")
-        if not isinstance(self.aliases, bool):
-            raise ConfigError(f"{WHERE}.aliases", f"must be true or false, got {self.aliases!r}")
+        for name in ("aliases", "sentence_token"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ConfigError(f"{WHERE}.seed", f"must be a whole number, got {self.seed!r}")
 

@@ -22,6 +22,7 @@ from torch import Tensor
 from trackref3d.errors import ConfigError
 from trackref3d.field.checkpoint import check_scene, load_checkpoint
 from trackref3d.field.model import ReferringField
+from trackref3d.field.texts import encode_words
 from trackref3d.field.views import ViewCache
 from trackref3d.perception.base import select_device
 from trackref3d.scene.camera import Camera
@@ -62,6 +63,7 @@ class FieldPredictor:
         self.device = torch.device(device)
         self.views = ViewCache(scene.gaussians.to(self.device), cache_uri)
         self._words: dict[str, tuple[Tensor, Tensor]] = {}
+        self.sentence_token = bool(self.state.get("config", {}).get("sentence_token", False))
         self._responses: dict[str, Tensor] = {}
         self._cache_limit = max(TEXT_CHUNK, RESPONSE_CACHE_BYTES // (4 * model.num_gaussians))
 
@@ -74,12 +76,10 @@ class FieldPredictor:
             raise ConfigError("texts", f"query {empty[0]} is empty")
         todo = [t for t in dict.fromkeys(texts) if t not in self._words]
         if todo:
-            with torch.no_grad():
-                feats, mask = self.encoder.encode_words(todo)
+            cache = encode_words(self.encoder, todo, sentence_token=self.sentence_token, device=self.device)
             for i, t in enumerate(todo):
-                m = mask[i].bool()
-                last = int(torch.nonzero(m).max()) + 1
-                self._words[t] = (feats[i, :last].float().to(self.device), m[:last].to(self.device))
+                n = int(cache.lengths[i])
+                self._words[t] = (cache.features[i, :n], cache.mask[i, :n])
         longest = max(len(self._words[t][1]) for t in texts)
         words = torch.zeros(len(texts), longest, self.model.text_dim, device=self.device)
         mask = torch.zeros(len(texts), longest, dtype=torch.bool, device=self.device)

@@ -169,8 +169,13 @@ class WordCache:
         return (words, mask) if device is None else (words.to(device), mask.to(device))
 
 
-def encode_words(encoder, texts: Sequence[str], *, batch_size: int = 64, device: torch.device | str = "cpu") -> WordCache:
-    """Word features of ``texts`` from a frozen :class:`~trackref3d.perception.base.TextEncoder`."""
+def encode_words(encoder, texts: Sequence[str], *, sentence_token: bool = False, batch_size: int = 64,
+                 device: torch.device | str = "cpu") -> WordCache:  # fmt: skip
+    """Word features of ``texts`` from a frozen :class:`~trackref3d.perception.base.TextEncoder`.
+
+    With ``sentence_token`` every text gets one more token in front: the mean of its word features
+    (the encoder's own mean-pooled sentence feature, before normalisation).
+    """
     texts = list(texts)
     if not texts:
         raise ValueError("no texts to encode")
@@ -178,14 +183,20 @@ def encode_words(encoder, texts: Sequence[str], *, batch_size: int = 64, device:
     with torch.no_grad():
         for start in range(0, len(texts), batch_size):
             feats, mask = encoder.encode_words(texts[start : start + batch_size])
-            chunks.append((feats.detach().float().to(device), mask.detach().bool().to(device)))
+            feats, mask = feats.detach().float().to(device), mask.detach().bool().to(device)
+            feats = feats * mask[..., None]
+            if sentence_token:
+                pooled = feats.sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp_min(1)
+                feats = torch.cat([pooled[:, None], feats], dim=1)
+                mask = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
+            chunks.append((feats, mask))
     longest = max(f.shape[1] for f, _ in chunks)
     dim = chunks[0][0].shape[2]
     features = torch.zeros(len(texts), longest, dim, device=device)
     mask = torch.zeros(len(texts), longest, dtype=torch.bool, device=device)
     row = 0
     for f, m in chunks:
-        features[row : row + len(f), : f.shape[1]] = f * m[..., None]
+        features[row : row + len(f), : f.shape[1]] = f
         mask[row : row + len(f), : f.shape[1]] = m
         row += len(f)
     positions = torch.arange(1, longest + 1, device=device)

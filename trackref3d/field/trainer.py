@@ -99,7 +99,7 @@ class Trainer:
             v.masks, v.membership = v.masks.to(self.device), v.membership.to(self.device)
         self.encoder = encoder if encoder is not None else _load_encoder(config.text_encoder, self.device)
         self.encoder_spec = encoder_spec(self.encoder, None if encoder is not None else config.text_encoder)
-        self.words = encode_words(self.encoder, self.data.texts, device=self.device)
+        self.words = encode_words(self.encoder, self.data.texts, sentence_token=config.sentence_token, device=self.device)
         self.incidence = self.data.incidence.to(self.device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
@@ -110,7 +110,7 @@ class Trainer:
             {"params": [self.model.features], "lr": config.feature_lr},
             {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
         ])  # fmt: skip
-        self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri)
+        self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri, config.weight_share)
         self.cameras = {vid: scene.view(vid).camera for vid in self.view_ids}
         b = config.texts_per_step
         self.steps_per_epoch = sum(math.ceil(len(v.text_ids) / b) for v in self.data.views)
@@ -165,6 +165,18 @@ class Trainer:
         g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step)
         return torch.randperm(num_pixels, generator=g)[:n].sort().values.to(self.device)
 
+    def _drop_words(self, mask: torch.Tensor) -> torch.Tensor:
+        """``mask`` with each word dropped with probability ``word_dropout`` (one kept per text), seeded by the step."""
+        g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step + 500_009)
+        keep = torch.rand(mask.shape, generator=g).to(mask.device) >= self.config.word_dropout
+        kept = mask & keep
+        empty = ~kept.any(dim=1)
+        if bool(empty.any()):  # keep the first word of a text that lost them all
+            first = torch.zeros_like(mask)
+            first[:, 0] = True
+            kept = torch.where(empty[:, None], mask & first, kept)
+        return kept
+
     # ---- training
     def train_step(self) -> dict:
         """One optimiser step; returns its loss terms (floats)."""
@@ -174,7 +186,10 @@ class Trainer:
         view = self.cache.get(self.cameras[targets_of.view_id])
         rows = rows.to(self.device)
         ids = targets_of.text_ids.to(self.device)[rows]
-        texts = self.model.encode_texts(*self.words.batch(ids))
+        words, mask = self.words.batch(ids)
+        if cfg.word_dropout > 0:
+            mask = self._drop_words(mask)
+        texts = self.model.encode_texts(words, mask)
         resp = self.model.responses(texts, view.visible)
         pixels = self._pixels(view.local.num_pixels)
         logits = view.render(resp.r, pixels)

@@ -18,6 +18,7 @@ from torch import Tensor
 from trackref3d import storage
 from trackref3d.errors import FormatError
 from trackref3d.render import Contributions, contributions
+from trackref3d.render.csr import offsets_from_counts, rows_of
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.gaussians import GaussianCloud
 
@@ -48,9 +49,30 @@ class VisibleView:
         return out.reshape(-1, values.shape[1]).T
 
     @classmethod
-    def from_contributions(cls, c: Contributions) -> VisibleView:
-        visible, local_ids = torch.unique(c.ids, sorted=True, return_inverse=True)
-        local = Contributions(c.width, c.height, int(len(visible)), c.offsets, local_ids.to(torch.int64), c.weights,
+    def from_contributions(cls, c: Contributions, weight_share: float = 1.0) -> VisibleView:
+        """Re-index ``c`` to its visible Gaussians.
+
+        ``weight_share < 1`` keeps only the fewest Gaussians that hold that share of the view's
+        total blend weight (heaviest first) and drops the other Gaussians' entries: a training
+        approximation (0.999 leaves about a fifth of a SynthRef view's Gaussians out, their
+        weight is 0.1 % of the image's).
+        """
+        if not 0 < weight_share <= 1:
+            raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
+        ids, weights, offsets = c.ids, c.weights, c.offsets
+        if weight_share < 1 and len(ids):
+            total = torch.zeros(c.num_gaussians, dtype=torch.float64, device=ids.device).index_add_(0, ids, weights.double())
+            order = torch.argsort(total, descending=True)
+            cum = torch.cumsum(total[order], 0)
+            n_keep = int(torch.searchsorted(cum, weight_share * cum[-1])) + 1
+            keep_g = torch.zeros(c.num_gaussians, dtype=torch.bool, device=ids.device)
+            keep_g[order[:n_keep]] = True
+            keep = keep_g[ids]
+            rows = rows_of(offsets)[keep]
+            offsets = offsets_from_counts(torch.bincount(rows, minlength=c.num_pixels))
+            ids, weights = ids[keep], weights[keep]
+        visible, local_ids = torch.unique(ids, sorted=True, return_inverse=True)
+        local = Contributions(c.width, c.height, int(len(visible)), offsets, local_ids.to(torch.int64), weights,
                               c.transmittance, c.dropped, c.k)  # fmt: skip
         return cls(visible, local)
 
@@ -67,11 +89,13 @@ class ViewCache:
         gaussians: the scene's cloud (its device is where lists are computed and kept).
         cache_uri: optional folder (any storage URI) where lists are stored as
             ``<gaussians hash[:16]>/<camera hash>.npz`` and reused across runs.
+        weight_share: see :meth:`VisibleView.from_contributions` (1: complete lists).
     """
 
-    def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None) -> None:
+    def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0) -> None:
         self.gaussians = gaussians
         self.cache_uri = cache_uri
+        self.weight_share = float(weight_share)
         self._views: dict[str, VisibleView] = {}
         self._cloud_key: str | None = None
 
@@ -100,7 +124,7 @@ class ViewCache:
                 c = contributions(self.gaussians, camera)
                 if uri is not None:
                     c.save(uri)
-            self._views[key] = VisibleView.from_contributions(c)
+            self._views[key] = VisibleView.from_contributions(c, self.weight_share)
         return self._views[key]
 
     def __len__(self) -> int:
