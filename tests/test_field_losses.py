@@ -22,6 +22,8 @@ def test_segmentation_loss_by_hand():
     expected = -(math.log(sig(0.0)) + math.log(1 - sig(2.0)) + math.log(1 - sig(-1.0)) + math.log(sig(0.5))) / 4
     assert segmentation_loss(logits, targets).item() == pytest.approx(expected, abs=1e-6)
     assert segmentation_loss(logits, targets.bool()).item() == pytest.approx(expected, abs=1e-6)
+    weighted = -(3 * math.log(sig(0.0)) + math.log(1 - sig(2.0)) + math.log(1 - sig(-1.0)) + 3 * math.log(sig(0.5))) / 4
+    assert segmentation_loss(logits, targets, pos_weight=3.0).item() == pytest.approx(weighted, abs=1e-6)
     with pytest.raises(ValueError, match="shape"):
         segmentation_loss(logits, targets[:1])
 

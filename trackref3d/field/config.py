@@ -32,6 +32,7 @@ class TrainConfig:
             after an epoch (ENV-NOTES); 1e-3 / 2.5e-3 left short queries of some scenes at
             0.75-0.86 mIoU after 3 epochs, 3e-3 / 1e-2 reached 0.93-0.97.
         lambda_con, tau: weight and temperature of the contrastive loss (0.1, 0.1).
+        pos_weight: weight of the mask pixels in the BCE (1: the paper's plain BCE).
         ratio_start, ratio_decay, ratio_every, ratio_floor: the share of Gaussians (by response)
             whose mean ``g'`` is ``f_q``: 0.1, times 0.6 every 2000 steps, at least 0.005.
         pixels_per_step: None trains the BCE on every pixel of the view; a number samples that
@@ -58,6 +59,7 @@ class TrainConfig:
     mlp_lr: float = 3e-3
     lambda_con: float = LAMBDA_CON
     tau: float = TAU
+    pos_weight: float = 1.0
     ratio_start: float = RATIO_START
     ratio_decay: float = RATIO_DECAY
     ratio_every: int = RATIO_EVERY
@@ -84,7 +86,7 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")
-        for name in ("feature_lr", "mlp_lr", "tau"):
+        for name in ("feature_lr", "mlp_lr", "tau", "pos_weight"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{WHERE}.{name}", f"must be > 0, got {getattr(self, name)!r}")
         if not 0 <= self.word_dropout < 1:

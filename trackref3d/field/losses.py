@@ -23,19 +23,21 @@ RATIO_EVERY = 2000
 RATIO_FLOOR = 0.005
 
 
-def segmentation_loss(logits: Tensor, targets: Tensor) -> Tensor:
+def segmentation_loss(logits: Tensor, targets: Tensor, pos_weight: float = 1.0) -> Tensor:
     """Mean binary cross-entropy with logits.
 
     Args:
         logits: (T, P) (or any shape) rendered logits, one row per query.
         targets: the pseudo masks, same shape, bool or float in [0, 1].
+        pos_weight: weight of the positive term (1: plain BCE).
 
     Returns:
-        A scalar: ``mean(-y log sigmoid(x) - (1 - y) log(1 - sigmoid(x)))`` over every element.
+        A scalar: ``mean(-w y log sigmoid(x) - (1 - y) log(1 - sigmoid(x)))`` over every element.
     """
     if logits.shape != targets.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and targets {tuple(targets.shape)} differ in shape")
-    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype))
+    weight = None if pos_weight == 1.0 else torch.tensor(float(pos_weight), dtype=logits.dtype, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), pos_weight=weight)
 
 
 def contrastive_loss(queries: Tensor, pool: Tensor, positives: Tensor, tau: float = TAU) -> Tensor:

@@ -196,7 +196,7 @@ class Trainer:
         target = targets_of.targets(rows)
         if pixels is not None:
             target = target[:, pixels]
-        seg = segmentation_loss(logits, target)
+        seg = segmentation_loss(logits, target, cfg.pos_weight)
         ratio = top_ratio(self.step, cfg.ratio_start, cfg.ratio_decay, cfg.ratio_every, cfg.ratio_floor)
         if cfg.lambda_con > 0:
             fq = self.model.query_features(resp, texts, select_top(resp.r, ratio))
