@@ -32,7 +32,11 @@ class TrainConfig:
             after an epoch (ENV-NOTES); 1e-3 / 2.5e-3 left short queries of some scenes at
             0.75-0.86 mIoU after 3 epochs, 3e-3 / 1e-2 reached 0.93-0.97.
         lambda_con, tau: weight and temperature of the contrastive loss (0.1, 0.1).
-        pos_weight: weight of the mask pixels in the BCE (1: the paper's plain BCE).
+        pos_weight: weight of the mask pixels in the BCE (1: the paper's plain BCE; default 4).
+            Objects cover 1-5 % of a SynthRef view: with plain BCE the positives stayed barely
+            positive (logits +2 against -10 to -30 elsewhere) and a category label shared by two
+            instances could end below 0 on both (seed 1 "cup": 0.01 mIoU); 4 fixed it
+            (short queries 0.77 -> 0.95 on seed 1, 0.95-0.96 -> 0.96-0.97 on seeds 0 and 2).
         ratio_start, ratio_decay, ratio_every, ratio_floor: the share of Gaussians (by response)
             whose mean ``g'`` is ``f_q``: 0.1, times 0.6 every 2000 steps, at least 0.005.
         pixels_per_step: None trains the BCE on every pixel of the view; a number samples that
@@ -59,7 +63,7 @@ class TrainConfig:
     mlp_lr: float = 3e-3
     lambda_con: float = LAMBDA_CON
     tau: float = TAU
-    pos_weight: float = 1.0
+    pos_weight: float = 4.0
     ratio_start: float = RATIO_START
     ratio_decay: float = RATIO_DECAY
     ratio_every: int = RATIO_EVERY
