@@ -45,7 +45,8 @@ class TrainConfig:
             weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
             change by 0.1 % of the image's weight) and makes every step that much cheaper.
         aliases: False leaves the aliases out of the hts texts (ablation).
-        sentence_token: give every text one more token, the encoder's mean-pooled sentence feature.
+        sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
+            (off: on SynthRef seed 0 it left held-out paraphrases where they were, 0.555 vs 0.558).
         word_dropout: during training, each word of a text is left out with this probability
             (at least one word stays), so that no single word decides a text's mask; 0.2 raised
             held-out paraphrases on SynthRef seed 0 from 0.49-0.59 to 0.60-0.64 mIoU.
