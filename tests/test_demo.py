@@ -59,3 +59,14 @@ def test_cli_reruns_into_the_same_folder(demo, capsys):
     assert exc.value.code == 2
     assert "unknown noise profile 'noisy'" in capsys.readouterr().err
     assert storage.is_published(str(out / "report"))  # a refused run leaves the earlier one alone
+
+
+def test_eval_cli_scores_the_trained_field(demo, tmp_path, capsys):
+    _, result, _ = demo
+    out = tmp_path / "report"
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--field", result.field_uri, "--scene", result.scene_uri, "--out", str(out), "--json"])
+    assert exc.value.code in (0, None)
+    summary = json.loads((out / "report.json").read_text())["summary"]
+    # the same field, views and queries as the demo's own evaluation
+    assert summary["all"]["miou"] == pytest.approx(result.miou["all"])
