@@ -121,3 +121,15 @@ def make_tiny_dataset(scene_uri: str, out_root: Path, *, name: str = "default") 
     ds = ConsensusDataset(name, scene.scene_id, scene.content_hash(), tuple(views), tuple(masks), tuple(tracks),
                           scene_uri=scene.uri)  # fmt: skip
     return write_dataset(ds, str(out_root)), maps
+
+
+def tiny_inputs(tmp_path_factory, name: str) -> dict:
+    """A module's tiny scene, its dataset and a tiny random BERT (spec under ``"bert"``), one thread."""
+    from perception_models import build_bert
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp(name)
+    scene = make_tiny_scene(root / "scene")
+    dataset, maps = make_tiny_dataset(scene, root / "datasets")
+    bert = build_bert(tmp_path_factory.getbasetemp() / "models" / "bert")
+    return {"root": root, "scene": scene, "dataset": dataset, "maps": maps, "bert": f"bert:{bert}"}

@@ -8,14 +8,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from field_fixtures import make_tiny_dataset, make_tiny_scene
+from field_fixtures import tiny_inputs
 
 from trackref3d import storage
 from trackref3d.cli import main
 from trackref3d.field import load_checkpoint
 from trackref3d.scene import read_ply
-
-from perception_models import build_bert
 
 
 def run(capsys, *args: str) -> tuple[int, str]:
@@ -31,12 +29,7 @@ def run(capsys, *args: str) -> tuple[int, str]:
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("field_cli")
-    scene = make_tiny_scene(root / "scene")
-    dataset, maps = make_tiny_dataset(scene, root / "datasets")
-    bert = build_bert(tmp_path_factory.getbasetemp() / "models" / "bert")
-    return {"root": root, "scene": scene, "dataset": dataset, "maps": maps, "bert": f"bert:{bert}"}
+    return tiny_inputs(tmp_path_factory, "field_cli")
 
 
 @pytest.fixture(scope="module")

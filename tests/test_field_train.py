@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from field_fixtures import TEST_VIEWS, make_tiny_dataset, make_tiny_scene
+from field_fixtures import TEST_VIEWS, tiny_inputs
 
 from trackref3d.dataset import read_dataset
 from trackref3d.errors import ConfigError, FormatError
@@ -15,20 +15,13 @@ from trackref3d.field.losses import positive_pairs
 from trackref3d.perception import load_text_encoder
 from trackref3d.scene import load_scene
 
-from perception_models import build_bert
-
 FAST = dict(texts_per_step=6, width=32, hidden=32, attn_dim=16, mlp_lr=3e-3, feature_lr=1e-2, word_dropout=0.0)
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("field")
-    scene_uri = make_tiny_scene(root / "scene")
-    ds_uri, maps = make_tiny_dataset(scene_uri, root / "datasets")
-    bert = build_bert(tmp_path_factory.getbasetemp() / "models" / "bert")
-    return {"root": root, "scene": scene_uri, "dataset": ds_uri, "maps": maps, "bert": f"bert:{bert}",
-            "encoder": load_text_encoder(f"bert:{bert}")}  # fmt: skip
+    inputs = tiny_inputs(tmp_path_factory, "field")
+    return {**inputs, "encoder": load_text_encoder(inputs["bert"])}
 
 
 @pytest.fixture(scope="module")
