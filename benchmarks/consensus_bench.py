@@ -37,19 +37,17 @@ import argparse
 import os
 import shutil
 import sys
-import tempfile
 import time
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
+from synthref_scenes import add_scene_arguments, published_scene, scene_root
 
 from trackref3d import storage
 from trackref3d.consensus import ConsensusConfig, GeometryDescriber, normalize_label, run_consensus
 from trackref3d.consensus.colors import ColorNamer
 from trackref3d.perception import load_text_encoder
 from trackref3d.synth import load_synthref
-from trackref3d.synth.generate import SceneParams, make_scene
 from trackref3d.synth.groundtruth import GT_DIR, SCENE_JSON
 from trackref3d.synth.noise import VOCABULARY
 from trackref3d.synth.simulated import SimulatedDetector
@@ -245,20 +243,15 @@ def main() -> int:
     # 20 seeds, not 5: on paper-like, voting alone already gets ~96% of the masks right, and the
     # gap to clustering + voting (tracks whose plurality is a surface variant, e.g. "mugs") shows
     # in about one object in thirty: 5 seeds (30 objects) often contain none.
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--objects", type=int, default=6)
-    ap.add_argument("--views", type=int, default=48)
-    ap.add_argument("--size", default="160x120", help="WxH")
+    add_scene_arguments(ap, seeds=20)
     ap.add_argument("--profile", default="paper-like")
-    ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
     ap.add_argument("--tracker", default="oracle", choices=("oracle", "gaussian"))
     ap.add_argument("--timing", action="store_true", help="only time the consensus on synthetic 250/500/1000-view sets")
     ap.add_argument("--alias-min-share", type=float, default=ConsensusConfig.alias_min_share)
     ap.add_argument("--alias-min-similarity", type=float, default=ConsensusConfig.alias_min_similarity)
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    width, height = (int(v) for v in args.size.lower().split("x"))
-    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="consensus-bench-"))
+    root = scene_root(args, "consensus-bench-")
     encoder = load_text_encoder("minilm")
     if args.timing:
         timing(encoder)
@@ -267,11 +260,7 @@ def main() -> int:
     try:
         rows = []
         for seed in range(args.seeds):
-            uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
-            if not storage.is_published(uri):
-                t = time.perf_counter()
-                make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
-                print(f"generated scene {seed} in {time.perf_counter() - t:.1f} s: {uri}", flush=True)
+            uri, _ = published_scene(root, seed, args)
             sr = load_synthref(uri, load_gaussians=args.tracker != "oracle")
             table = storage.read_json(storage.join(uri, GT_DIR, SCENE_JSON))["table"]["size"]
             detector = SimulatedDetector(sr, profile=args.profile, seed=seed)

@@ -16,15 +16,11 @@ import argparse
 import math
 import shutil
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import numpy as np
+from synthref_scenes import add_scene_arguments, image_size, published_scene, scene_root
 
-from trackref3d import storage
 from trackref3d.synth import load_synthref
-from trackref3d.synth.generate import SceneParams, make_scene
 from trackref3d.synth.noise import NoiseProfile
 from trackref3d.synth.simulated import SimulatedDetector
 from trackref3d.synth.stats import PAPER_LIKE_TARGETS, noise_statistics, target_misses
@@ -56,27 +52,20 @@ def _header() -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=5, help="scenes 0..N-1 (at least 5 for the targets)")
-    ap.add_argument("--objects", type=int, default=6)
-    ap.add_argument("--views", type=int, default=48)
-    ap.add_argument("--size", default="160x120", help="WxH")
-    ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
+    add_scene_arguments(ap, seeds_help="scenes 0..N-1 (at least 5 for the targets)")
     ap.add_argument("--presets", default=",".join(NoiseProfile.presets()))
     args = ap.parse_args()
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = image_size(args)
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     for p in presets:
         NoiseProfile.preset(p)  # fail early on a typo
-    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="synth-noise-bench-"))
+    root = scene_root(args, "synth-noise-bench-")
     try:
         scenes, generation = [], []
         for seed in range(args.seeds):
-            uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
-            if not storage.is_published(uri):
-                t = time.perf_counter()
-                make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
-                generation.append(time.perf_counter() - t)
-                print(f"generated scene {seed} in {generation[-1]:.1f} s: {uri}", flush=True)
+            uri, seconds = published_scene(root, seed, args)
+            if seconds is not None:
+                generation.append(seconds)
             scenes.append(load_synthref(uri, load_gaussians=False))
         means: dict[str, dict] = {}
         for preset in presets:

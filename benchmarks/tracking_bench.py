@@ -28,16 +28,14 @@ import argparse  # noqa: E402
 import math  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from synthref_scenes import add_scene_arguments, image_size, published_scene, scene_root  # noqa: E402
 
-from trackref3d import storage  # noqa: E402
 from trackref3d.synth import SimulatedDetector, load_synthref  # noqa: E402
-from trackref3d.synth.generate import SceneParams, make_scene  # noqa: E402
 from trackref3d.tracking import FlowTracker, GaussianIdTracker, oracle_tracks, synthref_ground_truth, tracking_metrics  # noqa: E402
 from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
@@ -61,16 +59,12 @@ def _mean(rows: list[dict]) -> dict:
 
 
 def quality(args, root: Path) -> bool:
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = image_size(args)
     print(f"quality: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
           f"paper-like detections\n{_header()}")  # fmt: skip
     gauss_rows, flow_rows, oracle, wins = [], [], [], 0
     for seed in range(args.seeds):
-        uri = str(root / f"s{seed}-o{args.objects}-v{args.views}-{width}x{height}")
-        if not storage.is_published(uri):
-            t = time.perf_counter()
-            make_scene(uri, SceneParams(seed=seed, objects=args.objects, views=args.views, width=width, height=height))
-            print(f"  (generated scene {seed} in {time.perf_counter() - t:.1f} s: {uri})", flush=True)
+        uri, _ = published_scene(root, seed, args)
         sr = load_synthref(uri)
         detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
         dets = {v: detector.detect_view(v) for v in sr.view_ids}
@@ -130,16 +124,12 @@ def scale(args) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=5, help="scenes 0..N-1 (at least 5 for the target)")
-    ap.add_argument("--objects", type=int, default=6)
-    ap.add_argument("--views", type=int, default=48)
-    ap.add_argument("--size", default="160x120", help="WxH")
-    ap.add_argument("--workdir", help="keep the scenes here and reuse them on later runs")
+    add_scene_arguments(ap, seeds_help="scenes 0..N-1 (at least 5 for the target)")
     ap.add_argument("--scale", default="250,500,1000", help="view counts of the scale part")
     ap.add_argument("--skip-scenes", action="store_true", help="only the scale part")
     ap.add_argument("--skip-scale", action="store_true", help="only the quality part")
     args = ap.parse_args()
-    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="tracking-bench-"))
+    root = scene_root(args, "tracking-bench-")
     try:
         ok = True if args.skip_scenes else quality(args, root)
         if not args.skip_scale:
