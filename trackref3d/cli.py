@@ -38,6 +38,11 @@ synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact g
 app.add_typer(synth_app, name="synth")
 app.add_typer(dataset_app, name="dataset")
 
+# `detect` and `label` take the same segmenter option.
+SegmenterOption = Annotated[
+    Optional[str],
+    typer.Option("--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."),
+]
 _state = {"debug": False}
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
@@ -134,12 +139,7 @@ def detect(
         ),
     ],
     out_uri: Annotated[str, typer.Option("--out", help="Output Parquet file (local path, file:// or s3:// URI).")],
-    segmenter: Annotated[
-        Optional[str],
-        typer.Option(
-            "--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."
-        ),
-    ] = None,
+    segmenter: SegmenterOption = None,
     batch_size: Annotated[
         Optional[int], typer.Option("--batch-size", min=1, help="Views per model batch (default: the spec's batch_size, else 4).")
     ] = None,
@@ -200,12 +200,7 @@ def label(
         str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large; 'simulated' on SynthRef.")
     ],
     dataset: Annotated[str, typer.Option("--dataset", help="Dataset name (a folder under --out).")] = "default",
-    segmenter: Annotated[
-        Optional[str],
-        typer.Option(
-            "--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."
-        ),
-    ] = None,
+    segmenter: SegmenterOption = None,
     captioner: Annotated[
         Optional[str],
         typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from the scene's geometry."),
