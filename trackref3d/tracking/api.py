@@ -57,7 +57,8 @@ def track_scene(
     where = f"tracker={tracker}"
     if tracker not in TRACKERS:
         raise ConfigError(where, f"unknown tracker; choose one of {', '.join(TRACKERS)}")
-    unknown = sorted(v for v in dets if v not in set(view_ids))
+    known = set(view_ids)
+    unknown = sorted(v for v in dets if v not in known)
     if unknown:
         raise ConfigError(f"scene {scene.scene_id!r}", f"detections of views the scene lacks: {unknown[:5]}")
     if tracker == "none":
