@@ -38,6 +38,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from synthref_scenes import published_scene
+
 VARIANTS = {
     "hts": ("full", {"objective": "hts"}),
     "hts-no-aliases": ("full", {"objective": "hts", "aliases": False}),
@@ -45,6 +47,8 @@ VARIANTS = {
     "hts-raw": ("raw", {"objective": "hts"}),
 }
 GROUPS = ("paraphrase", "description", "category")
+#: The issue's targets are stated on scenes of this shape.
+SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
 TARGETS = {"paraphrase": 0.60, "category": 0.75, "hts_vs_descriptions_only": 0.15, "seconds": 300.0}
 
 
@@ -54,16 +58,6 @@ def _threads() -> None:
     import torch
 
     torch.set_num_threads(1)
-
-
-def scene_for(seed: int, workdir: Path) -> str:
-    from trackref3d import storage
-    from trackref3d.synth import SceneParams, make_scene
-
-    uri = str(workdir / f"s{seed}-o6-v48-160x120")
-    if not storage.is_published(uri):
-        make_scene(uri, SceneParams(seed=seed, objects=6, views=48, width=160, height=120))
-    return uri
 
 
 def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
@@ -139,7 +133,7 @@ def main() -> int:
     jobs = []
     for seed in seeds:
         t = time.perf_counter()
-        scene_uri = scene_for(seed, workdir)
+        scene_uri, _ = published_scene(workdir, seed, SCENE)
         datasets = {labels: dataset_for(seed, scene_uri, labels, workdir) for labels in {VARIANTS[v][0] for v in variants}}
         print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s", flush=True)
         jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), args.epochs) for v in variants]
