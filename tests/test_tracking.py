@@ -179,6 +179,27 @@ def test_one_mask_per_track_per_view_and_no_merge_of_cooccurring_tracks():
         assert len(set(t.view_ids)) == len(t)
 
 
+def test_duplicate_masks_of_one_view_stay_untracked():
+    # view 1 boxes A twice with (nearly) the same mask: the higher-scored one is tracked, its twin is
+    # not (else it opens a second track of A that co-occurs with the first and can never merge).
+    spec = {
+        "0": ([(A, 1.0), (B, 1.0)], A + B),
+        "1": ([(A[:95], 1.0), (A, 1.0), (B, 1.0)], A + B),
+        "2": ([(A, 1.0), (B, 1.0)], A + B),
+    }
+    dets, sups = _views(spec)
+    dets["1"] = ViewDetections("1", (4, 4), np.zeros((3, 4)), ("thing",) * 3, np.array([0.4, 0.8, 0.5]))
+    ts = GaussianIdTracker().track(list(spec), dets, sups)
+    a = _track_of(ts, "0", 0)
+    assert _track_of(ts, "1", 1) == a and _track_of(ts, "1", 0) == UNTRACKED  # J = 0.95: the 0.4 one is the twin
+    assert len(ts) == 2 and ts.stats["duplicates"] == 1
+    kept = GaussianIdTracker(duplicate_threshold=None).track(list(spec), dets, sups)
+    assert _track_of(kept, "1", 0) not in (UNTRACKED, a) and kept.stats["duplicates"] == 0
+    assert GaussianIdTracker(duplicate_threshold=0.99).track(list(spec), dets, sups).stats["duplicates"] == 0
+    with pytest.raises(ValueError, match="duplicate_threshold"):
+        GaussianIdTracker(duplicate_threshold=0)
+
+
 def test_merge_pass_joins_tracks_that_share_gaussians_and_never_cooccur():
     # A is masked with full shares in views 0-2 and with weak ones (0.6) in views 3-5: with a strict
     # match threshold the online pass opens a second track; the merge pass joins them (J = 0.6).

@@ -15,11 +15,16 @@ over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t
    occlusion or after leaving the frame keeps the identity). When less than ``min_common`` of
    the mask's support mass lies in ``D`` (the track never saw most of what the mask shows), the
    evidence is too thin and ``J = 0``.
-3. **Assignment.** Views are taken in capture order; each view's masks are matched against every
-   open track (not only the previous view's) by the Hungarian algorithm
-   (:func:`scipy.optimize.linear_sum_assignment`) on ``J``, pairs with ``J >= match_threshold``
-   kept: at most one mask per track per view. Unmatched masks open tracks; masks with an empty
-   support (empty masks, or masks over pixels no Gaussian renders) stay :data:`UNTRACKED`.
+3. **Assignment.** Views are taken in capture order; first, **duplicates** are set aside: a mask
+   whose support has ``J >= duplicate_threshold`` with a mask of the same view that scores higher
+   (then: has the lower det_id) and is kept stays :data:`UNTRACKED` (detectors box one object twice,
+   and a merge gives two objects' detections the same mask; matched alone, the twin would open a
+   second track of the object that then co-occurs with the first, so rule 4 could never join them).
+   Then each view's masks are matched against every open track (not only the previous view's)
+   by the Hungarian algorithm (:func:`scipy.optimize.linear_sum_assignment`) on ``J``, pairs with
+   ``J >= match_threshold`` kept: at most one mask per track per view. Unmatched masks open
+   tracks; masks with an empty support (empty masks, or masks over pixels no Gaussian renders)
+   stay :data:`UNTRACKED`.
    Only tracks a mask shares Gaussians with can score ``J > 0``: candidates come from an inverted
    index (Gaussian -> tracks), those the bound ``J <= shared / (min_common * mask mass)`` rules
    out are skipped, and at most ``max_candidates`` (those sharing the most weight) are compared.
@@ -82,6 +87,8 @@ class GaussianIdTracker:
         min_support: track support entries (mean share) below this are left out of the reported
             support, centroid and extent.
         merge: run the merge pass (rule 4).
+        duplicate_threshold: least ``J`` between two masks of one view for the lower-scored one to be
+            a duplicate (rule 3); None keeps every mask.
         max_candidates: each mask is compared with at most this many tracks: those it shares the most
             weight with (a bound on the work per mask when many tracks, e.g. of false positives,
             overlap; the true track shares the most in practice).
@@ -99,6 +106,7 @@ class GaussianIdTracker:
         merge: bool = True,
         max_candidates: int = 8,
         prune_below: float = 0.05,
+        duplicate_threshold: float | None = 0.9,
     ):
         for name, value in (("match_threshold", match_threshold), ("merge_threshold", merge_threshold),
                             ("min_common", min_common), ("min_support", min_support), ("prune_below", prune_below)):  # fmt: skip
@@ -113,11 +121,18 @@ class GaussianIdTracker:
         if isinstance(max_candidates, bool) or not isinstance(max_candidates, int) or max_candidates < 1:
             raise ValueError(f"GaussianIdTracker: max_candidates must be a positive integer, got {max_candidates!r}")
         self.max_candidates = max_candidates
+        if duplicate_threshold is not None and (
+            isinstance(duplicate_threshold, bool) or not isinstance(duplicate_threshold, (int, float))
+            or not 0.0 < float(duplicate_threshold) <= 1.0
+        ):  # fmt: skip
+            raise ValueError(f"GaussianIdTracker: duplicate_threshold must be in (0, 1] or None, got {duplicate_threshold!r}")
+        self.duplicate_threshold = None if duplicate_threshold is None else float(duplicate_threshold)
 
     def params(self) -> dict:
         return {"match_threshold": self.match_threshold, "merge_threshold": self.merge_threshold,
                 "min_common": self.min_common, "min_support": self.min_support, "merge": self.merge,
-                "max_candidates": self.max_candidates, "prune_below": self.prune_below}  # fmt: skip
+                "max_candidates": self.max_candidates, "prune_below": self.prune_below,
+                "duplicate_threshold": self.duplicate_threshold}  # fmt: skip
 
     # ---- entry points
     def track_scene(
@@ -167,7 +182,7 @@ class GaussianIdTracker:
         compact = np.unique(np.concatenate([ids for _, masks, _ in views for ids, _ in masks] + [np.zeros(0, np.int64)]))
         store = SupportStore(len(compact), len(view_ids), prune_below=self.prune_below)
         assignment = {vid: np.full(len(detections[vid]) if vid in detections else 0, UNTRACKED, np.int64) for vid in view_ids}
-        empty = 0
+        empty = duplicates = 0
         for t, (vid, masks, visible) in enumerate(views):
             if not masks:
                 continue
@@ -175,6 +190,10 @@ class GaussianIdTracker:
             store.set_view(t, pos[hit])
             live = [i for i, (ids, _) in enumerate(masks) if len(ids)]
             empty += len(masks) - len(live)
+            if self.duplicate_threshold is not None and len(live) > 1:
+                kept = _without_duplicates(masks, live, detections[vid].scores, self.duplicate_threshold)
+                duplicates += len(live) - len(kept)
+                live = kept
             rows = [(np.searchsorted(compact, masks[i][0]), masks[i][1].astype(np.float64)) for i in live]
             matched = dict(self._match(store, rows)) if store.n else {}
             for r, (ids, w) in enumerate(rows):
@@ -183,7 +202,7 @@ class GaussianIdTracker:
                 assignment[vid][live[r]] = k
         opened = store.n
         groups = self._merge(store) if self.merge and store.n > 1 else list(range(store.n))
-        stats = {"opened": opened, "merged": opened - len(set(groups)), "empty_supports": empty}
+        stats = {"opened": opened, "merged": opened - len(set(groups)), "empty_supports": empty, "duplicates": duplicates}
         out = self._finish(view_ids, assignment, store, groups, compact, means)
         out.stats.update(stats, seconds=time.perf_counter() - t0, params=self.params())
         return out
@@ -319,6 +338,34 @@ def _check_views(view_ids: Sequence[str], detections: Mapping[str, ViewDetection
     unknown = [v for v in detections if v not in known]
     if unknown:
         raise ValueError(f"detections of views the scene lacks: {sorted(unknown)[:5]}")
+
+
+def _without_duplicates(masks, live: list[int], scores, threshold: float) -> list[int]:
+    """``live`` (indices into ``masks``, each ``(ids, shares)`` of one view) less the duplicates of rule 3:
+    in order of score (high first, then index), a mask is kept unless its weighted Jaccard index with
+    a kept mask is at least ``threshold``. Returns the kept indices in their original order."""
+    mass = np.array([float(masks[i][1].sum()) for i in live])
+    # J <= min(mass) / max(mass): only masks of similar mass can be twins (most views have none)
+    lo, hi = np.minimum.outer(mass, mass), np.maximum.outer(mass, mass)
+    close = lo >= threshold * hi
+    np.fill_diagonal(close, False)
+    if not close.any():
+        return list(live)
+    union = sorted_unique(np.concatenate([masks[i][0] for i in live]))
+    dense = np.zeros((len(live), len(union)))
+    for r, i in enumerate(live):
+        dense[r, np.searchsorted(union, masks[i][0])] = masks[i][1]
+    order = sorted(range(len(live)), key=lambda r: (-float(scores[live[r]]), live[r]))
+    kept: list[int] = []
+    for r in order:
+        twins = [k for k in kept if close[r, k]]
+        if twins:
+            num = np.minimum(dense[twins], dense[r]).sum(1)
+            den = np.maximum(dense[twins], dense[r]).sum(1)
+            if (num >= threshold * den).any():
+                continue
+        kept.append(r)
+    return sorted(live[r] for r in kept)
 
 
 def _view_inputs(view_ids, detections, supports):
