@@ -533,6 +533,31 @@ def test_descriptions_and_images():
         run_consensus(tracks, dets, encoder=encoder_for_scene(), images=lambda v: np.zeros((5, 5, 3), np.uint8))
 
 
+def test_tracks_seen_once_are_not_described():
+    # A false positive seen in one view (track 2, "bottle") is labelled but neither described nor a fact of
+    # the others' descriptions, unless describe_min_views allows it or nothing is tracked.
+    tracks, two = two_object_scene()
+    dets = {**two, "2": view("2", ["cup", "bowl", "bottle"], [12, 20, 18])}
+    assignment = {v: np.arange(len(d), dtype=np.int64) for v, d in dets.items()}
+    with_fp = TrackSet.from_assignment(list(dets), assignment, "oracle")
+
+    def images(vid):
+        return np.full((H, W, 3), (200, 20, 20) if vid == "2" else (200, 200, 200), np.uint8)
+
+    enc = encoder_for_scene()
+    plain = run_consensus(tracks, two, encoder=enc, images=images)
+    cons = run_consensus(with_fp, dets, encoder=enc, images=images)
+    assert cons.tracks[2].n_views == 1 and cons.tracks[2].descriptions == ()
+    assert [m.canonical_label for m in cons.masks if m.track_id == 2] == ["bottle"]
+    assert {t: cons.tracks[t].descriptions for t in (0, 1)} == {t: plain.tracks[t].descriptions for t in (0, 1)}
+    everyone = run_consensus(with_fp, dets, encoder=enc, images=images, config=ConsensusConfig(describe_min_views=1))
+    assert "the red bottle" in everyone.tracks[2].descriptions
+    single = run_consensus(TrackSet.singletons(list(dets), dets), dets, encoder=enc, images=images)
+    assert any(t.descriptions for t in single.tracks.values())  # the no-tracking ablation describes its one-mask tracks
+    with pytest.raises(ConfigError, match="describe_min_views"):
+        ConsensusConfig(describe_min_views=0)
+
+
 def test_bad_input():
     enc = FakeEncoder()
     empty = run_consensus(TrackSet.from_assignment([], {}, "oracle"), {}, encoder=enc)

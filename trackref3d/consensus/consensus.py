@@ -13,7 +13,14 @@ Steps (METHOD.md, Stage 2, after tracking), each a function of its own module:
    areas in capture order (RLE area; the box area when the detections carry no masks).
 4. Aliases (:func:`~trackref3d.consensus.aliases.select_aliases`), unless switched off.
 5. Descriptions by the describer (default :class:`~trackref3d.consensus.describe.GeometryDescriber`),
-   unless switched off; keyframe images come from ``images(view_id)`` when given.
+   unless switched off; keyframe images come from ``images(view_id)`` when given. Only **confirmed**
+   tracks are described and told to the describer: those seen in at least ``describe_min_views``
+   views (default 2). A detector's false positive is typically seen once; described, it would become
+   "the biggest object" and a landmark of the real tracks' descriptions ("the box behind the bottle"),
+   false texts the field then trains on. DEVA likewise accepts a new object only once detected
+   repeatedly. Unconfirmed tracks still get their vote, keyframe and aliases (their masks keep a
+   label). The rule does not apply to the no-tracking ablation (``tracks.tracker == "none"``), where
+   every track is one mask.
 
 The **no-tracking ablation** is the caller's: pass ``TrackSet.singletons(view_ids, detections)``.
 
@@ -57,6 +64,8 @@ from trackref3d.perception.records import ViewDetections
 from trackref3d.tracking.records import UNTRACKED, TrackSet
 
 WHERE = "consensus"
+#: Views a track must be seen in to be described (step 5; see the module docstring).
+DESCRIBE_MIN_VIEWS = 2
 
 
 @dataclass(frozen=True)
@@ -73,6 +82,8 @@ class ConsensusConfig:
         alias_min_views, alias_min_share, alias_min_similarity: the alias rules
             (:mod:`trackref3d.consensus.aliases`).
         descriptions: False: no descriptions (and no images are read).
+        describe_min_views: tracks seen in fewer views are neither described nor named in other
+            tracks' descriptions (step 5; 1 describes every track).
         seed: seeds the ``random`` keyframe strategy (per track: ``(seed, track_id)``).
     """
 
@@ -86,6 +97,7 @@ class ConsensusConfig:
     alias_min_share: float = MIN_SHARE
     alias_min_similarity: float = MIN_SIMILARITY
     descriptions: bool = True
+    describe_min_views: int = DESCRIBE_MIN_VIEWS
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -96,6 +108,9 @@ class ConsensusConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
         check_alias_thresholds(self.alias_min_views, self.alias_min_share, self.alias_min_similarity, f"{WHERE}.aliases")
+        v = self.describe_min_views
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{WHERE}.describe_min_views", f"must be a whole number >= 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ConfigError(f"{WHERE}.seed", f"must be a whole number, got {self.seed!r}")
 
@@ -203,8 +218,10 @@ def run_consensus(
     if config.descriptions and votes:
         describer = describer if describer is not None else GeometryDescriber()
         describer_name = getattr(describer, "name", type(describer).__name__)
-        subjects = _subjects(tracks, dets, votes, keyframes, aliases, images)
-        descriptions = describe_tracks(describer, subjects)
+        least = 1 if tracks.tracker == "none" else config.describe_min_views
+        confirmed = {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}
+        subjects = _subjects(tracks, dets, confirmed, keyframes, aliases, images)
+        descriptions = describe_tracks(describer, subjects) if subjects else {}
     out_tracks = {
         tid: TrackConsensus(
             track_id=tid,
