@@ -9,9 +9,11 @@ import torch
 from field_fixtures import TEST_VIEWS, tiny_inputs
 
 from trackref3d.dataset import read_dataset
+from trackref3d.dataset.records import MaskRecord, TrackRecord
 from trackref3d.errors import ConfigError, FormatError
 from trackref3d.field import FieldPredictor, TrainConfig, Trainer, load_checkpoint, load_predictor, train_field, training_texts
 from trackref3d.field.losses import positive_pairs
+from trackref3d.field.texts import mask_texts, names_only
 from trackref3d.perception import load_text_encoder
 from trackref3d.scene import load_scene
 
@@ -67,6 +69,17 @@ def test_training_texts_targets_and_positives(tiny):
     assert not pos(desc, "the red mug", "the green ball")
     with pytest.raises(ConfigError, match="objective"):
         training_texts(ds, views, "clip")
+
+
+def test_descriptions_only_leaves_out_bare_names():
+    # The baseline trains on referring descriptions: "the bowl" (article + label or alias) is HTS's short query.
+    track = TrackRecord(4, "bowl", 1.0, {"bowl": 3}, "0000",
+                        ("the bowl", "A  Dish", "bowl", "the blue bowl", "the bowl on the table"), ("dish",), 3)  # fmt: skip
+    mask = MaskRecord("0000", 0, 4, "dish", "bowl", "bowl", 0.9, (0.0, 0.0, 1.0, 1.0), None, None)
+    assert mask_texts(mask, track, "descriptions-only") == ["the blue bowl", "the bowl on the table"]
+    assert mask_texts(mask, track, "hts") == ["bowl", "dish", "the bowl", "A  Dish", "the blue bowl", "the bowl on the table"]
+    assert names_only("The  bowl", ["bowl"]) and names_only("an apple", ["apple"]) and not names_only("the bowls", ["bowl"])
+    assert not names_only("the", ["bowl"])
 
 
 def test_train_views_skip_test_views(tiny):

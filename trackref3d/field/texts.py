@@ -9,7 +9,11 @@ Objectives:
   descriptions; the identity of a text is the track (texts of one track are positives of each
   other).
 - ``descriptions-only`` (the ReferSplat-style baseline): descriptions only; the identity is
-  the track's category (texts of tracks with the same canonical label are positives).
+  the track's category (texts of tracks with the same canonical label are positives). A
+  description that only names the track ("the bowl", "a mug": an article and the canonical label
+  or an alias) is left out: ReferSplat trains on referring sentences, and such a text is the
+  short category query that HTS adds (the geometry describer writes it for a category's only
+  instance, so keeping it would hand the baseline HTS's category texts).
 
 A text that several masks of a view carry (the canonical label ``mug`` of two mugs) targets
 the union of those masks; a text belongs to every identity that carries it.
@@ -41,10 +45,23 @@ def _clean(texts: Sequence[str | None]) -> list[str]:
     return list(dict.fromkeys(t.strip() for t in texts if t is not None and t.strip()))
 
 
+_ARTICLES = ("the", "a", "an")
+
+
+def names_only(text: str, names: Sequence[str]) -> bool:
+    """Whether ``text`` is one of ``names`` with at most a leading article (case and spacing ignored):
+    ``names_only("The  mug", ["mug"])`` is True, ``names_only("the red mug", ["mug"])`` False."""
+    words = text.lower().split()
+    if words[:1] and words[0] in _ARTICLES:
+        words = words[1:]
+    return " ".join(words) in {" ".join(n.lower().split()) for n in names}
+
+
 def mask_texts(mask: MaskRecord, track: TrackRecord, objective: str, *, aliases: bool = True) -> list[str]:
     """The training texts of one mask of ``track`` under ``objective`` (stripped, no repeats, in order)."""
     if objective == "descriptions-only":
-        return _clean(track.descriptions)
+        names = [track.canonical_label, *track.aliases]
+        return [t for t in _clean(track.descriptions) if not names_only(t, names)]
     label = mask.canonical_label if mask.canonical_label is not None else track.canonical_label
     return _clean([label, *(track.aliases if aliases else ()), *track.descriptions])
 
