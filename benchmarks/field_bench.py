@@ -15,7 +15,9 @@ Then one field per variant, trained on the training views and evaluated on the t
 - ``hts``: Hybrid Training Strategy on full consensus (canonical label + aliases + descriptions);
 - ``hts-no-aliases``: the same without aliases (the effect of aliases on held-out phrasings);
 - ``descriptions-only``: the ReferSplat-style baseline on full consensus (descriptions only);
-- ``hts-raw``: HTS on the raw per-view labels (the paper's Table 6 effect).
+- ``hts-raw``: HTS on the raw per-view labels (the paper's Table 6 effect);
+- ``hts-word-dropout``, ``descriptions-only-word-dropout`` (only when asked for): both objectives with
+  word dropout 0.2 (``TrainConfig.word_dropout``), the sensitivity of the HTS gap to it.
 
 Query groups: ``paraphrase`` (held-out phrasings no training text uses: the referring score),
 ``description`` (the scene's ground-truth descriptions), ``category`` (short category names against
@@ -45,7 +47,11 @@ VARIANTS = {
     "hts-no-aliases": ("full", {"objective": "hts", "aliases": False}),
     "descriptions-only": ("full", {"objective": "descriptions-only"}),
     "hts-raw": ("raw", {"objective": "hts"}),
+    # sensitivity, not in the default run: both objectives with word dropout 0.2
+    "hts-word-dropout": ("full", {"objective": "hts", "word_dropout": 0.2}),
+    "descriptions-only-word-dropout": ("full", {"objective": "descriptions-only", "word_dropout": 0.2}),
 }
+DEFAULT_VARIANTS = ("hts", "hts-no-aliases", "descriptions-only", "hts-raw")
 GROUPS = ("paraphrase", "description", "category")
 #: The issue's targets are stated on scenes of this shape.
 SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
@@ -116,7 +122,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--workdir", default=None, help="scenes, datasets and fields are kept (and reused) here")
-    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"any of {', '.join(VARIANTS)}")
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write every run's numbers here")
@@ -156,7 +162,8 @@ def main() -> int:
     )
     print("|---|---|---:|---:|---:|---:|")
     names = {"hts": "TrackRef3D (HTS)", "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
-             "hts-raw": "HTS on per-view labels"}  # fmt: skip
+             "hts-raw": "HTS on per-view labels", "hts-word-dropout": "HTS, word dropout 0.2",
+             "descriptions-only-word-dropout": "descriptions only, word dropout 0.2"}  # fmt: skip
     for v in variants:
         rs = by[v]
         labels = "full consensus" if VARIANTS[v][0] == "full" else "raw per-view"
@@ -178,6 +185,9 @@ def main() -> int:
             print(f"\nHTS - descriptions-only on category queries: {gap:+.3f} (target >= +{TARGETS['hts_vs_descriptions_only']})")
             if not gap >= TARGETS["hts_vs_descriptions_only"]:
                 failed.append(f"HTS beats descriptions-only on categories by {gap:+.3f} only")
+        if "hts-word-dropout" in by and "descriptions-only-word-dropout" in by:
+            gap = _mean(by["hts-word-dropout"], "category") - _mean(by["descriptions-only-word-dropout"], "category")
+            print(f"with word dropout 0.2 on both: HTS - descriptions-only on category queries: {gap:+.3f}")
         if "hts-raw" in by:
             full = sum(_mean(hts, g) for g in GROUPS) / len(GROUPS)
             raw = sum(_mean(by["hts-raw"], g) for g in GROUPS) / len(GROUPS)

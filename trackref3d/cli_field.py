@@ -63,7 +63,7 @@ def train(
         Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
     ] = None,
     word_dropout: Annotated[
-        Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0.2).")
+        Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0: none).")
     ] = None,
     no_aliases: Annotated[
         bool, typer.Option("--no-aliases", help="Leave the tracks' aliases out of the training texts.")

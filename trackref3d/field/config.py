@@ -48,8 +48,11 @@ class TrainConfig:
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off: on SynthRef seed 0 it left held-out paraphrases where they were, 0.555 vs 0.558).
         word_dropout: during training, each word of a text is left out with this probability
-            (at least one word stays), so that no single word decides a text's mask; 0.2 raised
-            held-out paraphrases on SynthRef seed 0 from 0.49-0.59 to 0.60-0.64 mIoU.
+            (at least one word stays), so that no single word decides a text's mask. Default 0
+            (none, as in the paper): on clean consensus datasets (SynthRef seeds 0-2) 0.2 gave
+            held-out paraphrases 0.670 against 0.691 without, and it hands the descriptions-only
+            baseline shorter texts (its category mIoU 0.850 against 0.772). It had helped (0.49-0.59
+            to 0.60-0.64 on seed 0) while one-view false positives were still described.
         feature_dim, width, hidden, attn_dim: sizes of the field: 16-d features, the shared width
             128, MLP hidden width 128, attention queries and keys 32-d (the attention over
             Gaussians x words is most of a step's time; 128 costs a quarter more per step).
@@ -73,7 +76,7 @@ class TrainConfig:
     weight_share: float = 0.999
     aliases: bool = True
     sentence_token: bool = False
-    word_dropout: float = 0.2
+    word_dropout: float = 0.0
     feature_dim: int = FEATURE_DIM
     width: int = WIDTH
     hidden: int = WIDTH
