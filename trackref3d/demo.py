@@ -126,9 +126,9 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
 
     Returns a :class:`DemoResult`; the report's location is ``result.report_html``.
     """
-    from trackref3d.cli_eval import EvalOptions, plan_eval, run_eval
     from trackref3d.dataset import read_dataset, write_dataset
     from trackref3d.demo_report import write_demo_report
+    from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
     from trackref3d.field import TrainConfig, load_predictor, train_field
     from trackref3d.labeling import label_scene
     from trackref3d.synth import SceneParams, load_synthref, make_scene
