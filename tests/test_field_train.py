@@ -160,3 +160,6 @@ def test_trained_field_segments_the_named_object(tiny, trained):
     ball[-150:] = True  # the ball's Gaussians come last in the tiny cloud
     precision, recall = (chosen & ball).sum() / max(1, chosen.sum()), (chosen & ball).sum() / ball.sum()
     assert precision > 0.6 and recall > 0.7, (precision, recall)  # chance precision: 150 / 1026; some are never seen
+    for call in (predictor.responses, lambda t: predictor.predict(camera, t)):
+        with pytest.raises(TypeError, match="not one string"):
+            call("mug")  # not ["m", "u", "g"]

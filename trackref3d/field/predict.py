@@ -95,8 +95,10 @@ class FieldPredictor:
         Responses do not depend on the camera: they are computed once per text over every
         Gaussian and kept (up to about RESPONSE_CACHE_BYTES), so many views cost one pass per text.
         """
+        if isinstance(texts, str):
+            raise TypeError("texts must be a sequence of strings, not one string")
         texts = list(texts)
-        if isinstance(texts, str) or any(not isinstance(t, str) for t in texts):
+        if any(not isinstance(t, str) for t in texts):
             raise TypeError("texts must be a sequence of strings")
         todo = [t for t in dict.fromkeys(texts) if t not in self._responses]
         fresh: dict[str, Tensor] = {}
