@@ -17,6 +17,7 @@ import io
 import torch
 
 from trackref3d import storage
+from trackref3d.dataset.records import jsonable
 from trackref3d.errors import ConfigError, FormatError
 
 FORMAT = "trackref3d.field"
@@ -37,7 +38,7 @@ def trainer_state(trainer) -> dict:
         "epoch": float(trainer.epoch),
         "rng": {"seed": int(trainer.config.seed), "torch": torch.get_rng_state()},
         "config": trainer.config.to_dict(),
-        "text_encoder": {"spec": trainer.encoder_spec, "config": _plain(getattr(trainer.encoder, "config", dict)())},
+        "text_encoder": {"spec": trainer.encoder_spec, "config": jsonable(getattr(trainer.encoder, "config", dict)())},
         "scene": {
             "id": scene.scene_id,
             "uri": scene.uri,
@@ -61,14 +62,6 @@ def _to_cpu(obj):
     if isinstance(obj, (list, tuple)):
         return type(obj)(_to_cpu(v) for v in obj)
     return obj
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj if obj is None or isinstance(obj, (bool, int, float, str)) else str(obj)
 
 
 def save_checkpoint(uri: str, state: dict) -> None:
