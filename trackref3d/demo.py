@@ -104,19 +104,18 @@ def example_texts(synth) -> list[tuple[str, str]]:
 
 
 def answer_examples(predictor, synth, texts: list[tuple[str, str]], view_ids: list[str]) -> list[ExampleQuery]:
-    """Each text on each view, with its ground truth from the SynthRef instance maps."""
-    by_text: dict[str, tuple[int, ...]] = {}
-    for o in synth.objects:
-        for t in (o.category, *o.descriptions, *o.paraphrases):
-            ids = by_text.setdefault(t, ())
-            if o.id not in ids and (t == o.category or not ids):
-                by_text[t] = ids + (o.id,)
+    """Each text on each view, with the ground truth of its SynthRef query (a category: every instance)."""
+    from trackref3d.eval.referring import synthref_queries
+
+    targets: dict[str, tuple[int, ...]] = {}
+    for q in synthref_queries(synth):  # categories first: a category name is its category's query
+        targets.setdefault(q.text, q.objects)
     out = []
     for vid in view_ids:
         probs = predictor.predict(synth.scene.view(vid).camera, [t for t, _ in texts])
         inst = synth.instance_map(vid)
         for (text, kind), p in zip(texts, probs):
-            gt = np.isin(inst, by_text.get(text, ()))
+            gt = np.isin(inst, targets.get(text, ()))
             out.append(ExampleQuery(text, kind, vid, p >= 0.5, gt, float(p.max())))
     return out
 
