@@ -83,3 +83,10 @@ def test_version_and_help():
     assert r.returncode == 0 and r.stdout.startswith("trackref3d ")
     r = run("scene", "info", "--help")
     assert r.returncode == 0 and "--json" in r.stdout
+
+
+def test_comma_list_joins_option_values():
+    from trackref3d.cli_common import comma_list
+
+    assert comma_list("0001, 0002", None, " ,0005,") == ["0001", "0002", "0005"]
+    assert comma_list() == [] and comma_list("") == []

@@ -22,6 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from trackref3d import __version__
+from trackref3d.cli_common import comma_list
 from trackref3d.cli_dataset import dataset_app
 from trackref3d.cli_demo import demo_command
 from trackref3d.cli_eval import eval_command
@@ -315,7 +316,7 @@ def synth_sheet(
     synth = load_synthref(scene, load_gaussians=False)
     all_ids = synth.view_ids
     if views:
-        chosen = [v.strip() for v in views.split(",") if v.strip()]
+        chosen = comma_list(views)
         unknown = [v for v in chosen if v not in all_ids]
         if unknown:
             raise TrackRef3DError(synth.uri, f"no view(s) {', '.join(unknown)} (views are {all_ids[0]}..{all_ids[-1]})")

@@ -9,7 +9,6 @@ imported only there). Like the other commands, it imports the library (and torch
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from typing import Annotated, Optional
 
 import typer
@@ -17,6 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from trackref3d.cli_common import comma_list
 from trackref3d.errors import ConfigError
 
 out = Console(soft_wrap=True)
@@ -32,12 +32,6 @@ def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: s
             raise
         raise ConfigError("--field", "this installation has no referring field (trackref3d.field); use --oracle") from exc
     return load_predictor(field_uri, scene_uri=scene_uri, device=device)
-
-
-def _split(values: Sequence[str] | None) -> list[str] | None:
-    if not values:
-        return None
-    return [v.strip() for text in values for v in text.split(",") if v.strip()]
 
 
 def _overlays(text: str) -> int | None:
@@ -109,8 +103,8 @@ def eval_command(
 
     if oracle == (field is not None):
         raise ConfigError("--field / --oracle", "give exactly one: --field URI (a trained field) or --oracle (the ceiling)")
-    opts = EvalOptions(protocol=protocol, queries=queries, gt=gt, views=_split(views), out=out_uri,
-                       groups=tuple(_split([groups]) or ()), threshold=threshold, background_threshold=background_threshold,
+    opts = EvalOptions(protocol=protocol, queries=queries, gt=gt, views=comma_list(*views) if views else None, out=out_uri,
+                       groups=tuple(comma_list(groups)), threshold=threshold, background_threshold=background_threshold,
                        overlays=_overlays(overlays), overwrite=overwrite)  # fmt: skip
     if oracle:
         if scene is None or not is_synthref(scene):

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from trackref3d.cli_common import comma_list
 from trackref3d.errors import ConfigError, FormatError, StorageError
 
 err = Console(stderr=True, soft_wrap=True)
@@ -91,7 +92,7 @@ def train(
     options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
                "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, aliases=not no_aliases)
-    chosen = [v.strip() for v in views.split(",") if v.strip()] if views else None
+    chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
     with _training_progress() as report:
         trainer = train_field(dataset, out_uri, config, scene_uri=scene, views=chosen, device=device, cache_uri=cache,
