@@ -33,7 +33,7 @@ from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
 from trackref3d.tracking import TRACKERS, track_scene
 
-__all__ = ["LabelResult", "NothingToLabelError", "label_scene", "write_dataset"]
+__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene", "write_dataset"]
 
 Progress = Callable[[str, int, int], None]
 STAGES = ("detect", "track", "consensus")
@@ -76,6 +76,7 @@ class LabelResult:
             ``consensus`` including the text encoder's load) and ``total``.
         backends: the specs (or names) of the backends used, the tracker and package versions.
         scene_hash: ``scene.content_hash()``.
+        quarantined: views left out because they kept failing (the Ray pipeline), by id with the error.
     """
 
     scene: Any
@@ -85,11 +86,13 @@ class LabelResult:
     timings: dict[str, float]
     backends: dict = field(default_factory=dict)
     scene_hash: str | None = None
+    quarantined: dict = field(default_factory=dict)
 
     def to_dataset(self, name: str = DEFAULT_DATASET) -> ConsensusDataset:
         return build_dataset(
             self.scene, self.detections, self.tracks, self.consensus,
             name=name, backends=self.backends, timings=self.timings, scene_hash=self.scene_hash,
+            quarantined=self.quarantined,
         )  # fmt: skip
 
 
@@ -111,6 +114,16 @@ def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict
             out[v.view_id] = d
         progress("detect", len(out), len(views))
     return out
+
+
+def check_tracker(scene, tracker: str) -> None:
+    """ConfigError for an unknown tracker, or the gaussian tracker on a scene without Gaussians."""
+    if tracker not in TRACKERS:
+        raise ConfigError("tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+    if tracker == "gaussian" and scene.gaussians is None:
+        raise ConfigError(
+            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
+        )
 
 
 def label_scene(
@@ -146,12 +159,7 @@ def label_scene(
         ConfigError: an unknown tracker, a backend spec that does not load, masks missing.
     """
     report: Progress = progress or (lambda stage, done, total: None)
-    if tracker not in TRACKERS:
-        raise ConfigError("tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    if tracker == "gaussian" and scene.gaussians is None:
-        raise ConfigError(
-            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
-        )
+    check_tracker(scene, tracker)
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
@@ -171,6 +179,46 @@ def label_scene(
     t0 = time.perf_counter()
     dets = _detect(scene, views, det, seg, batch_size or getattr(det, "batch_size", None) or 4, report)
     timings["detect"] = time.perf_counter() - t0
+    names = {"detector": det_name, "segmenter": seg_name, "captioner": cap_name}
+    describer = CaptionerDescriber(cap) if cap is not None else None
+    return label_detections(
+        scene, dets, tracker=tracker, text_encoder=text_encoder, describer=describer, config=config,
+        tracker_options=tracker_options, device=device, progress=report, backends=names, timings=timings, start=start,
+    )  # fmt: skip
+
+
+def label_detections(
+    scene,
+    detections: Mapping[str, ViewDetections],
+    *,
+    tracker: str = "gaussian",
+    text_encoder: str | Spec | Any = "minilm",
+    describer=None,
+    config=None,
+    tracker_options: Mapping[str, Any] | None = None,
+    device: str | None = None,
+    progress: Progress | None = None,
+    backends: Mapping[str, Any] | None = None,
+    timings: Mapping[str, float] | None = None,
+    quarantined: Mapping[str, str] | None = None,
+    start: float | None = None,
+) -> LabelResult:
+    """Stages 2 and 3 (tracking, consensus and descriptions) on detections already made.
+
+    The second half of :func:`label_scene`, and what the Ray pipeline runs per scene once every
+    view is detected. ``describer`` None describes from the scene's geometry; ``backends`` names
+    the perception backends for the manifest; ``timings`` are earlier stages' seconds, extended
+    here; ``quarantined`` lists views left out (by id, with the error); ``start`` is when the
+    whole labelling began (for ``timings["total"]``).
+    """
+    report: Progress = progress or (lambda stage, done, total: None)
+    start = time.perf_counter() if start is None else start
+    check_tracker(scene, tracker)
+    dets = dict(detections)
+    timings = dict(timings or {})
+    describer = describer or GeometryDescriber()
+    names = dict(backends or {})
+    det_name = names.get("detector")
     n = sum(len(d) for d in dets.values())
     if n == 0:
         raise NothingToLabelError(scene.uri, f"the detector ({det_name}) found no objects in any of the {len(dets)} views")
@@ -180,7 +228,6 @@ def label_scene(
             det_name or "detector",
             f"gives no masks (views {', '.join(unmasked[:3])}{', ...' if len(unmasked) > 3 else ''}): pass a segmenter",
         )
-
     t0 = time.perf_counter()
     topts = dict(tracker_options or {})
     if tracker == "gaussian" and "progress" not in topts:  # per view: rendering contributions dominates
@@ -196,7 +243,6 @@ def label_scene(
     t0 = time.perf_counter()
     report("consensus", 0, 1)
     encoder = text_encoder if not isinstance(text_encoder, (str, Spec)) else load_text_encoder(text_encoder, device=device)
-    describer = CaptionerDescriber(cap) if cap is not None else GeometryDescriber()
     consensus = run_consensus(
         tracks, dets, encoder=encoder, describer=describer, images=scene.load_image, config=config or ConsensusConfig()
     )
@@ -205,13 +251,13 @@ def label_scene(
     timings["total"] = time.perf_counter() - start
 
     backends = {
-        "detector": det_name,
-        "segmenter": seg_name,
-        "captioner": cap_name,
-        "describer": "captioner" if cap is not None else "geometry",
+        "detector": names.get("detector"),
+        "segmenter": names.get("segmenter"),
+        "captioner": names.get("captioner"),
+        "describer": getattr(describer, "name", type(describer).__name__),
         "text_encoder": getattr(encoder, "config", lambda: None)() or _describe_backend(encoder),
         "tracker": tracker,
         "tracker_options": dict(tracker_options or {}),
         "versions": package_versions(),
     }
-    return LabelResult(scene, dets, tracks, consensus, timings, backends, scene.content_hash())
+    return LabelResult(scene, dets, tracks, consensus, timings, backends, scene.content_hash(), dict(quarantined or {}))

@@ -171,6 +171,8 @@ class ConsensusDataset:
         consensus: the consensus parameters and ablation switches used (tau_sem, sigma, keyframe strategy, ...).
         tracking: the tracker's options and statistics.
         timings: seconds per stage.
+        quarantined: views left out of labelling because they kept failing (a corrupt image, a backend
+            error), by view id with the error; they stay in ``views`` and have no masks.
     """
 
     name: str
@@ -184,6 +186,7 @@ class ConsensusDataset:
     consensus: dict = field(default_factory=dict)
     tracking: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    quarantined: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.views = tuple(self.views)
@@ -191,6 +194,7 @@ class ConsensusDataset:
         self.tracks = tuple(sorted(self.tracks, key=lambda t: t.track_id))
         self.backends, self.consensus = jsonable(self.backends), jsonable(self.consensus)
         self.tracking, self.timings = jsonable(self.tracking), jsonable(self.timings)
+        self.quarantined = {str(k): str(v) for k, v in dict(self.quarantined).items()}
 
     def track(self, track_id: int) -> TrackRecord:
         for t in self.tracks:
@@ -224,12 +228,14 @@ class ConsensusDataset:
             "canonical_labels": len({t.canonical_label for t in self.tracks}),
             "descriptions": sum(len(t.descriptions) for t in self.tracks),
             "aliases": sum(len(t.aliases) for t in self.tracks),
+            "quarantined_views": len(self.quarantined),
         }
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ConsensusDataset):
             return NotImplemented
-        keys = ("name", "scene_id", "scene_hash", "views", "masks", "tracks", "scene_uri", "backends", "consensus", "tracking")
+        keys = ("name", "scene_id", "scene_hash", "views", "masks", "tracks", "scene_uri", "backends", "consensus",
+                "tracking", "quarantined")  # fmt: skip
         return all(getattr(self, k) == getattr(other, k) for k in keys)  # timings are measurements, not content
 
     __hash__ = None
@@ -266,6 +272,7 @@ def build_dataset(
     backends: Mapping | None = None,
     timings: Mapping | None = None,
     scene_hash: str | None = None,
+    quarantined: Mapping[str, str] | None = None,
 ) -> ConsensusDataset:
     """The dataset of one labelled scene.
 
@@ -277,6 +284,7 @@ def build_dataset(
         name: the dataset name.
         backends, timings: recorded in the manifest.
         scene_hash: the scene's content hash if already known (else ``scene.content_hash()``, which reads every image).
+        quarantined: views left out because they kept failing, by view id with the error (manifest ``quarantined``).
 
     Raises ValueError when the records disagree (a view the scene lacks, a consensus track the
     TrackSet lacks, a mask label for a detection that does not exist).
@@ -335,4 +343,5 @@ def build_dataset(
         consensus=dict(consensus.config),
         tracking={"tracker": tracks.tracker, "stats": tracks.stats},
         timings=dict(timings or {}),
+        quarantined=dict(quarantined or {}),
     )

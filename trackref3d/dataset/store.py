@@ -154,6 +154,7 @@ def manifest_of(ds: ConsensusDataset, files: dict[str, dict]) -> dict:
         "tracking": ds.tracking,
         "counts": ds.counts(),
         "timings": ds.timings,
+        "quarantined": ds.quarantined,
         "files": files,
         "content_hash": content.hexdigest(),
     }
@@ -327,6 +328,7 @@ def read_dataset(uri: str) -> ConsensusDataset:
         consensus=m.get("consensus") or {},
         tracking=m.get("tracking") or {},
         timings=m.get("timings") or {},
+        quarantined=m.get("quarantined") or {},
     )
 
 
