@@ -27,6 +27,8 @@ from trackref3d.cli_dataset import dataset_app
 from trackref3d.cli_demo import demo_command
 from trackref3d.cli_eval import eval_command
 from trackref3d.cli_field import register as register_field_commands
+from trackref3d.cli_pipeline import RayAddressOption, WorkersOption, run_label
+from trackref3d.cli_pipeline import register as register_pipeline_commands
 from trackref3d.errors import TrackRef3DError
 
 app = typer.Typer(
@@ -42,6 +44,7 @@ synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact g
 app.add_typer(synth_app, name="synth")
 app.add_typer(dataset_app, name="dataset")
 register_field_commands(app)
+register_pipeline_commands(app)
 app.command("eval")(eval_command)
 app.command("demo")(demo_command)
 
@@ -219,8 +222,16 @@ def label(
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Views per detector batch.")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
+    ray_address: RayAddressOption = None,
+    workers: WorkersOption = 1,
+    in_process: Annotated[
+        bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")
+    ] = False,
 ) -> None:
-    """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset."""
+    """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
+
+    Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)
+    unless --in-process."""
     if not err.is_terminal:  # like our own bars: no Hugging Face progress bars in pipes and logs
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     from trackref3d import storage
@@ -230,6 +241,21 @@ def label(
 
     if tracker not in TRACKERS:
         raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
+    if not in_process:
+        summary = run_label(
+            [scene], out=out_uri, dataset=dataset, detector=detector,
+            segmenter=None if segmenter in (None, "none") else segmenter,
+            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            batch_size=batch_size or 4, device=device, workers=workers, overwrite=overwrite, ray_address=ray_address,
+            summary_uri=None,
+        )  # fmt: skip
+        if summary.by_status("skipped"):
+            raise TrackRef3DError(
+                summary.scenes[0].dataset_uri, "a dataset is already published here (pass --overwrite to replace it)"
+            )
+        return
+    if ray_address is not None or workers != 1:
+        raise TrackRef3DError("--in-process", "runs without Ray: --ray-address and --workers do not apply")
     # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
     s = load_scene(scene)
     dest = scene_uri(out_uri, dataset, s.scene_id)

@@ -15,6 +15,11 @@ class TrackRef3DError(Exception):
         self.problem = problem
         super().__init__(f"{self.where}: {problem}")
 
+    def __reduce__(self):
+        # Picklable with its two arguments, so that errors raised in Ray workers reach the
+        # driver as themselves (Ray would otherwise send an UnserializableException).
+        return (type(self), (self.where, self.problem))
+
 
 class FormatError(TrackRef3DError):
     """A file exists and was read, but its content is malformed (bad JSON, undecodable image, ...)."""

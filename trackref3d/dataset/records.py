@@ -235,10 +235,19 @@ class ConsensusDataset:
         if not isinstance(other, ConsensusDataset):
             return NotImplemented
         keys = ("name", "scene_id", "scene_hash", "views", "masks", "tracks", "scene_uri", "backends", "consensus",
-                "tracking", "quarantined")  # fmt: skip
-        return all(getattr(self, k) == getattr(other, k) for k in keys)  # timings are measurements, not content
+                "quarantined")  # fmt: skip
+        # Timings are measurements, not content: the dataset-level ones and the tracker's own.
+        same = all(getattr(self, k) == getattr(other, k) for k in keys)
+        return same and _without_seconds(self.tracking) == _without_seconds(other.tracking)
 
     __hash__ = None
+
+
+def _without_seconds(obj: Any) -> Any:
+    """``obj`` without the entries that time something (``seconds``, ``*_s``), at any depth."""
+    if isinstance(obj, dict):
+        return {k: _without_seconds(v) for k, v in obj.items() if not (k == "seconds" or str(k).endswith("_s"))}
+    return obj
 
 
 def jsonable(obj: Any) -> Any:

@@ -38,6 +38,9 @@ class QueryFileError(FormatError):
         self.entry = entry
         super().__init__(where, problem)
 
+    def __reduce__(self):
+        return (type(self), (self.where, self.problem, self.entry))
+
 
 def _views(value: object, uri: str, what: str, scene: Scene, entry: int | None) -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(v, str) and v for v in value):

@@ -61,7 +61,8 @@ class Projection:
 
 def camera_matrices(camera: Camera, *, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor]:
     """``(viewmat, K)``: (4, 4) world-to-camera (OpenCV axes) and (3, 3) intrinsics as tensors."""
-    viewmat = torch.as_tensor(np.asarray(camera.world_to_camera), dtype=dtype, device=device)
+    # A copy: a camera that came through Ray's object store holds a read-only array.
+    viewmat = torch.tensor(np.array(camera.world_to_camera), dtype=dtype, device=device)
     K = torch.as_tensor(camera.K, dtype=dtype, device=device)
     return viewmat, K
 

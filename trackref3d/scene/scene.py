@@ -39,6 +39,23 @@ class View:
     metadata: dict = field(default_factory=dict)
 
 
+def read_view_image(v: View, scene_uri: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of view ``v`` of the scene at ``scene_uri``; SceneFormatError naming the
+    image if it is missing, corrupt or not the size its camera says."""
+    if v.image_uri is None:
+        raise SceneFormatError(f"{scene_uri} (view {v.view_id})", "the view's image file does not exist")
+    try:
+        img = storage.read_image(v.image_uri, mode="RGB")
+    except (FormatError, StorageError) as exc:
+        raise SceneFormatError(v.image_uri, exc.problem) from exc
+    if img.shape[:2] != (v.camera.height, v.camera.width):
+        raise SceneFormatError(
+            v.image_uri,
+            f"image is {img.shape[1]}x{img.shape[0]} but its camera says {v.camera.width}x{v.camera.height}",
+        )
+    return img
+
+
 @dataclass
 class Scene:
     """A capture: posed views (images loaded lazily), an optional frozen 3DGS model, optional
@@ -87,19 +104,7 @@ class Scene:
 
     def load_image(self, view: View | str | int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of a view; SceneFormatError if missing, corrupt or of the wrong size."""
-        v = self._resolve(view)
-        if v.image_uri is None:
-            raise SceneFormatError(f"{self.uri} (view {v.view_id})", "the view's image file does not exist")
-        try:
-            img = storage.read_image(v.image_uri, mode="RGB")
-        except (FormatError, StorageError) as exc:
-            raise SceneFormatError(v.image_uri, exc.problem) from exc
-        if img.shape[:2] != (v.camera.height, v.camera.width):
-            raise SceneFormatError(
-                v.image_uri,
-                f"image is {img.shape[1]}x{img.shape[0]} but its camera says {v.camera.width}x{v.camera.height}",
-            )
-        return img
+        return read_view_image(self._resolve(view), self.uri)
 
     def load_mask(self, view: View | str | int) -> np.ndarray | None:
         """(H, W) bool foreground mask of a view, or None if the view has none.

@@ -57,7 +57,7 @@ import cv2
 import numpy as np
 
 from trackref3d.dataset.rle import encode
-from trackref3d.errors import ConfigError
+from trackref3d.errors import ConfigError, SceneFormatError
 from trackref3d.perception.base import check_boxes, check_image, mask_box
 from trackref3d.perception.records import ViewDetections
 from trackref3d.synth.groundtruth import SynthRef, load_synthref
@@ -167,18 +167,33 @@ class _SimulatedScene:
         self.view_index = {vid: t for t, vid in enumerate(self.synthref.view_ids)}
         self._keys: dict[str, str] | None = None  # view id -> image key
         self._by_key: dict[str, list[str]] | None = None
+        self._one_key: dict[str, str] = {}  # view id -> image key, filled one view at a time by check_view
 
     def _rng(self, *key: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=key))
 
     def _image_keys(self) -> tuple[dict[str, str], dict[str, list[str]]]:
         if self._keys is None or self._by_key is None:
-            keys = {v.view_id: image_key(self.synthref.scene.load_image(v)) for v in self.synthref.scene.views}
+            keys = {}
+            for v in self.synthref.scene.views:
+                try:
+                    keys[v.view_id] = image_key(self.synthref.scene.load_image(v))
+                except SceneFormatError:
+                    continue  # an unreadable view cannot be the (readable) image being recognised
             by_key: dict[str, list[str]] = {}
             for vid, k in keys.items():
                 by_key.setdefault(k, []).append(vid)
             self._keys, self._by_key = keys, by_key
         return self._keys, self._by_key
+
+    def _key_of(self, view_id: str) -> str:
+        """One view's image key, reading only that view's image (a corrupt image elsewhere in the
+        scene must not fail this view)."""
+        if self._keys is not None and view_id in self._keys:
+            return self._keys[view_id]
+        if view_id not in self._one_key:
+            self._one_key[view_id] = image_key(self.synthref.scene.load_image(view_id))
+        return self._one_key[view_id]
 
     def identify(self, image: np.ndarray) -> str:
         """The view id of one of the scene's images (compared by pixels); ConfigError if it is none of them."""
@@ -207,8 +222,7 @@ class _SimulatedScene:
             raise ConfigError(
                 self.where, f"view {view_id} is {cam.width}x{cam.height} but the image is {image.shape[1]}x{image.shape[0]}"
             )
-        keys, _ = self._image_keys()
-        if image_key(image) != keys[view_id]:
+        if image_key(image) != self._key_of(view_id):
             raise ConfigError(self.where, f"the image passed as view {view_id} is not that view of {self.synthref.uri}")
         return view_id
 

@@ -1,0 +1,84 @@
+"""Connecting to Ray: a cluster's address, the job's own cluster, or a local one on 127.0.0.1.
+
+:func:`connect` is the only place the pipeline calls ``ray.init``. Without an address (and outside
+a Ray job) it starts a local Ray restricted to the loopback interface: ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``
+makes every Ray listener (GCS, raylets, object manager) bind 127.0.0.1 and the dashboard is told
+``127.0.0.1`` too; by default Ray would advertise the machine's external address.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+from trackref3d.errors import ConfigError
+
+LOOPBACK = "127.0.0.1"
+#: What keeps a local Ray on the loopback interface (see ../shared/docs/ENV-NOTES.md, "Ray on one machine").
+LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+#: Environment every worker process gets: offline model loading, no progress bars in logs.
+WORKER_ENV = {
+    "HF_HUB_OFFLINE": "1",
+    "TRANSFORMERS_OFFLINE": "1",
+    "HF_HUB_DISABLE_PROGRESS_BARS": "1",
+    "TOKENIZERS_PARALLELISM": "false",
+}
+
+
+def _worker_env() -> dict[str, str]:
+    env = dict(WORKER_ENV)
+    # Storage settings travel with the job so that actors on other nodes reach the same S3 endpoint.
+    for name in ("TRACKREF3D_S3_ENDPOINT_URL", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID",
+                 "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_DEFAULT_REGION", "AWS_REGION"):  # fmt: skip
+        if os.environ.get(name):
+            env[name] = os.environ[name]
+    return env
+
+
+@contextlib.contextmanager
+def connect(
+    address: str | None = None, *, num_cpus: float | None = None, object_store_memory: int | None = None
+) -> Iterator[dict]:
+    """Ray, connected for the duration of the block; yields ``{"address", "started", "resources"}``.
+
+    Args:
+        address: a cluster (``"auto"``, ``"127.0.0.1:6379"``, ``"ray://head:10001"``). None: the cluster
+            of the Ray job this runs in (``RAY_ADDRESS``), else a new local Ray on 127.0.0.1 that is shut
+            down on exit.
+        num_cpus: CPUs of a local Ray (default: the machine's).
+        object_store_memory: bytes of a local Ray's object store (default: Ray's, which reserves
+            about 30% of memory in /dev/shm).
+
+    Already connected (``ray.is_initialized()``): the block uses that connection and leaves it open.
+    """
+    import ray
+
+    if ray.is_initialized():  # a caller (a test, a service) owns the connection
+        yield {"address": ray.get_runtime_context().gcs_address, "started": False, "resources": ray.cluster_resources()}
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    runtime_env = {"env_vars": _worker_env()}
+    if address is None:
+        for key, value in LOOPBACK_ENV.items():
+            os.environ.setdefault(key, value)
+        if os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") != "0":
+            raise ConfigError(
+                "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER",
+                "is set to something other than 0, which would make a local Ray listen on the machine's external address",
+            )
+        ray.init(
+            num_cpus=num_cpus, object_store_memory=object_store_memory, include_dashboard=False,
+            dashboard_host=LOOPBACK, runtime_env=runtime_env, logging_level="WARNING", log_to_driver=True,
+        )  # fmt: skip
+        started = True
+    else:  # an existing cluster: this process only connects (and disconnects at the end)
+        try:
+            ray.init(address=address, runtime_env=runtime_env, logging_level="WARNING")
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise ConfigError("--ray-address", f"cannot connect to Ray at {address!r}: {exc}") from exc
+        started = False
+    try:
+        yield {"address": ray.get_runtime_context().gcs_address, "started": started, "resources": ray.cluster_resources()}
+    finally:
+        ray.shutdown()  # stops a local Ray started here; only disconnects from a cluster

@@ -1,0 +1,200 @@
+"""The per-view stages as callable classes: what each actor of a perception pool runs.
+
+Each class loads its model in ``__init__`` (once per actor) and is called on a :class:`Chunk`:
+a fixed run of consecutive views of one scene (capture order, ``batch_size`` views; the chunking
+is a function of the scene and the batch size alone, so batch composition, and with it every
+float, is the same in every run). The classes are Ray-free: :mod:`trackref3d.pipeline.label_job`
+wraps them in actors, tests call them directly.
+
+The detector and segmenter stages read and write the per-view cache (:mod:`.cache`): a chunk
+whose views are all cached costs no model call; a chunk with some views missing is run whole
+(same batch as an uninterrupted run) and only the missing views are written and counted as computed.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from trackref3d.errors import ConfigError
+from trackref3d.perception.records import ViewDetections
+from trackref3d.pipeline.cache import StageCache
+
+#: Backends kept per actor. Real models have one resolved spec for every scene; the simulated
+#: backends (one per SynthRef scene) are cheap to rebuild.
+_KEEP_BACKENDS = 2
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Consecutive views of one scene, processed as one batch.
+
+    Attributes:
+        scene_uri: where the scene lives (the simulated backends read its ground truth from there).
+        scene_hash: the scene's content hash (cache keys).
+        index: the chunk's position in its scene (``(position, k)`` for the k-th view of a chunk
+            split after a failure).
+        views: :class:`~trackref3d.scene.View` records (id, camera, image URI).
+    """
+
+    scene_uri: str
+    scene_hash: str
+    index: int | tuple[int, int]
+    views: tuple
+
+    @property
+    def view_ids(self) -> list[str]:
+        return [v.view_id for v in self.views]
+
+
+@dataclass
+class StageOutput:
+    """One stage's answer for a chunk: ``detections`` in the chunk's view order, how many views it
+    computed and how many it took from the cache."""
+
+    detections: list[ViewDetections]
+    computed: int
+    cached: int
+
+
+def limit_threads(num_cpus: float | None) -> int:
+    """Give torch as many threads as the actor's CPU request (at least 1): actors sharing a node
+    must not each start one thread per core."""
+    n = max(1, int(num_cpus or 1))
+    try:
+        import torch
+
+        torch.set_num_threads(n)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    return n
+
+
+class _BackendStage:
+    kind = ""
+
+    def __init__(self, spec: str, *, device: str | None = None, batch_size: int = 4, cache_root: str | None = None,
+                 num_cpus: float | None = None):  # fmt: skip
+        self.spec = spec
+        self.device = device
+        self.batch_size = int(batch_size)
+        self.cache_root = cache_root
+        self.threads = limit_threads(num_cpus)
+        self._backends: OrderedDict[str, object] = OrderedDict()
+        self.loads = 0  # model loads of this stage (once per actor for real models)
+        if not self.per_scene:  # load now: the pool is ready when its models are, and a bad spec fails here
+            self.backend("")
+
+    @property
+    def per_scene(self) -> bool:
+        """True for a bare ``simulated`` spec: each SynthRef scene gets its own backend."""
+        from trackref3d.perception.registry import parse_spec
+
+        parsed = parse_spec(self.spec)
+        return parsed.name == "simulated" and parsed.path is None
+
+    def run(self, *args, **kwargs):
+        """``self(*args, **kwargs)``: the method a Ray actor of this stage is called through."""
+        return self(*args, **kwargs)
+
+    def ready(self) -> dict:
+        """What this worker holds (models loaded, threads, process id): answers once ``__init__`` is done."""
+        return {"loads": self.loads, "threads": self.threads, "pid": os.getpid()}
+
+    def backend(self, scene_uri: str):
+        from trackref3d.perception.registry import load_captioner, load_detector, load_segmenter, spec_for_scene
+
+        spec = spec_for_scene(self.spec, scene_uri)
+        got = self._backends.get(spec.text)
+        if got is None:
+            loader = {"detector": load_detector, "segmenter": load_segmenter, "captioner": load_captioner}[self.kind]
+            got = loader(spec, device=self.device, batch_size=self.batch_size)
+            self.loads += 1
+            self._backends[spec.text] = got
+            while len(self._backends) > _KEEP_BACKENDS:
+                self._backends.popitem(last=False)
+        self._backends.move_to_end(spec.text)
+        return got
+
+    def cache(self, stage: str, chunk: Chunk, fingerprint: str | None) -> StageCache | None:
+        if self.cache_root is None or fingerprint is None:
+            return None
+        return StageCache(self.cache_root, stage, chunk.scene_hash, fingerprint)
+
+
+def _images(chunk: Chunk) -> list[np.ndarray]:
+    from trackref3d.scene.scene import read_view_image
+
+    return [read_view_image(v, chunk.scene_uri) for v in chunk.views]
+
+
+def _check_views(found: Sequence[ViewDetections], chunk: Chunk, where: str) -> None:
+    if [d.view_id for d in found] != chunk.view_ids:
+        raise ConfigError(where, f"returned views {[d.view_id for d in found]} for views {chunk.view_ids}")
+
+
+class DetectStage(_BackendStage):
+    """``DetectStage(spec, ...)(chunk, fingerprint)`` -> :class:`StageOutput` with boxes, labels, scores
+    (and masks, for detectors that make them)."""
+
+    kind = "detector"
+
+    def __call__(self, chunk: Chunk, fingerprint: str | None = None) -> StageOutput:
+        cache = self.cache("detect", chunk, fingerprint)
+        have = cache.get_many(chunk.view_ids) if cache is not None else {}
+        if len(have) == len(chunk.views):
+            return StageOutput([have[v] for v in chunk.view_ids], 0, len(have))
+        det = self.backend(chunk.scene_uri)
+        found = list(det.detect(_images(chunk), chunk.view_ids))
+        _check_views(found, chunk, self.spec)
+        out = []
+        for d in found:
+            if d.view_id in have:
+                out.append(have[d.view_id])
+                continue
+            if cache is not None:
+                cache.put(d)
+            out.append(d)
+        return StageOutput(out, len(chunk.views) - len(have), len(have))
+
+
+class SegmentStage(_BackendStage):
+    """``SegmentStage(spec, ...)(chunk, detections, fingerprint)`` -> :class:`StageOutput`: the
+    detections with one mask per box."""
+
+    kind = "segmenter"
+
+    def __call__(self, chunk: Chunk, detections: Sequence[ViewDetections], fingerprint: str | None = None) -> StageOutput:
+        cache = self.cache("segment", chunk, fingerprint)
+        have = cache.get_many(chunk.view_ids) if cache is not None else {}
+        if len(have) == len(chunk.views):
+            return StageOutput([have[v] for v in chunk.view_ids], 0, len(have))
+        seg = self.backend(chunk.scene_uri)
+        images = _images(chunk)
+        boxes = [d.boxes for d in detections]
+        batched = getattr(seg, "segment_batch", None)
+        masks = batched(images, boxes) if batched else [seg.segment(im, b) for im, b in zip(images, boxes)]
+        out = []
+        for d, m in zip(detections, masks):
+            if d.view_id in have:
+                out.append(have[d.view_id])
+                continue
+            d = d.with_masks(m)
+            if cache is not None:
+                cache.put(d)
+            out.append(d)
+        return StageOutput(out, len(chunk.views) - len(have), len(have))
+
+
+class CaptionStage(_BackendStage):
+    """``CaptionStage(spec, ...)(scene_uri, image, mask, context)`` -> descriptions, short to long."""
+
+    kind = "captioner"
+
+    def __call__(self, scene_uri: str, image: np.ndarray, mask: np.ndarray, context: str | None = None) -> list[str]:
+        return list(self.backend(scene_uri).describe(image, np.asarray(mask, dtype=bool), context=context))

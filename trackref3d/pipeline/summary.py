@@ -1,0 +1,94 @@
+"""What a bulk job reports: per scene its status, counts and timings; for the job, totals.
+
+:class:`SceneReport` and :class:`JobSummary` are plain records; ``to_dict`` gives the JSON the
+job writes (``<out>/<dataset>/_jobs/<job id>.json`` by default) and the service reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+#: A scene's possible outcomes.
+PUBLISHED, FAILED, SKIPPED = "published", "failed", "skipped"
+
+
+@dataclass
+class SceneReport:
+    """The outcome of one scene of a job.
+
+    Attributes:
+        uri: the scene as given.
+        status: ``published``, ``failed`` or ``skipped`` (already published, not overwritten).
+        scene_id: the scene's id (None when it could not even be read).
+        dataset_uri: where it was published (or already was).
+        error: for a failed scene, what went wrong (the file and the problem).
+        views: views with images.
+        computed: views whose perception ran in this job.
+        cached: views whose perception came from the cache.
+        quarantined: views left out after repeated failures, by id with the error.
+        counts: the dataset's counts (masks, tracks, labels, descriptions) when published.
+        timings: seconds: ``prepare`` (read + hash), ``perception`` (first view submitted to last view
+            done), ``finish`` (tracking, consensus, descriptions, publish), ``total``.
+    """
+
+    uri: str
+    status: str = "pending"
+    scene_id: str | None = None
+    dataset_uri: str | None = None
+    error: str | None = None
+    views: int = 0
+    computed: int = 0
+    cached: int = 0
+    quarantined: dict[str, str] = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class JobSummary:
+    """A bulk label job's result: one :class:`SceneReport` per scene, in the order given."""
+
+    job_id: str
+    dataset: str
+    out: str
+    scenes: list[SceneReport]
+    workers: int
+    backends: dict
+    seconds: float = 0.0
+    summary_uri: str | None = None
+
+    def by_status(self, status: str) -> list[SceneReport]:
+        return [s for s in self.scenes if s.status == status]
+
+    @property
+    def ok(self) -> bool:
+        """True when no scene failed."""
+        return not self.by_status(FAILED)
+
+    def totals(self) -> dict:
+        views = sum(s.views for s in self.scenes)
+        computed = sum(s.computed for s in self.scenes)
+        return {
+            "scenes": len(self.scenes),
+            **{status: len(self.by_status(status)) for status in (PUBLISHED, FAILED, SKIPPED)},
+            "views": views,
+            "computed": computed,
+            "cached": sum(s.cached for s in self.scenes),
+            "quarantined": sum(len(s.quarantined) for s in self.scenes),
+            "views_per_second": computed / self.seconds if self.seconds > 0 else 0.0,
+        }
+
+    def to_dict(self) -> dict:
+        return {
+            "job_id": self.job_id,
+            "dataset": self.dataset,
+            "out": self.out,
+            "workers": self.workers,
+            "backends": self.backends,
+            "seconds": self.seconds,
+            "totals": self.totals(),
+            "scenes": [s.to_dict() for s in self.scenes],
+        }

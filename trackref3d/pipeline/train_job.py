@@ -1,0 +1,177 @@
+"""The bulk training job on Ray: one referring field per published scene of a dataset, as parallel tasks.
+
+:func:`run_train_job` is behind ``trackref3d train-bulk`` and ``jobs/train_fields.py``. Each
+published scene ``<datasets>/<scene id>`` becomes a Ray task (``cpus_per_task`` CPUs, torch
+limited to as many threads, ``gpus_per_task`` GPUs when configured) running
+:func:`~trackref3d.field.train_field`; its checkpoint goes to ``<out>/<scene id>/field.pt``
+(``out`` defaults to ``<datasets>/_fields``, beside the scenes, which readers of the dataset
+ignore). A field already trained for ``config.epochs`` is kept unless ``overwrite``; an interrupted
+one (fewer epochs) is resumed from its last epoch; a scene whose training fails is
+reported and the others go on. Tasks whose worker dies are retried ``retries`` times.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from trackref3d import storage
+from trackref3d.errors import ConfigError
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED
+
+FIELDS_DIR = "_fields"
+FIELD_FILE = "field.pt"
+Log = Callable[[str], None]
+
+
+@dataclass
+class FieldReport:
+    """One scene's training: ``status`` ``published`` (trained and written), ``skipped`` (a field
+    was already there) or ``failed`` (``error`` says why)."""
+
+    dataset_uri: str
+    scene_id: str
+    field_uri: str
+    status: str = "pending"
+    error: str | None = None
+    resumed: bool = False
+    steps: int = 0
+    final_loss: float | None = None
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class TrainJobSummary:
+    job_id: str
+    datasets: str
+    out: str
+    fields: list[FieldReport] = field(default_factory=list)
+    seconds: float = 0.0
+    summary_uri: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(f.status != FAILED for f in self.fields)
+
+    def to_dict(self) -> dict:
+        counts = {s: sum(f.status == s for f in self.fields) for s in (PUBLISHED, SKIPPED, FAILED)}
+        return {"job_id": self.job_id, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
+                "totals": {"fields": len(self.fields), **counts}, "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
+
+
+def train_one(dataset_uri: str, field_uri: str, config, device: str | None, threads: int, resume: bool) -> dict:
+    """Train one field (a Ray task), continuing an interrupted checkpoint when ``resume``; returns
+    steps, final loss and seconds."""
+    import torch
+
+    from trackref3d.field import train_field
+
+    torch.set_num_threads(max(1, threads))
+    t0 = time.perf_counter()
+    trainer = train_field(dataset_uri, field_uri, config, device=device, resume=resume)
+    last = trainer.history[-1] if trainer.history else {}
+    return {"steps": trainer.step, "final_loss": last.get("loss"), "seconds": time.perf_counter() - t0}
+
+
+def _epochs_done(field_uri: str) -> float | None:
+    """Epochs a checkpoint has trained; None when it cannot be read (it is then trained afresh)."""
+    from trackref3d.errors import TrackRef3DError
+    from trackref3d.field.checkpoint import load_checkpoint
+
+    try:
+        return float(load_checkpoint(field_uri).get("epoch", 0.0))
+    except TrackRef3DError:
+        return None
+
+
+def run_train_job(
+    datasets: str,
+    config=None,
+    *,
+    out: str | None = None,
+    scenes: list[str] | None = None,
+    ray_address: str | None = None,
+    cpus_per_task: float = 1.0,
+    gpus_per_task: float = 0.0,
+    device: str | None = None,
+    retries: int = 1,
+    overwrite: bool = False,
+    summary_uri: str | None = None,
+    log: Log | None = None,
+) -> TrainJobSummary:
+    """Train a field for every published scene of the dataset at ``datasets`` (``<root>/<dataset>``).
+
+    ``scenes`` limits it to those scene ids. ``config`` is a :class:`~trackref3d.field.TrainConfig`
+    (None: the defaults). The summary goes to ``summary_uri`` (default ``<out>/_jobs/<job id>.json``).
+    Raises ConfigError when there is nothing to train; a scene's own failure is reported instead.
+    """
+    from trackref3d.dataset.store import list_scenes
+    from trackref3d.field import TrainConfig
+    from trackref3d.pipeline.cluster import connect
+    from trackref3d.pipeline.label_job import _problem
+
+    say: Log = log or (lambda line: None)
+    datasets = storage.normalize(datasets)
+    if not storage.exists(datasets):
+        raise ConfigError(datasets, "does not exist (expected a dataset folder <root>/<dataset>)")
+    found = list_scenes(datasets)
+    if scenes:
+        missing = sorted(set(scenes) - set(found))
+        if missing:
+            raise ConfigError(datasets, f"has no published scene(s) {', '.join(missing)}")
+        found = [s for s in found if s in set(scenes)]
+    if not found:
+        raise ConfigError(datasets, "holds no published scenes to train on")
+    out = storage.normalize(out) if out else storage.join(datasets, FIELDS_DIR)
+    config = config or TrainConfig()
+    job_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    summary = TrainJobSummary(job_id, datasets, out, summary_uri=summary_uri or storage.join(out, "_jobs", f"{job_id}.json"))
+    t0 = time.perf_counter()
+    todo = []
+    for sid in found:
+        rep = FieldReport(storage.join(datasets, sid), sid, storage.join(out, sid, FIELD_FILE))
+        summary.fields.append(rep)
+        if storage.exists(rep.field_uri) and not overwrite:
+            done = _epochs_done(rep.field_uri)
+            if done is not None and done >= config.epochs:
+                rep.status = SKIPPED
+                say(f"skipped {sid}: a trained field is already at {rep.field_uri}")
+                continue
+            rep.resumed = done is not None  # an interrupted run's checkpoint: continue it
+            if done is None:
+                say(f"{sid}: the checkpoint at {rep.field_uri} is unreadable; training afresh")
+        todo.append(rep)
+    if todo:
+        local_cpus = max(os.cpu_count() or 1, math.ceil(cpus_per_task))
+        with connect(ray_address, num_cpus=local_cpus):
+            import ray
+
+            task = ray.remote(train_one).options(num_cpus=cpus_per_task, num_gpus=gpus_per_task, max_retries=retries)
+            threads = max(1, int(cpus_per_task))
+            refs = {}
+            for rep in todo:
+                if not rep.resumed and storage.exists(rep.field_uri):
+                    storage.remove(rep.field_uri)  # train afresh, do not resume an older field
+                refs[task.remote(rep.dataset_uri, rep.field_uri, config, device, threads, rep.resumed)] = rep
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1)
+                rep = refs.pop(ready[0])
+                try:
+                    got = ray.get(ready[0])
+                except Exception as exc:  # noqa: BLE001 - the scene's own failure
+                    rep.status, rep.error = FAILED, _problem(exc)
+                    say(f"FAILED {rep.scene_id}: {rep.error}")
+                    continue
+                rep.status, rep.steps, rep.final_loss, rep.seconds = PUBLISHED, got["steps"], got["final_loss"], got["seconds"]
+                say(f"trained {rep.scene_id}: {rep.steps} steps, final loss {rep.final_loss:.4f} in {rep.seconds:.1f} s; "
+                    f"wrote {rep.field_uri}")  # fmt: skip
+    summary.seconds = time.perf_counter() - t0
+    storage.write_json(summary.summary_uri, summary.to_dict())
+    return summary
