@@ -37,7 +37,18 @@ def scene(tmp_path_factory) -> str:
 @pytest.fixture(scope="module")
 def labelled(scene, tmp_path_factory) -> tuple[str, subprocess.CompletedProcess]:
     root = str(tmp_path_factory.mktemp("datasets"))
-    r = run("label", "--scene", scene, "--out", root, "--dataset", "t6", "--detector", "simulated?profile=paper-like&seed=1")
+    r = run(
+        "label",
+        "--scene",
+        scene,
+        "--out",
+        root,
+        "--dataset",
+        "t6",
+        "--detector",
+        "simulated?profile=paper-like&seed=1",
+        "--in-process",
+    )
     return root, r
 
 
@@ -112,7 +123,18 @@ def detections(scene) -> dict[str, ViewDetections]:
 def test_no_detections_at_all_is_an_error(scene, detections, tmp_path):
     empty = tmp_path / "empty.parquet"
     storage.write_parquet(str(empty), to_table(ViewDetections.empty(v, d.image_size) for v, d in detections.items()))
-    r = run("label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", f"precomputed:{empty}", "--tracker", "flow")
+    r = run(
+        "label",
+        "--scene",
+        scene,
+        "--out",
+        str(tmp_path / "out"),
+        "--detector",
+        f"precomputed:{empty}",
+        "--tracker",
+        "flow",
+        "--in-process",
+    )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
     assert "found no objects in any of the 16 views" in r.stderr
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("_SUCCESS"))
@@ -168,7 +190,7 @@ def test_bad_input_is_one_line(scene, tmp_path, capsys):
         (["--detector", "simulated?profile=nope"], "nope"),
     ]
     for extra, message in cases:
-        code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", out, *extra)
+        code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", out, "--in-process", *extra)
         assert code == 2 and stderr.count("\n") == 1 and message in stderr, (extra, stderr)
     assert not (tmp_path / "out").exists()
     (tmp_path / "half" / "d" / "s").mkdir(parents=True)

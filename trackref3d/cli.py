@@ -241,26 +241,25 @@ def label(
 
     if tracker not in TRACKERS:
         raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    if not in_process:
-        summary = run_label(
-            [scene], out=out_uri, dataset=dataset, detector=detector,
-            segmenter=None if segmenter in (None, "none") else segmenter,
-            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
-            batch_size=batch_size or 4, device=device, workers=workers, overwrite=overwrite, ray_address=ray_address,
-            summary_uri=None,
-        )  # fmt: skip
-        if summary.by_status("skipped"):
-            raise TrackRef3DError(
-                summary.scenes[0].dataset_uri, "a dataset is already published here (pass --overwrite to replace it)"
-            )
-        return
-    if ray_address is not None or workers != 1:
+    if in_process and (ray_address is not None or workers != 1):
         raise TrackRef3DError("--in-process", "runs without Ray: --ray-address and --workers do not apply")
     # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
     s = load_scene(scene)
     dest = scene_uri(out_uri, dataset, s.scene_id)
     if storage.is_published(dest) and not overwrite:
         raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")
+    if not in_process:  # checked above, before Ray starts: bad input costs no cluster
+        from trackref3d.labeling import check_tracker
+
+        check_tracker(s, tracker)
+        run_label(
+            [scene], out=out_uri, dataset=dataset, detector=detector,
+            segmenter=None if segmenter in (None, "none") else segmenter,
+            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            batch_size=batch_size or 4, device=device, workers=workers, overwrite=overwrite, ray_address=ray_address,
+            summary_uri=None, single=True,
+        )  # fmt: skip
+        return
     stages = {"detect": "detecting", "track": f"tracking ({tracker})", "consensus": "consensus + descriptions"}
     with _stage_progress(stages) as report:
         result = label_scene(

@@ -16,6 +16,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from trackref3d.cli_common import comma_list
+from trackref3d.errors import TrackRef3DError
 
 err = Console(stderr=True, soft_wrap=True)
 
@@ -53,9 +54,10 @@ def _log(line: str) -> None:
     err.print(escape(line), highlight=False)
 
 
-def run_label(scenes: list[str], **options):
-    """Run a label job from CLI options, print its summary line, exit 1 when a scene failed;
-    returns the :class:`~trackref3d.pipeline.JobSummary`."""
+def run_label(scenes: list[str], *, single: bool = False, **options):
+    """Run a label job from CLI options, print its summary line, exit 1 when a scene failed
+    (``single``: raise the one scene's error, exit code 2 as for any bad input); returns the
+    :class:`~trackref3d.pipeline.JobSummary`."""
     from trackref3d.pipeline import LabelJobConfig, run_label_job
 
     ray_address, summary_uri = options.pop("ray_address"), options.pop("summary_uri")
@@ -69,6 +71,8 @@ def run_label(scenes: list[str], **options):
         f"({t['views_per_second']:.2f} views/s) in {summary.seconds:.1f} s; summary: {escape(summary.summary_uri)}",
         highlight=False,
     )
+    if not summary.ok and single:
+        raise TrackRef3DError(summary.scenes[0].uri, summary.scenes[0].error or "failed")
     if not summary.ok:
         for s in summary.by_status("failed"):
             err.print(f"error: {escape(s.uri)}: {escape(s.error or '')}", highlight=False)

@@ -28,9 +28,10 @@ WORKER_ENV = {
 
 def _worker_env() -> dict[str, str]:
     env = dict(WORKER_ENV)
-    # Storage settings travel with the job so that actors on other nodes reach the same S3 endpoint.
-    for name in ("TRACKREF3D_S3_ENDPOINT_URL", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID",
-                 "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_DEFAULT_REGION", "AWS_REGION"):  # fmt: skip
+    # The S3 endpoint travels with the job so that actors on other nodes reach the same storage.
+    # Credentials do not: runtime_env variables show in the dashboard and the job's info. A local
+    # Ray's workers inherit this process's environment; a cluster's nodes get their own (a secret).
+    for name in ("TRACKREF3D_S3_ENDPOINT_URL", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_DEFAULT_REGION", "AWS_REGION"):
         if os.environ.get(name):
             env[name] = os.environ[name]
     return env

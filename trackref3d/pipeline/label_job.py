@@ -520,6 +520,13 @@ class _Driver:
 
     def run(self) -> list[SceneReport]:
         self.report("scenes", 0, len(self.scenes))
+        cpus = float(self.ray.cluster_resources().get("CPU", 0.0))
+        pools = self.config.cluster_cpus() - 2 * self.config.scene_cpus
+        if cpus < pools + self.config.scene_cpus:
+            # Not an error: an autoscaling cluster adds nodes on demand. A fixed one would wait forever.
+            self.say(f"warning: the cluster has {cpus:g} CPUs now; the perception actors take {pools:g} and each scene "
+                     f"task {self.config.scene_cpus:g}: scene tasks wait until nodes are added (lower --cpus-per-worker "
+                     f"or --workers on a fixed cluster)")  # fmt: skip
         self._admit()
         self._await_ready(self.config.ready_timeout)
         while True:

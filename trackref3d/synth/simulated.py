@@ -4,6 +4,9 @@ and make the errors real open-vocabulary detectors make.
 Spec: ``simulated:<scene uri>?profile=paper-like&seed=0`` (detector or segmenter), plus any
 :class:`~trackref3d.synth.noise.NoiseProfile` field as an override (``&label_persistence=0.9``).
 ``device``, ``dtype`` and ``batch_size`` are accepted and ignored, as by ``precomputed``.
+``latency=S`` makes each view cost ``S`` seconds of wall time (a sleep, like a model's compute
+time, without its CPU load): the Ray pipeline's tests kill workers and drivers mid-job with it.
+It changes no output.
 
 The noise model (parameters: :class:`~trackref3d.synth.noise.NoiseProfile`; views are taken in
 capture order ``t = 0 .. T-1``; ``f`` is an object's visible fraction in a view, ``a`` its
@@ -50,6 +53,7 @@ segmenter's mask. So results do not depend on the order or batching in which vie
 from __future__ import annotations
 
 import hashlib
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -149,9 +153,13 @@ class _SimulatedScene:
         device=None,
         dtype=None,
         batch_size=None,
+        latency: float = 0.0,
         **overrides,
     ):
         self.where = where or f"simulated:{scene.uri if isinstance(scene, SynthRef) else scene or ''}"
+        if isinstance(latency, bool) or not isinstance(latency, (int, float)) or not 0 <= latency <= 60:
+            raise ConfigError(self.where, f"latency must be seconds per view in [0, 60], got {latency!r}")
+        self.latency = float(latency)
         if not isinstance(scene, (str, SynthRef)) or (isinstance(scene, str) and not scene.strip()):
             raise ConfigError(self.where, "needs the SynthRef scene: simulated:<scene uri>")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -261,6 +269,8 @@ class SimulatedDetector(_SimulatedScene):
             if len(view_ids) != len(images):
                 raise ValueError(f"{self.where}: {len(images)} images but {len(view_ids)} view ids")
             ids = [self.check_view(im, vid) for im, vid in zip(images, view_ids)]
+        if self.latency:
+            time.sleep(self.latency * len(ids))
         return [self.detect_view(vid) for vid in ids]
 
     __call__ = detect
@@ -389,7 +399,9 @@ class SimulatedSegmenter(_SimulatedScene):
     def segment_batch(self, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray]) -> list[np.ndarray]:
         if len(images) != len(boxes):
             raise ValueError(f"{self.where}: {len(images)} images but {len(boxes)} box arrays")
-        return [self.segment(im, b) for im, b in zip(images, boxes)]
+        if self.latency:
+            time.sleep(self.latency * len(images))
+        return [self.segment_view(self.identify(im), b) for im, b in zip(images, boxes)]
 
     __call__ = segment_batch
 
