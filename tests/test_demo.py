@@ -25,7 +25,7 @@ def demo(tmp_path_factory):
 
 def test_every_stage_runs_and_publishes(demo):
     out, result, stages = demo
-    for stage in ("scene", "detect", "track", "consensus", "train", "queries", "eval"):
+    for stage in ("scene", "label", "train", "queries", "eval"):
         assert stage in stages
     for uri in (result.scene_uri, result.dataset_uri, result.eval_uri, str(out / "report")):
         assert storage.is_published(uri), uri

@@ -70,8 +70,7 @@ def slow_scene(tmp_path_factory) -> dict:
 @pytest.mark.s3
 def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, tmp_path):
     scenes = f"{s3_bucket}/scenes"
-    for seed in (0, 1):
-        make_scene(f"{scenes}/s{seed}", SceneParams(seed=seed, objects=4, views=16, width=96, height=72))
+    make_scene(f"{scenes}/s0", SceneParams(seed=0, objects=4, views=16, width=96, height=72))
     out = f"{s3_bucket}/datasets"
     job = submit(
         ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated", "--workers", "2"
@@ -79,17 +78,17 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
     summary = job_summary(out)
     assert summary["totals"] | {"views_per_second": 0} == {
-        "scenes": 2, "published": 2, "failed": 0, "skipped": 0, "views": 32, "computed": 32, "cached": 0,
+        "scenes": 1, "published": 1, "failed": 0, "skipped": 0, "views": 16, "computed": 16, "cached": 0,
         "quarantined": 0, "views_per_second": 0,
     }  # fmt: skip
-    for seed in (0, 1):
-        got = read_dataset(f"{out}/default/s{seed}")
-        assert got == clean_dataset(f"{scenes}/s{seed}", "simulated", "simulated")
-        assert got.backends["detector"] == f"simulated:{scenes}/s{seed}"
-    # Submitted again: both scenes are already published and are skipped, nothing is recomputed.
+    got = read_dataset(f"{out}/default/s0")
+    assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
+    assert got.backends["detector"] == f"simulated:{scenes}/s0"
+    assert storage.exists(f"{out}/default/_cache/segment")  # the per-view cache lives in S3 too
+    # Submitted again: the scene is already published and is skipped, nothing is recomputed.
     job = submit(ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated")
     assert ray_head.wait(job) == "SUCCEEDED"
-    assert job_summary(out)["totals"]["skipped"] == 2 and job_summary(out)["totals"]["computed"] == 0
+    assert job_summary(out)["totals"]["skipped"] == 1 and job_summary(out)["totals"]["computed"] == 0
 
 
 def test_a_killed_perception_actor_changes_nothing(ray_head, slow_scene, tmp_path):

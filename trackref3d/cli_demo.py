@@ -14,9 +14,7 @@ out = Console(soft_wrap=True)
 
 STAGE_LABELS = {
     "scene": "generating the SynthRef scene",
-    "detect": "simulated detection + segmentation",
-    "track": "tracking (Gaussian IDs)",
-    "consensus": "consensus + descriptions",
+    "label": "labelling: simulated perception in Ray actor pools, then tracking + consensus",
     "contributions": "caching contributions",
     "train": "training the field (HTS)",
     "queries": "example queries",
@@ -37,6 +35,11 @@ def demo_command(
     ] = "paper-like",
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Training epochs (default: the trainer's).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    ray_address: Annotated[
+        Optional[str], typer.Option("--ray-address", help="Ray cluster to label on (default: a local Ray on 127.0.0.1).")
+    ] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Actors per perception pool.")] = 1,
+    in_process: Annotated[bool, typer.Option("--in-process", help="Label in this process, without Ray.")] = False,
 ) -> None:
     """Generate a scene, label it, train a referring field, query it, evaluate it and write a report."""
     import os
@@ -48,7 +51,8 @@ def demo_command(
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     width, height = _parse_size(size)
     config = DemoConfig(seed=seed, objects=objects, views=views, width=width, height=height, profile=profile,
-                        epochs=epochs, device=device)  # fmt: skip
+                        epochs=epochs, device=device, ray_address=ray_address, workers=workers,
+                        in_process=in_process)  # fmt: skip
     with _stage_progress(STAGE_LABELS) as report:
         last = {"stage": None}
 

@@ -3,8 +3,11 @@
 1. **Scene**: a SynthRef tabletop (:func:`trackref3d.synth.make_scene`): images, cameras, the 3DGS
    model and the ground truth, which only steps 5 and 6 read.
 2. **Labeling**: simulated perception with the ``paper-like`` noise (detector and segmenter), the
-   Gaussian-ID tracker, the Trajectory-aware Semantic Consensus and geometry descriptions
-   (:func:`trackref3d.labeling.label_scene`), published as a consensus dataset.
+   Gaussian-ID tracker, the Trajectory-aware Semantic Consensus and geometry descriptions, run as a
+   Ray job (:func:`trackref3d.pipeline.run_label_job`: perception in actor pools, tracking and
+   consensus as a task, on a local Ray started on 127.0.0.1 unless ``ray_address`` names a
+   cluster), published as a consensus dataset. ``in_process`` runs
+   :func:`trackref3d.labeling.label_scene` in this process instead (same dataset).
 3. **Field**: a referring field trained on that dataset with the Hybrid Training Strategy
    (:func:`trackref3d.field.train_field`) on the training views only.
 4. **Queries**: a few short and long texts answered on test views.
@@ -26,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trackref3d import storage
-from trackref3d.errors import ConfigError
+from trackref3d.errors import ConfigError, TrackRef3DError
 
 #: ``progress(stage, done, total)``; stages: scene, label, contributions, train, queries, eval.
 Progress = Callable[[str, int, int], None]
@@ -43,6 +46,9 @@ class DemoConfig:
         profile: the simulated perception's noise profile (``clean``, ``paper-like``, ``hard``).
         epochs: training epochs (None: the trainer's default).
         device: ``cpu``, ``cuda`` (None: CUDA when available).
+        ray_address: the Ray cluster to label on (None: a local Ray on 127.0.0.1).
+        workers: actors per perception pool.
+        in_process: label without Ray.
     """
 
     seed: int = 0
@@ -53,6 +59,9 @@ class DemoConfig:
     profile: str = "paper-like"
     epochs: int | None = None
     device: str | None = None
+    ray_address: str | None = None
+    workers: int = 1
+    in_process: bool = False
 
 
 @dataclass
@@ -147,9 +156,21 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
 
     t = time.perf_counter()
     spec = f"simulated:{scene_uri}?profile={config.profile}&seed={config.seed}"
-    result = label_scene(synth.scene, detector=spec, segmenter=f"simulated:{scene_uri}", device=config.device,
-                         progress=report)  # fmt: skip
-    dataset_uri = write_dataset(result.to_dataset("demo"), storage.join(out, "datasets"), overwrite=True)
+    if config.in_process:
+        result = label_scene(synth.scene, detector=spec, segmenter=f"simulated:{scene_uri}", device=config.device,
+                             progress=lambda stage, d, n: report("label", d, n) if stage == "detect" else None)  # fmt: skip
+        dataset_uri = write_dataset(result.to_dataset("demo"), storage.join(out, "datasets"), overwrite=True)
+    else:
+        from trackref3d.pipeline import LabelJobConfig, run_label_job
+
+        job = LabelJobConfig(out=storage.join(out, "datasets"), dataset="demo", detector=spec, segmenter=f"simulated:{scene_uri}",
+                             device=config.device, workers=config.workers, overwrite=True)  # fmt: skip
+        summary = run_label_job([scene_uri], job, ray_address=config.ray_address,
+                                progress=lambda stage, d, n: report("label", d, n) if stage == "views" else None)  # fmt: skip
+        labelled = summary.scenes[0]
+        if labelled.status != "published":
+            raise TrackRef3DError(scene_uri, f"labelling failed: {labelled.error}")
+        dataset_uri = labelled.dataset_uri
     dataset = read_dataset(dataset_uri)
     timings["label"] = time.perf_counter() - t
 
