@@ -36,7 +36,7 @@ def resolve_scenes(source: str) -> list[str]:
             text = line.split("#", 1)[0].strip()
             if not text:
                 continue
-            uri = text if "://" in text or text.startswith("/") else storage.join(base, text)
+            uri = storage.normalize(text if "://" in text or text.startswith("/") else storage.join(base, text))
             if uri in out:
                 raise ConfigError(f"{source}:{lineno}", f"lists {text!r} twice")
             out.append(uri)
@@ -45,6 +45,8 @@ def resolve_scenes(source: str) -> list[str]:
         return out
     if _is_scene(source):
         return [storage.normalize(source)]
+    # Absolute: the URIs are opened by Ray workers, whose working directory is not this one.
+    source = storage.normalize(source)
     subs = [storage.join(source, n) for n in storage.list_dir(source) if not n.startswith((".", "_"))]
     out = [s for s in subs if storage.is_dir(s) and _is_scene(s)]
     if not out:
