@@ -535,9 +535,11 @@ def reports() -> list[SceneReport]:
 
 
 def test_job_summary_totals():
-    s = JobSummary("job-1", "d", "/out", reports(), workers=2, backends={"detector": "simulated"}, seconds=4.0)
+    s = JobSummary("job-1", "d", "/out", reports(), workers=2, backends={"detector": "simulated"}, seconds=4.0,
+                   perception_seconds=3.0)  # fmt: skip
     assert s.totals() == {"scenes": 4, "published": 2, "failed": 1, "skipped": 1, "views": 24, "computed": 18,
-                          "cached": 6, "quarantined": 3, "views_per_second": 4.5}  # fmt: skip
+                          "cached": 6, "quarantined": 3, "views_per_second": 4.5, "perception_seconds": 3.0,
+                          "perception_views_per_second": 6.0}  # fmt: skip
     assert not s.ok and [r.uri for r in s.by_status("published")] == ["/s/a", "/s/d"]
     d = s.to_dict()
     assert d["job_id"] == "job-1" and d["dataset"] == "d" and d["out"] == "/out" and d["workers"] == 2
@@ -559,7 +561,8 @@ def test_job_summary_ok_and_no_time():
     assert good.ok and good.totals()["views_per_second"] == 0.0 and good.totals()["failed"] == 0
     empty = JobSummary("j", "d", "/out", [], 1, {}, seconds=3.0)
     assert empty.ok and empty.totals() == {"scenes": 0, "published": 0, "failed": 0, "skipped": 0, "views": 0,
-                                           "computed": 0, "cached": 0, "quarantined": 0, "views_per_second": 0.0}  # fmt: skip
+                                           "computed": 0, "cached": 0, "quarantined": 0, "views_per_second": 0.0,
+                                           "perception_seconds": 0.0, "perception_views_per_second": 0.0}  # fmt: skip
     pending = JobSummary("j", "d", "/out", [SceneReport("/s/x")], 1, {}, seconds=1.0)
     assert pending.ok and pending.totals()["scenes"] == 1 and pending.totals()["published"] == 0
     a, b = SceneReport("/a"), SceneReport("/b")

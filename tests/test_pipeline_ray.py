@@ -77,10 +77,12 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
     )
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
     summary = job_summary(out)
-    assert summary["totals"] | {"views_per_second": 0} == {
+    rates = {"views_per_second": 0, "perception_seconds": 0, "perception_views_per_second": 0}
+    assert summary["totals"] | rates == {
         "scenes": 1, "published": 1, "failed": 0, "skipped": 0, "views": 16, "computed": 16, "cached": 0,
-        "quarantined": 0, "views_per_second": 0,
+        "quarantined": 0, **rates,
     }  # fmt: skip
+    assert summary["totals"]["perception_views_per_second"] > summary["totals"]["views_per_second"] > 0
     got = read_dataset(f"{out}/default/s0")
     assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
     assert got.backends["detector"] == f"simulated:{scenes}/s0"
@@ -213,12 +215,25 @@ def test_train_bulk_trains_one_field_per_published_scene(ray_head, bulk):
     assert again.returncode == 0 and "0 trained, 2 skipped" in again.stderr
 
 
-def test_label_command_starts_its_own_local_ray(tmp_path):
+def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tmp_path):
+    """``trackref3d label`` without --ray-address: a local Ray on 127.0.0.1, three pools (detector,
+    segmenter and a tiny Florence-2 captioner whose keyframe captions come back through its pool)."""
+    from trackref3d.labeling import label_scene
+    from trackref3d.scene import load_scene
+
+    from perception_models import build_florence2
+
     scene = str(tmp_path / "s")
     make_scene(scene, SceneParams(seed=5, objects=3, views=12, width=96, height=72))
+    captioner = f"florence2:{build_florence2(tmp_path / 'florence2', seed=2)}?max_new_tokens=8"
     env = {k: v for k, v in ENV.items() if k != "RAY_ADDRESS"}
     r = subprocess.run([*CLI, "label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", "simulated",
-                        "--segmenter", "simulated", "--workers", "2"], capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+                        "--segmenter", "simulated", "--captioner", captioner, "--workers", "2"],
+                       capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "1 published, 0 skipped, 0 failed of 1 scenes" in r.stderr
-    assert read_dataset(str(tmp_path / "out" / "default" / "s")) == clean_dataset(scene, "simulated", "simulated")
+    got = read_dataset(str(tmp_path / "out" / "default" / "s"))
+    assert got.backends["describer"] == "captioner" and got.backends["captioner"] == captioner
+    clean = label_scene(load_scene(scene), detector="simulated", segmenter="simulated", captioner=captioner, batch_size=4)
+    assert got == clean.to_dataset("default")
+    assert sum(len(t.descriptions) for t in got.tracks) > 0

@@ -102,6 +102,9 @@ def label_bulk(
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda (default: CUDA where a worker has a GPU).")] = None,
     ray_address: RayAddressOption = None,
     workers: WorkersOption = 1,
+    pipeline_depth: Annotated[
+        int, typer.Option("--pipeline-depth", min=1, help="Chunks in flight per worker (2: a worker's stages overlap).")
+    ] = 1,
     cpus_per_worker: Annotated[
         float, typer.Option("--cpus-per-worker", min=0, help="CPUs each perception actor requests.")
     ] = 1.0,
@@ -131,7 +134,7 @@ def label_bulk(
         resolve_scenes(scenes), out=out_uri, dataset=dataset, detector=detector,
         segmenter=None if segmenter in (None, "none") else segmenter,
         captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
-        batch_size=batch_size, device=device, workers=workers, cpus_per_worker=cpus_per_worker,
+        batch_size=batch_size, device=device, workers=workers, pipeline_depth=pipeline_depth, cpus_per_worker=cpus_per_worker,
         gpus_per_worker=gpus_per_worker, max_failed_views=max_failed_views, retries=retries, overwrite=overwrite,
         cache=not no_cache, ray_address=ray_address, summary_uri=summary_uri,
     )  # fmt: skip

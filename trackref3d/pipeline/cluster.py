@@ -3,7 +3,9 @@
 :func:`connect` is the only place the pipeline calls ``ray.init``. Without an address (and outside
 a Ray job) it starts a local Ray restricted to the loopback interface: ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``
 makes every Ray listener (GCS, raylets, object manager) bind 127.0.0.1 and the dashboard is told
-``127.0.0.1`` too; by default Ray would advertise the machine's external address.
+``127.0.0.1`` too; by default Ray would advertise the machine's external address. A local Ray
+keeps its workers' output in its session logs (``/tmp/ray/session_latest/logs``) rather than
+printing it beside the command's own lines; on a cluster it goes to the job's log as usual.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def connect(
             )
         ray.init(
             num_cpus=num_cpus, object_store_memory=object_store_memory, include_dashboard=False,
-            dashboard_host=LOOPBACK, runtime_env=runtime_env, logging_level="WARNING", log_to_driver=True,
+            dashboard_host=LOOPBACK, runtime_env=runtime_env, logging_level="WARNING", log_to_driver=False,
         )  # fmt: skip
         started = True
     else:  # an existing cluster: this process only connects (and disconnects at the end)

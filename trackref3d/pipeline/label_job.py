@@ -54,7 +54,13 @@ class LabelJobConfig:
         consensus: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
         batch_size: views per perception call (a chunk).
         device: for the backends (``cpu``, ``cuda``; None: CUDA where the actor has a GPU).
-        workers: actors per perception pool.
+        workers: actors per perception pool, and perception workers: at most ``workers x pipeline_depth``
+            chunks are in perception at once.
+        pipeline_depth: chunks in flight per worker. 1: a chunk goes through the detector and the
+            segmenter before the worker takes the next, so a worker keeps one model busy at a time
+            (throughput scales with ``workers``, each worker's compute stays within one actor's
+            CPUs/GPUs). 2: a worker's detector starts the next chunk while its segmenter works on
+            the last (fills a GPU shared by the pools; on CPUs it runs two actors' compute at once).
         cpus_per_worker, gpus_per_worker: each actor's Ray resource request (GPUs may be fractional).
         max_failed_views: a scene with more quarantined views does not publish: a count (``3``) or a
             share of its views (``"10%"``).
@@ -78,6 +84,7 @@ class LabelJobConfig:
     batch_size: int = 4
     device: str | None = None
     workers: int = 1
+    pipeline_depth: int = 1
     cpus_per_worker: float = 1.0
     gpus_per_worker: float = 0.0
     max_failed_views: int | str = "10%"
@@ -92,6 +99,8 @@ class LabelJobConfig:
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ConfigError("--workers", f"must be at least 1, got {self.workers}")
+        if self.pipeline_depth < 1:
+            raise ConfigError("--pipeline-depth", f"must be at least 1, got {self.pipeline_depth}")
         if self.batch_size < 1:
             raise ConfigError("--batch-size", f"must be at least 1, got {self.batch_size}")
         if self.cpus_per_worker < 0 or self.gpus_per_worker < 0:
@@ -240,6 +249,7 @@ class _Work:
     chunk: Any
     attempt: int = 0
     detections: list | None = None  # the detect stage's output, for "segment"
+    counted: bool = False  # holds one of the workers x pipeline_depth perception slots
 
 
 def _problem(exc: BaseException) -> str:
@@ -328,10 +338,12 @@ def run_label_job(
     with connect(ray_address, num_cpus=local_cpus):
         driver = _Driver(list(scenes), config, cache_root(config.out, config.dataset) if config.cache else None, report, say)
         reports = driver.run()
+    first, last = driver.perception_span
     summary = JobSummary(job_id, config.dataset, config.out, reports, config.workers,
                          {"detector": config.detector, "segmenter": config.segmenter, "captioner": config.captioner,
                           "tracker": config.tracker, "text_encoder": config.text_encoder},
-                         time.perf_counter() - t_job, summary_uri)  # fmt: skip
+                         time.perf_counter() - t_job, summary_uri,
+                         perception_seconds=(last - first) if first is not None and last is not None else 0.0)  # fmt: skip
     storage.write_json(summary_uri, summary.to_dict())
     return summary
 
@@ -351,6 +363,8 @@ class _Driver:
         self.active = 0
         self.views_total = self.views_done = self.scenes_done = 0
         self.scene_ids: dict[str, str] = {}
+        self.perception_span: list[float | None] = [None, None]  # first perception call sent, last answered
+        self.in_perception = 0  # chunks holding a perception slot
         opts = {"num_cpus": config.scene_cpus, "max_retries": config.retries}
         self.prepare_task = ray.remote(prepare_scene).options(num_returns=2, **opts)
         self.finish_task = ray.remote(finish_scene).options(**opts)
@@ -457,9 +471,15 @@ class _Driver:
         if not s.pending and s.report.status == "pending":
             self._perceived(s)
 
+    def _free_slot(self, work: _Work) -> None:
+        if work.counted:
+            work.counted = False
+            self.in_perception -= 1
+
     def _failed(self, work: _Work, exc: BaseException) -> None:
         s, chunk = work.scene, work.chunk
         if len(chunk.views) > 1:  # find the bad view(s): retry the chunk's views one by one
+            self._free_slot(work)
             s.pending.discard(chunk.index)
             for k, v in enumerate(chunk.views):
                 single = replace(chunk, index=(chunk.index, k), views=(v,))
@@ -469,6 +489,7 @@ class _Driver:
         if work.attempt < self.config.retries:
             self.queues[work.stage].appendleft(replace(work, attempt=work.attempt + 1))
             return
+        self._free_slot(work)
         vid = chunk.views[0].view_id
         s.report.quarantined[vid] = f"{work.stage}: {_problem(exc)}"
         self.say(f"quarantined view {vid} of {s.report.uri} after {work.attempt + 1} attempts: {_problem(exc)}")
@@ -479,9 +500,12 @@ class _Driver:
     # -- dispatch
 
     def _dispatch(self) -> None:
+        limit = self.config.workers * self.config.pipeline_depth
         for stage, queue in self.queues.items():
             pool = self.pools.get(stage)
             while queue and pool is not None:
+                if not queue[0].counted and self.in_perception >= limit:
+                    break  # enough chunks in flight: the next one waits for a worker
                 i = pool.free()
                 if i is None:
                     break
@@ -494,7 +518,12 @@ class _Driver:
                 else:
                     ref = actor.run.remote(work.chunk, work.detections, fp)
                 pool.busy[i] += 1
+                if stage == "detect" and not work.counted:
+                    work.counted = True  # in perception until its last stage answers (or it is given up)
+                    self.in_perception += 1
                 self.inflight[ref] = ("stage", work, i)
+                if self.perception_span[0] is None:
+                    self.perception_span[0] = time.perf_counter()
 
     def _stage_done(self, work: _Work, actor_index: int, ref) -> None:
         pool = self.pools[work.stage]
@@ -507,9 +536,11 @@ class _Driver:
         except (self.ray.exceptions.RayError, Exception) as exc:  # noqa: BLE001 - the view's own failure
             return self._failed(work, exc)
         s = work.scene
+        self.perception_span[1] = time.perf_counter()
         if work.stage == "detect" and "segment" in self.pools:
             self.queues["segment"].append(replace(work, stage="segment", attempt=0, detections=out.detections))
             return
+        self._free_slot(work)
         for d in out.detections:
             s.results[d.view_id] = d
         s.report.computed += out.computed

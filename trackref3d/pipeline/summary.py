@@ -49,7 +49,12 @@ class SceneReport:
 
 @dataclass
 class JobSummary:
-    """A bulk label job's result: one :class:`SceneReport` per scene, in the order given."""
+    """A bulk label job's result: one :class:`SceneReport` per scene, in the order given.
+
+    ``seconds`` is the whole job (connecting, loading models, every scene); ``perception_seconds``
+    the span from the first perception call sent to the last one answered, over all scenes: the
+    pools' throughput is ``computed / perception_seconds`` (``totals()["perception_views_per_second"]``).
+    """
 
     job_id: str
     dataset: str
@@ -59,6 +64,7 @@ class JobSummary:
     backends: dict
     seconds: float = 0.0
     summary_uri: str | None = None
+    perception_seconds: float = 0.0
 
     def by_status(self, status: str) -> list[SceneReport]:
         return [s for s in self.scenes if s.status == status]
@@ -79,6 +85,8 @@ class JobSummary:
             "cached": sum(s.cached for s in self.scenes),
             "quarantined": sum(len(s.quarantined) for s in self.scenes),
             "views_per_second": computed / self.seconds if self.seconds > 0 else 0.0,
+            "perception_seconds": self.perception_seconds,
+            "perception_views_per_second": computed / self.perception_seconds if self.perception_seconds > 0 else 0.0,
         }
 
     def to_dict(self) -> dict:
