@@ -177,6 +177,8 @@ def main() -> None:
         print(f"{label:24} {best[name]:8.2f}")
     print(f"Ray 2 workers / 1 worker: {best['ray2'] / best['ray1']:.2f}x (target >= 1.7)")
     print(f"Ray 1 worker / plain loop: {best['ray1'] / best['plain']:.2f}x (target >= 0.85: at most 15% slower)")
+    print(f"two plain loops side by side / one: {best['plain2'] / best['plain']:.2f}x (what the 2 cores give without Ray: "
+          f"the ceiling of the scaling ratio here); Ray 2 workers / two plain loops: {best['ray2'] / best['plain2']:.2f}x")  # fmt: skip
     print(
         f"Ray 1 worker at pipeline depth 2 / depth 1: {best['ray1d2'] / best['ray1']:.2f}x (its stages overlap on the two cores)"
     )

@@ -226,12 +226,15 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
     scene = str(tmp_path / "s")
     make_scene(scene, SceneParams(seed=5, objects=3, views=12, width=96, height=72))
     captioner = f"florence2:{build_florence2(tmp_path / 'florence2', seed=2)}?max_new_tokens=8"
-    env = {k: v for k, v in ENV.items() if k != "RAY_ADDRESS"}
+    # Not even the loopback variable: the command sets it itself, before Ray is imported.
+    env = {k: v for k, v in ENV.items() if k not in ("RAY_ADDRESS", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
     r = subprocess.run([*CLI, "label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", "simulated",
                         "--segmenter", "simulated", "--captioner", captioner, "--workers", "2"],
                        capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "1 published, 0 skipped, 0 failed of 1 scenes" in r.stderr
+    ray = job_summary(str(tmp_path / "out"))["ray"]
+    assert ray["started_here"] and ray["address"].startswith("127.0.0.1:")  # a local Ray on loopback
     got = read_dataset(str(tmp_path / "out" / "default" / "s"))
     assert got.backends["describer"] == "captioner" and got.backends["captioner"] == captioner
     clean = label_scene(load_scene(scene), detector="simulated", segmenter="simulated", captioner=captioner, batch_size=4)

@@ -55,16 +55,23 @@ def connect(
 
     Already connected (``ray.is_initialized()``): the block uses that connection and leaves it open.
     """
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address is None:
+        # Before Ray is imported: it reads the variable at import time.
+        for key, value in LOOPBACK_ENV.items():
+            os.environ.setdefault(key, value)
     import ray
 
     if ray.is_initialized():  # a caller (a test, a service) owns the connection
         yield {"address": ray.get_runtime_context().gcs_address, "started": False, "resources": ray.cluster_resources()}
         return
-    address = address or os.environ.get("RAY_ADDRESS") or None
     runtime_env = {"env_vars": _worker_env()}
     if address is None:
-        for key, value in LOOPBACK_ENV.items():
-            os.environ.setdefault(key, value)
+        # Ray may have been imported before this call (by the caller): its constant, read when Ray
+        # picks the node address, must say the same as the variable its child processes inherit.
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") != "0"
         if os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") != "0":
             raise ConfigError(
                 "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER",

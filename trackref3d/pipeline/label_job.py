@@ -24,6 +24,7 @@ detected) is reported and the others go on.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import os
 import time
@@ -335,7 +336,7 @@ def run_label_job(
     report: Progress = progress or (lambda stage, done, total: None)
     t_job = time.perf_counter()
     local_cpus = max(os.cpu_count() or 1, math.ceil(config.cluster_cpus()))
-    with connect(ray_address, num_cpus=local_cpus):
+    with connect(ray_address, num_cpus=local_cpus) as cluster:
         driver = _Driver(list(scenes), config, cache_root(config.out, config.dataset) if config.cache else None, report, say)
         reports = driver.run()
     first, last = driver.perception_span
@@ -343,7 +344,8 @@ def run_label_job(
                          {"detector": config.detector, "segmenter": config.segmenter, "captioner": config.captioner,
                           "tracker": config.tracker, "text_encoder": config.text_encoder},
                          time.perf_counter() - t_job, summary_uri,
-                         perception_seconds=(last - first) if first is not None and last is not None else 0.0)  # fmt: skip
+                         perception_seconds=(last - first) if first is not None and last is not None else 0.0,
+                         ray={"address": cluster["address"], "started_here": cluster["started"]})  # fmt: skip
     storage.write_json(summary_uri, summary.to_dict())
     return summary
 
@@ -575,6 +577,8 @@ class _Driver:
                     try:
                         self._prepared(s, self.ray.get(ref))
                     except Exception as exc:  # noqa: BLE001 - the scene's own failure
+                        with contextlib.suppress(Exception):  # its second return holds the same error:
+                            self.ray.get(s.scene_ref, timeout=0)  # fetched, so Ray does not log it as unhandled
                         self._end(s, FAILED, _problem(exc))
                 else:
                     s = what[1]

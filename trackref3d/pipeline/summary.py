@@ -65,6 +65,7 @@ class JobSummary:
     seconds: float = 0.0
     summary_uri: str | None = None
     perception_seconds: float = 0.0
+    ray: dict = field(default_factory=dict)  # the cluster's GCS address, and whether this job started it
 
     def by_status(self, status: str) -> list[SceneReport]:
         return [s for s in self.scenes if s.status == status]
@@ -97,6 +98,7 @@ class JobSummary:
             "workers": self.workers,
             "backends": self.backends,
             "seconds": self.seconds,
+            "ray": self.ray,
             "totals": self.totals(),
             "scenes": [s.to_dict() for s in self.scenes],
         }
