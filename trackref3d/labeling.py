@@ -53,9 +53,10 @@ def _describe_backend(backend: Any) -> str | None:
     return str(getattr(backend, "where", None) or getattr(backend, "name", None) or type(backend).__name__)
 
 
-def package_versions() -> dict[str, str]:
+def package_versions(names: tuple[str, ...] = VERSIONED_PACKAGES) -> dict[str, str]:
+    """trackref3d's version and those of the installed ``names`` (a manifest's, a cache key's)."""
     out = {"trackref3d": __version__}
-    for name in VERSIONED_PACKAGES:
+    for name in names:
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

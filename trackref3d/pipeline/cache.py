@@ -19,9 +19,8 @@ import json
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
-from importlib import metadata
 
-from trackref3d import __version__, storage
+from trackref3d import storage
 from trackref3d.errors import TrackRef3DError
 from trackref3d.perception.records import ViewDetections, from_table, to_table
 
@@ -52,14 +51,10 @@ def backend_fingerprint(spec: str, *, batch_size: int, device: str | None, upstr
     ``spec`` is the backend spec already resolved for the scene (:func:`~trackref3d.perception.registry.spec_for_scene`);
     ``upstream`` the fingerprint of the stage feeding this one (the detector's, for the segmenter).
     """
+    from trackref3d.labeling import package_versions
     from trackref3d.perception.registry import parse_spec
 
-    versions = {"trackref3d": __version__}
-    for name in _FINGERPRINT_PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            continue
+    versions = package_versions(_FINGERPRINT_PACKAGES)
     parsed = parse_spec(spec)
     doc = {
         "spec": parsed.text,
