@@ -239,4 +239,7 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
     assert got.backends["describer"] == "captioner" and got.backends["captioner"] == captioner
     clean = label_scene(load_scene(scene), detector="simulated", segmenter="simulated", captioner=captioner, batch_size=4)
     assert got == clean.to_dataset("default")
-    assert sum(len(t.descriptions) for t in got.tracks) > 0
+    # The keyframe of every track seen in 2+ views (ConsensusConfig.describe_min_views) went to the
+    # captioner pool (the tiny random model's captions come out empty, so both runs agree on that).
+    scene_report = job_summary(str(tmp_path / "out"))["scenes"][0]
+    assert scene_report["counts"]["captioner_calls"] == sum(t.n_views >= 2 for t in got.tracks) > 0

@@ -164,18 +164,18 @@ def label_scene(
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
-    options = {"device": device, "batch_size": batch_size}
+    per_view = {"device": device, "batch_size": batch_size}  # batch_size: views per call, not captions
 
-    def build(backend, loader):
+    def build(backend, loader, options):
         if backend is None or not isinstance(backend, (str, Spec)):
             return backend, _describe_backend(backend)
         spec = spec_for_scene(backend, scene.uri)
         return loader(spec, **options), spec.text
 
     start = time.perf_counter()
-    det, det_name = build(detector, load_detector)
-    seg, seg_name = build(segmenter, load_segmenter)
-    cap, cap_name = build(captioner, load_captioner)
+    det, det_name = build(detector, load_detector, per_view)
+    seg, seg_name = build(segmenter, load_segmenter, per_view)
+    cap, cap_name = build(captioner, load_captioner, {"device": device})
     timings: dict[str, float] = {"load": time.perf_counter() - start}
     t0 = time.perf_counter()
     dets = _detect(scene, views, det, seg, batch_size or getattr(det, "batch_size", None) or 4, report)

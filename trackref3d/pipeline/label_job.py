@@ -184,6 +184,7 @@ class PoolDescriber:
     def __init__(self, actors: Sequence[Any], scene_uri: str):
         self.actors = list(actors)
         self.scene_uri = scene_uri
+        self.calls = 0  # keyframes sent to the pool (reported in the scene's counts)
 
     def describe(self, subjects) -> dict[int, list[str]]:
         import numpy as np
@@ -197,6 +198,7 @@ class PoolDescriber:
                 out[s.track_id] = []
                 continue
             actor = self.actors[i % len(self.actors)]
+            self.calls += 1
             refs[s.track_id] = (s, actor.run.remote(self.scene_uri, s.image, np.asarray(s.mask, dtype=bool), s.label or None))
         for tid, (s, ref) in refs.items():
             out[tid] = order_texts(list(ray.get(ref)), exclude=[s.label])
@@ -225,7 +227,8 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     )  # fmt: skip
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
-    return {"dataset_uri": uri, "counts": ds.counts(), "seconds": time.perf_counter() - t0}
+    counts = {**ds.counts(), "captioner_calls": describer.calls if describer is not None else 0}
+    return {"dataset_uri": uri, "counts": counts, "seconds": time.perf_counter() - t0}
 
 
 # --------------------------------------------------------------------------- the driver

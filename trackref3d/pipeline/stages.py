@@ -113,7 +113,11 @@ class _BackendStage:
         got = self._backends.get(spec.text)
         if got is None:
             loader = {"detector": load_detector, "segmenter": load_segmenter, "captioner": load_captioner}[self.kind]
-            got = loader(spec, device=self.device, batch_size=self.batch_size)
+            # batch_size is views per call: the detector's and segmenter's, not the captioner's
+            options = (
+                {"device": self.device} if self.kind == "captioner" else {"device": self.device, "batch_size": self.batch_size}
+            )
+            got = loader(spec, **options)
             self.loads += 1
             self._backends[spec.text] = got
             while len(self._backends) > _KEEP_BACKENDS:
