@@ -29,6 +29,7 @@ from trackref3d import __version__
 from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
 from trackref3d.tracking import TRACKERS, track_scene
@@ -105,9 +106,7 @@ def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict
         images = [scene.load_image(v) for v in chunk]
         found = det.detect(images, [v.view_id for v in chunk])
         if seg is not None:
-            batched = getattr(seg, "segment_batch", None)
-            boxes = [d.boxes for d in found]
-            masks = batched(images, boxes) if batched else [seg.segment(im, b) for im, b in zip(images, boxes)]
+            masks = segment_views(seg, images, [d.boxes for d in found])
             found = [d.with_masks(m) for d, m in zip(found, masks)]
         for v, d in zip(chunk, found):
             if d.view_id != v.view_id:

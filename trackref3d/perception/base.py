@@ -67,6 +67,15 @@ class TextEncoder(Protocol):
         ...
 
 
+def segment_views(segmenter: Segmenter, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray]) -> list:
+    """One ``(N_i, H, W)`` mask array per image for its boxes: the segmenter's ``segment_batch`` when it
+    has one (a batched forward pass), else ``segment`` image by image."""
+    batched = getattr(segmenter, "segment_batch", None)
+    if batched is not None:
+        return list(batched(images, boxes))
+    return [segmenter.segment(im, b) for im, b in zip(images, boxes)]
+
+
 def select_device(
     device: str | None = None, dtype: str | None = None, *, where: str = "device"
 ) -> tuple[torch.device, torch.dtype]:

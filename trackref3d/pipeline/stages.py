@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from trackref3d.errors import ConfigError
+from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.pipeline.cache import StageCache
 
@@ -130,6 +131,21 @@ class _BackendStage:
             return None
         return StageCache(self.cache_root, stage, chunk.scene_hash, fingerprint)
 
+    @staticmethod
+    def cached(cache: StageCache | None, chunk: Chunk, compute: Callable[[], list[ViewDetections]]) -> StageOutput:
+        """The chunk's outputs: all from ``cache`` when it has every view; else ``compute()`` over the
+        whole chunk (the batch of an uninterrupted run), keeping cached views as they were and
+        writing and counting only the missing ones."""
+        have = cache.get_many(chunk.view_ids) if cache is not None else {}
+        n_cached = len(have)
+        if n_cached < len(chunk.views):
+            for d in compute():
+                if d.view_id not in have:
+                    if cache is not None:
+                        cache.put(d)
+                    have[d.view_id] = d
+        return StageOutput([have[v] for v in chunk.view_ids], len(chunk.views) - n_cached, n_cached)
+
 
 def _images(chunk: Chunk) -> list[np.ndarray]:
     from trackref3d.scene.scene import read_view_image
@@ -149,22 +165,12 @@ class DetectStage(_BackendStage):
     kind = "detector"
 
     def __call__(self, chunk: Chunk, fingerprint: str | None = None) -> StageOutput:
-        cache = self.cache("detect", chunk, fingerprint)
-        have = cache.get_many(chunk.view_ids) if cache is not None else {}
-        if len(have) == len(chunk.views):
-            return StageOutput([have[v] for v in chunk.view_ids], 0, len(have))
-        det = self.backend(chunk.scene_uri)
-        found = list(det.detect(_images(chunk), chunk.view_ids))
-        _check_views(found, chunk, self.spec)
-        out = []
-        for d in found:
-            if d.view_id in have:
-                out.append(have[d.view_id])
-                continue
-            if cache is not None:
-                cache.put(d)
-            out.append(d)
-        return StageOutput(out, len(chunk.views) - len(have), len(have))
+        def detect() -> list[ViewDetections]:
+            found = list(self.backend(chunk.scene_uri).detect(_images(chunk), chunk.view_ids))
+            _check_views(found, chunk, self.spec)
+            return found
+
+        return self.cached(self.cache("detect", chunk, fingerprint), chunk, detect)
 
 
 class SegmentStage(_BackendStage):
@@ -174,25 +180,11 @@ class SegmentStage(_BackendStage):
     kind = "segmenter"
 
     def __call__(self, chunk: Chunk, detections: Sequence[ViewDetections], fingerprint: str | None = None) -> StageOutput:
-        cache = self.cache("segment", chunk, fingerprint)
-        have = cache.get_many(chunk.view_ids) if cache is not None else {}
-        if len(have) == len(chunk.views):
-            return StageOutput([have[v] for v in chunk.view_ids], 0, len(have))
-        seg = self.backend(chunk.scene_uri)
-        images = _images(chunk)
-        boxes = [d.boxes for d in detections]
-        batched = getattr(seg, "segment_batch", None)
-        masks = batched(images, boxes) if batched else [seg.segment(im, b) for im, b in zip(images, boxes)]
-        out = []
-        for d, m in zip(detections, masks):
-            if d.view_id in have:
-                out.append(have[d.view_id])
-                continue
-            d = d.with_masks(m)
-            if cache is not None:
-                cache.put(d)
-            out.append(d)
-        return StageOutput(out, len(chunk.views) - len(have), len(have))
+        def segment() -> list[ViewDetections]:
+            masks = segment_views(self.backend(chunk.scene_uri), _images(chunk), [d.boxes for d in detections])
+            return [d.with_masks(m) for d, m in zip(detections, masks)]
+
+        return self.cached(self.cache("segment", chunk, fingerprint), chunk, segment)
 
 
 class CaptionStage(_BackendStage):
