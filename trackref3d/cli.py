@@ -22,7 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from trackref3d import __version__
-from trackref3d.cli_common import comma_list
+from trackref3d.cli_common import comma_list, optional_spec
 from trackref3d.cli_dataset import dataset_app
 from trackref3d.cli_demo import demo_command
 from trackref3d.cli_eval import eval_command
@@ -164,6 +164,7 @@ def detect(
 
     from trackref3d import storage
     from trackref3d.perception import load_detector, load_segmenter, spec_for_scene, to_table
+    from trackref3d.perception.base import segment_views
     from trackref3d.scene import load_scene
 
     if not out_uri.lower().endswith(".parquet"):
@@ -176,7 +177,7 @@ def detect(
         raise TrackRef3DError(s.uri, "the scene has no views with images")
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
     det = load_detector(spec_for_scene(detector, s.uri), **options)
-    seg = None if segmenter in (None, "none") else load_segmenter(spec_for_scene(segmenter, s.uri), **options)
+    seg = None if optional_spec(segmenter) is None else load_segmenter(spec_for_scene(segmenter, s.uri), **options)
     views_per_step = batch_size or getattr(det, "batch_size", None) or 4
     results = []
     start = time.perf_counter()
@@ -187,7 +188,7 @@ def detect(
             images = [s.load_image(v) for v in chunk]
             found = det.detect(images, [v.view_id for v in chunk])
             if seg is not None:
-                masks = seg.segment_batch(images, [d.boxes for d in found])
+                masks = segment_views(seg, images, [d.boxes for d in found])
                 found = [d.with_masks(m) for d, m in zip(found, masks)]
             results.extend(found)
             advance(len(results), len(views))
@@ -254,8 +255,7 @@ def label(
         check_tracker(s, tracker)
         run_label(
             [scene], out=out_uri, dataset=dataset, detector=detector,
-            segmenter=None if segmenter in (None, "none") else segmenter,
-            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            segmenter=optional_spec(segmenter), captioner=optional_spec(captioner), tracker=tracker, text_encoder=text_encoder,
             batch_size=batch_size or 4, device=device, workers=workers, overwrite=overwrite, ray_address=ray_address,
             summary_uri=None, single=True,
         )  # fmt: skip
@@ -263,8 +263,8 @@ def label(
     stages = {"detect": "detecting", "track": f"tracking ({tracker})", "consensus": "consensus + descriptions"}
     with _stage_progress(stages) as report:
         result = label_scene(
-            s, detector=detector, segmenter=None if segmenter in (None, "none") else segmenter,
-            captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+            s, detector=detector, segmenter=optional_spec(segmenter), captioner=optional_spec(captioner),
+            tracker=tracker, text_encoder=text_encoder,
             batch_size=batch_size, device=device, progress=report,
         )  # fmt: skip
     ds = result.to_dataset(dataset)

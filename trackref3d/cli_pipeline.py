@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from trackref3d.cli_common import comma_list
+from trackref3d.cli_common import comma_list, optional_spec
 from trackref3d.errors import TrackRef3DError
 
 err = Console(stderr=True, soft_wrap=True)
@@ -132,8 +132,7 @@ def label_bulk(
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     run_label(
         resolve_scenes(scenes), out=out_uri, dataset=dataset, detector=detector,
-        segmenter=None if segmenter in (None, "none") else segmenter,
-        captioner=None if captioner in (None, "none") else captioner, tracker=tracker, text_encoder=text_encoder,
+        segmenter=optional_spec(segmenter), captioner=optional_spec(captioner), tracker=tracker, text_encoder=text_encoder,
         batch_size=batch_size, device=device, workers=workers, pipeline_depth=pipeline_depth, cpus_per_worker=cpus_per_worker,
         gpus_per_worker=gpus_per_worker, max_failed_views=max_failed_views, retries=retries, overwrite=overwrite,
         cache=not no_cache, ray_address=ray_address, summary_uri=summary_uri,
