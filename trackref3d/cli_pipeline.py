@@ -16,7 +16,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from trackref3d.cli_common import comma_list, optional_spec
-from trackref3d.errors import TrackRef3DError
+from trackref3d.errors import ConfigError, TrackRef3DError
 
 err = Console(stderr=True, soft_wrap=True)
 
@@ -82,7 +82,11 @@ def run_label(scenes: list[str], *, single: bool = False, **options):
 
 def label_bulk(
     scenes: Annotated[
-        str, typer.Option("--scenes", help="A file listing scene URIs (one per line), or a folder / s3:// prefix of scenes.")
+        list[str],
+        typer.Option(
+            "--scenes",
+            help="A scene, a file listing scene URIs (one per line), or a folder / s3:// prefix of scenes; repeatable.",
+        ),
     ],
     out_uri: Annotated[str, typer.Option("--out", help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).")],
     detector: Annotated[
@@ -130,8 +134,14 @@ def label_bulk(
 
     if not err.is_terminal:
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    uris: list[str] = []
+    for source in scenes:
+        for uri in resolve_scenes(source):
+            if uri in uris:
+                raise ConfigError(source, f"names the scene {uri} again (it is already in this job)")
+            uris.append(uri)
     run_label(
-        resolve_scenes(scenes), out=out_uri, dataset=dataset, detector=detector,
+        uris, out=out_uri, dataset=dataset, detector=detector,
         segmenter=optional_spec(segmenter), captioner=optional_spec(captioner), tracker=tracker, text_encoder=text_encoder,
         batch_size=batch_size, device=device, workers=workers, pipeline_depth=pipeline_depth, cpus_per_worker=cpus_per_worker,
         gpus_per_worker=gpus_per_worker, max_failed_views=max_failed_views, retries=retries, overwrite=overwrite,
@@ -140,7 +150,9 @@ def label_bulk(
 
 
 def train_bulk(
-    datasets: Annotated[str, typer.Option("--datasets", help="A dataset <root>/<dataset>: one field per published scene.")],
+    datasets: Annotated[
+        list[str], typer.Option("--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")
+    ],
     out_uri: Annotated[
         Optional[str], typer.Option("--out", help="Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).")
     ] = None,

@@ -39,6 +39,8 @@ from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, JobSummary, 
 
 #: Calls queued per actor: one running, one waiting, so an actor never waits for the driver.
 CALLS_PER_ACTOR = 2
+#: Seconds between the progress snapshots written to the summary URI while a job runs.
+LIVE_SUMMARY_EVERY_S = 2.0
 Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]
 
@@ -336,21 +338,44 @@ def run_label_job(
     job_id = job_id or f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
     summary_uri = summary_uri or storage.join(config.out, config.dataset, "_jobs", f"{job_id}.json")
     say: Log = log or (lambda line: None)
-    report: Progress = progress or (lambda stage, done, total: None)
+    user_report: Progress = progress or (lambda stage, done, total: None)
     t_job = time.perf_counter()
     local_cpus = max(os.cpu_count() or 1, math.ceil(config.cluster_cpus()))
+    backends = {"detector": config.detector, "segmenter": config.segmenter, "captioner": config.captioner,
+                "tracker": config.tracker, "text_encoder": config.text_encoder}  # fmt: skip
+    live: dict[str, Any] = {"driver": None, "written": 0.0, "ray": {}}
+
+    def summarise(reports: list[SceneReport], state: str) -> JobSummary:
+        first, last = live["driver"].perception_span if live["driver"] else (None, None)
+        return JobSummary(job_id, config.dataset, config.out, reports, config.workers, backends,
+                          time.perf_counter() - t_job, summary_uri,
+                          perception_seconds=(last - first) if first is not None and last is not None else 0.0,
+                          ray=live["ray"], state=state)  # fmt: skip
+
+    def report(stage: str, done: int, total: int) -> None:
+        user_report(stage, done, total)
+        # A snapshot for whoever watches the job (the service): every scene's progress so far.
+        now = time.perf_counter()
+        if live["driver"] is not None and (stage == "scenes" or now - live["written"] >= LIVE_SUMMARY_EVERY_S):
+            live["written"] = now
+            _write_snapshot(summary_uri, summarise([s.report for s in live["driver"].scenes], "running"), say)
+
     with connect(ray_address, num_cpus=local_cpus) as cluster:
+        live["ray"] = {"address": cluster["address"], "started_here": cluster["started"]}
         driver = _Driver(list(scenes), config, cache_root(config.out, config.dataset) if config.cache else None, report, say)
+        live["driver"] = driver
         reports = driver.run()
-    first, last = driver.perception_span
-    summary = JobSummary(job_id, config.dataset, config.out, reports, config.workers,
-                         {"detector": config.detector, "segmenter": config.segmenter, "captioner": config.captioner,
-                          "tracker": config.tracker, "text_encoder": config.text_encoder},
-                         time.perf_counter() - t_job, summary_uri,
-                         perception_seconds=(last - first) if first is not None and last is not None else 0.0,
-                         ray={"address": cluster["address"], "started_here": cluster["started"]})  # fmt: skip
+    summary = summarise(reports, "finished")
     storage.write_json(summary_uri, summary.to_dict())
     return summary
+
+
+def _write_snapshot(uri: str, summary, say: Log) -> None:
+    """Write a running job's summary; a failed write is logged, never fatal (the final one is not)."""
+    try:
+        storage.write_json(uri, summary.to_dict())
+    except Exception as exc:  # noqa: BLE001 - progress reporting must not fail the job
+        say(f"warning: could not write the progress snapshot to {uri}: {exc}")
 
 
 class _Driver:

@@ -66,6 +66,8 @@ class JobSummary:
     summary_uri: str | None = None
     perception_seconds: float = 0.0
     ray: dict = field(default_factory=dict)  # the cluster's GCS address, and whether this job started it
+    #: ``running`` for the snapshots written while the job runs, ``finished`` for the last one.
+    state: str = "finished"
 
     def by_status(self, status: str) -> list[SceneReport]:
         return [s for s in self.scenes if s.status == status]
@@ -93,6 +95,7 @@ class JobSummary:
     def to_dict(self) -> dict:
         return {
             "job_id": self.job_id,
+            "state": self.state,
             "dataset": self.dataset,
             "out": self.out,
             "workers": self.workers,

@@ -16,7 +16,7 @@ import math
 import os
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from trackref3d import storage
@@ -25,13 +25,14 @@ from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED
 
 FIELDS_DIR = "_fields"
 FIELD_FILE = "field.pt"
+RUNNING = "running"
 Log = Callable[[str], None]
 
 
 @dataclass
 class FieldReport:
-    """One scene's training: ``status`` ``published`` (trained and written), ``skipped`` (a field
-    was already there) or ``failed`` (``error`` says why)."""
+    """One scene's training: ``status`` ``pending``, ``running``, then ``published`` (trained and
+    written), ``skipped`` (a field was already there) or ``failed`` (``error`` says why)."""
 
     dataset_uri: str
     scene_id: str
@@ -55,6 +56,7 @@ class TrainJobSummary:
     fields: list[FieldReport] = field(default_factory=list)
     seconds: float = 0.0
     summary_uri: str | None = None
+    state: str = "finished"  # "running" in the snapshots written while the job runs
 
     @property
     def ok(self) -> bool:
@@ -62,7 +64,7 @@ class TrainJobSummary:
 
     def to_dict(self) -> dict:
         counts = {s: sum(f.status == s for f in self.fields) for s in (PUBLISHED, SKIPPED, FAILED)}
-        return {"job_id": self.job_id, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
+        return {"job_id": self.job_id, "state": self.state, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
                 "totals": {"fields": len(self.fields), **counts}, "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
 
 
@@ -92,7 +94,7 @@ def _epochs_done(field_uri: str) -> float | None:
 
 
 def run_train_job(
-    datasets: str,
+    datasets: str | Sequence[str],
     config=None,
     *,
     out: str | None = None,
@@ -106,37 +108,39 @@ def run_train_job(
     summary_uri: str | None = None,
     log: Log | None = None,
 ) -> TrainJobSummary:
-    """Train a field for every published scene of the dataset at ``datasets`` (``<root>/<dataset>``).
+    """Train a field for every published scene of the dataset(s) at ``datasets`` (``<root>/<dataset>``,
+    one URI or several).
 
     ``scenes`` limits it to those scene ids. ``config`` is a :class:`~trackref3d.field.TrainConfig`
-    (None: the defaults). The summary goes to ``summary_uri`` (default ``<out>/_jobs/<job id>.json``).
-    Raises ConfigError when there is nothing to train; a scene's own failure is reported instead.
+    (None: the defaults). Fields go to ``<dataset>/_fields/<scene id>/field.pt``, or ``<out>/<scene
+    id>/field.pt`` (one dataset only). The summary goes to ``summary_uri`` (default
+    ``<out or first dataset's _fields>/_jobs/<job id>.json``), also while the job runs (``state``
+    ``running``, rewritten as each field finishes). Raises ConfigError when there is nothing to
+    train; a scene's own failure is reported instead.
     """
-    from trackref3d.dataset.store import list_scenes
     from trackref3d.field import TrainConfig
     from trackref3d.pipeline.cluster import connect
-    from trackref3d.pipeline.label_job import _problem
+    from trackref3d.pipeline.label_job import _problem, _write_snapshot
 
     say: Log = log or (lambda line: None)
-    datasets = storage.normalize(datasets)
-    if not storage.exists(datasets):
-        raise ConfigError(datasets, "does not exist (expected a dataset folder <root>/<dataset>)")
-    found = list_scenes(datasets)
-    if scenes:
-        missing = sorted(set(scenes) - set(found))
-        if missing:
-            raise ConfigError(datasets, f"has no published scene(s) {', '.join(missing)}")
-        found = [s for s in found if s in set(scenes)]
-    if not found:
-        raise ConfigError(datasets, "holds no published scenes to train on")
-    out = storage.normalize(out) if out else storage.join(datasets, FIELDS_DIR)
+    uris = [storage.normalize(d) for d in ([datasets] if isinstance(datasets, str) else datasets)]
+    if not uris:
+        raise ConfigError("--datasets", "no dataset to train on")
+    if len(set(uris)) < len(uris):
+        raise ConfigError("--datasets", "names the same dataset twice")
+    if out and len(uris) > 1:
+        raise ConfigError("--out", "is for one dataset; with several, each dataset's fields go to <dataset>/_fields")
+    found = _published_scenes(uris, scenes)
     config = config or TrainConfig()
     job_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    summary = TrainJobSummary(job_id, datasets, out, summary_uri=summary_uri or storage.join(out, "_jobs", f"{job_id}.json"))
+    first_out = storage.normalize(out) if out else storage.join(uris[0], FIELDS_DIR)
+    summary = TrainJobSummary(job_id, uris[0] if len(uris) == 1 else ",".join(uris), first_out,
+                              summary_uri=summary_uri or storage.join(first_out, "_jobs", f"{job_id}.json"))  # fmt: skip
     t0 = time.perf_counter()
     todo = []
-    for sid in found:
-        rep = FieldReport(storage.join(datasets, sid), sid, storage.join(out, sid, FIELD_FILE))
+    for dataset_uri, sid in found:
+        fields_root = first_out if out else storage.join(dataset_uri, FIELDS_DIR)
+        rep = FieldReport(storage.join(dataset_uri, sid), sid, storage.join(fields_root, sid, FIELD_FILE))
         summary.fields.append(rep)
         if storage.exists(rep.field_uri) and not overwrite:
             done = _epochs_done(rep.field_uri)
@@ -148,6 +152,15 @@ def run_train_job(
             if done is None:
                 say(f"{sid}: the checkpoint at {rep.field_uri} is unreadable; training afresh")
         todo.append(rep)
+
+    def snapshot(state: str) -> None:
+        summary.seconds, summary.state = time.perf_counter() - t0, state
+        if state == "finished":
+            storage.write_json(summary.summary_uri, summary.to_dict())
+        else:
+            _write_snapshot(summary.summary_uri, summary, say)
+
+    snapshot("running")
     if todo:
         local_cpus = max(os.cpu_count() or 1, math.ceil(cpus_per_task))
         with connect(ray_address, num_cpus=local_cpus):
@@ -160,6 +173,8 @@ def run_train_job(
                 if not rep.resumed and storage.exists(rep.field_uri):
                     storage.remove(rep.field_uri)  # train afresh, do not resume an older field
                 refs[task.remote(rep.dataset_uri, rep.field_uri, config, device, threads, rep.resumed)] = rep
+                rep.status = RUNNING
+            snapshot("running")
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1)
                 rep = refs.pop(ready[0])
@@ -168,10 +183,40 @@ def run_train_job(
                 except Exception as exc:  # noqa: BLE001 - the scene's own failure
                     rep.status, rep.error = FAILED, _problem(exc)
                     say(f"FAILED {rep.scene_id}: {rep.error}")
-                    continue
-                rep.status, rep.steps, rep.final_loss, rep.seconds = PUBLISHED, got["steps"], got["final_loss"], got["seconds"]
-                say(f"trained {rep.scene_id}: {rep.steps} steps, final loss {rep.final_loss:.4f} in {rep.seconds:.1f} s; "
-                    f"wrote {rep.field_uri}")  # fmt: skip
-    summary.seconds = time.perf_counter() - t0
-    storage.write_json(summary.summary_uri, summary.to_dict())
+                else:
+                    rep.status, rep.steps, rep.final_loss, rep.seconds = (
+                        PUBLISHED,
+                        got["steps"],
+                        got["final_loss"],
+                        got["seconds"],
+                    )
+                    say(f"trained {rep.scene_id}: {rep.steps} steps, final loss {rep.final_loss:.4f} in {rep.seconds:.1f} s; "
+                        f"wrote {rep.field_uri}")  # fmt: skip
+                snapshot("running")
+    snapshot("finished")
     return summary
+
+
+def _published_scenes(uris: list[str], scenes: list[str] | None) -> list[tuple[str, str]]:
+    """(dataset URI, scene id) of every published scene of ``uris`` (only ``scenes``, when given)."""
+    from trackref3d.dataset.store import list_scenes
+
+    found: list[tuple[str, str]] = []
+    seen: dict[str, str] = {}
+    for uri in uris:
+        if not storage.exists(uri):
+            raise ConfigError(uri, "does not exist (expected a dataset folder <root>/<dataset>)")
+        for sid in list_scenes(uri):
+            if scenes and sid not in scenes:
+                continue
+            if sid in seen:
+                raise ConfigError(uri, f"scene {sid!r} is also in {seen[sid]}: train them in separate jobs")
+            seen[sid] = uri
+            found.append((uri, sid))
+    if scenes:
+        missing = sorted(set(scenes) - set(seen))
+        if missing:
+            raise ConfigError(",".join(uris), f"has no published scene(s) {', '.join(missing)}")
+    if not found:
+        raise ConfigError(",".join(uris), "holds no published scenes to train on")
+    return found
