@@ -1,6 +1,7 @@
 # The two commands a new user needs. Each sets itself up from a fresh clone:
 #   make demo   create .venv if missing, install, run the main job
-#   make test   create .venv if missing, install .[test], run the test suite
+#   make test   create .venv if missing, install .[test,service] (and Debian's chromium when
+#               missing and this is root), run the test suite
 #
 # The install is redone only when pyproject.toml changes (stamp files in .venv).
 
@@ -13,7 +14,7 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER = 0
 export HF_HUB_OFFLINE = 1
 export TRANSFORMERS_OFFLINE = 1
 
-.PHONY: demo test
+.PHONY: demo test browser
 
 # The main job on one generated SynthRef scene: label, train, query, evaluate, report
 # (about 5 minutes on 2 CPU cores). DEMO_ARGS passes options, e.g. DEMO_ARGS="--seed 3".
@@ -21,8 +22,17 @@ DEMO_OUT ?= demo-out
 demo: $(VENV)/.installed
 	$(BIN)/trackref3d demo --out $(DEMO_OUT) $(DEMO_ARGS)
 
-test: $(VENV)/.installed-test
+test: $(VENV)/.installed-test browser
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The dashboard test drives Debian's Chromium (headless). Installed here when missing, if this is
+# root with apt-get; otherwise that test is skipped (with CI=true it fails instead).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing Debian's chromium for the dashboard test ..."; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else echo "note: chromium is not installed; the dashboard test will be skipped"; fi; }
 
 $(VENV)/bin/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (trackref3d needs Python 3.11; set PYTHON=...)"; exit 2; }
@@ -34,5 +44,5 @@ $(VENV)/.installed: pyproject.toml | $(VENV)/bin/python
 	@touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(VENV)/bin/python
-	$(BIN)/python -m pip install --quiet --progress-bar off -e ".[test]"
+	$(BIN)/python -m pip install --quiet --progress-bar off -e ".[test,service]"
 	@touch $@ $(VENV)/.installed

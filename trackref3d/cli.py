@@ -29,6 +29,7 @@ from trackref3d.cli_eval import eval_command
 from trackref3d.cli_field import register as register_field_commands
 from trackref3d.cli_pipeline import RayAddressOption, WorkersOption, run_label
 from trackref3d.cli_pipeline import register as register_pipeline_commands
+from trackref3d.cli_service import register as register_service_commands
 from trackref3d.errors import TrackRef3DError
 
 app = typer.Typer(
@@ -45,6 +46,7 @@ app.add_typer(synth_app, name="synth")
 app.add_typer(dataset_app, name="dataset")
 register_field_commands(app)
 register_pipeline_commands(app)
+register_service_commands(app)
 app.command("eval")(eval_command)
 app.command("demo")(demo_command)
 

@@ -1,0 +1,95 @@
+"""Text queries against trained referring fields: ``POST /v1/fields/{id}/query``.
+
+A field's id is ``<dataset name>:<scene id>``; its checkpoint is ``<dataset>/_fields/<scene id>/field.pt``
+(where ``train`` jobs write it). Loaded predictors are kept (least recently used first out), keyed
+by the checkpoint's URI and size; queries run one at a time, since each uses every core.
+"""
+
+from __future__ import annotations
+
+import base64
+import threading
+from collections import OrderedDict
+
+import numpy as np
+
+from services.auth import ApiError
+from services.scenes import load_scene_dataset, png, view_image
+from trackref3d import storage
+from trackref3d.errors import TrackRef3DError
+
+FIELDS_DIR, FIELD_FILE = "_fields", "field.pt"
+
+
+def field_id(dataset: str, scene_id: str) -> str:
+    return f"{dataset}:{scene_id}"
+
+
+def parse_field_id(fid: str) -> tuple[str, str]:
+    dataset, sep, scene = fid.partition(":")
+    if not sep or not dataset or not scene:
+        raise ApiError(404, "not_found", f"no field {fid!r} (a field id is <dataset>:<scene id>)")
+    return dataset, scene
+
+
+def field_uri(dataset_uri: str, scene_id: str) -> str:
+    return storage.join(dataset_uri, FIELDS_DIR, scene_id, FIELD_FILE)
+
+
+def trained_scenes(dataset_uri: str, scenes: list[str]) -> list[str]:
+    """Those of ``scenes`` with a field checkpoint."""
+    return [s for s in scenes if storage.exists(field_uri(dataset_uri, s))]
+
+
+class FieldQueries:
+    """Loaded predictors (at most ``size``) and the query itself."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._loaded: OrderedDict[tuple[str, int], object] = OrderedDict()
+        self._lock = threading.Lock()  # one load or query at a time: each takes every core
+
+    def _predictor(self, uri: str):
+        from trackref3d.field import load_predictor
+
+        try:
+            key = (uri, storage.size(uri))
+        except TrackRef3DError:
+            raise ApiError(404, "not_found", f"no trained field at {uri}") from None
+        if key in self._loaded:
+            self._loaded.move_to_end(key)
+            return self._loaded[key]
+        try:
+            predictor = load_predictor(uri, device="cpu")
+        except TrackRef3DError as exc:
+            raise ApiError(422, "unusable_field", str(exc)) from None
+        self._loaded[key] = predictor
+        while len(self._loaded) > self.size:
+            self._loaded.popitem(last=False)
+        return predictor
+
+    def query(self, fid: str, dataset_uri: str, scene_id: str, text: str, view: str, threshold: float) -> dict:
+        """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay) and probability stats."""
+        ds = load_scene_dataset(dataset_uri, scene_id)
+        with self._lock:
+            predictor = self._predictor(field_uri(dataset_uri, scene_id))
+            cameras = {v.view_id: v.camera for v in predictor.scene.views}
+            if view not in cameras:
+                ids = sorted(cameras)
+                raise ApiError(404, "not_found", f"scene {scene_id!r} has no view {view!r} ({len(ids)} views: "
+                                                 f"{', '.join(ids[:3])} ... {ids[-1]})")  # fmt: skip
+            prob = predictor.predict(cameras[view], [text])[0]
+        mask = prob >= threshold
+        base = view_image(ds, view) if any(v.view_id == view for v in ds.views) else np.zeros((*mask.shape, 3), np.uint8)
+        if base.shape[:2] != mask.shape:
+            base = np.zeros((*mask.shape, 3), np.uint8)
+        shown = base.astype(np.float32) * 0.45
+        shown[mask] = 0.35 * base[mask] + 0.65 * np.array([255, 60, 40], np.float32)
+        return {
+            "field": fid, "text": text, "view": view, "threshold": threshold, "width": int(mask.shape[1]),
+            "height": int(mask.shape[0]),
+            "stats": {"max": float(prob.max()), "mean": float(prob.mean()), "pixels": int(mask.sum()),
+                      "fraction": float(mask.mean())},
+            "mask_png": base64.b64encode(png(mask.astype(np.uint8) * 255)).decode(),
+            "overlay_png": base64.b64encode(png(np.clip(shown, 0, 255).astype(np.uint8))).decode(),
+        }  # fmt: skip

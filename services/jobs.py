@@ -1,0 +1,190 @@
+"""From an API request to a job record, and from a job record to the Ray job's command line.
+
+:func:`plan_job` checks every URI against the caller's grants, every backend spec against the
+registry, and decides the job's outputs (the dataset, the summary the job writes while it runs).
+:func:`entrypoint` is the shell command Ray runs: ``python -m trackref3d.cli label-bulk ...`` or
+``train-bulk ...``, every argument quoted. :func:`progress_of` reads a job's summary snapshot.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import posixpath
+import secrets
+import shlex
+import time
+from dataclasses import dataclass
+
+from services.auth import ApiError, Caller
+from services.models import LabelJobRequest, TrainJobRequest
+from services.store import QUEUED, JobRecord, now
+from trackref3d.errors import ConfigError
+
+#: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
+DATA_BACKENDS = ("simulated", "precomputed")
+
+
+def new_job_id() -> str:
+    return f"job-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{secrets.token_hex(4)}"
+
+
+def request_hash(request: LabelJobRequest | TrainJobRequest) -> str:
+    """What an idempotency key is bound to: the request without its key, canonical JSON."""
+    body = request.model_dump(mode="json", exclude={"idempotency_key"})
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def _join(base: str, *parts: str) -> str:
+    return posixpath.join(base, *parts)
+
+
+@dataclass
+class Plan:
+    """A checked job: its record, and the datasets (name -> URI) it makes or reads."""
+
+    job: JobRecord
+    datasets: dict[str, str]
+
+
+def _check_spec(spec: str | None, kind: str, where: str, caller: Caller) -> None:
+    from trackref3d.perception.registry import known, parse_spec
+
+    if spec is None:
+        return
+    try:
+        parsed = parse_spec(spec)
+    except ConfigError as exc:
+        raise ApiError(400, "bad_spec", f"{where}: {exc}") from None
+    names = known(kind)
+    if parsed.name not in names:
+        raise ApiError(400, "bad_spec", f"{where}: unknown {kind} {parsed.name!r} (known: {', '.join(names)})")
+    if parsed.name in DATA_BACKENDS and parsed.path:
+        caller.require(parsed.path, f"{where} path")
+
+
+def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registered: dict[str, str], key: str | None) -> Plan:
+    """Check ``request`` for ``caller`` and build its record (state ``queued``).
+
+    ``registered`` maps the service's dataset names to URIs: a label job's dataset takes its
+    ``dataset`` name unless its URI already has a name; a name taken by another URI is a 409.
+    """
+    job_id, stamp = new_job_id(), now()
+    by_uri = {uri: name for name, uri in registered.items()}
+    if isinstance(request, LabelJobRequest):
+        inputs = [caller.require(uri, f"inputs[{i}]") for i, uri in enumerate(request.inputs)]
+        c = request.config
+        out = caller.require(c.out, "config.out", write=True)
+        for kind, spec, where in (("detector", c.detector, "config.detector"), ("segmenter", c.segmenter, "config.segmenter"),
+                                  ("captioner", c.captioner, "config.captioner"),
+                                  ("text_encoder", c.text_encoder, "config.text_encoder")):  # fmt: skip
+            _check_spec(spec, kind, where, caller)
+        dataset_uri = _join(out, c.dataset)
+        name = by_uri.get(dataset_uri, c.dataset)
+        _name_free(name, dataset_uri, registered)
+        config = c.model_dump(mode="json") | {"out": out}
+        outputs = {"dataset": {"name": name, "uri": dataset_uri},
+                   "summary_uri": _join(dataset_uri, "_jobs", f"{job_id}.json"), "fields_uri": None}  # fmt: skip
+        datasets = {name: dataset_uri}
+    else:
+        inputs, datasets = [], {}
+        for i, uri in enumerate(request.inputs):
+            canonical = caller.require(uri, f"inputs[{i}]", write=True)  # fields are written inside the dataset
+            if canonical in inputs:
+                raise ApiError(400, "bad_request", f"inputs[{i}]: {canonical} is listed twice")
+            inputs.append(canonical)
+            name = by_uri.get(canonical, posixpath.basename(canonical))
+            _name_free(name, canonical, registered)
+            datasets[name] = canonical
+        config = request.config.model_dump(mode="json")
+        fields_uri = _join(inputs[0], "_fields")
+        outputs = {"dataset": None, "summary_uri": _join(fields_uri, "_jobs", f"{job_id}.json"), "fields_uri": fields_uri}
+    job = JobRecord(
+        id=job_id, token_id=caller.token.id, kind=request.kind, state=QUEUED, inputs=inputs, config=config,
+        outputs=outputs, created_at=stamp, updated_at=stamp, idempotency_key=key, request_sha256=request_hash(request),
+        progress={"views_done": 0, "views_total": 0, "scenes_done": 0, "scenes_total": 0, "scenes": []},
+    )  # fmt: skip
+    return Plan(job, datasets)
+
+
+def _name_free(name: str, uri: str, registered: dict[str, str]) -> None:
+    from trackref3d.dataset.store import check_name
+
+    try:
+        check_name(name, "dataset name")
+    except ConfigError as exc:
+        raise ApiError(400, "bad_request", f"{uri}: {exc.problem}") from None
+    if registered.get(name, uri) != uri:
+        raise ApiError(409, "dataset_name_taken", f"dataset name {name!r} is already the dataset at {registered[name]}; "
+                       f"choose another name (config.dataset), or register {uri} under one (POST /v1/datasets)")  # fmt: skip
+
+
+def entrypoint(job: JobRecord, python: str = "python") -> str:
+    """The shell command of ``job``'s Ray job (every argument quoted)."""
+    c = job.config
+    if job.kind == "label":
+        args = ["label-bulk"]
+        for uri in job.inputs:
+            args += ["--scenes", uri]
+        args += ["--out", c["out"], "--dataset", c["dataset"], "--detector", c["detector"],
+                 "--segmenter", c["segmenter"] or "none", "--captioner", c["captioner"] or "none",
+                 "--tracker", c["tracker"], "--text-encoder", c["text_encoder"], "--batch-size", str(c["batch_size"]),
+                 "--workers", str(c["workers"]), "--pipeline-depth", str(c["pipeline_depth"]),
+                 "--cpus-per-worker", str(c["cpus_per_worker"]), "--gpus-per-worker", str(c["gpus_per_worker"]),
+                 "--max-failed-views", c["max_failed_views"], "--retries", str(c["retries"]),
+                 "--summary", job.outputs["summary_uri"]]  # fmt: skip
+        args += ["--overwrite"] if c["overwrite"] else []
+        args += [] if c["cache"] else ["--no-cache"]
+    else:
+        args = ["train-bulk"]
+        for uri in job.inputs:
+            args += ["--datasets", uri]
+        args += ["--objective", c["objective"], "--seed", str(c["seed"]), "--cpus-per-task", str(c["cpus_per_task"]),
+                 "--gpus-per-task", str(c["gpus_per_task"]), "--summary", job.outputs["summary_uri"]]  # fmt: skip
+        args += ["--epochs", str(c["epochs"])] if c.get("epochs") else []
+        args += ["--scenes", ",".join(c["scenes"])] if c.get("scenes") else []
+        args += ["--overwrite"] if c["overwrite"] else []
+    if c.get("device"):
+        args += ["--device", c["device"]]
+    return " ".join(shlex.quote(a) for a in [python, "-m", "trackref3d.cli", *args])
+
+
+def progress_of(summary: dict) -> dict:
+    """The API's ``progress`` from a job's summary (a running snapshot or the final one)."""
+    scenes = []
+    if "fields" in summary:  # a train job
+        for f in summary["fields"]:
+            status = {"published": "trained"}.get(f["status"], f["status"])
+            scenes.append({"uri": f["dataset_uri"], "scene_id": f["scene_id"], "status": status, "views": 0, "done": 0,
+                           "error": f.get("error")})  # fmt: skip
+    else:
+        for s in summary.get("scenes", []):
+            views = int(s.get("views") or 0)
+            done = min(views, int(s.get("computed", 0)) + int(s.get("cached", 0)) + len(s.get("quarantined") or {}))
+            status = s["status"]
+            if status == "pending" and views:
+                status = "running"
+            scenes.append({"uri": s["uri"], "scene_id": s.get("scene_id"), "status": status, "views": views, "done": done,
+                           "error": s.get("error")})  # fmt: skip
+    final = ("published", "skipped", "failed", "trained")
+    return {
+        "views_done": sum(s["done"] for s in scenes),
+        "views_total": sum(s["views"] for s in scenes),
+        "scenes_done": sum(s["status"] in final for s in scenes),
+        "scenes_total": len(scenes),
+        "scenes": scenes,
+    }
+
+
+def failure_of(summary: dict | None) -> str | None:
+    """One line naming the failed scenes of a summary, or None."""
+    if not summary:
+        return None
+    items = summary.get("fields") if "fields" in summary else summary.get("scenes", [])
+    failed = [s for s in items if s.get("status") == "failed"]
+    if not failed:
+        return None
+    first = failed[0]
+    where = first.get("uri") or first.get("dataset_uri") or first.get("scene_id")
+    more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
+    return f"{len(failed)} of {len(items)} scenes failed: {where}: {first.get('error')}{more}"
