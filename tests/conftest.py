@@ -197,3 +197,7 @@ def ray_head(s3_server: str, tmp_path_factory) -> Iterator[RayHead]:
         yield head
     finally:
         _stop(proc)
+
+
+# The job service's fixtures (``labelled_service``) serve several test modules.
+from service_fixtures import labelled_service  # noqa: E402, F401
