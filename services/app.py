@@ -23,7 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from services import models
 from services.auth import ApiError, Caller
 from services.fields import FieldQueries, field_id, parse_field_id, trained_scenes
-from services.jobs import plan_job
+from services.jobs import plan_job, request_hash
 from services.runner import Runner
 from services.scenes import load_scene_dataset, overlay, png, scene_detail, thumbnail, view_image
 from services.settings import ServiceSettings
@@ -134,9 +134,12 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         return _error(422, "invalid_request", "; ".join(parts))
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_request, exc: StarletteHTTPException):
+    async def _http(request: Request, exc: StarletteHTTPException):
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        message = str(exc.detail)
+        if exc.status_code in (404, 405) and message in ("Not Found", "Method Not Allowed"):
+            message = f"{message.lower()}: {request.method} {request.url.path} (the API is described at /docs)"
+        return _error(exc.status_code, code, message)
 
     @app.exception_handler(TrackRef3DError)
     async def _input(_request, exc: TrackRef3DError):
@@ -195,6 +198,14 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         key = request.idempotency_key or idempotency_key
         if request.idempotency_key and idempotency_key and request.idempotency_key != idempotency_key:
             raise ApiError(400, "bad_request", "the Idempotency-Key header and the body's idempotency_key differ")
+        if key is not None:  # a retry is answered from the record, whatever changed since
+            existing = store.job_for_key(who.token.id, key)
+            if existing is not None:
+                if existing.request_sha256 != request_hash(request):
+                    raise ApiError(409, "idempotency_conflict", f"idempotency key {key!r} was used for job {existing.id} "
+                                                                "with a different request")  # fmt: skip
+                response.status_code = 200
+                return _job_out(existing)
         plan = plan_job(request, who, store.datasets(), key)
         try:
             for name, uri in plan.datasets.items():

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from services.auth import ApiError, Caller
 from services.models import LabelJobRequest, TrainJobRequest
 from services.store import QUEUED, JobRecord, now
-from trackref3d.errors import ConfigError
+from trackref3d.errors import ConfigError, TrackRef3DError
 
 #: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
 DATA_BACKENDS = ("simulated", "precomputed")
@@ -73,6 +73,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
     by_uri = {uri: name for name, uri in registered.items()}
     if isinstance(request, LabelJobRequest):
         inputs = [caller.require(uri, f"inputs[{i}]") for i, uri in enumerate(request.inputs)]
+        _exist(inputs, "a scene, a scene-list file or a prefix of scenes")
         c = request.config
         out = caller.require(c.out, "config.out", write=True)
         for kind, spec, where in (("detector", c.detector, "config.detector"), ("segmenter", c.segmenter, "config.segmenter"),
@@ -96,6 +97,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
             name = by_uri.get(canonical, posixpath.basename(canonical))
             _name_free(name, canonical, registered)
             datasets[name] = canonical
+        _exist(inputs, "a dataset folder <root>/<dataset>")
         config = request.config.model_dump(mode="json")
         fields_uri = _join(inputs[0], "_fields")
         outputs = {"dataset": None, "summary_uri": _join(fields_uri, "_jobs", f"{job_id}.json"), "fields_uri": fields_uri}
@@ -105,6 +107,18 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
         progress={"views_done": 0, "views_total": 0, "scenes_done": 0, "scenes_total": 0, "scenes": []},
     )  # fmt: skip
     return Plan(job, datasets)
+
+
+def _exist(uris: list[str], what: str) -> None:
+    from trackref3d import storage
+
+    for i, uri in enumerate(uris):
+        try:
+            found = storage.exists(uri)
+        except TrackRef3DError as exc:
+            raise ApiError(400, "bad_uri", f"inputs[{i}]: {exc}") from None
+        if not found:
+            raise ApiError(404, "not_found", f"inputs[{i}]: {uri} does not exist (expected {what})")
 
 
 def _name_free(name: str, uri: str, registered: dict[str, str]) -> None:

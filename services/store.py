@@ -221,16 +221,18 @@ class Store:
             self._exec(jobs.insert().values(**values))
             return job, True
         except sa.exc.IntegrityError:
-            if job.idempotency_key is None:
+            existing = self.job_for_key(job.token_id, job.idempotency_key) if job.idempotency_key is not None else None
+            if existing is None:  # another constraint (an id clash): not ours to hide
                 raise
-        with self.engine.connect() as conn:
-            row = conn.execute(
-                jobs.select().where(jobs.c.token_id == job.token_id, jobs.c.idempotency_key == job.idempotency_key)
-            ).first()
-        existing = _job(row)
         if existing.request_sha256 != job.request_sha256:
             raise IdempotencyConflict(existing.id)
         return existing, False
+
+    def job_for_key(self, token_id: str, key: str) -> JobRecord | None:
+        """The job ``token_id`` made with idempotency key ``key``, if any."""
+        with self.engine.connect() as conn:
+            row = conn.execute(jobs.select().where(jobs.c.token_id == token_id, jobs.c.idempotency_key == key)).first()
+        return _job(row) if row is not None else None
 
     def get_job(self, job_id: str) -> JobRecord | None:
         with self.engine.connect() as conn:
