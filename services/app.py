@@ -34,12 +34,16 @@ from trackref3d.errors import TrackRef3DError
 log = logging.getLogger("trackref3d.service")
 STATIC = Path(__file__).parent / "static"
 ERRORS = {code: {"model": models.ErrorBody} for code in (400, 401, 403, 404, 413, 422)}
+# Routes answering PNG or text still answer errors as JSON: say so (a bare model would be listed
+# under the route's own media type).
+_JSON_ERROR = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+ERRORS_AS_JSON = {code: {"description": "Error", "content": _JSON_ERROR} for code in (400, 401, 403, 404, 413, 422, 503)}
 PNG = {200: {"content": {"image/png": {}}, "description": "A PNG image."}}
 
 
-def _error(status: int, code: str, message: str) -> JSONResponse:
-    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+def _error(status: int, code: str, message: str, headers: dict | None = None) -> JSONResponse:
+    headers = {**(headers or {}), **({"WWW-Authenticate": "Bearer"} if status == 401 else {})}
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers or None)
 
 
 class BodyLimit:
@@ -127,10 +131,16 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         if bad_json is not None:
             where = bad_json.get("ctx", {}).get("error", "")
             return _error(400, "malformed_json", f"the request body is not valid JSON ({where})".replace(" ()", ""))
-        parts = []
+        parts, uris = [], 0
         for e in errors[:10]:
             loc = ".".join(str(p) for p in e.get("loc", ()) if p not in ("body",)) or "body"
-            parts.append(f"{loc}: {e.get('msg')}")
+            if e.get("type") == "string_pattern_mismatch" and e.get("ctx", {}).get("pattern") == models.URI_PATTERN:
+                uris += 1
+                parts.append(f"{loc}: {e.get('input')!r} is not an absolute path, file:///path or s3://bucket/key")
+            else:
+                parts.append(f"{loc}: {e.get('msg')}")
+        if uris == len(errors):
+            return _error(400, "bad_uri", "; ".join(parts))
         return _error(422, "invalid_request", "; ".join(parts))
 
     @app.exception_handler(StarletteHTTPException)
@@ -139,7 +149,12 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         message = str(exc.detail)
         if exc.status_code in (404, 405) and message in ("Not Found", "Method Not Allowed"):
             message = f"{message.lower()}: {request.method} {request.url.path} (the API is described at /docs)"
-        return _error(exc.status_code, code, message)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Starlette lists only the first route's methods; a path may have several routes
+            methods = {m for r in app.routes if getattr(r, "methods", None) and r.path_regex.match(request.url.path)
+                       for m in r.methods}  # fmt: skip
+            headers["Allow"] = ", ".join(sorted(methods))
+        return _error(exc.status_code, code, message, headers)
 
     @app.exception_handler(TrackRef3DError)
     async def _input(_request, exc: TrackRef3DError):
@@ -220,15 +235,10 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         return _job_out(job)
 
     @app.get("/v1/jobs", response_model=models.JobList, responses=ERRORS, tags=["jobs"])
-    def list_jobs(
-        who: Who,
-        state: Annotated[models.JobState | None, Query(description="Only jobs in this state.")] = None,
-        limit: Annotated[int, Query(ge=1, le=500)] = 50,
-        offset: Annotated[int, Query(ge=0)] = 0,
-    ):
+    def list_jobs(who: Who, q: Annotated[models.JobsQuery, Query()]):
         """The jobs whose outputs the token may read, newest first."""
-        jobs = [j for j in store.list_jobs([state] if state else None) if who.can(primary_uri(j))]
-        return {"jobs": [_job_out(j) for j in jobs[offset : offset + limit]], "total": len(jobs)}
+        jobs = [j for j in store.list_jobs([q.state] if q.state else None) if who.can(primary_uri(j))]
+        return {"jobs": [_job_out(j) for j in jobs[q.offset : q.offset + q.limit]], "total": len(jobs)}
 
     @app.get("/v1/jobs/{job_id}", response_model=models.Job, responses=ERRORS, tags=["jobs"])
     def get_job(who: Who, job_id: str):
@@ -236,10 +246,10 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         return _job_out(visible_job(who, job_id))
 
     @app.get("/v1/jobs/{job_id}/logs", response_class=PlainTextResponse, tags=["jobs"],
-             responses={200: {"content": {"text/plain": {}}}, 503: {"model": models.ErrorBody}, **ERRORS})  # fmt: skip
-    def job_logs(who: Who, job_id: str, tail: Annotated[int, Query(ge=1, le=100000)] = 1000):
+             responses={200: {"content": {"text/plain": {}}}, **ERRORS_AS_JSON})  # fmt: skip
+    def job_logs(who: Who, job_id: str, q: Annotated[models.LogsQuery, Query()]):
         """The last ``tail`` lines of the job's log (empty while it is queued)."""
-        return PlainTextResponse(runner.logs(visible_job(who, job_id), tail))
+        return PlainTextResponse(runner.logs(visible_job(who, job_id), q.tail))
 
     @app.post("/v1/jobs/{job_id}/cancel", response_model=models.Job, responses={409: {"model": models.ErrorBody}, **ERRORS},
               tags=["jobs"])  # fmt: skip
@@ -287,16 +297,14 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         trained = trained_scenes(uri, [scene]) if _safe_name(scene) else []
         return scene_detail(name, uri, scene, field_id(name, scene) if trained else None)
 
-    @app.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response, responses={**PNG, **ERRORS},
-             tags=["datasets"])  # fmt: skip
-    def view_overlay(who: Who, name: str, scene: str, view: str,
-                     track: Annotated[int | None, Query(description="Highlight this track.")] = None,
-                     labels: Annotated[bool, Query(description="Draw the canonical labels.")] = True):  # fmt: skip
+    @app.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response,
+             responses={**PNG, **ERRORS_AS_JSON}, tags=["datasets"])  # fmt: skip
+    def view_overlay(who: Who, name: str, scene: str, view: str, q: Annotated[models.OverlayQuery, Query()]):
         """The view with its masks coloured by track and labelled with canonical labels."""
         ds = load_scene_dataset(dataset_uri(who, name), scene)
-        return Response(png(overlay(ds, view, highlight=track, labels=labels)), media_type="image/png")
+        return Response(png(overlay(ds, view, highlight=q.track, labels=q.labels)), media_type="image/png")
 
-    @app.get("/v1/datasets/{name}/{scene}/views/{view}/image.png", response_class=Response, responses={**PNG, **ERRORS},
+    @app.get("/v1/datasets/{name}/{scene}/views/{view}/image.png", response_class=Response, responses={**PNG, **ERRORS_AS_JSON},
              tags=["datasets"])  # fmt: skip
     def view_picture(who: Who, name: str, scene: str, view: str):
         """The view's image."""
@@ -304,7 +312,7 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         return Response(png(view_image(ds, view)), media_type="image/png")
 
     @app.get("/v1/datasets/{name}/{scene}/tracks/{track}/thumbnail.png", response_class=Response,
-             responses={**PNG, **ERRORS}, tags=["datasets"])  # fmt: skip
+             responses={**PNG, **ERRORS_AS_JSON}, tags=["datasets"])  # fmt: skip
     def track_thumbnail(who: Who, name: str, scene: str, track: int):
         """The track's keyframe, cropped around its mask."""
         ds = load_scene_dataset(dataset_uri(who, name), scene)

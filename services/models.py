@@ -6,7 +6,13 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-Uri = Annotated[str, Field(min_length=1, max_length=2048, description="An absolute path, file:// or s3:// URI.")]
+#: What every URI field must look like (the finer rules, e.g. no '..' segments, are checked by services.auth).
+URI_PATTERN = r"^(/|file:///|s3://)[^\x00-\x1f\x7f]+$"
+Uri = Annotated[
+    str,
+    Field(min_length=2, max_length=2048, pattern=URI_PATTERN,
+          description="An absolute path, file:///path or s3://bucket/key (no '..' or '.' segments)."),
+]  # fmt: skip
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$", description="A dataset or scene name.")]
 Spec = Annotated[str, Field(min_length=1, max_length=2048, description="A backend spec NAME[:PATH][?KEY=VALUE&...].")]
 JobState = Literal["queued", "submitted", "running", "succeeded", "failed", "cancelled"]
@@ -14,6 +20,23 @@ JobState = Literal["queued", "submitted", "running", "succeeded", "failed", "can
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class JobsQuery(Strict):
+    """``GET /v1/jobs``'s query (unknown parameters are refused, so a typo does not list everything)."""
+
+    state: JobState | None = Field(None, description="Only jobs in this state.")
+    limit: int = Field(50, ge=1, le=500)
+    offset: int = Field(0, ge=0)
+
+
+class LogsQuery(Strict):
+    tail: int = Field(1000, ge=1, le=100000, description="Lines from the end of the log.")
+
+
+class OverlayQuery(Strict):
+    track: int | None = Field(None, description="Highlight this track.")
+    labels: bool = Field(True, description="Draw the canonical labels.")
 
 
 class LabelOptions(Strict):
