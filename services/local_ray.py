@@ -26,15 +26,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _tail(path: Path, limit: int = 4000) -> str:
+    text = path.read_text(errors="replace") if path.exists() else ""
+    return text[-limit:]
+
+
 @contextlib.contextmanager
-def local_ray(num_cpus: int | None = None, timeout: float = 120.0) -> Iterator[dict]:
-    """Start a Ray head on loopback; yields ``{"address": GCS, "dashboard": Jobs API URL, "log": path}``."""
+def local_ray(num_cpus: int | None = None, *, object_store_memory: int | None = None, env: dict | None = None,
+              timeout: float = 120.0) -> Iterator[dict]:  # fmt: skip
+    """Start a Ray head on loopback; yields ``{"address": GCS, "dashboard": Jobs API URL, "temp_dir",
+    "log": path}``. ``env`` is added to its environment (its workers inherit it)."""
     exe = Path(sys.executable).parent / "ray"
     if not exe.exists():
         exe = Path(shutil.which("ray") or "ray")
     port, dash, client_port, agent_port = free_port(), free_port(), free_port(), free_port()
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's unix sockets live there
-    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    env = {**os.environ, **(env or {}), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     log_path = Path(temp_dir) / "head.log"
     cmd = [str(exe), "start", "--head", "--block", f"--port={port}", f"--dashboard-port={dash}", f"--dashboard-host={HOST}",
@@ -42,6 +49,8 @@ def local_ray(num_cpus: int | None = None, timeout: float = 120.0) -> Iterator[d
            f"--temp-dir={temp_dir}", "--disable-usage-stats"]  # fmt: skip
     if num_cpus:
         cmd.append(f"--num-cpus={num_cpus}")
+    if object_store_memory:
+        cmd.append(f"--object-store-memory={object_store_memory}")
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
     try:
@@ -49,7 +58,7 @@ def local_ray(num_cpus: int | None = None, timeout: float = 120.0) -> Iterator[d
         deadline = time.monotonic() + timeout
         while True:
             if proc.poll() is not None:
-                raise ConfigError("ray start", f"exited with code {proc.returncode}; see {log_path}")
+                raise ConfigError("ray start", f"exited with code {proc.returncode}:\n{_tail(log_path)}")
             try:
                 urllib.request.urlopen(f"{url}/api/version", timeout=1)
                 break
@@ -57,9 +66,9 @@ def local_ray(num_cpus: int | None = None, timeout: float = 120.0) -> Iterator[d
                 if getattr(exc, "code", None) in (401, 403):
                     break
             if time.monotonic() > deadline:
-                raise ConfigError("ray start", f"the Ray dashboard did not answer within {timeout:.0f} s; see {log_path}")
+                raise ConfigError("ray start", f"the Ray dashboard did not answer within {timeout:.0f} s:\n{_tail(log_path)}")
             time.sleep(0.5)
-        yield {"address": f"{HOST}:{port}", "dashboard": url, "log": str(log_path)}
+        yield {"address": f"{HOST}:{port}", "dashboard": url, "temp_dir": temp_dir, "log": str(log_path)}
     finally:
         if proc.poll() is None:
             proc.terminate()  # `ray start --block` stops every process it started

@@ -162,41 +162,11 @@ def ray_head(s3_server: str, tmp_path_factory) -> Iterator[RayHead]:
     """A real Ray head (``ray start --head --block``) on 127.0.0.1 with the dashboard (the Jobs API),
     6 logical CPUs (2 workers x 2 pools + scene tasks) and a 1 GB object store; its processes inherit the S3 settings of ``s3_server``.
     Stopped by its PID (SIGTERM to ``ray start --block`` stops every process it started)."""
-    exe = Path(sys.executable).parent / "ray"
-    port, dash, client_port, agent_port = free_port(), free_port(), free_port(), free_port()
-    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's unix sockets live there
-    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "OMP_NUM_THREADS": "1",
-           "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "RAY_USAGE_STATS_ENABLED": "0"}  # fmt: skip
-    env.pop("RAY_ADDRESS", None)
-    log_path = Path(temp_dir) / "head.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            [str(exe), "start", "--head", "--block", f"--port={port}", "--num-cpus=6", f"--dashboard-port={dash}",
-             f"--dashboard-host={HOST}", "--include-dashboard=true", f"--ray-client-server-port={client_port}",
-             f"--dashboard-agent-listen-port={agent_port}", "--object-store-memory=1000000000", f"--temp-dir={temp_dir}",
-             "--disable-usage-stats"],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-        )  # fmt: skip
-    try:
-        import urllib.request
+    from services.local_ray import local_ray
 
-        deadline = time.monotonic() + RAY_START_TIMEOUT_S
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"ray start exited with code {proc.returncode}; log:\n{_log_tail(log_path)}")
-            try:
-                urllib.request.urlopen(f"http://{HOST}:{dash}/api/version", timeout=1)
-                break
-            except Exception as exc:  # noqa: BLE001 - 401 (token auth) also means it answers
-                if getattr(exc, "code", None) in (401, 403):
-                    break
-            if time.monotonic() > deadline:
-                pytest.fail(f"the Ray dashboard did not answer within {RAY_START_TIMEOUT_S:.0f} s; log:\n{_log_tail(log_path)}")
-            time.sleep(0.5)
-        head = RayHead(f"{HOST}:{port}", f"http://{HOST}:{dash}", temp_dir)
-        yield head
-    finally:
-        _stop(proc)
+    env = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    with local_ray(6, object_store_memory=1_000_000_000, env=env, timeout=RAY_START_TIMEOUT_S) as ray:
+        yield RayHead(ray["address"], ray["dashboard"], ray["temp_dir"])
 
 
 # The job service's fixtures (``labelled_service``) serve several test modules.

@@ -1,0 +1,148 @@
+"""The service's pure parts: URI rules and prefix checks, the Ray command line (quoting), progress
+from job summaries, idempotent records under concurrent writers. No server, no Ray."""
+
+from __future__ import annotations
+
+import shlex
+import threading
+
+import pytest
+
+from services.auth import ApiError, Caller, canonical_prefix, canonical_uri
+from services.jobs import entrypoint, failure_of, progress_of, request_hash
+from services.models import LabelJobRequest
+from services.store import Grant, IdempotencyConflict, JobRecord, Store, Token, now
+
+
+@pytest.mark.parametrize(
+    "uri, canonical",
+    [
+        ("/data/team-a/x", "/data/team-a/x"),
+        ("/data//team-a/x/", "/data/team-a/x"),
+        ("file:///data/team-a", "/data/team-a"),
+        ("s3://bucket-a/team-a/", "s3://bucket-a/team-a"),
+        ("S3://bucket-a/k", "s3://bucket-a/k"),
+        ("s3://bucket-a", "s3://bucket-a"),
+    ],
+)
+def test_canonical_uris(uri, canonical):
+    assert canonical_uri(uri, "x") == canonical
+
+
+@pytest.mark.parametrize(
+    "uri, words",
+    [
+        ("relative/path", "not absolute"),
+        ("/data/a/../b", "traversal"),
+        ("/data/./b", "traversal"),
+        ("file://data/x", "not absolute"),
+        ("s3://bucket-a/a//b", "empty"),
+        ("s3://bucket-a/a/../b", "traversal"),
+        ("s3://Bad_Bucket/x", "bucket name"),
+        ("gs://bucket/x", "unsupported scheme 'gs'"),
+        ("http://127.0.0.1/x", "unsupported scheme 'http'"),
+        ("ftp:x", "unsupported scheme 'ftp'"),
+        ("/data/a\x00b", "control characters"),
+        ("/" + "a" * 3000, "longer than"),
+        ("", "non-empty"),
+    ],
+)
+def test_bad_uris_are_refused_with_the_reason(uri, words):
+    with pytest.raises(ApiError) as err:
+        canonical_uri(uri, "config.out")
+    assert err.value.status == 400 and err.value.code == "bad_uri" and words in err.value.message
+    assert err.value.message.startswith("config.out: ")
+
+
+def test_prefixes_end_at_folder_boundaries_and_read_only_grants_do_not_write():
+    caller = Caller(Token("tok_1", "t", (Grant(canonical_prefix("s3://bucket-a/team-a"), True),
+                                         Grant(canonical_prefix("/shared/"), False)), now()))  # fmt: skip
+    assert caller.can("s3://bucket-a/team-a") and caller.can("s3://bucket-a/team-a/x/y", write=True)
+    assert not caller.can("s3://bucket-a/team-ab/x")  # a name that merely starts the same
+    assert not caller.can("s3://bucket-b/team-a/x")
+    assert caller.can("/shared/scenes/s0") and not caller.can("/shared/scenes/s0", write=True)
+    with pytest.raises(ApiError) as err:
+        caller.require("/shared/out", "config.out", write=True)
+    assert err.value.status == 403 and "may not write /shared/out" in err.value.message and "(read-only)" in err.value.message
+
+
+def test_symlinks_are_resolved_before_the_prefix_check(tmp_path):
+    (tmp_path / "team-a").mkdir()
+    (tmp_path / "team-b").mkdir()
+    (tmp_path / "team-a" / "link").symlink_to(tmp_path / "team-b")
+    caller = Caller(Token("tok_1", "t", (Grant(canonical_prefix(str(tmp_path / "team-a")), True),), now()))
+    assert caller.can(str(tmp_path / "team-a" / "x"))
+    assert not caller.can(str(tmp_path / "team-a" / "link" / "x"))
+
+
+def _label_job(**config) -> JobRecord:
+    base = {"out": "/d/out", "dataset": "default", "detector": "simulated", "segmenter": None, "captioner": None,
+            "tracker": "gaussian", "text_encoder": "minilm", "batch_size": 4, "workers": 1, "pipeline_depth": 1,
+            "cpus_per_worker": 1.0, "gpus_per_worker": 0.0, "max_failed_views": "10%", "retries": 2, "overwrite": False,
+            "cache": True, "device": None}  # fmt: skip
+    return JobRecord(id="job-1", token_id="tok_1", kind="label", state="queued", inputs=["/d/scenes/a b", "/d/s;x"],
+                     config=base | config, outputs={"summary_uri": "/d/out/default/_jobs/job-1.json"},
+                     created_at=now(), updated_at=now())  # fmt: skip
+
+
+def test_the_ray_command_quotes_every_argument():
+    job = _label_job(detector="florence2:/models/F2$(rm -rf ~)?max_new_tokens=64", overwrite=True, cache=False)
+    cmd = entrypoint(job, "/venv/bin/python")
+    args = shlex.split(cmd)
+    assert args[:4] == ["/venv/bin/python", "-m", "trackref3d.cli", "label-bulk"]
+    assert args[args.index("--detector") + 1] == "florence2:/models/F2$(rm -rf ~)?max_new_tokens=64"
+    assert [args[i + 1] for i, a in enumerate(args) if a == "--scenes"] == ["/d/scenes/a b", "/d/s;x"]
+    assert "--overwrite" in args and "--no-cache" in args and args[args.index("--segmenter") + 1] == "none"
+    # and it parses as label-bulk's own options
+    from typer.main import get_command
+
+    from trackref3d.cli import app
+
+    ctx = get_command(app).commands["label-bulk"].make_context("label-bulk", args[4:], resilient_parsing=True)
+    assert ctx.params["scenes"] == ["/d/scenes/a b", "/d/s;x"] and ctx.params["summary_uri"] == job.outputs["summary_uri"]
+
+
+def test_progress_from_running_and_final_summaries():
+    running = {"state": "running", "scenes": [
+        {"uri": "/s/a", "scene_id": "a", "status": "published", "views": 10, "computed": 6, "cached": 4, "quarantined": {}},
+        {"uri": "/s/b", "scene_id": "b", "status": "pending", "views": 8, "computed": 3, "cached": 0, "quarantined": {"0001": "x"}},
+        {"uri": "/s/c", "scene_id": None, "status": "pending", "views": 0, "computed": 0, "cached": 0, "quarantined": {}},
+    ]}  # fmt: skip
+    p = progress_of(running)
+    assert (p["views_done"], p["views_total"], p["scenes_done"], p["scenes_total"]) == (14, 18, 1, 3)
+    assert [s["status"] for s in p["scenes"]] == ["published", "running", "pending"]
+    train = {"fields": [{"dataset_uri": "/d/a", "scene_id": "a", "status": "published", "error": None},
+                        {"dataset_uri": "/d/b", "scene_id": "b", "status": "failed", "error": "bad"}]}  # fmt: skip
+    assert [s["status"] for s in progress_of(train)["scenes"]] == ["trained", "failed"]
+    assert failure_of(train) == "1 of 2 scenes failed: /d/b: bad"
+    assert failure_of(running) is None
+
+
+def test_request_hash_ignores_the_key_only():
+    body = {"kind": "label", "inputs": ["/d/s"], "config": {"out": "/d/o", "detector": "simulated"}}
+    a = LabelJobRequest(**body, idempotency_key="k1")
+    assert request_hash(a) == request_hash(LabelJobRequest(**body, idempotency_key="k2"))
+    assert request_hash(a) != request_hash(LabelJobRequest(**{**body, "inputs": ["/d/t"]}))
+
+
+def test_racing_writers_with_one_key_make_one_job(tmp_path):
+    store = Store(f"sqlite:///{tmp_path}/db.sqlite")
+    results, barrier = [], threading.Barrier(16)
+
+    def submit(i: int) -> None:
+        job = _label_job()
+        job.id, job.idempotency_key, job.request_sha256 = f"job-{i}", "same-key", "h"
+        barrier.wait()
+        results.append(store.create_job(job))
+
+    threads = [threading.Thread(target=submit, args=(i,)) for i in range(16)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sum(created for _, created in results) == 1 and len({job.id for job, _ in results}) == 1
+    assert len(store.list_jobs()) == 1
+    other = _label_job()
+    other.id, other.idempotency_key, other.request_sha256 = "job-x", "same-key", "different"
+    with pytest.raises(IdempotencyConflict):
+        store.create_job(other)
