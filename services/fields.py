@@ -2,7 +2,7 @@
 
 A field's id is ``<dataset name>:<scene id>``; its checkpoint is ``<dataset>/_fields/<scene id>/field.pt``
 (where ``train`` jobs write it). Loaded predictors are kept (least recently used first out), keyed
-by the checkpoint's URI and size; queries run one at a time, since each uses every core.
+by the checkpoint's URI, size and modification time (a retrained field is loaded afresh); queries run one at a time, since each uses every core.
 """
 
 from __future__ import annotations
@@ -46,14 +46,14 @@ class FieldQueries:
 
     def __init__(self, size: int = 4):
         self.size = size
-        self._loaded: OrderedDict[tuple[str, int], object] = OrderedDict()
+        self._loaded: OrderedDict[tuple, object] = OrderedDict()
         self._lock = threading.Lock()  # one load or query at a time: each takes every core
 
     def _predictor(self, uri: str):
         from trackref3d.field import load_predictor
 
         try:
-            key = (uri, storage.size(uri))
+            key = (uri, *storage.version(uri))
         except TrackRef3DError:
             raise ApiError(404, "not_found", f"no trained field at {uri}") from None
         if key in self._loaded:

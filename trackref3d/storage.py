@@ -199,6 +199,16 @@ def size(uri: str) -> int:
         return int(fs.size(path))
 
 
+def version(uri: str) -> tuple:
+    """What changes when the object at ``uri`` is rewritten: its size and modification time (or
+    S3 ETag), for caches of things read from it."""
+    fs, path = _filesystem(uri)
+    with _io(uri):
+        info = fs.info(path)
+    stamp = info.get("mtime") or info.get("LastModified") or info.get("ETag") or info.get("created")
+    return int(info.get("size") or 0), str(stamp)
+
+
 # --------------------------------------------------------------------------- bytes
 
 
