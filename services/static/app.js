@@ -7,7 +7,9 @@
   const POLL_MS = 2000;
   const PAGE_SIZE = 50;
   const LOG_TAIL = 200;
-  const ACTIVE = new Set(["queued", "running"]);
+  // queued -> submitted (handed to Ray) -> running -> one of these; any other state counts as still active
+  const FINAL = new Set(["succeeded", "failed", "cancelled"]);
+  const isActive = (st) => !FINAL.has(st);
 
   const $ = (sel) => document.querySelector(sel);
 
@@ -154,6 +156,31 @@
     else img.removeAttribute("src");
   }
 
+  // Small views (SynthRef is 96x72 or 160x120) are scaled up by a whole factor with pixelated sampling,
+  // so masks stay crisp; large ones are fitted to the box. maxHeight caps the displayed height.
+  function fitImage(img, maxHeight) {
+    const w = img.naturalWidth;
+    const hgt = img.naturalHeight;
+    const box = img.parentElement;
+    if (!w || !hgt || !box) return;
+    const avail = box.clientWidth;
+    if (!avail) return;
+    let scale = Math.min(avail / w, maxHeight / hgt);
+    if (scale >= 1) scale = Math.floor(scale);
+    img.style.width = `${Math.round(w * scale)}px`;
+    img.style.height = `${Math.round(hgt * scale)}px`;
+    img.classList.toggle("pixelated", scale >= 2);
+  }
+
+  const FIT = [
+    ["#scene-overlay", 440],
+    ["#query-image", 360],
+  ];
+
+  function refit() {
+    for (const [sel, maxH] of FIT) fitImage($(sel), maxH);
+  }
+
   function releaseImage(img) {
     imageSeq.set(img, (imageSeq.get(img) || 0) + 1);
     setImageSrc(img, "", false);
@@ -205,10 +232,6 @@
       h("div", { class: "progress-track" }, h("div", { class: `progress-fill${st ? ` fill-${st}` : ""}`, style: `width:${(100 * frac).toFixed(1)}%` })),
       h("span", { class: "progress-text" }, `${done}/${total} ${label}`),
     );
-  }
-
-  function shortId(id) {
-    return id && id.length > 12 ? id.slice(0, 12) : id;
   }
 
   // ---------------------------------------------------------------- token + whoami
@@ -315,7 +338,7 @@
   }
 
   function cancelButton(job, cls = "btn btn-small btn-danger") {
-    if (!ACTIVE.has(job.state)) return null;
+    if (!isActive(job.state)) return null;
     return h(
       "button",
       {
@@ -343,10 +366,11 @@
     const tbody = $("#jobs-table tbody");
     const rows = J.list.map((job) => {
       const p = job.progress || {};
+      const showViews = job.kind !== "train" || (p.views_total || 0) > 0; // a train job counts scenes only
       const progress = h(
         "div",
         { class: "progress-stack" },
-        bar(p.views_done || 0, p.views_total || 0, "views", job.state),
+        showViews ? bar(p.views_done || 0, p.views_total || 0, "views", job.state) : null,
         bar(p.scenes_done || 0, p.scenes_total || 0, "scenes", job.state),
       );
       return h(
@@ -360,7 +384,7 @@
             location.hash = `#/jobs/${encodeURIComponent(job.id)}`;
           },
         },
-        h("td", { class: "mono", title: job.id }, shortId(job.id)),
+        h("td", { class: "mono nowrap" }, job.id),
         h("td", {}, job.kind),
         h("td", {}, badge(job.state)),
         h("td", { class: "col-progress" }, progress),
@@ -387,7 +411,7 @@
     if (!id) return;
     const prev = J.detailJob;
     // a finished job does not change: fetch it (and its logs) once
-    if (prev && prev.id === id && !ACTIVE.has(prev.state) && J.detailFinal) return;
+    if (prev && prev.id === id && !isActive(prev.state) && J.detailFinal) return;
     try {
       const job = await api("GET", `/v1/jobs/${encodeURIComponent(id)}`);
       if (J.selected !== id) return;
@@ -401,7 +425,7 @@
       pre.textContent = logs || "(no log lines yet)";
       if (atBottom) pre.scrollTop = pre.scrollHeight;
       clearError("logs");
-      J.detailFinal = !ACTIVE.has(job.state);
+      J.detailFinal = !isActive(job.state);
     } catch (e) {
       showError(e.where && e.where.includes("/logs") ? "logs" : "job", e);
     }
@@ -418,7 +442,7 @@
     $("#job-detail-title").replaceChildren(`${job.kind} job `, h("span", { class: "mono" }, job.id));
     $("#job-detail-state").replaceChildren(badge(job.state));
     const cancel = $("#job-detail-cancel");
-    cancel.hidden = !ACTIVE.has(job.state);
+    cancel.hidden = !isActive(job.state);
     cancel.disabled = false;
     const p = job.progress || {};
     kvRows($("#job-detail-meta"), [
@@ -426,18 +450,32 @@
       ["started", fmtTime(job.started_at)],
       ["finished", fmtTime(job.finished_at)],
       ["duration", fmtDuration(job.started_at, job.finished_at)],
-      ["progress", `${p.views_done || 0}/${p.views_total || 0} views, ${p.scenes_done || 0}/${p.scenes_total || 0} scenes`],
+      ["progress", `${job.kind !== "train" || p.views_total ? `${p.views_done || 0}/${p.views_total || 0} views, ` : ""}${p.scenes_done || 0}/${p.scenes_total || 0} scenes`],
       ["inputs", (job.inputs || []).length ? h("div", {}, ...(job.inputs || []).map((u) => h("div", { class: "mono" }, u))) : null],
       ["error", job.error ? h("span", { class: "error-text" }, job.error) : null],
     ]);
+    const dsName = job.outputs && job.outputs.dataset ? job.outputs.dataset.name : null;
     const scenes = (p.scenes || []).map((s) =>
       h(
         "tr",
         { "data-testid": "job-scene-row" },
-        h("td", { class: "mono" }, s.scene_id || "—"),
+        h(
+          "td",
+          { class: "mono" },
+          s.scene_id && dsName && ["published", "trained"].includes(s.status)
+            ? h("a", { href: `#/datasets/${encodeURIComponent(dsName)}/${encodeURIComponent(s.scene_id)}`, title: "open in the scene browser" }, s.scene_id)
+            : s.scene_id || "—",
+        ),
         h("td", { class: "mono small wrap" }, s.uri),
-        h("td", {}, badge(s.status)),
-        h("td", { class: "col-progress" }, bar(s.done || 0, s.views || 0, "views", s.status)),
+        h(
+          "td",
+          {},
+          // a scene still "running"/"pending" in a job that ended was cut off by it
+          !isActive(job.state) && ["running", "pending"].includes(s.status)
+            ? h("span", { title: `the job ended (${job.state}) while this scene was ${s.status}` }, badge("stopped"))
+            : badge(s.status),
+        ),
+        h("td", { class: "col-progress" }, s.views || job.kind !== "train" ? bar(s.done || 0, s.views || 0, "views", s.status) : h("span", { class: "muted" }, "—")),
         h("td", { class: "error-cell", title: s.error || "" }, s.error || ""),
       ),
     );
@@ -454,7 +492,7 @@
       ["summary", out.summary_uri ? h("span", { class: "mono" }, out.summary_uri) : null],
       ["fields", out.fields_uri ? h("span", { class: "mono" }, out.fields_uri) : null],
     ]);
-    if (!$("#job-outputs").children.length) $("#job-outputs").replaceChildren(h("dd", { class: "muted" }, ACTIVE.has(job.state) ? "not yet" : "none"));
+    if (!$("#job-outputs").children.length) $("#job-outputs").replaceChildren(h("dd", { class: "muted" }, isActive(job.state) ? "not yet" : "none"));
     $("#job-config").textContent = JSON.stringify({ inputs: job.inputs, config: job.config }, null, 2);
   }
 
@@ -576,7 +614,7 @@
       h("span", { class: "chip", "data-count": k }, h("span", { class: "muted" }, k.replaceAll("_", " ")), " ", scalar(v)),
     );
     const backends = Object.entries(sc.backends || {})
-      .filter(([, v]) => v !== null && v !== "")
+      .filter(([, v]) => v !== null && v !== "" && !(typeof v === "object" && Object.keys(v).length === 0))
       .map(([k, v]) => {
         const text = scalar(v);
         return h("span", { class: "chip chip-backend", title: `${k}: ${text}` }, h("span", { class: "muted" }, k.replaceAll("_", " ")), " ", text.length > 48 ? `${text.slice(0, 47)}…` : text);
@@ -764,11 +802,29 @@
         h(
           "td",
           { class: "descs" },
-          ...(descs.length ? descs.map((d, i) => h("div", { class: i === 0 ? "desc desc-short" : "desc" }, d)) : [h("span", { class: "muted" }, "—")]),
+          ...(descs.length ? descriptionList(descs) : [h("span", { class: "muted" }, "—")]),
         ),
       );
     });
     table.querySelector("tbody").replaceChildren(...(rows.length ? rows : [h("tr", {}, h("td", { colspan: 7, class: "muted" }, sc ? "this scene has no tracks" : ""))]));
+  }
+
+  const DESCS_SHOWN = 3;
+
+  function descriptionList(descs) {
+    const line = (d, i) => h("div", { class: i === 0 ? "desc desc-short" : "desc" }, d);
+    const out = descs.slice(0, DESCS_SHOWN).map(line);
+    if (descs.length > DESCS_SHOWN) {
+      out.push(
+        h(
+          "details",
+          { class: "desc-more", onclick: (ev) => ev.stopPropagation() },
+          h("summary", {}, `${descs.length - DESCS_SHOWN} more`),
+          ...descs.slice(DESCS_SHOWN).map((d) => line(d, DESCS_SHOWN)),
+        ),
+      );
+    }
+    return out;
   }
 
   function sortBy(key) {
@@ -971,6 +1027,8 @@
       if (ev.key === "ArrowRight") selectView(state.viewIndex + 1);
     });
     window.addEventListener("hashchange", () => route());
+    for (const [sel, maxH] of FIT) $(sel).addEventListener("load", (ev) => fitImage(ev.target, maxH));
+    window.addEventListener("resize", refit);
     document.addEventListener("visibilitychange", () => {
       if (state.route.name !== "jobs" || !state.token) return;
       if (document.hidden) stopJobsPolling();
