@@ -69,6 +69,9 @@ CHROMIUM_FLAGS = [
 ]
 
 
+MISSING = "chromium is not on PATH (Debian: apt-get install chromium); the browser tests need it"
+
+
 def find_chromium() -> str | None:
     return shutil.which("chromium")
 
@@ -77,11 +80,17 @@ def require_chromium() -> str:
     """The path of ``chromium``; skips the test without it, or fails it when ``CI`` is ``true``."""
     exe = find_chromium()
     if exe is None:
-        reason = "chromium is not on PATH (Debian: apt-get install chromium); the dashboard browser test needs it"
         if os.environ.get("CI") == "true":
-            pytest.fail(f"{reason}; CI=true, so the browser test must run")
-        pytest.skip(reason)
+            pytest.fail(f"{MISSING}; CI=true, so the browser tests must run", pytrace=False)
+        pytest.skip(MISSING)
     return exe
+
+
+def skip_module_without_chromium() -> None:
+    """At a test module's import: skip the whole module without ``chromium`` (before its fixtures cost
+    anything), except with ``CI=true``, where its tests run and fail one by one instead."""
+    if find_chromium() is None and os.environ.get("CI") != "true":
+        pytest.skip(MISSING, allow_module_level=True)
 
 
 def _log_tail(path: Path, limit: int = 3000) -> str:
@@ -158,19 +167,50 @@ def chromium_process(timeout: float = START_TIMEOUT_S) -> Iterator[ChromiumProce
             stop_process(proc)
 
 
+_playwright = None  # one sync Playwright driver per process: a second sync_playwright() inside the first fails
+_playwright_users = 0
+
+
+@contextmanager
+def _shared_playwright() -> Iterator:
+    global _playwright, _playwright_users
+    from playwright.sync_api import sync_playwright
+
+    if _playwright is None:
+        _playwright = sync_playwright().start()
+    _playwright_users += 1
+    try:
+        yield _playwright
+    finally:
+        _playwright_users -= 1
+        if _playwright_users == 0:
+            pw, _playwright = _playwright, None
+            pw.stop()
+
+
 @contextmanager
 def chromium_browser(timeout: float = START_TIMEOUT_S) -> Iterator:
     """A ``playwright.sync_api.Browser`` connected over CDP to a fresh headless Chromium.
 
     The browser object gets a ``chromium`` attribute (the ``ChromiumProcess``) for logs and the PID.
+    On exit Chromium is asked to quit over CDP (``Browser.close``, so that it reaps its own helper
+    processes), then stopped by its PID if it is still there.
     """
-    from playwright.sync_api import sync_playwright
-
-    with chromium_process(timeout) as chromium:
-        with sync_playwright() as pw:
-            browser = pw.chromium.connect_over_cdp(chromium.cdp_url, timeout=timeout * 1000)
-            browser.chromium = chromium
+    with chromium_process(timeout) as chromium, _shared_playwright() as pw:
+        browser = pw.chromium.connect_over_cdp(chromium.cdp_url, timeout=timeout * 1000)
+        browser.chromium = chromium
+        try:
+            yield browser
+        finally:
             try:
-                yield browser
-            finally:
+                browser.new_browser_cdp_session().send("Browser.close")
+            except Exception:  # noqa: BLE001 - already gone, or the connection broke: stop_process handles it
+                pass
+            try:
                 browser.close()
+            except Exception:  # noqa: BLE001
+                pass
+            try:
+                chromium.proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                pass  # chromium_process stops it by its PID

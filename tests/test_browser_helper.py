@@ -10,7 +10,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from browser import HOST, chromium_browser, stop_process
+from browser import HOST, chromium_browser, require_chromium, stop_process
 
 PAGE = """<!doctype html><html><head><title>pending</title></head>
 <body><p id="out">no script</p>
@@ -39,6 +39,7 @@ def _processes_mentioning(text: str) -> list[int]:
 
 
 def test_chromium_loads_local_page_and_stops(tmp_path):
+    require_chromium()
     (tmp_path / "index.html").write_text(PAGE)
     port = _free_port()
     server = subprocess.Popen(
