@@ -16,7 +16,9 @@ from pathlib import Path
 
 import pytest
 from browser import chromium_browser, skip_module_without_chromium
-from service_fixtures import labelled_service  # noqa: F401
+
+# labelled_service comes from conftest.py (tests/service_fixtures.py). Importing it here as well would make
+# a second session fixture of this module's own: the service would be labelled and trained twice per run.
 
 # without chromium, skip before the session-scoped labelled_service spends minutes labelling and training
 skip_module_without_chromium()
@@ -70,7 +72,7 @@ class PageWatch:
 
 
 @pytest.fixture
-def page(browser, labelled_service):  # noqa: F811 - the fixture imported above
+def page(browser, labelled_service):
     context = browser.new_context(viewport=VIEWPORT)
     context.set_default_timeout(TIMEOUT_MS)
     pg = context.new_page()
@@ -91,7 +93,7 @@ def _enter_token(page, token: str):
     page.click("#token-save")
 
 
-def test_token_and_jobs(page, labelled_service):  # noqa: F811
+def test_token_and_jobs(page, labelled_service):
     svc = labelled_service
     page.goto(svc.url + "/")
     assert page.url.rstrip("/").endswith("/dashboard") or "/dashboard/" in page.url, page.url
@@ -142,6 +144,11 @@ def test_token_and_jobs(page, labelled_service):  # noqa: F811
         "n => document.querySelectorAll('#jobs-table tbody tr[data-testid=job-row]').length === n", arg=min(n_succeeded, 50)
     )
 
+    page.select_option("#jobs-filter", "")  # back to every state
+    page.wait_for_function(
+        "n => document.querySelectorAll('#jobs-table tbody tr[data-testid=job-row]').length === n", arg=len(listed["jobs"])
+    )
+
     # a job's detail: per-scene progress, outputs, logs
     row.click()
     page.wait_for_selector(f"#job-detail:not([hidden])[data-job-id='{job['id']}']")
@@ -181,7 +188,7 @@ def _track_order(page) -> list[dict]:
     )
 
 
-def test_scene_browser_and_query(page, labelled_service):  # noqa: F811
+def test_scene_browser_and_query(page, labelled_service):
     svc = labelled_service
     scene = _api(svc, "GET", f"/v1/datasets/{urllib.parse.quote(svc.dataset)}/{urllib.parse.quote(svc.scene)}")
     assert scene["tracks"] and scene["views"], "the fixture's scene has no tracks or views"
