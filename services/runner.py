@@ -142,6 +142,7 @@ class Runner:
             values["started_at"] = now()
         if state in (SUCCEEDED, FAILED, CANCELLED):
             values["finished_at"] = now()
+            values["progress"] = _settled(values.get("progress") or job.progress, state)
             if state == FAILED:
                 values["error"] = failure_of(summary) or self._last_error_line(job.id) or info.message or "the Ray job failed"
         if state != job.state or values:
@@ -171,7 +172,7 @@ class Runner:
         if job.state in (SUBMITTED, RUNNING):
             self._stop_ray_job(job.id)
             self.store.update_job(job.id, only_if=[SUBMITTED, RUNNING], state=CANCELLED, finished_at=now(),
-                                  error="cancelled by request")  # fmt: skip
+                                  error="cancelled by request", progress=_settled(job.progress, CANCELLED))  # fmt: skip
 
     def _stop_ray_job(self, job_id: str) -> None:
         try:
@@ -191,3 +192,13 @@ class Runner:
             raise ApiError(503, "ray_unavailable", f"cannot read the logs of {job.id} from Ray: {exc}") from None
         lines = text.splitlines()
         return "\n".join(lines[-tail:]) + ("\n" if lines else "")
+
+
+def _settled(progress: dict | None, state: str) -> dict | None:
+    """A final job's progress: scenes it left pending or running are ``cancelled`` / ``failed``
+    (a stopped or crashed job writes no last summary to say so)."""
+    if not progress or state == SUCCEEDED:
+        return progress
+    ended = "cancelled" if state == CANCELLED else "failed"
+    scenes = [s | {"status": ended} if s.get("status") in ("pending", "running") else s for s in progress.get("scenes", [])]
+    return {**progress, "scenes": scenes}

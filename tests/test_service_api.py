@@ -123,6 +123,7 @@ def test_logs_cancel_and_a_failing_job(labelled_service, tmp_path):
     assert logs.status == 200 and "label-bulk" in logs.body.decode()
     r = s.api(f"/v1/jobs/{job_id}/cancel", "POST", token=token)
     assert r.status == 200 and r.json()["state"] == "cancelled"
+    assert [sc["status"] for sc in r.json()["progress"]["scenes"]] == ["cancelled"]  # not left "running"
     from ray.job_submission import JobSubmissionClient
 
     client = JobSubmissionClient(s.ray_dashboard)
