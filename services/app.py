@@ -95,6 +95,36 @@ def _caller(request: Request, credentials: Annotated[HTTPAuthorizationCredential
 Who = Annotated[Caller, Depends(_caller)]
 
 
+#: On every response: the dashboard keeps a token in localStorage, so no script but its own may run.
+SECURITY_HEADERS = {
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; object-src 'none'; frame-ancestors 'none'; "
+    "base-uri 'none'",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+    "X-Frame-Options": "DENY",
+}
+
+
+class SecurityHeaders:
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def with_headers(message):
+            if message["type"] == "http.response.start":
+                path = scope.get("path", "")
+                if not path.startswith(("/docs", "/redoc")):  # FastAPI's docs pages load their own CDN assets
+                    headers = list(message.get("headers", []))
+                    headers += [(k.lower().encode(), v.encode()) for k, v in SECURITY_HEADERS.items()]
+                    message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
 def create_app(settings: ServiceSettings, *, store: Store | None = None, runner: Runner | None = None) -> FastAPI:
     """The service: its records at ``settings.database_url``, jobs through ``settings.ray_dashboard``."""
     store = store or Store(settings.database_url)
@@ -117,6 +147,7 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
     )  # fmt: skip
     app.state.store, app.state.runner, app.state.settings = store, runner, settings
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(SecurityHeaders)
 
     # -- errors
 
@@ -148,7 +179,7 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
         message = str(exc.detail)
         if exc.status_code in (404, 405) and message in ("Not Found", "Method Not Allowed"):
-            message = f"{message.lower()}: {request.method} {request.url.path} (the API is described at /docs)"
+            message = f"{message.lower()}: {request.method} {request.url.path} (the API is described at /openapi.json)"
         headers = dict(exc.headers or {})
         if exc.status_code == 405:  # Starlette lists only the first route's methods; a path may have several routes
             methods = {m for r in app.routes if getattr(r, "methods", None) and r.path_regex.match(request.url.path)

@@ -148,3 +148,12 @@ def test_tokens_see_only_their_own_prefixes(guarded):
     assert s.api("/v1/whoami", token=extra).status == 401
     # Tokens are stored hashed: the database never holds a secret.
     assert extra.encode() not in (s.home / "service.db").read_bytes()
+
+
+def test_responses_carry_security_headers(guarded):
+    s = guarded["service"]
+    for path in ("/dashboard/", "/v1/health", "/v1/jobs"):
+        r = s.api(path)
+        assert "script-src" not in r.headers["content-security-policy"]  # default-src 'self': no inline or foreign script
+        assert r.headers["content-security-policy"].startswith("default-src 'self'")
+        assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY"
