@@ -58,6 +58,6 @@ RUN set -eu; \
 # The project, from the repository copied to /app (jobs/ included: /app/jobs/label_scenes.py, /app/jobs/train_fields.py).
 COPY --chown=ray:users . /app
 RUN set -eu; \
-    extras=""; if [ "${VARIANT}" = gpu ]; then extras="[gpu]"; fi; \
+    extras="[service]"; if [ "${VARIANT}" = gpu ]; then extras="[gpu,service]"; fi; \
     pip install --no-cache-dir ".${extras}"; \
     python deploy/check_image.py --variant "${VARIANT}" --ray-version "${RAY_VERSION}"

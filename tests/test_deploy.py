@@ -472,3 +472,20 @@ def test_job_entrypoint_options_are_options_of_their_cli_command():
         except Exception as exc:  # click's UsageError / BadParameter
             problems.append(f"{where}: `trackref3d {command.name}` refuses {shlex.join(args)}: {exc}")
     assert not problems, "\n".join(problems)
+
+
+def test_the_job_service_runs_serve_against_the_clusters_jobs_api():
+    deployments = [(w, d) for w, d in k8s_documents("Deployment") if d["metadata"]["name"] == "trackref3d-service"]
+    assert deployments, "deploy/ has no Deployment of the job service"
+    where, doc = deployments[0]
+    (cwhere, c), *_ = list(containers(doc, where))
+    assert c["command"][:2] == ["trackref3d", "serve"], f"{cwhere}: {c['command']}"
+    command = cli_command("serve")
+    ctx = command.make_context("serve", list(c["command"][2:]))  # parses as `trackref3d serve` would
+    head = [d for _, d in k8s_documents("RayCluster")][0]["metadata"]["name"]
+    assert ctx.params["ray_address"] == f"http://{head}-head-svc:8265"
+    assert c["readinessProbe"]["httpGet"]["path"] == "/v1/health"
+    mounts = {m["mountPath"] for m in c["volumeMounts"]}
+    home = {e["name"]: e.get("value") for e in c["env"]}["TRACKREF3D_HOME"]
+    assert home in mounts, f"{cwhere}: the records (TRACKREF3D_HOME={home}) are not on a volume"
+    assert 'extras="[service]"' in (ROOT / "deploy" / "Dockerfile").read_text(), "the image lacks the [service] extra"
