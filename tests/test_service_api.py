@@ -183,3 +183,32 @@ def test_serve_starts_and_stops_its_own_local_ray(tmp_path):
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert f"--dashboard-port={ray['dashboard'].rsplit(':', 1)[1]}" not in ps
     assert f"--gcs-address={ray['address']}" not in ps
+
+
+@pytest.mark.s3
+def test_a_team_on_s3_labels_and_browses_through_the_service(labelled_service, s3_bucket):
+    """Scenes, dataset and token prefix on S3 (moto): the same flow, and another bucket is refused."""
+    from trackref3d.synth.generate import SceneParams, make_scene
+
+    s = labelled_service.service
+    team = f"{s3_bucket}/team-a"
+    make_scene(f"{team}/scenes/s3scene", SceneParams(seed=2, objects=3, views=6, width=64, height=48))
+    token = s.token(f"{team}/")
+    body = {"kind": "label", "inputs": [f"{team}/scenes"], "config": {"out": f"{team}/datasets", "dataset": "s3-ds",
+                                                                     "detector": "simulated", "segmenter": "simulated"}}  # fmt: skip
+    r = s.api("/v1/jobs", "POST", token=token, body=body)
+    assert r.status == 201, r.body
+    job = s.wait(token, r.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert job["outputs"]["dataset"] == {"name": "s3-ds", "uri": f"{team}/datasets/s3-ds"}
+    assert [(sc["scene_id"], sc["status"], sc["done"]) for sc in job["progress"]["scenes"]] == [("s3scene", "published", 6)]
+    detail = s.api("/v1/datasets/s3-ds/s3scene", token=token).json()
+    assert detail["uri"] == f"{team}/datasets/s3-ds/s3scene" and detail["tracks"]
+    overlay = png_array(s.api(detail["views"][0]["overlay_url"], token=token).body)
+    plain = png_array(s.api(detail["views"][0]["image_url"], token=token).body)
+    assert overlay.shape == plain.shape == (48, 64, 3) and plain.std() > 0  # the image itself came from S3
+    other = dict(body, config=dict(body["config"], out="s3://another-bucket/datasets"))
+    r = s.api("/v1/jobs", "POST", token=token, body=other)
+    assert (r.status, r.error["code"]) == (403, "forbidden")
+    # This team sees its dataset only; the kitchen dataset of the other token is not listed.
+    assert [d["name"] for d in s.api("/v1/datasets", token=token).json()["datasets"]] == ["s3-ds"]
