@@ -35,7 +35,7 @@ class Runner:
 
     def __init__(self, store: Store, settings: ServiceSettings, *, python: str | None = None):
         self.store, self.settings = store, settings
-        self.python = python or sys.executable
+        self.python = python or settings.job_python or sys.executable
         self._client = None
         self._client_lock = threading.Lock()
         self._stop = threading.Event()

@@ -31,6 +31,8 @@ class ServiceSettings:
         max_body_bytes: larger request bodies are refused (413).
         job_env: environment variables set in every Ray job (e.g. ``OMP_NUM_THREADS``).
         field_cache: trained fields kept loaded for queries.
+        job_python: the Python that runs a job's command on the Ray head (default: the service's
+            own, right when the service and the head run the same image).
     """
 
     database_url: str = ""
@@ -41,6 +43,7 @@ class ServiceSettings:
     max_body_bytes: int = 1 << 20
     job_env: tuple[tuple[str, str], ...] = ()
     field_cache: int = 4
+    job_python: str | None = None
 
     def __post_init__(self) -> None:
         if not self.database_url:

@@ -84,7 +84,8 @@ class Service:
     def start(self) -> Service:
         self.port = free_port()
         args = [*CLI, "serve", "--port", str(self.port), "--database", self.database, "--ray-address", self.ray_dashboard,
-                "--max-running-jobs", str(self.max_running_jobs), "--log-level", "warning"]  # fmt: skip
+                "--max-running-jobs", str(self.max_running_jobs), "--job-python", sys.executable,
+                "--log-level", "warning"]  # fmt: skip
         if self.max_body_bytes:
             args += ["--max-body-bytes", str(self.max_body_bytes)]
         self.starts += 1

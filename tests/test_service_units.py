@@ -146,3 +146,12 @@ def test_racing_writers_with_one_key_make_one_job(tmp_path):
     other.id, other.idempotency_key, other.request_sha256 = "job-x", "same-key", "different"
     with pytest.raises(IdempotencyConflict):
         store.create_job(other)
+
+
+def test_jobs_run_with_the_configured_python(tmp_path):
+    from services.runner import Runner
+    from services.settings import ServiceSettings
+
+    store = Store(f"sqlite:///{tmp_path}/db.sqlite")
+    runner = Runner(store, ServiceSettings(database_url=f"sqlite:///{tmp_path}/db.sqlite", job_python="/opt/conda/bin/python"))
+    assert entrypoint(_label_job(), runner.python).startswith("/opt/conda/bin/python -m trackref3d.cli label-bulk ")

@@ -75,6 +75,14 @@ def serve(
         Optional[int], typer.Option("--max-running-jobs", min=0, help="Ray jobs at once; more wait queued (0: hold all).")
     ] = None,
     max_body_bytes: Annotated[Optional[int], typer.Option("--max-body-bytes", min=1024, help="Largest request body.")] = None,
+    job_python: Annotated[
+        Optional[str],
+        typer.Option(
+            "--job-python",
+            help="The Python that runs jobs on the Ray head (default: this one, as when the "
+            "service and the cluster share an image).",
+        ),
+    ] = None,  # fmt: skip
     log_level: Annotated[str, typer.Option("--log-level", help="uvicorn's log level.")] = "info",
 ) -> None:
     """Run the job service (API at /v1, OpenAPI at /docs, dashboard at /dashboard/)."""
@@ -88,16 +96,15 @@ def serve(
         if not ipaddress.ip_address(host).is_loopback:
             err.print(f"warning: listening on {escape(host)}: the API is reachable from other machines; "
                       "put it behind TLS", highlight=False)  # fmt: skip
-    settings = _settings(database, max_running_jobs=max_running_jobs, max_body_bytes=max_body_bytes)
+    limits = {"max_running_jobs": max_running_jobs, "max_body_bytes": max_body_bytes, "job_python": job_python}
+    settings = _settings(database, **limits)
     with contextlib.ExitStack() as stack:
         if ray_address is None:
             err.print("starting a local Ray on 127.0.0.1 ...", highlight=False)
             ray = stack.enter_context(local_ray(ray_cpus or max(LOCAL_RAY_MIN_CPUS, os.cpu_count() or 1)))
-            settings = _settings(database, max_running_jobs=max_running_jobs, max_body_bytes=max_body_bytes,
-                                 ray_dashboard=ray["dashboard"], ray_address=ray["address"])  # fmt: skip
+            settings = _settings(database, **limits, ray_dashboard=ray["dashboard"], ray_address=ray["address"])
         else:
-            settings = _settings(database, max_running_jobs=max_running_jobs, max_body_bytes=max_body_bytes,
-                                 ray_dashboard=ray_address.rstrip("/"))  # fmt: skip
+            settings = _settings(database, **limits, ray_dashboard=ray_address.rstrip("/"))
         app = create_app(settings)
         config = uvicorn.Config(app, host=host, port=port, log_level=log_level, access_log=False)
         server = uvicorn.Server(config)
