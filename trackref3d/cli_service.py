@@ -85,7 +85,7 @@ def serve(
     ] = None,  # fmt: skip
     log_level: Annotated[str, typer.Option("--log-level", help="uvicorn's log level.")] = "info",
 ) -> None:
-    """Run the job service (API at /v1, OpenAPI at /docs, dashboard at /dashboard/)."""
+    """Run the job service (API at /v1, OpenAPI at /openapi.json, dashboard at /dashboard/)."""
     _service()
     import uvicorn
 
