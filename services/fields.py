@@ -17,8 +17,7 @@ from services.auth import ApiError
 from services.scenes import load_scene_dataset, png, view_image
 from trackref3d import storage
 from trackref3d.errors import TrackRef3DError
-
-FIELDS_DIR, FIELD_FILE = "_fields", "field.pt"
+from trackref3d.pipeline.train_job import FIELD_FILE, FIELDS_DIR  # where train jobs write fields
 
 
 def field_id(dataset: str, scene_id: str) -> str:
@@ -80,7 +79,10 @@ class FieldQueries:
                                                  f"{', '.join(ids[:3])} ... {ids[-1]})")  # fmt: skip
             prob = predictor.predict(cameras[view], [text])[0]
         mask = prob >= threshold
-        base = view_image(ds, view) if any(v.view_id == view for v in ds.views) else np.zeros((*mask.shape, 3), np.uint8)
+        try:
+            base = view_image(ds, view)
+        except ApiError:  # a view of the scene that the dataset does not list: no picture under the mask
+            base = np.zeros((*mask.shape, 3), np.uint8)
         if base.shape[:2] != mask.shape:
             base = np.zeros((*mask.shape, 3), np.uint8)
         shown = base.astype(np.float32) * 0.45

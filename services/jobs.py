@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import posixpath
 import secrets
 import shlex
 import time
@@ -19,7 +18,9 @@ from dataclasses import dataclass
 from services.auth import ApiError, Caller
 from services.models import LabelJobRequest, TrainJobRequest
 from services.store import QUEUED, JobRecord, now
+from trackref3d import storage
 from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.pipeline.train_job import FIELDS_DIR
 
 #: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
 DATA_BACKENDS = ("simulated", "precomputed")
@@ -33,10 +34,6 @@ def request_hash(request: LabelJobRequest | TrainJobRequest) -> str:
     """What an idempotency key is bound to: the request without its key, canonical JSON."""
     body = request.model_dump(mode="json", exclude={"idempotency_key"})
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
-
-
-def _join(base: str, *parts: str) -> str:
-    return posixpath.join(base, *parts)
 
 
 @dataclass
@@ -80,12 +77,12 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
                                   ("captioner", c.captioner, "config.captioner"),
                                   ("text_encoder", c.text_encoder, "config.text_encoder")):  # fmt: skip
             _check_spec(spec, kind, where, caller)
-        dataset_uri = _join(out, c.dataset)
+        dataset_uri = storage.join(out, c.dataset)
         name = by_uri.get(dataset_uri, c.dataset)
         _name_free(name, dataset_uri, registered)
         config = c.model_dump(mode="json") | {"out": out}
         outputs = {"dataset": {"name": name, "uri": dataset_uri},
-                   "summary_uri": _join(dataset_uri, "_jobs", f"{job_id}.json"), "fields_uri": None}  # fmt: skip
+                   "summary_uri": storage.join(dataset_uri, "_jobs", f"{job_id}.json"), "fields_uri": None}  # fmt: skip
         datasets = {name: dataset_uri}
     else:
         inputs, datasets = [], {}
@@ -94,13 +91,13 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
             if canonical in inputs:
                 raise ApiError(400, "bad_request", f"inputs[{i}]: {canonical} is listed twice")
             inputs.append(canonical)
-            name = by_uri.get(canonical, posixpath.basename(canonical))
+            name = by_uri.get(canonical, storage.basename(canonical))
             _name_free(name, canonical, registered)
             datasets[name] = canonical
         _exist(inputs, "a dataset folder <root>/<dataset>")
         config = request.config.model_dump(mode="json")
-        fields_uri = _join(inputs[0], "_fields")
-        outputs = {"dataset": None, "summary_uri": _join(fields_uri, "_jobs", f"{job_id}.json"), "fields_uri": fields_uri}
+        fields_uri = storage.join(inputs[0], FIELDS_DIR)
+        outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, "_jobs", f"{job_id}.json"), "fields_uri": fields_uri}
     job = JobRecord(
         id=job_id, token_id=caller.token.id, kind=request.kind, state=QUEUED, inputs=inputs, config=config,
         outputs=outputs, created_at=stamp, updated_at=stamp, idempotency_key=key, request_sha256=request_hash(request),
@@ -110,8 +107,6 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
 
 
 def _exist(uris: list[str], what: str) -> None:
-    from trackref3d import storage
-
     for i, uri in enumerate(uris):
         try:
             found = storage.exists(uri)

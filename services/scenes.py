@@ -8,7 +8,6 @@ Colours are a function of the track id, the same in every view, overlay and thum
 from __future__ import annotations
 
 import colorsys
-import io
 import threading
 from collections import OrderedDict
 
@@ -17,6 +16,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from services.auth import ApiError
 from trackref3d import storage
+from trackref3d.consensus.colors import erode
 from trackref3d.errors import TrackRef3DError
 
 _CACHE: OrderedDict[tuple[str, bytes], object] = OrderedDict()
@@ -90,10 +90,10 @@ def scene_detail(name: str, dataset_uri: str, scene_id: str, field_id: str | Non
 
 
 def _view(ds, view_id: str):
-    for v in ds.views:
-        if v.view_id == view_id:
-            return v
-    raise ApiError(404, "not_found", f"scene {ds.scene_id!r} has no view {view_id!r}")
+    try:
+        return ds.view(view_id)
+    except KeyError:
+        raise ApiError(404, "not_found", f"scene {ds.scene_id!r} has no view {view_id!r}") from None
 
 
 def view_image(ds, view_id: str) -> np.ndarray:
@@ -110,9 +110,7 @@ def view_image(ds, view_id: str) -> np.ndarray:
 
 
 def png(array: np.ndarray) -> bytes:
-    out = io.BytesIO()
-    Image.fromarray(array).save(out, format="PNG", optimize=False)
-    return out.getvalue()
+    return storage.encode_image(array, ".png")
 
 
 def _font(size: int):
@@ -130,7 +128,7 @@ def overlay(ds, view_id: str, *, highlight: int | None = None, labels: bool = Tr
     from trackref3d.dataset.store import mask_array
 
     image = view_image(ds, view_id).astype(np.float32)
-    masks = [m for m in ds.masks if m.view_id == view_id and m.rle is not None]
+    masks = [m for m in ds.masks_in(view_id) if m.rle is not None]
     if highlight is not None:
         image *= 0.55
     for m in sorted(masks, key=lambda m: -(m.area or 0)):  # small masks last, on top
@@ -138,8 +136,7 @@ def overlay(ds, view_id: str, *, highlight: int | None = None, labels: bool = Tr
         alpha = 0.55 if highlight is None or m.track_id == highlight else 0.12
         color = np.array(track_color(m.track_id), np.float32)
         image[mask] = (1 - alpha) * image[mask] + alpha * color
-        edge = mask & ~_eroded(mask)
-        image[edge] = color
+        image[_outline(mask)] = color
     out = Image.fromarray(np.clip(image, 0, 255).astype(np.uint8))
     if labels:
         draw = ImageDraw.Draw(out)
@@ -158,29 +155,28 @@ def overlay(ds, view_id: str, *, highlight: int | None = None, labels: bool = Tr
     return np.asarray(out)
 
 
-def _eroded(mask: np.ndarray) -> np.ndarray:
-    inner = mask.copy()
-    inner[1:, :] &= mask[:-1, :]
-    inner[:-1, :] &= mask[1:, :]
-    inner[:, 1:] &= mask[:, :-1]
-    inner[:, :-1] &= mask[:, 1:]
-    return inner
+def _outline(mask: np.ndarray) -> np.ndarray:
+    """The mask's one-pixel border."""
+    return mask & ~erode(mask)
 
 
 def thumbnail(ds, track_id: int) -> np.ndarray:
     """The track's keyframe, cropped around its mask (outlined), at most 160 px a side."""
     from trackref3d.dataset.store import mask_array
 
-    track = next((t for t in ds.tracks if t.track_id == track_id), None)
+    try:
+        track = ds.track(track_id)
+    except KeyError:
+        track = None
     if track is None or not track.keyframe_view:
         raise ApiError(404, "not_found", f"scene {ds.scene_id!r} has no track {track_id} with a keyframe")
     image = view_image(ds, track.keyframe_view).copy()
-    mask_row = next((m for m in ds.masks if m.view_id == track.keyframe_view and m.track_id == track_id), None)
+    mask_row = next((m for m in ds.masks_in(track.keyframe_view) if m.track_id == track_id), None)
     h, w = image.shape[:2]
     x1, y1, x2, y2 = 0, 0, w, h
     if mask_row is not None:
         mask = mask_array(ds, mask_row)
-        image[mask & ~_eroded(mask)] = track_color(track_id)
+        image[_outline(mask)] = track_color(track_id)
         ys, xs = np.nonzero(mask)
         if len(xs):
             pad = max(4, int(0.15 * max(xs.max() - xs.min(), ys.max() - ys.min())))

@@ -354,28 +354,33 @@ def read_image(uri: str, mode: str | None = None) -> np.ndarray:
 
 
 def write_image(uri: str, array: np.ndarray, *, quality: int = 95) -> None:
-    """Encode an image by the URI's extension (``.png``, ``.jpg``). ``uint16 (H, W)`` is
-    written as a 16-bit PNG; ``bool`` masks as 0/255."""
+    """Encode an image by the URI's extension (``.png``, ``.jpg``) and write it: see :func:`encode_image`."""
+    ext = os.path.splitext(str(uri))[1].lower()
+    write_bytes(uri, encode_image(array, ext, quality=quality, where=uri))
+
+
+def encode_image(array: np.ndarray, ext: str, *, quality: int = 95, where: str = "image") -> bytes:
+    """The bytes of ``array`` as a ``.png`` or ``.jpg`` file. ``uint16 (H, W)`` is encoded as a
+    16-bit PNG; ``bool`` masks as 0/255. StorageError (naming ``where``) for other formats or dtypes."""
     from PIL import Image
 
     arr = np.asarray(array)
     if arr.dtype == bool:
         arr = arr.astype(np.uint8) * 255
-    ext = os.path.splitext(str(uri))[1].lower()
-    fmt = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}.get(ext)
+    fmt = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}.get(ext.lower())
     if fmt is None:
-        raise StorageError(uri, f"unsupported image extension '{ext}' (use .png or .jpg)")
+        raise StorageError(where, f"unsupported image extension '{ext}' (use .png or .jpg)")
     if arr.dtype == np.uint16:
         if fmt != "PNG":
-            raise StorageError(uri, "16-bit images can only be written as PNG")
+            raise StorageError(where, "16-bit images can only be written as PNG")
         img = Image.fromarray(arr)
     elif arr.dtype == np.uint8:
         img = Image.fromarray(arr)
     else:
-        raise StorageError(uri, f"cannot encode an image of dtype {arr.dtype} (use uint8, uint16 or bool)")
+        raise StorageError(where, f"cannot encode an image of dtype {arr.dtype} (use uint8, uint16 or bool)")
     sink = io.BytesIO()
     img.save(sink, format=fmt, **({"quality": quality} if fmt == "JPEG" else {}))
-    write_bytes(uri, sink.getvalue())
+    return sink.getvalue()
 
 
 # --------------------------------------------------------------------------- atomic publish
