@@ -300,9 +300,7 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
         for name, uri in store.datasets().items():
             if not who.can(uri):
                 continue
-            scenes = _scenes(uri)
-            out.append({"name": name, "uri": uri, "scenes": scenes,
-                        "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)]})  # fmt: skip
+            out.append(_dataset_info(name, uri))
         return {"datasets": out}
 
     @app.post("/v1/datasets", response_model=models.DatasetInfo, status_code=201,
@@ -316,17 +314,18 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
             store.register_dataset(body.name, uri, who.token.id)
         except DatasetNameTaken as exc:
             raise ApiError(409, "dataset_name_taken", f"{exc.name!r} is already the dataset at {exc.uri}") from None
-        scenes = _scenes(uri)
-        return {"name": body.name, "uri": uri, "scenes": scenes,
-                "fields": [{"id": field_id(body.name, s), "scene_id": s} for s in trained_scenes(uri, scenes)]}  # fmt: skip
+        return _dataset_info(body.name, uri)
 
     @app.get("/v1/datasets/{name}/{scene}", response_model=models.SceneDetail, responses=ERRORS, tags=["datasets"])
     def get_scene(who: Who, name: str, scene: str):
         """A published scene: tracks (canonical label, agreement, label histogram, keyframe, descriptions),
         views with links to their PNG overlays, and its trained field if any."""
         uri = dataset_uri(who, name)
-        trained = trained_scenes(uri, [scene]) if _safe_name(scene) else []
-        return scene_detail(name, uri, scene, field_id(name, scene) if trained else None)
+        detail = scene_detail(name, uri, scene)  # 404 unless a published scene (its name is checked there)
+        if trained_scenes(uri, [scene]):
+            fid = field_id(name, scene)
+            detail["field"] = {"id": fid, "query_url": f"/v1/fields/{fid}/query"}
+        return detail
 
     @app.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response,
              responses={**PNG, **ERRORS_AS_JSON}, tags=["datasets"])  # fmt: skip
@@ -365,29 +364,23 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
     def query_field(who: Who, fid: str, body: models.QueryRequest):
         """Render the mask of a text query (short or long) on one of the scene's views, with probability stats."""
         name, scene = parse_field_id(fid)
-        uri = dataset_uri(who, name)
-        if not _safe_name(scene):
-            raise ApiError(404, "not_found", f"no field {fid!r}")
-        return queries.query(fid, uri, scene, body.text, body.view, body.threshold)
+        return queries.query(fid, dataset_uri(who, name), scene, body.text, body.view, body.threshold)
 
     app.mount("/dashboard", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
     return app
-
-
-def _safe_name(name: str) -> bool:
-    from trackref3d.dataset.store import check_name
-
-    try:
-        check_name(name, "scene id")
-        return True
-    except TrackRef3DError:
-        return False
 
 
 def _scenes(uri: str) -> list[str]:
     from trackref3d.dataset.store import list_scenes
 
     return list_scenes(uri) if storage.exists(uri) else []
+
+
+def _dataset_info(name: str, uri: str) -> dict:
+    """The API's ``DatasetInfo``: the dataset's published scenes and its trained fields."""
+    scenes = _scenes(uri)
+    return {"name": name, "uri": uri, "scenes": scenes,
+            "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)]}  # fmt: skip
 
 
 def _job_out(job: JobRecord) -> dict:

@@ -67,8 +67,8 @@ def load_scene_dataset(dataset_uri: str, scene_id: str):
     return ds
 
 
-def scene_detail(name: str, dataset_uri: str, scene_id: str, field_id: str | None) -> dict:
-    """The API's ``SceneDetail`` of a published scene."""
+def scene_detail(name: str, dataset_uri: str, scene_id: str) -> dict:
+    """The API's ``SceneDetail`` of a published scene (``field`` None: the caller knows about fields)."""
     ds = load_scene_dataset(dataset_uri, scene_id)
     base = f"/v1/datasets/{name}/{scene_id}"
     per_view: dict[str, int] = {}
@@ -85,7 +85,7 @@ def scene_detail(name: str, dataset_uri: str, scene_id: str, field_id: str | Non
     return {
         "dataset": name, "scene_id": scene_id, "uri": storage.join(dataset_uri, scene_id), "counts": ds.counts(),
         "backends": ds.backends, "views": views, "tracks": tracks,
-        "field": {"id": field_id, "query_url": f"/v1/fields/{field_id}/query"} if field_id else None,
+        "field": None,
     }  # fmt: skip
 
 
