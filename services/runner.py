@@ -84,13 +84,12 @@ class Runner:
 
     def tick(self) -> None:
         """One pass: follow the active jobs, then submit queued ones into the free slots."""
-        active = self.store.list_jobs([SUBMITTED, RUNNING])
-        for job in active:
+        for job in self.store.list_jobs([SUBMITTED, RUNNING]):
             self.follow(job)
-        free = self.settings.max_running_jobs - len(self.store.list_jobs([SUBMITTED, RUNNING]))
+        free = self.settings.max_running_jobs - self.store.count_jobs(SUBMITTED, RUNNING)
         if free <= 0:
             return
-        for job in reversed(self.store.list_jobs([QUEUED])[-free:]):  # oldest first
+        for job in self.store.list_jobs([QUEUED], oldest_first=True, limit=free):
             if not self.submit(job):
                 break
 

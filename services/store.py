@@ -239,17 +239,21 @@ class Store:
             row = conn.execute(jobs.select().where(jobs.c.id == job_id)).first()
         return _job(row) if row is not None else None
 
-    def list_jobs(self, states: Iterable[str] | None = None) -> list[JobRecord]:
-        """Jobs in ``states`` (all when None), newest first."""
-        query = jobs.select().order_by(jobs.c.created_at.desc(), jobs.c.id.desc())
+    def list_jobs(self, states: Iterable[str] | None = None, *, oldest_first: bool = False,
+                  limit: int | None = None) -> list[JobRecord]:  # fmt: skip
+        """Jobs in ``states`` (all when None), newest first (or oldest), at most ``limit``."""
+        order = (jobs.c.created_at, jobs.c.id) if oldest_first else (jobs.c.created_at.desc(), jobs.c.id.desc())
+        query = jobs.select().order_by(*order).limit(limit)
         if states is not None:
             query = query.where(jobs.c.state.in_(list(states)))
         with self.engine.connect() as conn:
             return [_job(r) for r in conn.execute(query)]
 
-    def count_jobs(self, state: str) -> int:
+    def count_jobs(self, *states: str) -> int:
+        """Jobs in any of ``states``."""
+        query = sa.select(sa.func.count()).select_from(jobs).where(jobs.c.state.in_(states))
         with self.engine.connect() as conn:
-            return int(conn.execute(sa.select(sa.func.count()).select_from(jobs).where(jobs.c.state == state)).scalar_one())
+            return int(conn.execute(query).scalar_one())
 
     def update_job(self, job_id: str, *, only_if: Iterable[str] | None = None, **values) -> bool:
         """Set ``values`` on a job (JSON columns from Python objects), only while its state is one of
@@ -276,8 +280,9 @@ class Store:
         try:
             self._exec(datasets.insert().values(name=name, uri=uri, token_id=token_id, created_at=now()))
         except sa.exc.IntegrityError:  # registered meanwhile by another request
-            if self.datasets().get(name) != uri:
-                raise DatasetNameTaken(name, self.datasets().get(name, uri)) from None
+            taken = self.datasets().get(name)
+            if taken != uri:
+                raise DatasetNameTaken(name, taken or uri) from None
 
     def datasets(self) -> dict[str, str]:
         """Every dataset's name and URI, by name."""
