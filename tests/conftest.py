@@ -14,15 +14,9 @@ from pathlib import Path
 
 import pytest
 
-HOST = "127.0.0.1"  # only ever loopback
+from services.local_ray import HOST, free_port, local_ray  # HOST: only ever loopback
+
 MOTO_START_TIMEOUT_S = 30.0
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        return int(sock.getsockname()[1])
 
 
 def _port_answers(port: int) -> bool:
@@ -162,8 +156,6 @@ def ray_head(s3_server: str, tmp_path_factory) -> Iterator[RayHead]:
     """A real Ray head (``ray start --head --block``) on 127.0.0.1 with the dashboard (the Jobs API),
     6 logical CPUs (2 workers x 2 pools + scene tasks) and a 1 GB object store; its processes inherit the S3 settings of ``s3_server``.
     Stopped by its PID (SIGTERM to ``ray start --block`` stops every process it started)."""
-    from services.local_ray import local_ray
-
     env = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
     with local_ray(6, object_store_memory=1_000_000_000, env=env, timeout=RAY_START_TIMEOUT_S) as ray:
         yield RayHead(ray["address"], ray["dashboard"], ray["temp_dir"])
