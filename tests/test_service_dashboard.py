@@ -9,9 +9,7 @@ on a view. What the page shows is checked against what the API itself answers. S
 
 from __future__ import annotations
 
-import json
 import urllib.parse
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -29,15 +27,11 @@ TIMEOUT_MS = 15_000
 QUERY_TIMEOUT_MS = 60_000  # the first query loads the field and the text encoder
 
 
-def _api(service, method: str, path: str, body: dict | None = None):
-    req = urllib.request.Request(
-        service.url + path,
-        method=method,
-        data=None if body is None else json.dumps(body).encode(),
-        headers={"Authorization": f"Bearer {service.token}", **({"Content-Type": "application/json"} if body else {})},
-    )
-    with urllib.request.urlopen(req, timeout=120) as resp:
-        return json.loads(resp.read())
+def _api(svc, path: str):
+    """GET ``path`` as the page's token, through the tests' shared client; it must answer 200."""
+    r = svc.service.api(path, token=svc.token, timeout=120)
+    assert r.status == 200, (path, r.body)
+    return r
 
 
 @pytest.fixture(scope="session")  # session, like labelled_service, and requested before it: a missing chromium fails first
@@ -108,12 +102,12 @@ def test_token_and_jobs(page, labelled_service):
     # the right one: who am I, the jobs, no error left
     _enter_token(page, svc.token)
     page.wait_for_selector("#whoami[data-state=ok]")
-    me = _api(svc, "GET", "/v1/whoami")
+    me = _api(svc, "/v1/whoami").json()
     assert me["name"] in page.text_content("#whoami")
     assert page.evaluate("localStorage.getItem('trackref3d.token')") == svc.token
     assert page.is_hidden("#error-banner")
 
-    listed = _api(svc, "GET", "/v1/jobs?limit=50")
+    listed = _api(svc, "/v1/jobs?limit=50").json()
     assert listed["jobs"], "the fixture's service has no jobs"
     page.wait_for_selector("#jobs-table tbody tr[data-testid=job-row]")
     page.wait_for_function(
@@ -139,7 +133,7 @@ def test_token_and_jobs(page, labelled_service):
     page.wait_for_function(
         "() => [...document.querySelectorAll('#jobs-table tbody tr[data-testid=job-row]')].every(r => r.dataset.state === 'succeeded')"
     )
-    n_succeeded = _api(svc, "GET", "/v1/jobs?state=succeeded&limit=50")["total"]
+    n_succeeded = _api(svc, "/v1/jobs?state=succeeded&limit=50").json()["total"]
     page.wait_for_function(
         "n => document.querySelectorAll('#jobs-table tbody tr[data-testid=job-row]').length === n", arg=min(n_succeeded, 50)
     )
@@ -153,12 +147,7 @@ def test_token_and_jobs(page, labelled_service):
     row.click()
     page.wait_for_selector(f"#job-detail:not([hidden])[data-job-id='{job['id']}']")
     assert page.locator("#job-scenes tbody tr[data-testid=job-scene-row]").count() == len(p["scenes"])
-    logs = urllib.request.urlopen(
-        urllib.request.Request(
-            f"{svc.url}/v1/jobs/{urllib.parse.quote(job['id'])}/logs?tail=200", headers={"Authorization": f"Bearer {svc.token}"}
-        ),
-        timeout=30,
-    ).read()
+    logs = _api(svc, f"/v1/jobs/{urllib.parse.quote(job['id'])}/logs?tail=200").body
     page.wait_for_function("() => !['', 'loading…'].includes(document.querySelector('#job-logs').textContent)")
     shown = page.text_content("#job-logs")
     last_line = logs.decode().strip().splitlines()[-1] if logs.strip() else "(no log lines yet)"
@@ -190,7 +179,7 @@ def _track_order(page) -> list[dict]:
 
 def test_scene_browser_and_query(page, labelled_service):
     svc = labelled_service
-    scene = _api(svc, "GET", f"/v1/datasets/{urllib.parse.quote(svc.dataset)}/{urllib.parse.quote(svc.scene)}")
+    scene = _api(svc, f"/v1/datasets/{urllib.parse.quote(svc.dataset)}/{urllib.parse.quote(svc.scene)}").json()
     assert scene["tracks"] and scene["views"], "the fixture's scene has no tracks or views"
     page.goto(svc.url + "/dashboard/")
     _enter_token(page, svc.token)
