@@ -57,10 +57,13 @@ class BodyLimit:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
             return await self.app(scope, receive, send)
         headers = dict(scope.get("headers") or [])
-        too_large = _error(413, "body_too_large", f"the request body is larger than {self.max_bytes} bytes")
+
+        def too_large():
+            return _error(413, "body_too_large", f"the request body is larger than {self.max_bytes} bytes")
+
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            return await too_large(scope, receive, send)
+            return await too_large()(scope, receive, send)
         body, more = b"", True
         while more:
             message = await receive()
@@ -69,7 +72,7 @@ class BodyLimit:
             body += message.get("body", b"")
             more = message.get("more_body", False)
             if len(body) > self.max_bytes:
-                return await too_large(scope, receive, send)
+                return await too_large()(scope, receive, send)
         pending = [{"type": "http.request", "body": body, "more_body": False}]
 
         async def replay():
