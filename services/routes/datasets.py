@@ -1,0 +1,78 @@
+"""``/v1/datasets``: the registered datasets (list, register) and a published scene's detail.
+
+A dataset is a name for a dataset folder (``<root>/<dataset>``); a token sees those under its prefixes.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from services import models
+from services.auth import ApiError, Caller
+from services.deps import StoreDep, Who
+from services.errors import ERRORS
+from services.fields import field_id, trained_scenes
+from services.scenes import scene_detail
+from services.store import DatasetNameTaken, Store
+from trackref3d import storage
+
+router = APIRouter(tags=["datasets"])
+
+
+def dataset_uri(store: Store, who: Caller, name: str) -> str:
+    """The folder of the dataset registered as ``name`` (404 if none; 403 outside ``who``'s prefixes)."""
+    uri = store.datasets().get(name)
+    if uri is None:
+        raise ApiError(404, "not_found", f"no dataset {name!r} (GET /v1/datasets lists them)")
+    return who.require(uri, f"dataset {name!r}")
+
+
+def published_scenes(uri: str) -> list[str]:
+    """The scene ids published in the dataset at ``uri`` (none while the folder does not exist)."""
+    from trackref3d.dataset.store import list_scenes
+
+    return list_scenes(uri) if storage.exists(uri) else []
+
+
+def dataset_info(name: str, uri: str) -> dict:
+    """The API's ``DatasetInfo``: the dataset's published scenes and its trained fields."""
+    scenes = published_scenes(uri)
+    return {"name": name, "uri": uri, "scenes": scenes,
+            "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)]}  # fmt: skip
+
+
+@router.get("/v1/datasets", response_model=models.DatasetList, responses=ERRORS)
+def list_datasets(who: Who, store: StoreDep):
+    """The datasets the token may read, with their published scenes and trained fields."""
+    out = []
+    for name, uri in store.datasets().items():
+        if not who.can(uri):
+            continue
+        out.append(dataset_info(name, uri))
+    return {"datasets": out}
+
+
+@router.post("/v1/datasets", response_model=models.DatasetInfo, status_code=201,
+             responses={409: {"model": models.ErrorBody}, **ERRORS})  # fmt: skip
+def register_dataset(who: Who, store: StoreDep, body: models.RegisterDataset):
+    """Make an existing dataset folder (``<root>/<dataset>``, e.g. written by the CLI) browsable under ``name``."""
+    uri = who.require(body.uri, "uri")
+    if not storage.is_dir(uri):
+        raise ApiError(404, "not_found", f"{uri} is not a folder")
+    try:
+        store.register_dataset(body.name, uri, who.token.id)
+    except DatasetNameTaken as exc:
+        raise ApiError(409, "dataset_name_taken", f"{exc.name!r} is already the dataset at {exc.uri}") from None
+    return dataset_info(body.name, uri)
+
+
+@router.get("/v1/datasets/{name}/{scene}", response_model=models.SceneDetail, responses=ERRORS)
+def get_scene(who: Who, store: StoreDep, name: str, scene: str):
+    """A published scene: tracks (canonical label, agreement, label histogram, keyframe, descriptions),
+    views with links to their PNG overlays, and its trained field if any."""
+    uri = dataset_uri(store, who, name)
+    detail = scene_detail(name, uri, scene)  # 404 unless a published scene (its name is checked there)
+    if trained_scenes(uri, [scene]):
+        fid = field_id(name, scene)
+        detail["field"] = {"id": fid, "query_url": f"/v1/fields/{fid}/query"}
+    return detail
