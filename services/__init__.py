@@ -7,7 +7,12 @@
   submits at most ``max_running_jobs`` at a time, follows them and reads their progress snapshots.
 - :mod:`services.scenes`: what the API shows of a published scene (tracks, views, PNG overlays).
 - :mod:`services.fields`: text queries against trained referring fields.
-- :mod:`services.app`: the routes (``create_app``); ``static/`` the dashboard.
+- :mod:`services.app`: ``create_app`` assembles the service (state, middleware, error handlers, routers,
+  the dashboard in ``static/``).
+- :mod:`services.routes`: the API's routes, one router per resource (service, jobs, datasets, scenes, fields).
+- :mod:`services.deps`: what routes depend on (store, runner, settings, field queries, the caller's token).
+- :mod:`services.errors`: the JSON error bodies and their exception handlers.
+- :mod:`services.middleware`: the request body limit and the security headers.
 
 ``trackref3d serve`` starts it on 127.0.0.1; ``trackref3d token create`` makes a token.
 """
