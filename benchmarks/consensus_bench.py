@@ -190,8 +190,8 @@ def synthetic_detections(n_views: int, per_view: int, seed: int = 0, size: tuple
     """``n_views`` views of ``per_view`` masks (object ``i`` is detection ``i`` of every view, a block of pixels),
     labels drawn independently from the ``paper-like`` label distribution of a category per object; and
     the oracle tracks (one per object, with a centroid and extent)."""
-    from trackref3d.dataset.rle import encode
     from trackref3d.perception.records import ViewDetections
+    from trackref3d.rle import encode
     from trackref3d.synth.categories import CATEGORIES
     from trackref3d.synth.noise import NoiseProfile, label_distribution
 

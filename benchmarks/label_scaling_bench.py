@@ -23,9 +23,9 @@ import time
 import numpy as np
 
 from trackref3d.consensus import run_consensus
-from trackref3d.dataset.rle import encode
 from trackref3d.perception import load_text_encoder
 from trackref3d.perception.records import ViewDetections
+from trackref3d.rle import encode
 from trackref3d.synth.categories import CATEGORIES
 from trackref3d.synth.noise import NoiseProfile, label_chain, label_distribution
 from trackref3d.tracking import GaussianIdTracker

@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from trackref3d import storage
-from trackref3d.dataset import MaskRecord, TrackRecord, ViewRecord, encode, write_dataset
+from trackref3d.dataset import MaskRecord, TrackRecord, ViewRecord, write_dataset
 from trackref3d.dataset.records import ConsensusDataset
 from trackref3d.render import contributions, rasterize
+from trackref3d.rle import encode
 from trackref3d.scene import Camera, GaussianCloud, load_scene, write_ply
 from trackref3d.scene.transforms import transforms_dict
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from trackref3d import storage
-from trackref3d.dataset import encode
 from trackref3d.errors import FormatError
 from trackref3d.eval import QueryFileError, evaluate, read_3dovs, read_lerf_ovs, read_query_file
+from trackref3d.rle import encode
 from trackref3d.synth import load_synthref
 
 from synth_fixtures import make_tiny_synthref

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from trackref3d import storage
-from trackref3d.dataset.rle import encode
 from trackref3d.errors import ConfigError, FormatError
 from trackref3d.perception import load_detector, to_table
 from trackref3d.perception.records import ViewDetections
+from trackref3d.rle import encode
 from trackref3d.scene import load_scene
 
 from sample_data import sample

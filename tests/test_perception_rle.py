@@ -6,10 +6,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from trackref3d.dataset import rle as R
-from trackref3d.dataset.rle import RLE, decode, encode, polygons_to_mask
+from trackref3d import rle as R
 from trackref3d.errors import FormatError
 from trackref3d.perception.records import ViewDetections, from_table, to_table
+from trackref3d.rle import RLE, decode, encode, polygons_to_mask
 
 
 def test_known_counts_column_major():

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from trackref3d.dataset.rle import decode
 from trackref3d.errors import ConfigError, SceneFormatError
 from trackref3d.perception import Detector, Segmenter, load_detector, load_segmenter
+from trackref3d.rle import decode
 from trackref3d.synth import load_synthref
 from trackref3d.synth.noise import (
     LABEL_KINDS,
@@ -292,8 +292,8 @@ def test_segmenter(tiny):
 
 def test_statistics_definitions(tiny):
     """noise_statistics on hand-made detections whose numbers are known."""
-    from trackref3d.dataset.rle import encode
     from trackref3d.perception.records import ViewDetections
+    from trackref3d.rle import encode
 
     v0, v1 = tiny.view_ids[:2]
     inst0, inst1 = tiny.instance_map(v0), tiny.instance_map(v1)

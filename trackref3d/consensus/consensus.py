@@ -57,10 +57,10 @@ from trackref3d.consensus.describe import Describer, GeometryDescriber, Subject,
 from trackref3d.consensus.keyframe import SIGMA, check_sigma, check_strategy, select_keyframe, track_rng
 from trackref3d.consensus.records import Consensus, MaskLabel, TrackConsensus
 from trackref3d.consensus.voting import Vote, vote
-from trackref3d.dataset.rle import decode
 from trackref3d.errors import ConfigError
 from trackref3d.perception.base import TextEncoder, check_image
 from trackref3d.perception.records import ViewDetections
+from trackref3d.rle import decode
 from trackref3d.tracking.records import UNTRACKED, TrackSet
 
 WHERE = "consensus"

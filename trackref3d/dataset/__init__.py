@@ -1,5 +1,6 @@
-"""The consensus dataset: records, Parquet publishing and reading, COCO / Ref-LERF exports, and
-masks as COCO-compatible run-length encodings (``rle``).
+"""The consensus dataset: records, Parquet publishing and reading, COCO / Ref-LERF exports.
+
+Masks are stored as the COCO-compatible run-length encodings of :mod:`trackref3d.rle`.
 
 See :mod:`trackref3d.dataset.store` for the layout on disk or S3.
 """
@@ -13,7 +14,6 @@ from trackref3d.dataset.records import (
     ViewRecord,
     build_dataset,
 )
-from trackref3d.dataset.rle import RLE, decode, encode, polygons_to_mask
 from trackref3d.dataset.store import (
     SCHEMA_VERSION,
     NotPublishedError,
@@ -27,7 +27,6 @@ from trackref3d.dataset.store import (
 
 __all__ = [
     "DEFAULT_DATASET",
-    "RLE",
     "SCHEMA_VERSION",
     "ConsensusDataset",
     "MaskRecord",
@@ -36,10 +35,7 @@ __all__ = [
     "ViewRecord",
     "build_dataset",
     "dataset_tables",
-    "decode",
-    "encode",
     "list_scenes",
-    "polygons_to_mask",
     "read_dataset",
     "read_manifest",
     "scene_uri",

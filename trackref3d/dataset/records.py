@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from trackref3d.dataset.rle import RLE
+from trackref3d.rle import RLE
 
 DEFAULT_DATASET = "default"
 

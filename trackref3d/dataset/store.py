@@ -33,8 +33,8 @@ import numpy as np
 
 from trackref3d import __version__, storage
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord, ViewRecord
-from trackref3d.dataset.rle import RLE, compress_counts, decompress_counts
 from trackref3d.errors import ConfigError, FormatError, StorageError
+from trackref3d.rle import RLE, compress_counts, decompress_counts
 
 FORMAT = "trackref3d.consensus-dataset"
 SCHEMA_VERSION = 1

@@ -1,6 +1,6 @@
 """2D ground truth from files: polygons (COCO or point lists), mask images, COCO RLE.
 
-Polygons are filled by ``trackref3d.dataset.rle.polygons_to_mask``: a pixel is inside when its
+Polygons are filled by ``trackref3d.rle.polygons_to_mask``: a pixel is inside when its
 centre ``(u + 0.5, v + 0.5)`` is (even-odd rule per polygon, union over polygons).
 """
 
@@ -11,8 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from trackref3d import storage
-from trackref3d.dataset.rle import decode, from_coco, polygons_to_mask
 from trackref3d.errors import FormatError, StorageError
+from trackref3d.rle import decode, from_coco, polygons_to_mask
 
 
 def _is_number(v: object) -> bool:

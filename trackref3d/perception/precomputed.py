@@ -26,10 +26,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from trackref3d import storage
-from trackref3d.dataset.rle import RLE, encode, from_coco, polygons_to_mask
 from trackref3d.errors import ConfigError, FormatError
 from trackref3d.perception.base import check_image
 from trackref3d.perception.records import ViewDetections, from_table
+from trackref3d.rle import RLE, encode, from_coco, polygons_to_mask
 
 
 def _stem(name: str) -> str:

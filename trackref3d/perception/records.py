@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from trackref3d.dataset.rle import RLE, decode, encode
 from trackref3d.errors import FormatError
 from trackref3d.perception.base import check_boxes
+from trackref3d.rle import RLE, decode, encode
 
 VIEWS_METADATA_KEY = b"trackref3d.views"
 PARQUET_COLUMNS = ("view_id", "det_id", "label", "score", "x1", "y1", "x2", "y2", "rle_counts", "height", "width")

@@ -265,7 +265,3 @@ def _fill_polygon(xy: np.ndarray, height: int, width: int) -> np.ndarray:
         np.add.at(diff, (r, stop), -1)
     return np.cumsum(diff[:, :width], axis=1) > 0
 
-
-def from_polygons(polygons: Sequence[Sequence[float]], height: int, width: int) -> RLE:
-    """The RLE of the union of COCO polygons (see :func:`polygons_to_mask`)."""
-    return encode(polygons_to_mask(polygons, height, width))
