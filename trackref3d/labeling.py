@@ -22,10 +22,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import Any
 
-from trackref3d import __version__
 from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
@@ -33,13 +31,11 @@ from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
 from trackref3d.tracking import TRACKERS, track_scene
+from trackref3d.versions import package_versions
 
 __all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene", "write_dataset"]
 
 Progress = Callable[[str, int, int], None]
-STAGES = ("detect", "track", "consensus")
-#: Packages whose versions a dataset's manifest records.
-VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-python-headless", "pyarrow")
 
 
 class NothingToLabelError(TrackRef3DError):
@@ -52,17 +48,6 @@ def _describe_backend(backend: Any) -> str | None:
     if isinstance(backend, Spec):
         return backend.text
     return str(getattr(backend, "where", None) or getattr(backend, "name", None) or type(backend).__name__)
-
-
-def package_versions(names: tuple[str, ...] = VERSIONED_PACKAGES) -> dict[str, str]:
-    """trackref3d's version and those of the installed ``names`` (a manifest's, a cache key's)."""
-    out = {"trackref3d": __version__}
-    for name in names:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            continue
-    return out
 
 
 @dataclass

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from trackref3d import storage
 from trackref3d.errors import TrackRef3DError
 from trackref3d.perception.records import ViewDetections, from_table, to_table
+from trackref3d.versions import package_versions
 
 CACHE_DIR = "_cache"
-STAGES = ("detect", "segment")
 _FINGERPRINT_PACKAGES = ("torch", "transformers", "numpy")
 
 
@@ -51,7 +51,6 @@ def backend_fingerprint(spec: str, *, batch_size: int, device: str | None, upstr
     ``spec`` is the backend spec already resolved for the scene (:func:`~trackref3d.perception.registry.spec_for_scene`);
     ``upstream`` the fingerprint of the stage feeding this one (the detector's, for the segmenter).
     """
-    from trackref3d.labeling import package_versions
     from trackref3d.perception.registry import parse_spec
 
     versions = package_versions(_FINGERPRINT_PACKAGES)
