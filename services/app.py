@@ -354,7 +354,7 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
     @app.get("/v1/fields", response_model=models.FieldList, responses=ERRORS, tags=["fields"])
     def list_fields(who: Who):
         """Trained fields the token may read (id ``<dataset>:<scene id>``)."""
-        from services.fields import field_uri
+        from trackref3d.dataset.store import field_uri
 
         out = []
         for name, uri in store.datasets().items():

@@ -16,8 +16,8 @@ import numpy as np
 from services.auth import ApiError
 from services.scenes import load_scene_dataset, png, view_image
 from trackref3d import storage
+from trackref3d.dataset.store import field_uri
 from trackref3d.errors import TrackRef3DError
-from trackref3d.pipeline.train_job import FIELD_FILE, FIELDS_DIR  # where train jobs write fields
 
 
 def field_id(dataset: str, scene_id: str) -> str:
@@ -29,10 +29,6 @@ def parse_field_id(fid: str) -> tuple[str, str]:
     if not sep or not dataset or not scene:
         raise ApiError(404, "not_found", f"no field {fid!r} (a field id is <dataset>:<scene id>)")
     return dataset, scene
-
-
-def field_uri(dataset_uri: str, scene_id: str) -> str:
-    return storage.join(dataset_uri, FIELDS_DIR, scene_id, FIELD_FILE)
 
 
 def trained_scenes(dataset_uri: str, scenes: list[str]) -> list[str]:

@@ -19,8 +19,8 @@ from services.auth import ApiError, Caller
 from services.models import LabelJobRequest, TrainJobRequest
 from services.store import QUEUED, JobRecord, now
 from trackref3d import storage
+from trackref3d.dataset.store import FIELDS_DIR, JOBS_DIR
 from trackref3d.errors import ConfigError, TrackRef3DError
-from trackref3d.pipeline.train_job import FIELDS_DIR
 
 #: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
 DATA_BACKENDS = ("simulated", "precomputed")
@@ -82,7 +82,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
         _name_free(name, dataset_uri, registered)
         config = c.model_dump(mode="json") | {"out": out}
         outputs = {"dataset": {"name": name, "uri": dataset_uri},
-                   "summary_uri": storage.join(dataset_uri, "_jobs", f"{job_id}.json"), "fields_uri": None}  # fmt: skip
+                   "summary_uri": storage.join(dataset_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": None}  # fmt: skip
         datasets = {name: dataset_uri}
     else:
         inputs, datasets = [], {}
@@ -97,7 +97,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
         _exist(inputs, "a dataset folder <root>/<dataset>")
         config = request.config.model_dump(mode="json")
         fields_uri = storage.join(inputs[0], FIELDS_DIR)
-        outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, "_jobs", f"{job_id}.json"), "fields_uri": fields_uri}
+        outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": fields_uri}
     job = JobRecord(
         id=job_id, token_id=caller.token.id, kind=request.kind, state=QUEUED, inputs=inputs, config=config,
         outputs=outputs, created_at=stamp, updated_at=stamp, idempotency_key=key, request_sha256=request_hash(request),

@@ -1,7 +1,18 @@
 """Publishing and reading consensus datasets: Parquet + ``manifest.json`` + ``_SUCCESS``.
 
-Layout (local disk or S3; one folder per scene, published atomically by
-:func:`trackref3d.storage.publish`, so ``_SUCCESS`` is written last)::
+Layout of a dataset ``<root>/<dataset>/`` (local disk or S3): one folder per published scene, and
+beside them folders whose names start with ``_``, which no scene id may (:func:`check_name`), so
+:func:`list_scenes` never takes them for scenes::
+
+    <root>/<dataset>/
+      <scene_id>/                   a published scene (below)
+      _cache/<stage>/...            the per-view stage cache (:mod:`trackref3d.pipeline.cache`)
+      _jobs/<job id>.json           label jobs' summaries
+      _fields/<scene_id>/field.pt   referring fields trained by train jobs (:func:`field_uri`)
+      _fields/_jobs/<job id>.json   train jobs' summaries
+
+A scene's folder is published atomically by :func:`trackref3d.storage.publish`, so ``_SUCCESS`` is
+written last::
 
     <root>/<dataset>/<scene_id>/
       manifest.json    format, schema_version, trackref3d version, dataset, scene {id, content_hash, uri},
@@ -40,6 +51,10 @@ FORMAT = "trackref3d.consensus-dataset"
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 FILES = ("views.parquet", "masks.parquet", "tracks.parquet")
+CACHE_DIR = "_cache"
+JOBS_DIR = "_jobs"
+FIELDS_DIR = "_fields"
+FIELD_FILE = "field.pt"
 _META_KEY = b"trackref3d.dataset"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -136,6 +151,11 @@ def check_name(name: str, what: str) -> str:
 def scene_uri(root: str, dataset: str, scene_id: str) -> str:
     """``<root>/<dataset>/<scene_id>``: where a scene's dataset is published."""
     return storage.join(root, check_name(dataset, "dataset name"), check_name(scene_id, "scene id"))
+
+
+def field_uri(dataset_uri: str, scene_id: str) -> str:
+    """``<dataset_uri>/_fields/<scene_id>/field.pt``: where a train job writes a scene's field by default."""
+    return storage.join(dataset_uri, FIELDS_DIR, scene_id, FIELD_FILE)
 
 
 def manifest_of(ds: ConsensusDataset, files: dict[str, dict]) -> dict:

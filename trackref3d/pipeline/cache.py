@@ -21,11 +21,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from trackref3d import storage
+from trackref3d.dataset.store import CACHE_DIR, check_name
 from trackref3d.errors import TrackRef3DError
 from trackref3d.perception.records import ViewDetections, from_table, to_table
 from trackref3d.versions import package_versions
 
-CACHE_DIR = "_cache"
 _FINGERPRINT_PACKAGES = ("torch", "transformers", "numpy")
 
 
@@ -113,8 +113,6 @@ class StageCache:
 
 def cache_root(out_root: str, dataset: str) -> str:
     """``<out_root>/<dataset>/_cache``."""
-    from trackref3d.dataset.store import check_name
-
     return storage.join(out_root, check_name(dataset, "dataset name"), CACHE_DIR)
 
 

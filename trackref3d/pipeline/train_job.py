@@ -20,11 +20,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from trackref3d import storage
+from trackref3d.dataset.store import FIELD_FILE, FIELDS_DIR
 from trackref3d.errors import ConfigError
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED
 
-FIELDS_DIR = "_fields"
-FIELD_FILE = "field.pt"
 RUNNING = "running"
 Log = Callable[[str], None]
 
