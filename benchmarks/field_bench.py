@@ -72,7 +72,7 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
     from trackref3d.consensus import ConsensusConfig
     from trackref3d.dataset import scene_uri as dataset_scene_uri
     from trackref3d.dataset import write_dataset
-    from trackref3d.labeling import label_scene
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
 
     root = str(workdir / "datasets")

@@ -152,7 +152,8 @@ class WithoutView:
 
 
 def test_a_view_without_detections_is_labelled(scene, tmp_path):
-    from trackref3d.labeling import label_scene, write_dataset
+    from trackref3d.dataset import write_dataset
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
 
     s = load_scene(scene)

@@ -480,7 +480,7 @@ def test_stage_ready_and_model_loads(scene, scene_uri, tmp_path):
 def all_error_classes() -> list[type]:
     import trackref3d.dataset.store  # noqa: F401  (define every subclass)
     import trackref3d.eval.queryfile  # noqa: F401
-    import trackref3d.labeling  # noqa: F401
+    import trackref3d.pipeline.local  # noqa: F401
 
     out, todo = [], [TrackRef3DError]
     while todo:
@@ -594,7 +594,7 @@ class HashEncoder:
 
 @pytest.fixture(scope="module")
 def quarantined_dataset(scene, detections):
-    from trackref3d.labeling import label_detections
+    from trackref3d.pipeline.local import label_detections
 
     dets = {vid: d for vid, d in as_dict(detections).items() if vid != "0003"}
     result = label_detections(scene, dets, tracker="flow", text_encoder=HashEncoder(),

@@ -39,7 +39,7 @@ N_VIEWS = 24
 
 def clean_dataset(scene: str, detector: str, segmenter: str, name: str = "default"):
     """The dataset the in-process labeller (no Ray) makes: what every Ray run must equal."""
-    from trackref3d.labeling import label_scene
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
 
     return label_scene(load_scene(scene), detector=detector, segmenter=segmenter, batch_size=4).to_dataset(name)
@@ -218,7 +218,7 @@ def test_train_bulk_trains_one_field_per_published_scene(ray_head, bulk):
 def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tmp_path):
     """``trackref3d label`` without --ray-address: a local Ray on 127.0.0.1, three pools (detector,
     segmenter and a tiny Florence-2 captioner whose keyframe captions come back through its pool)."""
-    from trackref3d.labeling import label_scene
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
 
     from perception_models import build_florence2

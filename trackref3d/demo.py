@@ -7,7 +7,7 @@
    Ray job (:func:`trackref3d.pipeline.run_label_job`: perception in actor pools, tracking and
    consensus as a task, on a local Ray started on 127.0.0.1 unless ``ray_address`` names a
    cluster), published as a consensus dataset. ``in_process`` runs
-   :func:`trackref3d.labeling.label_scene` in this process instead (same dataset).
+   :func:`trackref3d.pipeline.local.label_scene` in this process instead (same dataset).
 3. **Field**: a referring field trained on that dataset with the Hybrid Training Strategy
    (:func:`trackref3d.field.train_field`) on the training views only.
 4. **Queries**: a few short and long texts answered on test views.
@@ -138,7 +138,7 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     from trackref3d.demo_report import write_demo_report
     from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
     from trackref3d.field import TrainConfig, load_predictor, train_field
-    from trackref3d.labeling import label_scene
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.synth import SceneParams, load_synthref, make_scene
 
     if config.profile not in ("clean", "paper-like", "hard"):

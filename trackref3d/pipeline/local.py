@@ -1,7 +1,7 @@
 """Label one scene in one process: discovery per view, tracking, consensus and descriptions.
 
-:func:`label_scene` is the pure, Ray-free driver behind ``trackref3d label`` (the distributed
-version runs the same stages in actor pools). Stages, each reported to ``progress(stage, done,
+:func:`label_scene` is the pure, Ray-free driver behind ``trackref3d label``; the bulk job of
+:mod:`trackref3d.pipeline.label_job` runs the same stages with perception in actor pools. Stages, each reported to ``progress(stage, done,
 total)``:
 
 1. ``detect``: the detector (and the segmenter, when given) on every view with an image, in
@@ -14,7 +14,7 @@ total)``:
 Backends are spec strings (see :mod:`trackref3d.perception.registry`) or objects already
 built; on a SynthRef scene ``simulated`` without a path means the scene being labelled.
 :meth:`LabelResult.to_dataset` turns the result into a
-:class:`~trackref3d.dataset.ConsensusDataset`, which :func:`write_dataset` publishes.
+:class:`~trackref3d.dataset.ConsensusDataset`, which :func:`~trackref3d.dataset.write_dataset` publishes.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
-from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
+from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
@@ -33,7 +33,7 @@ from trackref3d.perception.registry import Spec, load_captioner, load_detector, 
 from trackref3d.tracking import TRACKERS, track_scene
 from trackref3d.versions import package_versions
 
-__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene", "write_dataset"]
+__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene"]
 
 Progress = Callable[[str, int, int], None]
 
