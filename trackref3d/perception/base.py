@@ -15,11 +15,10 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 
 from trackref3d.errors import ConfigError
+from trackref3d.perception.records import ViewDetections
 
 if TYPE_CHECKING:
     import torch
-
-    from trackref3d.perception.records import ViewDetections
 
 
 @runtime_checkable
@@ -120,18 +119,6 @@ def check_image(image: object, where: str) -> np.ndarray:
     if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8 or arr.shape[0] == 0 or arr.shape[1] == 0:
         raise ValueError(f"{where}: expected an RGB uint8 image (H, W, 3), got {arr.dtype} {arr.shape}")
     return np.ascontiguousarray(arr)
-
-
-def check_boxes(boxes: object, where: str) -> np.ndarray:
-    """Float32 ``(N, 4)`` boxes; ValueError if not finite or not ``x2 >= x1, y2 >= y1``."""
-    arr = np.asarray(boxes, dtype=np.float32)
-    if arr.size == 0:
-        return np.zeros((0, 4), np.float32)
-    if arr.ndim != 2 or arr.shape[1] != 4:
-        raise ValueError(f"{where}: boxes must be (N, 4) [x1, y1, x2, y2], got shape {arr.shape}")
-    if not np.isfinite(arr).all() or (arr[:, 2] < arr[:, 0]).any() or (arr[:, 3] < arr[:, 1]).any():
-        raise ValueError(f"{where}: boxes must be finite [x1, y1, x2, y2] with x2 >= x1 and y2 >= y1")
-    return arr
 
 
 def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:

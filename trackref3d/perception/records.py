@@ -29,11 +29,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trackref3d.errors import FormatError
-from trackref3d.perception.base import check_boxes
 from trackref3d.rle import RLE, decode, encode
 
 VIEWS_METADATA_KEY = b"trackref3d.views"
 PARQUET_COLUMNS = ("view_id", "det_id", "label", "score", "x1", "y1", "x2", "y2", "rle_counts", "height", "width")
+
+
+def check_boxes(boxes: object, where: str) -> np.ndarray:
+    """Float32 ``(N, 4)`` boxes; ValueError if not finite or not ``x2 >= x1, y2 >= y1``."""
+    arr = np.asarray(boxes, dtype=np.float32)
+    if arr.size == 0:
+        return np.zeros((0, 4), np.float32)
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise ValueError(f"{where}: boxes must be (N, 4) [x1, y1, x2, y2], got shape {arr.shape}")
+    if not np.isfinite(arr).all() or (arr[:, 2] < arr[:, 0]).any() or (arr[:, 3] < arr[:, 1]).any():
+        raise ValueError(f"{where}: boxes must be finite [x1, y1, x2, y2] with x2 >= x1 and y2 >= y1")
+    return arr
 
 
 @dataclass(frozen=True, eq=False)

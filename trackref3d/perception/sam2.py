@@ -25,7 +25,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.perception.base import check_boxes, check_image, select_device
+from trackref3d.perception.base import check_image, select_device
+from trackref3d.perception.records import check_boxes
 from trackref3d.perception.weights import CONFIG, WEIGHTS, from_local, require_files, resolve_model_dir
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

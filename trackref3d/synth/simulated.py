@@ -61,8 +61,8 @@ import cv2
 import numpy as np
 
 from trackref3d.errors import ConfigError, SceneFormatError
-from trackref3d.perception.base import check_boxes, check_image, mask_box
-from trackref3d.perception.records import ViewDetections
+from trackref3d.perception.base import check_image, mask_box
+from trackref3d.perception.records import ViewDetections, check_boxes
 from trackref3d.rle import encode
 from trackref3d.synth.groundtruth import SynthRef, load_synthref
 from trackref3d.synth.noise import (
