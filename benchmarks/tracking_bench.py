@@ -36,7 +36,8 @@ import torch  # noqa: E402
 from synthref_scenes import add_scene_arguments, image_size, published_scene, scene_root  # noqa: E402
 
 from trackref3d.synth import SimulatedDetector, load_synthref  # noqa: E402
-from trackref3d.tracking import FlowTracker, GaussianIdTracker, oracle_tracks, synthref_ground_truth, tracking_metrics  # noqa: E402
+from trackref3d.synth.oracle import oracle_tracks, synthref_ground_truth  # noqa: E402
+from trackref3d.tracking import FlowTracker, GaussianIdTracker, tracking_metrics  # noqa: E402
 from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
 IDF1_TARGET = 0.9

@@ -59,6 +59,44 @@ def test_register_a_backend():
         registry._REGISTRY["detector"].pop("testonly")
 
 
+def test_plugins_register_their_backends_when_first_asked():
+    """The synthref plugin (an entry point) adds ``simulated`` and ``oracle``; importing the
+    registries imports no plugin, asking them for a name or their list does."""
+    script = textwrap.dedent(
+        """
+        import sys
+        import trackref3d.perception, trackref3d.tracking
+        assert not [m for m in sys.modules if m.startswith("trackref3d.synth")], "a registry imported a plugin"
+        from trackref3d.perception import known
+        assert "simulated" in known("detector") and "simulated" in known("segmenter")
+        assert "trackref3d.synth.plugin" in sys.modules
+        assert trackref3d.tracking.trackers()[:4] == ["gaussian", "flow", "none", "oracle"]
+        print("OK")
+        """
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip() == "OK"
+
+
+def test_a_plugin_that_does_not_load_is_named(monkeypatch):
+    from importlib import metadata
+
+    from trackref3d import plugins
+    from trackref3d.tracking import check_tracker
+
+    broken = metadata.EntryPoint(name="broken", value="trackref3d_no_such_module:register", group=plugins.GROUP)
+    monkeypatch.setattr(plugins, "_loaded", False)
+    monkeypatch.setattr(plugins, "_failures", {})
+    monkeypatch.setattr(metadata, "entry_points", lambda group: [broken] if group == plugins.GROUP else [])
+    why = r"plugin 'broken' did not load \(trackref3d_no_such_module:register: ModuleNotFoundError: No module named"
+    with pytest.raises(ConfigError, match=rf"^mock: unknown detector 'mock'; known: .*; {why}"):
+        load_detector("mock")
+    with pytest.raises(ConfigError, match=rf"^tracker: unknown tracker 'mock' \(choose from gaussian, .*\); {why}"):
+        check_tracker("mock")
+    assert "sam2" in known("segmenter")  # the built-in backends are unaffected
+
+
 def test_select_device():
     import torch
 

@@ -13,6 +13,7 @@ from trackref3d.perception.records import ViewDetections
 from trackref3d.render import Contributions
 from trackref3d.synth import SimulatedDetector, load_synthref
 from trackref3d.synth.generate import SceneParams, make_scene
+from trackref3d.synth.oracle import oracle_tracks, synthref_ground_truth
 from trackref3d.tracking import (
     UNTRACKED,
     FlowTracker,
@@ -20,15 +21,16 @@ from trackref3d.tracking import (
     GaussianSupport,
     TrackSet,
     ViewSupports,
+    check_tracker,
     fragmentation,
     id_switches,
     idf1,
     mask_supports,
-    oracle_tracks,
     purity,
+    register_tracker,
     scene_supports,
-    synthref_ground_truth,
     track_scene,
+    trackers,
     tracking_metrics,
     view_supports,
 )
@@ -403,11 +405,15 @@ def test_track_scene_oracle_and_none(small_scene):
 
 def test_track_scene_errors(small_scene):
     sr, dets, _ = small_scene
-    with pytest.raises(ConfigError, match="tracker=deva: unknown tracker; choose one of gaussian, flow, none, oracle"):
+    with pytest.raises(ConfigError, match=r"tracker: unknown tracker 'deva' \(choose from gaussian, flow, none, oracle\)"):
         track_scene(sr.scene, dets, tracker="deva")
     bare = load_synthref(sr.uri, load_gaussians=False).scene
-    with pytest.raises(ConfigError, match=rf"scene '{bare.scene_id}' .* has no Gaussians .*; use --tracker flow"):
+    with pytest.raises(ConfigError, match="the gaussian tracker needs the scene's 3DGS model, and this scene has none"):
         track_scene(bare, dets, tracker="gaussian")
+    with pytest.raises(ConfigError, match=r"tracker=oracle: unknown option\(s\) seed; it takes false_positives, ground_truth"):
+        track_scene(sr.scene, dets, tracker="oracle", seed=1)
+    with pytest.raises(ConfigError, match=r"tracker=none: unknown option\(s\) seed; it takes none"):
+        track_scene(sr.scene, dets, tracker="none", seed=1)
     with pytest.raises(ConfigError, match=r"tracker=flow: unknown option\(s\) match_threshold"):
         track_scene(sr.scene, dets, tracker="flow", match_threshold=0.5)
     with pytest.raises(ConfigError, match="max_missed must be a non-negative integer"):
@@ -435,3 +441,42 @@ def test_tracker_input_errors():
         FlowTracker().track(ids, blobs, lambda v: np.zeros((64, 96), np.uint8))
     with pytest.raises(ValueError, match="preset must be one of"):
         FlowTracker(preset="slow")
+
+
+# --------------------------------------------------------------------------- the tracker registry
+
+
+def test_trackers_and_the_one_check(small_scene):
+    sr, _, _ = small_scene
+    assert trackers()[:4] == ["gaussian", "flow", "none", "oracle"]  # oracle: the synthref plugin
+    check_tracker("flow")
+    check_tracker("gaussian", sr.scene)
+    with pytest.raises(ConfigError, match=r"^tracker: unknown tracker 'deva' \(choose from gaussian, flow, none, oracle"):
+        check_tracker("deva")
+    bare = load_synthref(sr.uri, load_gaussians=False).scene
+    check_tracker("flow", bare)
+    with pytest.raises(ConfigError, match=f"^{bare.uri}: the gaussian tracker needs the scene's 3DGS model"):
+        check_tracker("gaussian", bare)
+
+
+def test_register_a_tracker(small_scene, monkeypatch):
+    from trackref3d.tracking import api
+
+    sr, dets, _ = small_scene
+    seen = {}
+
+    def every_mask_alone(scene, detections, *, tag="x"):
+        seen.update(scene=scene.scene_id, views=sorted(detections), tag=tag)
+        return TrackSet.singletons([v.view_id for v in scene.views], detections)
+
+    monkeypatch.setattr(api, "_ADDED", dict(api._ADDED))  # restored afterwards
+    register_tracker("alone", every_mask_alone)
+    assert trackers()[:3] == ["gaussian", "flow", "none"] and trackers()[3:] == sorted(["alone", "oracle"])
+    assert len(track_scene(sr.scene, dets, tracker="alone", tag="y")) == sum(len(d) for d in dets.values())
+    assert seen == {"scene": sr.scene.scene_id, "views": sorted(dets), "tag": "y"}
+    with pytest.raises(ConfigError, match=r"tracker=alone: unknown option\(s\) tags; it takes tag"):
+        track_scene(sr.scene, dets, tracker="alone", tags="y")
+    with pytest.raises(ValueError, match="already registered"):
+        register_tracker("alone", every_mask_alone)
+    with pytest.raises(ValueError, match="built-in"):
+        register_tracker("flow", every_mask_alone)

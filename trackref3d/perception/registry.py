@@ -2,8 +2,8 @@
 
 Syntax: ``NAME[:PATH][?KEY=VALUE&KEY=VALUE...]``
 
-- ``NAME`` picks the backend (``florence2``, ``sam2``, ``vlm``, ``minilm``, ``bert``, ``precomputed``, ``simulated``,
-  and whatever :func:`register` added).
+- ``NAME`` picks the backend (``florence2``, ``sam2``, ``vlm``, ``minilm``, ``bert``, ``precomputed``, and
+  whatever :func:`register` added, plugins included (:mod:`trackref3d.plugins`): ``simulated``, SynthRef's).
 - ``PATH`` is a local model directory (or Hugging Face cache folder), or for ``precomputed``
   the detections file or folder, for ``simulated`` the SynthRef scene (local, ``file://`` or ``s3://``). Everything after the first
   ``:`` up to ``?`` is the path, so ``s3://bucket/x`` works.
@@ -13,7 +13,7 @@ Syntax: ``NAME[:PATH][?KEY=VALUE&KEY=VALUE...]``
 Examples: ``florence2:/models/Florence-2-large?task=<OD>&num_beams=3``,
 ``sam2:/models/sam2.1-hiera-large``, ``minilm``, ``bert:/models/bert-base-uncased``,
 ``precomputed:s3://bucket/scene/detections.json``, ``simulated:/data/synthref/s0?profile=paper-like&seed=3``
-(a SynthRef scene's ground truth through a noise model, :mod:`trackref3d.synth.simulated`).
+(a SynthRef scene's ground truth through a noise model).
 
 ``device``/``dtype``/``batch_size`` may be given in the spec or as keyword arguments of the
 ``load_*`` functions (keyword arguments win).
@@ -27,6 +27,7 @@ from typing import Any
 from urllib.parse import unquote
 
 from trackref3d.errors import ConfigError
+from trackref3d.plugins import failed_note, load_plugins
 
 KINDS = ("detector", "segmenter", "captioner", "text_encoder")
 
@@ -105,6 +106,8 @@ def register(kind: str, name: str, factory: Factory, *, replace: bool = False) -
 
 
 def known(kind: str) -> list[str]:
+    """The names registered for ``kind``, plugins' included, sorted."""
+    load_plugins()
     return sorted(_REGISTRY[kind])
 
 
@@ -112,7 +115,11 @@ def _load(kind: str, spec: str | Spec, overrides: dict[str, Any]) -> Any:
     s = spec if isinstance(spec, Spec) else parse_spec(spec)
     factory = _REGISTRY[kind].get(s.name)
     if factory is None:
-        raise ConfigError(s.text, f"unknown {kind.replace('_', ' ')} {s.name!r}; known: {', '.join(known(kind))}")
+        load_plugins()
+        factory = _REGISTRY[kind].get(s.name)
+    if factory is None:
+        known_names = ", ".join(known(kind))
+        raise ConfigError(s.text, f"unknown {kind.replace('_', ' ')} {s.name!r}; known: {known_names}{failed_note()}")
     options = {**s.options, **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return factory(s.path, where=s.text, **options)
@@ -188,23 +195,9 @@ def _precomputed(path, **kw):
     return PrecomputedDetections(path, **kw)
 
 
-def _simulated_detector(path, **kw):
-    from trackref3d.synth.simulated import SimulatedDetector
-
-    return SimulatedDetector(path, **kw)
-
-
-def _simulated_segmenter(path, **kw):
-    from trackref3d.synth.simulated import SimulatedSegmenter
-
-    return SimulatedSegmenter(path, **kw)
-
-
 register("detector", "florence2", _florence2_detector)
 register("detector", "precomputed", _precomputed)
-register("detector", "simulated", _simulated_detector)
 register("segmenter", "sam2", _sam2)
-register("segmenter", "simulated", _simulated_segmenter)
 register("captioner", "florence2", _florence2_captioner)
 register("captioner", "vlm", _vlm)
 register("text_encoder", "minilm", _minilm)

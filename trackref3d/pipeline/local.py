@@ -30,7 +30,7 @@ from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
-from trackref3d.tracking import TRACKERS, track_scene
+from trackref3d.tracking import check_tracker, track_scene
 from trackref3d.versions import package_versions
 
 __all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene"]
@@ -101,16 +101,6 @@ def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict
     return out
 
 
-def check_tracker(scene, tracker: str) -> None:
-    """ConfigError for an unknown tracker, or the gaussian tracker on a scene without Gaussians."""
-    if tracker not in TRACKERS:
-        raise ConfigError("tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    if tracker == "gaussian" and scene.gaussians is None:
-        raise ConfigError(
-            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
-        )
-
-
 def label_scene(
     scene,
     *,
@@ -132,7 +122,8 @@ def label_scene(
         detector, segmenter, captioner, text_encoder: spec strings or built backends; ``segmenter``
             None keeps the detector's masks, ``captioner`` None describes with scene geometry.
         tracker: ``gaussian`` (Gaussian-ID association), ``flow`` (optical flow, DEVA-like),
-            ``none`` (the no-tracking ablation: every mask its own track) or ``oracle`` (SynthRef ground truth).
+            ``none`` (the no-tracking ablation: every mask its own track) or a plugin's (SynthRef's ``oracle``:
+            ground-truth tracks); see :func:`trackref3d.tracking.trackers`.
         config: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
         tracker_options: keyword arguments of the tracker.
         batch_size: views per detector call (default: the detector's ``batch_size``, else 4).
@@ -144,7 +135,7 @@ def label_scene(
         ConfigError: an unknown tracker, a backend spec that does not load, masks missing.
     """
     report: Progress = progress or (lambda stage, done, total: None)
-    check_tracker(scene, tracker)
+    check_tracker(tracker, scene)
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
@@ -198,7 +189,7 @@ def label_detections(
     """
     report: Progress = progress or (lambda stage, done, total: None)
     start = time.perf_counter() if start is None else start
-    check_tracker(scene, tracker)
+    check_tracker(tracker, scene)
     dets = dict(detections)
     timings = dict(timings or {})
     describer = describer or GeometryDescriber()

@@ -1,29 +1,21 @@
 """Tracking: associate per-view masks into cross-view tracks (:class:`TrackSet`).
 
-- :func:`track_scene`: the label driver's entry point (``tracker="gaussian" | "flow" | "none" | "oracle"``).
+- :func:`track_scene`: the label driver's entry point (``tracker="gaussian" | "flow" | "none"``, or a
+  plugin's from :func:`register_tracker`; :func:`trackers` lists them, :func:`check_tracker` checks one).
 - :class:`GaussianIdTracker`: masks of any two views compared through their Gaussian supports
   (:func:`mask_supports`, :func:`scene_supports`).
 - :class:`FlowTracker`: DEVA-style optical-flow propagation and IoU matching.
-- :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation) and :func:`oracle_tracks`.
+- :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation) against ground-truth object ids.
 """
 
-from trackref3d.tracking.api import TRACKERS, track_scene
+from trackref3d.tracking.api import check_tracker, register_tracker, track_scene, trackers
 from trackref3d.tracking.flow import FlowTracker
 from trackref3d.tracking.gaussian import GaussianIdTracker
-from trackref3d.tracking.metrics import (
-    fragmentation,
-    id_switches,
-    idf1,
-    oracle_tracks,
-    purity,
-    synthref_ground_truth,
-    tracking_metrics,
-)
+from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics
 from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, TrackSet
 from trackref3d.tracking.supports import ViewSupports, mask_supports, scene_supports, view_supports, visible_gaussians
 
 __all__ = [
-    "TRACKERS",
     "UNTRACKED",
     "FlowTracker",
     "GaussianIdTracker",
@@ -31,15 +23,16 @@ __all__ = [
     "Track",
     "TrackSet",
     "ViewSupports",
+    "check_tracker",
     "fragmentation",
     "id_switches",
     "idf1",
     "mask_supports",
-    "oracle_tracks",
     "purity",
+    "register_tracker",
     "scene_supports",
-    "synthref_ground_truth",
     "track_scene",
+    "trackers",
     "tracking_metrics",
     "view_supports",
     "visible_gaussians",

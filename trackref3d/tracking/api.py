@@ -1,31 +1,108 @@
-"""One entry point for the label driver: :func:`track_scene`."""
+"""One entry point for the label driver, :func:`track_scene`, and the trackers it chooses from.
+
+Built in: ``gaussian``, ``flow`` and ``none``. Plugins (:mod:`trackref3d.plugins`) add others with
+:func:`register_tracker`, e.g. SynthRef's ``oracle`` (ground-truth tracks).
+"""
 
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception.records import ViewDetections
+from trackref3d.plugins import failed_note, load_plugins
 from trackref3d.tracking.flow import FlowTracker
 from trackref3d.tracking.gaussian import GaussianIdTracker
-from trackref3d.tracking.metrics import oracle_tracks, synthref_ground_truth
 from trackref3d.tracking.records import TrackSet
 
-TRACKERS = ("gaussian", "flow", "none", "oracle")
-_SCENE_OPTIONS = {"gaussian": ("min_weight", "min_visible", "progress"), "oracle": ("ground_truth", "false_positives")}
+#: ``tracker(scene, detections, **options) -> TrackSet``; ``detections`` maps view ids of the scene
+#: to their detections (views without detections may be missing).
+Tracker = Callable[..., TrackSet]
+_GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "progress")
 
 
-def _options(name: str, cls, options: dict) -> tuple[dict, dict]:
+def _options(name: str, cls, options: dict, extra: Sequence[str] = ()) -> tuple[dict, dict]:
     """Split ``options`` into the tracker's constructor arguments and the rest; ConfigError for unknown ones."""
-    own = [p for p in inspect.signature(cls.__init__).parameters if p != "self"] if cls is not None else []
-    allowed = set(own) | set(_SCENE_OPTIONS.get(name, ()))
+    own = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+    return _split(name, own, set(own) | set(extra), options)
+
+
+def _split(name: str, own: Sequence[str], allowed: set[str], options: dict) -> tuple[dict, dict]:
     unknown = sorted(k for k in options if k not in allowed)
     if unknown:
         raise ConfigError(
             f"tracker={name}", f"unknown option(s) {', '.join(unknown)}; it takes {', '.join(sorted(allowed)) or 'none'}"
         )
     return {k: v for k, v in options.items() if k in own}, {k: v for k, v in options.items() if k not in own}
+
+
+def _build(name: str, cls, params: dict):
+    try:
+        return cls(**params)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"tracker={name}", str(exc)) from exc
+
+
+def _gaussian(scene, detections: dict[str, ViewDetections], **options) -> TrackSet:
+    params, rest = _options("gaussian", GaussianIdTracker, options, _GAUSSIAN_SCENE_OPTIONS)
+    impl = _build("gaussian", GaussianIdTracker, params)
+    check_tracker("gaussian", scene)
+    return impl.track_scene(scene, detections, **rest)
+
+
+def _flow(scene, detections: dict[str, ViewDetections], **options) -> TrackSet:
+    params, _ = _options("flow", FlowTracker, options)
+    return _build("flow", FlowTracker, params).track([v.view_id for v in scene.views], detections, scene)
+
+
+def _none(scene, detections: dict[str, ViewDetections]) -> TrackSet:
+    return TrackSet.singletons([v.view_id for v in scene.views], detections)
+
+
+_BUILT_IN: dict[str, Tracker] = {"gaussian": _gaussian, "flow": _flow, "none": _none}
+_ADDED: dict[str, Tracker] = {}
+
+
+def register_tracker(name: str, tracker: Tracker, *, replace: bool = False) -> None:
+    """Make ``name`` a choice of :func:`track_scene`: ``tracker(scene, detections, **options)``.
+
+    The options it takes are its keyword parameters after the first two; unknown ones are a
+    ConfigError naming them (unless it takes ``**options``). ValueError for a built-in name, or a
+    name already registered without ``replace``.
+    """
+    if name in _BUILT_IN:
+        raise ValueError(f"{name!r} is a built-in tracker")
+    if name in _ADDED and not replace:
+        raise ValueError(f"a tracker named {name!r} is already registered")
+    _ADDED[name] = tracker
+
+
+def trackers() -> list[str]:
+    """The tracker names: ``gaussian``, ``flow``, ``none``, then those of plugins and
+    :func:`register_tracker`, sorted."""
+    load_plugins()
+    return [*_BUILT_IN, *sorted(_ADDED)]
+
+
+def check_tracker(name: str, scene=None) -> None:
+    """ConfigError for an unknown tracker, or for ``gaussian`` on a ``scene`` without Gaussians."""
+    if name not in _BUILT_IN and name not in _ADDED:
+        load_plugins()
+        if name not in _ADDED:
+            raise ConfigError("tracker", f"unknown tracker {name!r} (choose from {', '.join(trackers())}){failed_note()}")
+    if name == "gaussian" and scene is not None and scene.gaussians is None:
+        raise ConfigError(
+            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use the flow tracker)"
+        )
+
+
+def _check_options(name: str, tracker: Tracker, options: dict) -> None:
+    params = list(inspect.signature(tracker).parameters.values())[2:]
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return  # the tracker checks its own options
+    allowed = {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    _split(name, [], allowed, options)
 
 
 def track_scene(
@@ -43,8 +120,8 @@ def track_scene(
             (no detections).
         tracker: ``"gaussian"`` (:class:`GaussianIdTracker`, needs the scene's Gaussians),
             ``"flow"`` (:class:`FlowTracker`, needs the images), ``"none"`` (every detection its own
-            track: the no-tracking ablation) or ``"oracle"`` (ground truth: a SynthRef scene, or
-            ``ground_truth=`` per view object ids; see :func:`~trackref3d.tracking.metrics.oracle_tracks`).
+            track: the no-tracking ablation), or one of :func:`trackers` added by a plugin (SynthRef's
+            ``"oracle"``: the ground truth's tracks).
         **options: the chosen tracker's parameters; ``"gaussian"`` also takes ``min_weight``,
             ``min_visible`` (:mod:`~trackref3d.tracking.supports`) and ``progress``.
 
@@ -53,38 +130,11 @@ def track_scene(
             without Gaussians.
     """
     dets = dict(detections) if isinstance(detections, Mapping) else {d.view_id: d for d in detections}
-    view_ids = [v.view_id for v in scene.views]
-    where = f"tracker={tracker}"
-    if tracker not in TRACKERS:
-        raise ConfigError(where, f"unknown tracker; choose one of {', '.join(TRACKERS)}")
-    known = set(view_ids)
+    check_tracker(tracker)
+    known = {v.view_id for v in scene.views}
     unknown = sorted(v for v in dets if v not in known)
     if unknown:
         raise ConfigError(f"scene {scene.scene_id!r}", f"detections of views the scene lacks: {unknown[:5]}")
-    if tracker == "none":
-        _options(tracker, None, options)
-        return TrackSet.singletons(view_ids, dets)
-    if tracker == "oracle":
-        _options(tracker, None, options)
-        gt = options.get("ground_truth")
-        if gt is None:
-            from trackref3d.synth import is_synthref, load_synthref
-
-            if not is_synthref(scene.uri):
-                raise ConfigError(where, f"scene {scene.scene_id!r} ({scene.uri}) is not SynthRef: pass ground_truth=")
-            gt = synthref_ground_truth(load_synthref(scene.uri, load_gaussians=False), dets)
-        return oracle_tracks(view_ids, dets, gt, false_positives=options.get("false_positives", "singletons"))
-    cls = GaussianIdTracker if tracker == "gaussian" else FlowTracker
-    params, rest = _options(tracker, cls, options)
-    try:
-        impl = cls(**params)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(where, str(exc)) from exc
-    if tracker == "gaussian":
-        if scene.gaussians is None:
-            raise ConfigError(
-                where,
-                f"scene {scene.scene_id!r} ({scene.uri}) has no Gaussians to associate masks through; use --tracker flow",
-            )
-        return impl.track_scene(scene, dets, **rest)
-    return impl.track(view_ids, dets, scene)
+    impl = _BUILT_IN.get(tracker) or _ADDED[tracker]
+    _check_options(tracker, impl, options)
+    return impl(scene, dets, **options)

@@ -1,9 +1,9 @@
-"""Tracking quality against ground truth, and an oracle tracker.
+"""Tracking quality against ground truth.
 
 Ground truth is given per view as the object id of each detection: int ``(n_detections,)``,
-``0`` for a false positive (for SynthRef: :func:`synthref_ground_truth`, which uses
-:func:`trackref3d.synth.stats.assign_objects`). The unit is the detection: misses of the
-detector are not the tracker's, so only detections enter. Definitions:
+``0`` for a false positive (a benchmark with known objects, such as SynthRef, provides it). The
+unit is the detection: misses of the detector are not the tracker's, so only detections enter.
+Definitions:
 
 - **IDF1** (Ristani et al. 2016, the ID measure): predicted tracks and ground-truth objects are
   matched one to one (Hungarian, :func:`scipy.optimize.linear_sum_assignment`) to maximise the
@@ -21,12 +21,11 @@ detector are not the tracker's, so only detections enter. Definitions:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from trackref3d.perception.records import ViewDetections
 from trackref3d.tracking.records import UNTRACKED, TrackSet
 
 
@@ -124,50 +123,3 @@ def tracking_metrics(tracks: TrackSet, gt: Mapping[str, np.ndarray]) -> dict:
     )
     return out
 
-
-def oracle_tracks(
-    view_ids: Sequence[str],
-    detections: Mapping[str, ViewDetections],
-    gt: Mapping[str, np.ndarray],
-    *,
-    false_positives: str = "singletons",
-) -> TrackSet:
-    """The ideal TrackSet (``tracker="oracle"``): one track per ground-truth object.
-
-    An object detected twice in one view keeps the highest-scoring detection (ties: the lower
-    det id) in its track; the others, like false positives, become singleton tracks
-    (``false_positives="singletons"``) or stay :data:`UNTRACKED` (``"untracked"``). Track ids:
-    objects first in order of first appearance, then the singletons in capture order.
-    """
-    if false_positives not in ("singletons", "untracked"):
-        raise ValueError(f"false_positives must be 'singletons' or 'untracked', got {false_positives!r}")
-    order: dict[int, int] = {}
-    assignment: dict[str, np.ndarray] = {}
-    extra: list[tuple[str, int]] = []
-    for vid in view_ids:
-        det = detections.get(vid)
-        n = len(det) if det is not None else 0
-        g = np.asarray(gt.get(vid, np.zeros(0, np.int64)), dtype=np.int64).reshape(-1)
-        if g.shape != (n,):
-            raise ValueError(f"view {vid!r}: {n} detections but {g.shape[0]} ground-truth ids")
-        a = np.full(n, UNTRACKED, np.int64)
-        for o in np.unique(g[g > 0]):
-            idx = np.flatnonzero(g == o)
-            best = int(idx[np.lexsort((idx, -det.scores[idx]))][0])
-            a[best] = order.setdefault(int(o), len(order))
-        extra.extend((vid, int(d)) for d in np.flatnonzero(a == UNTRACKED))
-        assignment[vid] = a
-    if false_positives == "singletons":
-        for i, (vid, d) in enumerate(extra):
-            assignment[vid][d] = len(order) + i
-    out = TrackSet.from_assignment(view_ids, assignment, "oracle")
-    out.stats["objects"] = {tid: oid for oid, tid in order.items()}
-    return out
-
-
-def synthref_ground_truth(synthref, detections: Mapping[str, ViewDetections]) -> dict[str, np.ndarray]:
-    """Per view, the SynthRef object id of each detection (0 = false positive), by
-    :func:`trackref3d.synth.stats.assign_objects` (detections need masks)."""
-    from trackref3d.synth.stats import assign_objects
-
-    return {vid: assign_objects(synthref, det)[0] for vid, det in detections.items()}
