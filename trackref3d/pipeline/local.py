@@ -1,7 +1,7 @@
 """Label one scene in one process: discovery per view, tracking, consensus and descriptions.
 
-:func:`label_scene` is the pure, Ray-free driver behind ``trackref3d label`` (the distributed
-version runs the same stages in actor pools). Stages, each reported to ``progress(stage, done,
+:func:`label_scene` is the pure, Ray-free driver behind ``trackref3d label``; the bulk job of
+:mod:`trackref3d.pipeline.label_job` runs the same stages with perception in actor pools. Stages, each reported to ``progress(stage, done,
 total)``:
 
 1. ``detect``: the detector (and the segmenter, when given) on every view with an image, in
@@ -14,7 +14,7 @@ total)``:
 Backends are spec strings (see :mod:`trackref3d.perception.registry`) or objects already
 built; on a SynthRef scene ``simulated`` without a path means the scene being labelled.
 :meth:`LabelResult.to_dataset` turns the result into a
-:class:`~trackref3d.dataset.ConsensusDataset`, which :func:`write_dataset` publishes.
+:class:`~trackref3d.dataset.ConsensusDataset`, which :func:`~trackref3d.dataset.write_dataset` publishes.
 """
 
 from __future__ import annotations
@@ -22,24 +22,20 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import Any
 
-from trackref3d import __version__
 from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
-from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset, write_dataset
+from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
-from trackref3d.tracking import TRACKERS, track_scene
+from trackref3d.tracking import check_tracker, track_scene
+from trackref3d.versions import package_versions
 
-__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene", "write_dataset"]
+__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene"]
 
 Progress = Callable[[str, int, int], None]
-STAGES = ("detect", "track", "consensus")
-#: Packages whose versions a dataset's manifest records.
-VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-python-headless", "pyarrow")
 
 
 class NothingToLabelError(TrackRef3DError):
@@ -52,17 +48,6 @@ def _describe_backend(backend: Any) -> str | None:
     if isinstance(backend, Spec):
         return backend.text
     return str(getattr(backend, "where", None) or getattr(backend, "name", None) or type(backend).__name__)
-
-
-def package_versions(names: tuple[str, ...] = VERSIONED_PACKAGES) -> dict[str, str]:
-    """trackref3d's version and those of the installed ``names`` (a manifest's, a cache key's)."""
-    out = {"trackref3d": __version__}
-    for name in names:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            continue
-    return out
 
 
 @dataclass
@@ -116,16 +101,6 @@ def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict
     return out
 
 
-def check_tracker(scene, tracker: str) -> None:
-    """ConfigError for an unknown tracker, or the gaussian tracker on a scene without Gaussians."""
-    if tracker not in TRACKERS:
-        raise ConfigError("tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    if tracker == "gaussian" and scene.gaussians is None:
-        raise ConfigError(
-            scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use --tracker flow)"
-        )
-
-
 def label_scene(
     scene,
     *,
@@ -147,7 +122,8 @@ def label_scene(
         detector, segmenter, captioner, text_encoder: spec strings or built backends; ``segmenter``
             None keeps the detector's masks, ``captioner`` None describes with scene geometry.
         tracker: ``gaussian`` (Gaussian-ID association), ``flow`` (optical flow, DEVA-like),
-            ``none`` (the no-tracking ablation: every mask its own track) or ``oracle`` (SynthRef ground truth).
+            ``none`` (the no-tracking ablation: every mask its own track) or a plugin's (SynthRef's ``oracle``:
+            ground-truth tracks); see :func:`trackref3d.tracking.trackers`.
         config: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
         tracker_options: keyword arguments of the tracker.
         batch_size: views per detector call (default: the detector's ``batch_size``, else 4).
@@ -159,7 +135,7 @@ def label_scene(
         ConfigError: an unknown tracker, a backend spec that does not load, masks missing.
     """
     report: Progress = progress or (lambda stage, done, total: None)
-    check_tracker(scene, tracker)
+    check_tracker(tracker, scene)
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
@@ -213,7 +189,7 @@ def label_detections(
     """
     report: Progress = progress or (lambda stage, done, total: None)
     start = time.perf_counter() if start is None else start
-    check_tracker(scene, tracker)
+    check_tracker(tracker, scene)
     dets = dict(detections)
     timings = dict(timings or {})
     describer = describer or GeometryDescriber()
