@@ -25,6 +25,7 @@ from trackref3d.pipeline import JobSummary, LabelJobConfig, SceneReport, resolve
 from trackref3d.pipeline.cache import StageCache, backend_fingerprint, cache_root, count_entries
 from trackref3d.pipeline.label_job import failed_view_limit
 from trackref3d.pipeline.stages import Chunk, DetectStage, SegmentStage, StageOutput
+from trackref3d.pipeline.summary import error_message, write_snapshot
 from trackref3d.synth.generate import SceneParams, make_scene
 
 BATCH = 4
@@ -568,6 +569,30 @@ def test_job_summary_ok_and_no_time():
     a, b = SceneReport("/a"), SceneReport("/b")
     a.quarantined["0001"] = "x"
     assert b.quarantined == {} and b.counts == {} and b.timings == {}  # no shared defaults
+
+
+def test_error_message_unwraps_and_shortens():
+    class Wrapped(Exception):  # what Ray raises for a task's failure: the worker's exception as ``cause``
+        def __init__(self, cause):
+            super().__init__("ray.exceptions.RayTaskError: traceback ...")
+            self.cause = cause
+
+    assert error_message(Wrapped(ConfigError("scene.json", "bad pose"))) == "scene.json: bad pose"
+    assert error_message(ValueError("Traceback\n  line 3\nValueError: the last line")) == "ValueError: the last line"
+    assert error_message(KeyError()) == "KeyError" and error_message(RuntimeError("  ")) == "RuntimeError"
+    assert error_message(RuntimeError("x" * 600)) == "x" * 500
+
+
+def test_write_snapshot_logs_a_failed_write(tmp_path):
+    logged = []
+    summary = JobSummary("j", "d", "/out", [SceneReport("/s/x")], 1, {}, state="running")
+    uri = str(tmp_path / "_jobs" / "j.json")
+    write_snapshot(uri, summary, logged.append)
+    assert storage.read_json(uri)["state"] == "running" and logged == []
+    (tmp_path / "file").write_text("not a folder")
+    blocked = str(tmp_path / "file" / "j.json")
+    write_snapshot(blocked, summary, logged.append)
+    assert len(logged) == 1 and logged[0].startswith(f"warning: could not write the progress snapshot to {blocked}: ")
 
 
 # --------------------------------------------------------------------------- quarantined views in the dataset

@@ -35,13 +35,12 @@ from typing import Any
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, JobSummary, SceneReport
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, JobSummary, Log, SceneReport, error_message, write_snapshot
 
 #: Calls queued per actor: one running, one waiting, so an actor never waits for the driver.
 CALLS_PER_ACTOR = 2
 #: Seconds between the progress snapshots written to the summary URI while a job runs.
 LIVE_SUMMARY_EVERY_S = 2.0
-Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]
 
 
@@ -258,15 +257,6 @@ class _Work:
     counted: bool = False  # holds one of the workers x pipeline_depth perception slots
 
 
-def _problem(exc: BaseException) -> str:
-    """The message of an exception from a Ray call, unwrapped from RayTaskError."""
-    cause = getattr(exc, "cause", None)
-    if isinstance(cause, BaseException):
-        exc = cause
-    text = str(exc).strip().splitlines()
-    return (text[-1] if text else type(exc).__name__)[:500]
-
-
 class _Pool:
     """A perception pool: ``size`` actors of one stage class, replaced when one dies for good."""
 
@@ -358,7 +348,7 @@ def run_label_job(
         now = time.perf_counter()
         if live["driver"] is not None and (stage == "scenes" or now - live["written"] >= LIVE_SUMMARY_EVERY_S):
             live["written"] = now
-            _write_snapshot(summary_uri, summarise([s.report for s in live["driver"].scenes], "running"), say)
+            write_snapshot(summary_uri, summarise([s.report for s in live["driver"].scenes], "running"), say)
 
     with connect(ray_address, num_cpus=local_cpus) as cluster:
         live["ray"] = {"address": cluster["address"], "started_here": cluster["started"]}
@@ -368,14 +358,6 @@ def run_label_job(
     summary = summarise(reports, "finished")
     storage.write_json(summary_uri, summary.to_dict())
     return summary
-
-
-def _write_snapshot(uri: str, summary, say: Log) -> None:
-    """Write a running job's summary; a failed write is logged, never fatal (the final one is not)."""
-    try:
-        storage.write_json(uri, summary.to_dict())
-    except Exception as exc:  # noqa: BLE001 - progress reporting must not fail the job
-        say(f"warning: could not write the progress snapshot to {uri}: {exc}")
 
 
 class _Driver:
@@ -413,7 +395,7 @@ class _Driver:
                     f"each) were not ready after {timeout:.0f} s: the cluster has {self.ray.available_resources()} available",
                 ) from None
             except Exception as exc:  # noqa: BLE001 - a backend that does not load
-                raise ConfigError(specs[stage], f"the {stage} backend does not load: {_problem(exc)}") from exc
+                raise ConfigError(specs[stage], f"the {stage} backend does not load: {error_message(exc)}") from exc
 
     # -- bookkeeping
 
@@ -521,8 +503,8 @@ class _Driver:
             return
         self._free_slot(work)
         vid = chunk.views[0].view_id
-        s.report.quarantined[vid] = f"{work.stage}: {_problem(exc)}"
-        self.say(f"quarantined view {vid} of {s.report.uri} after {work.attempt + 1} attempts: {_problem(exc)}")
+        s.report.quarantined[vid] = f"{work.stage}: {error_message(exc)}"
+        self.say(f"quarantined view {vid} of {s.report.uri} after {work.attempt + 1} attempts: {error_message(exc)}")
         self.views_done += 1
         self.report("views", self.views_done, self.views_total)
         self._chunk_done(s, chunk)
@@ -607,13 +589,13 @@ class _Driver:
                     except Exception as exc:  # noqa: BLE001 - the scene's own failure
                         with contextlib.suppress(Exception):  # its second return holds the same error:
                             self.ray.get(s.scene_ref, timeout=0)  # fetched, so Ray does not log it as unhandled
-                        self._end(s, FAILED, _problem(exc))
+                        self._end(s, FAILED, error_message(exc))
                 else:
                     s = what[1]
                     try:
                         done = self.ray.get(ref)
                     except Exception as exc:  # noqa: BLE001
-                        self._end(s, FAILED, _problem(exc))
+                        self._end(s, FAILED, error_message(exc))
                     else:
                         s.report.dataset_uri, s.report.counts = done["dataset_uri"], done["counts"]
                         s.report.timings["finish"] = done["seconds"]

@@ -2,14 +2,43 @@
 
 :class:`SceneReport` and :class:`JobSummary` are plain records; ``to_dict`` gives the JSON the
 job writes (``<out>/<dataset>/_jobs/<job id>.json`` by default) and the service reads.
+:func:`error_message` and :func:`write_snapshot` are what the label and the train job share to
+report failures and progress.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from trackref3d import storage
 
 #: A scene's possible outcomes.
 PUBLISHED, FAILED, SKIPPED = "published", "failed", "skipped"
+#: A train job's field while its task runs.
+RUNNING = "running"
+Log = Callable[[str], None]
+
+
+def error_message(exc: BaseException) -> str:
+    """The message of an exception from a Ray call, unwrapped from RayTaskError: its last line, at
+    most 500 characters (the exception's class name when it has no message)."""
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, BaseException):
+        exc = cause
+    text = str(exc).strip().splitlines()
+    return (text[-1] if text else type(exc).__name__)[:500]
+
+
+def write_snapshot(uri: str, summary: Any, log: Log) -> None:
+    """Write a running job's summary (anything with ``to_dict()``) to ``uri``; a failed write is
+    logged, never fatal (the job's final summary is written with :func:`storage.write_json`, whose
+    failure is)."""
+    try:
+        storage.write_json(uri, summary.to_dict())
+    except Exception as exc:  # noqa: BLE001 - progress reporting must not fail the job
+        log(f"warning: could not write the progress snapshot to {uri}: {exc}")
 
 
 @dataclass

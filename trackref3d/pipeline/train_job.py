@@ -16,17 +16,15 @@ import math
 import os
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, RUNNING, SKIPPED, Log, error_message, write_snapshot
 
 FIELDS_DIR = "_fields"
 FIELD_FILE = "field.pt"
-RUNNING = "running"
-Log = Callable[[str], None]
 
 
 @dataclass
@@ -120,7 +118,6 @@ def run_train_job(
     """
     from trackref3d.field import TrainConfig
     from trackref3d.pipeline.cluster import connect
-    from trackref3d.pipeline.label_job import _problem, _write_snapshot
 
     say: Log = log or (lambda line: None)
     uris = [storage.normalize(d) for d in ([datasets] if isinstance(datasets, str) else datasets)]
@@ -158,7 +155,7 @@ def run_train_job(
         if state == "finished":
             storage.write_json(summary.summary_uri, summary.to_dict())
         else:
-            _write_snapshot(summary.summary_uri, summary, say)
+            write_snapshot(summary.summary_uri, summary, say)
 
     snapshot("running")
     if todo:
@@ -181,7 +178,7 @@ def run_train_job(
                 try:
                     got = ray.get(ready[0])
                 except Exception as exc:  # noqa: BLE001 - the scene's own failure
-                    rep.status, rep.error = FAILED, _problem(exc)
+                    rep.status, rep.error = FAILED, error_message(exc)
                     say(f"FAILED {rep.scene_id}: {rep.error}")
                 else:
                     rep.status, rep.steps, rep.final_loss, rep.seconds = (
