@@ -3,7 +3,7 @@
 Each class loads its model in ``__init__`` (once per actor) and is called on a :class:`Chunk`:
 a fixed run of consecutive views of one scene (capture order, ``batch_size`` views; the chunking
 is a function of the scene and the batch size alone, so batch composition, and with it every
-float, is the same in every run). The classes are Ray-free: :mod:`trackref3d.pipeline.label_job`
+float, is the same in every run). The classes are Ray-free: :mod:`trackref3d.pipeline.driver`
 wraps them in actors, tests call them directly.
 
 The detector and segmenter stages read and write the per-view cache (:mod:`.cache`): a chunk

@@ -1,0 +1,382 @@
+"""The scheduling loop of a label job, on the job's driver: :class:`LabelDriver`.
+
+It admits at most ``max_active_scenes`` scenes at a time (a :func:`~.scene_tasks.prepare_scene`
+task each), cuts each scene's uncached views into chunks and streams them through the perception
+pools (``workers`` actors per stage, each holding at most :data:`CALLS_PER_ACTOR` calls), and
+submits :func:`~.scene_tasks.finish_scene` once a scene's last chunk is through. Every Ray call in
+flight is tracked by a typed record (:class:`PrepareCall`, :class:`StageCall`, :class:`FinishCall`).
+
+Failures: actors restart (``actor_restarts``) and Ray retries the call that was running; an actor
+whose restarts are used up is replaced. A chunk that raises is split into single views, and a view
+is tried ``retries`` more times before it is quarantined.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from trackref3d.errors import ConfigError
+from trackref3d.pipeline.label_job import LabelJobConfig, Progress, failed_view_limit
+from trackref3d.pipeline.scene_tasks import finish_scene, prepare_scene
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, SceneReport, error_message
+
+#: Calls queued per actor: one running, one waiting, so an actor never waits for the driver.
+CALLS_PER_ACTOR = 2
+
+
+# --------------------------------------------------------------------------- scenes and chunks
+
+
+@dataclass
+class _Scene:
+    report: SceneReport
+    scene_ref: Any = None
+    meta: dict | None = None
+    pending: set = field(default_factory=set)
+    results: dict = field(default_factory=dict)
+    started: float = 0.0
+    perception_started: float | None = None
+    holds_slot: bool = False  # counts towards max_active_scenes (read or in perception)
+
+
+@dataclass
+class _Work:
+    stage: str  # "detect" or "segment"
+    scene: _Scene
+    chunk: Any
+    attempt: int = 0
+    detections: list | None = None  # the detect stage's output, for "segment"
+    counted: bool = False  # holds one of the workers x pipeline_depth perception slots
+
+
+# --------------------------------------------------------------------------- the Ray calls in flight
+
+
+@dataclass(frozen=True)
+class PrepareCall:
+    """A scene's :func:`~.scene_tasks.prepare_scene` task (its ref: the meta; the scene is ``scene.scene_ref``)."""
+
+    scene: _Scene
+
+
+@dataclass(frozen=True)
+class StageCall:
+    """A perception call of ``work`` on the actor at ``actor_index`` of its stage's pool."""
+
+    work: _Work
+    actor_index: int
+
+
+@dataclass(frozen=True)
+class FinishCall:
+    """A scene's :func:`~.scene_tasks.finish_scene` task."""
+
+    scene: _Scene
+
+
+InFlight = PrepareCall | StageCall | FinishCall
+
+
+# --------------------------------------------------------------------------- the perception pools
+
+
+class _Pool:
+    """A perception pool: ``size`` actors of one stage class, replaced when one dies for good."""
+
+    def __init__(self, stage: str, factory: Callable[[], Any], size: int):
+        self.stage, self.factory = stage, factory
+        self.actors = [factory() for _ in range(size)]
+        self.busy = [0] * size
+
+    def free(self) -> int | None:
+        best = min(range(len(self.actors)), key=lambda i: self.busy[i])
+        return best if self.busy[best] < CALLS_PER_ACTOR else None
+
+    def replace(self, i: int) -> None:
+        self.actors[i] = self.factory()
+        self.busy[i] = 0
+
+
+def _pools(config: LabelJobConfig, cache_root: str | None) -> dict[str, _Pool]:
+    import ray
+
+    from trackref3d.pipeline.stages import CaptionStage, DetectStage, SegmentStage
+
+    classes = {"detect": (DetectStage, config.detector), "segment": (SegmentStage, config.segmenter),
+               "caption": (CaptionStage, config.captioner)}  # fmt: skip
+    pools = {}
+    for stage in config.pools:
+        cls, spec = classes[stage]
+        remote = ray.remote(cls).options(
+            num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker,
+            max_restarts=config.actor_restarts, max_task_retries=config.actor_restarts,
+        )  # fmt: skip
+        kwargs = {"device": config.device, "batch_size": config.batch_size, "cache_root": cache_root,
+                  "num_cpus": config.cpus_per_worker}  # fmt: skip
+
+        def factory(remote=remote, spec=spec, kwargs=kwargs):
+            return remote.remote(spec, **kwargs)
+
+        pools[stage] = _Pool(stage, factory, config.workers)
+    return pools
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+class LabelDriver:
+    """The scheduling loop of :func:`~trackref3d.pipeline.label_job.run_label_job` (one instance per
+    job, on the driver): :meth:`run` labels every scene and returns their reports; while it runs,
+    :meth:`reports` and :attr:`perception_span` say how far it got."""
+
+    def __init__(self, uris: list[str], config: LabelJobConfig, cache_root: str | None, report: Progress, say: Log):
+        import ray
+
+        self.ray = ray
+        self.config, self.cache_root, self.report, self.say = config, cache_root, report, say
+        self.scenes = [_Scene(SceneReport(uri)) for uri in uris]
+        self.waiting = collections.deque(self.scenes)  # not yet prepared
+        self.queues: dict[str, collections.deque] = {"detect": collections.deque(), "segment": collections.deque()}
+        self.inflight: dict[Any, InFlight] = {}  # by Ray ref
+        self.active = 0
+        self.views_total = self.views_done = self.scenes_done = 0
+        self.scene_ids: dict[str, str] = {}
+        self.perception_span: list[float | None] = [None, None]  # first perception call sent, last answered
+        self.in_perception = 0  # chunks holding a perception slot
+        opts = {"num_cpus": config.scene_cpus, "max_retries": config.retries}
+        self.prepare_task = ray.remote(prepare_scene).options(num_returns=2, **opts)
+        self.finish_task = ray.remote(finish_scene).options(**opts)
+        self.pools = _pools(config, cache_root)
+
+    def _await_ready(self, timeout: float) -> None:
+        """Wait until every actor has loaded its model; ConfigError naming the backend otherwise."""
+        specs = {"detect": self.config.detector, "segment": self.config.segmenter, "caption": self.config.captioner}
+        for stage, pool in self.pools.items():
+            try:
+                self.ray.get([a.ready.remote() for a in pool.actors], timeout=timeout)
+            except self.ray.exceptions.GetTimeoutError:
+                raise ConfigError(
+                    specs[stage],
+                    f"{len(pool.actors)} {stage} actors ({self.config.cpus_per_worker} CPUs, {self.config.gpus_per_worker} GPUs "
+                    f"each) were not ready after {timeout:.0f} s: the cluster has {self.ray.available_resources()} available",
+                ) from None
+            except Exception as exc:  # noqa: BLE001 - a backend that does not load
+                raise ConfigError(specs[stage], f"the {stage} backend does not load: {error_message(exc)}") from exc
+
+    # -- bookkeeping
+
+    def _end(self, s: _Scene, status: str, error: str | None = None) -> None:
+        s.report.status, s.report.error = status, error
+        s.report.timings["total"] = time.perf_counter() - s.started
+        self._release(s)
+        s.scene_ref = s.results = None  # let the object store drop the scene
+        self.scenes_done += 1
+        self.report("scenes", self.scenes_done, len(self.scenes))
+        if status == FAILED:
+            self.say(f"FAILED {s.report.uri}: {error}")
+        elif status == SKIPPED:
+            self.say(f"skipped {s.report.uri}: already published at {s.report.dataset_uri}")
+        else:
+            r = s.report
+            q = f", {len(r.quarantined)} quarantined" if r.quarantined else ""
+            self.say(f"published {r.dataset_uri}: {r.views} views ({r.computed} computed, {r.cached} cached{q}), "
+                     f"{r.counts.get('tracks', 0)} tracks in {r.timings['total']:.1f} s")  # fmt: skip
+
+    def _release(self, s: _Scene) -> None:
+        if s.holds_slot:
+            s.holds_slot = False
+            self.active -= 1
+
+    def _admit(self) -> None:
+        while self.waiting and self.active < self.config.max_active_scenes:
+            s = self.waiting.popleft()
+            s.started = time.perf_counter()
+            s.holds_slot = True
+            self.active += 1
+            meta_ref, scene_ref = self.prepare_task.remote(s.report.uri, self.config)
+            s.scene_ref = scene_ref
+            self.inflight[meta_ref] = PrepareCall(s)
+
+    def _prepared(self, s: _Scene, meta: dict) -> None:
+        from trackref3d.pipeline.stages import Chunk
+
+        r = s.report
+        r.scene_id, r.dataset_uri = meta["scene_id"], meta["dataset_uri"]
+        other = self.scene_ids.get(r.scene_id)
+        if other is not None:
+            return self._end(
+                s, FAILED, f"scene id {r.scene_id!r} is also the id of {other} in this job (one would overwrite the other)"
+            )
+        self.scene_ids[r.scene_id] = r.uri
+        if meta.get("published"):
+            return self._end(s, SKIPPED)
+        views = meta["views"]
+        s.meta = meta
+        r.views, r.cached = len(views), len(meta["cached"])
+        r.timings["prepare"] = meta["seconds"]
+        s.results = dict(meta["cached"])
+        self.views_total += len(views)
+        self.views_done += len(s.results)
+        self.report("views", self.views_done, self.views_total)
+        s.perception_started = time.perf_counter()
+        bs = self.config.batch_size
+        for i in range(0, len(views), bs):
+            chunk = Chunk(r.uri, meta["scene_hash"], i // bs, tuple(views[i : i + bs]))
+            if all(v in s.results for v in chunk.view_ids):
+                continue
+            s.pending.add(chunk.index)
+            self.queues["detect"].append(_Work("detect", s, chunk))
+        if not s.pending:
+            self._perceived(s)
+
+    def _perceived(self, s: _Scene) -> None:
+        """All chunks of ``s`` are done: publish unless too many views failed."""
+        r = s.report
+        r.timings["perception"] = time.perf_counter() - (s.perception_started or s.started)
+        limit = failed_view_limit(self.config.max_failed_views, r.views)
+        if len(r.quarantined) > limit:
+            first = next(iter(r.quarantined.items()))
+            return self._end(s, FAILED, f"{len(r.quarantined)} of {r.views} views failed (limit {limit}); "
+                                        f"first: view {first[0]}: {first[1]}")  # fmt: skip
+        captioners = self.pools["caption"].actors if "caption" in self.pools else []
+        timings = {"prepare": r.timings.get("prepare", 0.0), "perception": r.timings["perception"]}
+        ref = self.finish_task.remote(s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings)
+        self._release(s)  # finishing does not hold a perception slot: the next scene may start
+        self.inflight[ref] = FinishCall(s)
+
+    def _chunk_done(self, s: _Scene, chunk) -> None:
+        s.pending.discard(chunk.index)
+        if not s.pending and s.report.status == "pending":
+            self._perceived(s)
+
+    def _free_slot(self, work: _Work) -> None:
+        if work.counted:
+            work.counted = False
+            self.in_perception -= 1
+
+    def _failed(self, work: _Work, exc: BaseException) -> None:
+        s, chunk = work.scene, work.chunk
+        if len(chunk.views) > 1:  # find the bad view(s): retry the chunk's views one by one
+            self._free_slot(work)
+            s.pending.discard(chunk.index)
+            for k, v in enumerate(chunk.views):
+                single = replace(chunk, index=(chunk.index, k), views=(v,))
+                s.pending.add(single.index)
+                self.queues["detect"].appendleft(_Work("detect", s, single))
+            return
+        if work.attempt < self.config.retries:
+            self.queues[work.stage].appendleft(replace(work, attempt=work.attempt + 1))
+            return
+        self._free_slot(work)
+        vid = chunk.views[0].view_id
+        s.report.quarantined[vid] = f"{work.stage}: {error_message(exc)}"
+        self.say(f"quarantined view {vid} of {s.report.uri} after {work.attempt + 1} attempts: {error_message(exc)}")
+        self.views_done += 1
+        self.report("views", self.views_done, self.views_total)
+        self._chunk_done(s, chunk)
+
+    # -- dispatch
+
+    def _dispatch(self) -> None:
+        limit = self.config.workers * self.config.pipeline_depth
+        for stage, queue in self.queues.items():
+            pool = self.pools.get(stage)
+            while queue and pool is not None:
+                if not queue[0].counted and self.in_perception >= limit:
+                    break  # enough chunks in flight: the next one waits for a worker
+                i = pool.free()
+                if i is None:
+                    break
+                work = queue.popleft()
+                fp = work.scene.meta["fingerprints"].get(stage)
+                fp = fp if self.cache_root else None
+                actor = pool.actors[i]
+                if stage == "detect":
+                    ref = actor.run.remote(work.chunk, fp)
+                else:
+                    ref = actor.run.remote(work.chunk, work.detections, fp)
+                pool.busy[i] += 1
+                if stage == "detect" and not work.counted:
+                    work.counted = True  # in perception until its last stage answers (or it is given up)
+                    self.in_perception += 1
+                self.inflight[ref] = StageCall(work, i)
+                if self.perception_span[0] is None:
+                    self.perception_span[0] = time.perf_counter()
+
+    def _stage_done(self, work: _Work, actor_index: int, ref) -> None:
+        pool = self.pools[work.stage]
+        pool.busy[actor_index] = max(0, pool.busy[actor_index] - 1)
+        try:
+            out = self.ray.get(ref)
+        except self.ray.exceptions.ActorDiedError as exc:  # restarts used up: a fresh actor takes its place
+            pool.replace(actor_index)
+            return self._failed(work, exc)
+        except (self.ray.exceptions.RayError, Exception) as exc:  # noqa: BLE001 - the view's own failure
+            return self._failed(work, exc)
+        s = work.scene
+        self.perception_span[1] = time.perf_counter()
+        if work.stage == "detect" and "segment" in self.pools:
+            self.queues["segment"].append(replace(work, stage="segment", attempt=0, detections=out.detections))
+            return
+        self._free_slot(work)
+        for d in out.detections:
+            s.results[d.view_id] = d
+        s.report.computed += out.computed
+        s.report.cached += out.cached
+        self.views_done += len(out.detections)
+        self.report("views", self.views_done, self.views_total)
+        self._chunk_done(s, work.chunk)
+
+    def _prepare_done(self, s: _Scene, ref) -> None:
+        try:
+            self._prepared(s, self.ray.get(ref))
+        except Exception as exc:  # noqa: BLE001 - the scene's own failure
+            with contextlib.suppress(Exception):  # its second return holds the same error:
+                self.ray.get(s.scene_ref, timeout=0)  # fetched, so Ray does not log it as unhandled
+            self._end(s, FAILED, error_message(exc))
+
+    def _finish_done(self, s: _Scene, ref) -> None:
+        try:
+            done = self.ray.get(ref)
+        except Exception as exc:  # noqa: BLE001 - the scene's own failure
+            self._end(s, FAILED, error_message(exc))
+        else:
+            s.report.dataset_uri, s.report.counts = done["dataset_uri"], done["counts"]
+            s.report.timings["finish"] = done["seconds"]
+            self._end(s, PUBLISHED)
+
+    def run(self) -> list[SceneReport]:
+        self.report("scenes", 0, len(self.scenes))
+        cpus = float(self.ray.cluster_resources().get("CPU", 0.0))
+        pools = self.config.cluster_cpus() - 2 * self.config.scene_cpus
+        if cpus < pools + self.config.scene_cpus:
+            # Not an error: an autoscaling cluster adds nodes on demand. A fixed one would wait forever.
+            self.say(f"warning: the cluster has {cpus:g} CPUs now; the perception actors take {pools:g} and each scene "
+                     f"task {self.config.scene_cpus:g}: scene tasks wait until nodes are added (lower --cpus-per-worker "
+                     f"or --workers on a fixed cluster)")  # fmt: skip
+        self._admit()
+        self._await_ready(self.config.ready_timeout)
+        while True:
+            self._admit()
+            self._dispatch()
+            if not self.inflight:
+                break
+            ready, _ = self.ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+            for ref in ready:
+                match self.inflight.pop(ref):
+                    case StageCall(work=work, actor_index=actor_index):
+                        self._stage_done(work, actor_index, ref)
+                    case PrepareCall(scene=s):
+                        self._prepare_done(s, ref)
+                    case FinishCall(scene=s):
+                        self._finish_done(s, ref)
+        return self.reports()
+
+    def reports(self) -> list[SceneReport]:
+        """Every scene's report, in the order given (``pending`` for those not finished yet)."""
+        return [s.report for s in self.scenes]
