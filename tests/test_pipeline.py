@@ -25,7 +25,8 @@ from trackref3d.pipeline import JobSummary, LabelJobConfig, SceneReport, resolve
 from trackref3d.pipeline.cache import StageCache, backend_fingerprint, cache_root, count_entries
 from trackref3d.pipeline.label_job import failed_view_limit
 from trackref3d.pipeline.stages import Chunk, DetectStage, SegmentStage, StageOutput
-from trackref3d.pipeline.summary import error_message, write_snapshot
+from trackref3d.pipeline.summary import PUBLISHED, error_message, write_snapshot
+from trackref3d.pipeline.train_job import FieldReport, trained_line
 from trackref3d.synth.generate import SceneParams, make_scene
 
 BATCH = 4
@@ -593,6 +594,15 @@ def test_write_snapshot_logs_a_failed_write(tmp_path):
     blocked = str(tmp_path / "file" / "j.json")
     write_snapshot(blocked, summary, logged.append)
     assert len(logged) == 1 and logged[0].startswith(f"warning: could not write the progress snapshot to {blocked}: ")
+
+
+def test_trained_line_with_and_without_a_final_loss():
+    """A trainer with an empty history (0 steps) has no final loss: the job's log line says so
+    instead of failing the job driver."""
+    rep = FieldReport("/d/s0", "s0", "/d/_fields/s0/field.pt", PUBLISHED, steps=120, final_loss=0.123456, seconds=3.04)
+    assert trained_line(rep) == "trained s0: 120 steps, final loss 0.1235 in 3.0 s; wrote /d/_fields/s0/field.pt"
+    none = dataclasses.replace(rep, steps=0, final_loss=None)
+    assert trained_line(none) == "trained s0: 0 steps, final loss n/a in 3.0 s; wrote /d/_fields/s0/field.pt"
 
 
 # --------------------------------------------------------------------------- quarantined views in the dataset

@@ -66,6 +66,13 @@ class TrainJobSummary:
                 "totals": {"fields": len(self.fields), **counts}, "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
 
 
+def trained_line(rep: FieldReport) -> str:
+    """The log line of a field trained and written; ``final loss n/a`` when ``final_loss`` is None:
+    the trainer's history is empty (it took no step, as for training views that hold no texts)."""
+    loss = "n/a" if rep.final_loss is None else f"{rep.final_loss:.4f}"
+    return f"trained {rep.scene_id}: {rep.steps} steps, final loss {loss} in {rep.seconds:.1f} s; wrote {rep.field_uri}"
+
+
 def train_one(dataset_uri: str, field_uri: str, config, device: str | None, threads: int, resume: bool) -> dict:
     """Train one field (a Ray task), continuing an interrupted checkpoint when ``resume``; returns
     steps, final loss and seconds."""
@@ -187,8 +194,7 @@ def run_train_job(
                         got["final_loss"],
                         got["seconds"],
                     )
-                    say(f"trained {rep.scene_id}: {rep.steps} steps, final loss {rep.final_loss:.4f} in {rep.seconds:.1f} s; "
-                        f"wrote {rep.field_uri}")  # fmt: skip
+                    say(trained_line(rep))
                 snapshot("running")
     snapshot("finished")
     return summary
