@@ -12,7 +12,7 @@ import textwrap
 import pytest
 
 from trackref3d.errors import ConfigError
-from trackref3d.perception import known, load_detector, load_segmenter, parse_spec, register, select_device
+from trackref3d.perception import Spec, known, load_detector, load_segmenter, parse_spec, register, select_device
 
 from perception_models import build_florence2, build_idefics3, build_sam2
 from sample_data import sample
@@ -22,8 +22,8 @@ def test_parse_spec():
     s = parse_spec("florence2:/models/Florence-2-large?task=<OD>&num_beams=3&prompt=a%20red%20cup&fast=true&th=0.5")
     assert s.name == "florence2" and s.path == "/models/Florence-2-large"
     assert s.options == {"task": "<OD>", "num_beams": 3, "prompt": "a red cup", "fast": True, "th": 0.5}
-    assert parse_spec("minilm") == parse_spec("minilm")
-    assert parse_spec("minilm").path is None and parse_spec("MiniLM").name == "minilm"
+    assert parse_spec("minilm") == Spec(text="minilm", name="minilm", path=None, options={})  # a bare name
+    assert parse_spec(" MiniLM ") == Spec(text="MiniLM", name="minilm", path=None, options={})
     assert parse_spec("precomputed:s3://bucket/a/b.json").path == "s3://bucket/a/b.json"
     for bad, why in [("", "empty"), ("sam2:/x?flag", "KEY=VALUE"), ("a b:/x", "bad backend name"), ("x:/p?a=1&a=2", "twice")]:
         with pytest.raises(ConfigError, match=why):
@@ -62,15 +62,34 @@ def test_register_a_backend():
 def test_select_device():
     import torch
 
-    dev, dt = select_device()
-    assert dev.type == ("cuda" if torch.cuda.is_available() else "cpu")
-    assert dt == (torch.float32 if dev.type == "cpu" else dt)
+    if torch.cuda.is_available():
+        half = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        assert select_device() == (torch.device("cuda"), half)
+    else:
+        assert select_device() == (torch.device("cpu"), torch.float32)
+    assert select_device("cpu") == (torch.device("cpu"), torch.float32)
     assert select_device("cpu", "bf16") == (torch.device("cpu"), torch.bfloat16)
     with pytest.raises(ConfigError, match="unknown dtype"):
         select_device("cpu", "int3")
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="CUDA is not available"):
             select_device("cuda")
+
+
+@pytest.mark.parametrize("bf16", [True, False])
+def test_select_device_on_a_gpu(monkeypatch, bf16):
+    """Where CUDA is available (faked here, so a CPU-only machine checks it too): CUDA by default, in
+    bfloat16 where the GPU supports it, else float16; a device or dtype given overrides either."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: bf16)
+    half = torch.bfloat16 if bf16 else torch.float16
+    assert select_device() == (torch.device("cuda"), half)
+    assert select_device("auto") == (torch.device("cuda"), half)
+    assert select_device("cuda:1") == (torch.device("cuda", 1), half)
+    assert select_device("cuda", "fp32") == (torch.device("cuda"), torch.float32)
+    assert select_device("cpu") == (torch.device("cpu"), torch.float32)
 
 
 def test_no_torchvision_and_no_download(tmp_path_factory, tmp_path):
