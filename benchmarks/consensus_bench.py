@@ -12,7 +12,7 @@ no voting), clustering only, voting only, and clustering + voting (full).
 :func:`trackref3d.synth.stats.assign_objects`; the detections of one object form one track (if a view
 had two, the one covering more of the object's pixels; the other becomes a track of its own), each
 false positive its own track; object tracks carry the object's ground-truth bounding-box centre and
-size as centroid and extent. ``gaussian``: ``trackref3d.tracking.track_scene`` (once the trackers land).
+size as centroid and extent. ``gaussian``: :func:`trackref3d.tracking.track_scene` (the Gaussian-ID tracker).
 
 **Supervision label accuracy.** Over the *object masks* (detections whose ground-truth object is not
 0; false positives have no correct label): the share whose final label (``MaskLabel.canonical_label``)
@@ -24,7 +24,7 @@ and "coffee mug" is right for a mug, and a mask labelled "mugs" is wrong without
 A fifth column, ``untracked``, is the full consensus on ``TrackSet.singletons`` (the no-tracking
 ablation: every mask its own track, so voting changes nothing and it equals clustering only).
 
-Targets (issue 6, means over >= 5 seeds): full >= 0.95 and raw <= clustering only < voting only < full;
+Targets (means over >= 5 seeds): full >= 0.95 and raw <= clustering only < voting only < full;
 exit code 1 if they fail. Also printed: keyframe statistics per strategy (full consensus), alias
 statistics (aliases per object track; share of aliases that are synonyms of the object's category per
 ``trackref3d.synth.noise.VOCABULARY``: the category or one of its variants), colour naming accuracy
@@ -91,10 +91,8 @@ def oracle_tracks(sr, dets: dict) -> tuple[TrackSet, dict[tuple[str, int], int]]
 
 
 def real_tracks(sr, dets: dict, tracker: str) -> TrackSet:
-    try:
-        from trackref3d.tracking import track_scene  # type: ignore[attr-defined]
-    except ImportError as exc:
-        raise SystemExit(f"--tracker {tracker}: trackref3d.tracking.track_scene is not available yet ({exc})") from exc
+    from trackref3d.tracking import track_scene
+
     return track_scene(sr.scene, dets, tracker=tracker)
 
 

@@ -1,4 +1,4 @@
-"""Referring-field quality on SynthRef and the paper's ablations (issue 7, "Done when").
+"""Referring-field quality on SynthRef and the paper's ablations, against the targets below.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
         [--variants hts,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
@@ -24,7 +24,7 @@ Query groups: ``paraphrase`` (held-out phrasings no training text uses: the refe
 the union of the category's instances). Each (seed, variant) runs in its own process (``--jobs`` at a
 time, one thread each), so timings are per-core; train + eval time is printed per run.
 
-Exits 1 when a target of the issue fails: paraphrase mIoU >= 0.60 and category mIoU >= 0.75 for
+Exits 1 when a target fails: paraphrase mIoU >= 0.60 and category mIoU >= 0.75 for
 ``hts``; ``hts`` beats ``descriptions-only`` on category queries by >= 0.15; ``hts`` beats ``hts-raw``
 (mean over the three groups); train + eval under 300 s per scene.
 """
@@ -53,7 +53,7 @@ VARIANTS = {
 }
 DEFAULT_VARIANTS = ("hts", "hts-no-aliases", "descriptions-only", "hts-raw")
 GROUPS = ("paraphrase", "description", "category")
-#: The issue's targets are stated on scenes of this shape.
+#: The targets are stated on scenes of this shape.
 SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
 TARGETS = {"paraphrase": 0.60, "category": 0.75, "hts_vs_descriptions_only": 0.15, "seconds": 300.0}
 

@@ -5,7 +5,7 @@
 Prints wall and CPU seconds of each phase of ``train_field`` with the default ``TrainConfig``
 (loading the scene and the text encoder, the training views' contribution lists, every epoch),
 steps and (view, text) pairs per epoch, then the cost of queries: contribution lists of the
-scene's test views and all of their objects' texts through a ``FieldPredictor``. The issue's
+scene's test views and all of their objects' texts through a ``FieldPredictor``. The target
 budget for a 6-object, 48-view 160x120 SynthRef scene is 5 minutes for training plus evaluation
 on the 2-core CPU (training aimed at 3 minutes or less).
 """

@@ -1,4 +1,4 @@
-"""Tracking + consensus time against the number of views (issue 6: 1000 views x 20 masks in under
+"""Tracking + consensus time against the number of views (target: 1000 views x 20 masks in under
 60 s on one core, growing about linearly).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/label_scaling_bench.py [--views 250,500,1000] [--masks 20]

@@ -25,7 +25,7 @@ Measured in one run, side by side (these machines are noisy; each configuration 
   ``perception_views_per_second``); starting Ray and loading the models (once per actor) are not in
   it, nor is tracking + consensus (the finish tasks of early scenes do overlap it).
 
-Printed: each configuration's views/s, and the ratios the issue asks for: Ray 2 workers / Ray
+Printed: each configuration's views/s, and two ratios: Ray 2 workers / Ray
 1 worker (scaling) and Ray 1 worker / plain loop (overhead; above 1 means Ray is faster, which
 happens because the detector and segmenter pools work on different chunks at once).
 """

@@ -6,7 +6,7 @@
 Generates one scene per seed (into a temporary folder, or ``--workdir``, where published scenes
 are reused on the next run), runs ``simulated`` with each preset (detector seed = scene seed) and
 prints, per preset, a table of :func:`trackref3d.synth.stats.noise_statistics` per seed and their
-mean. Then states whether the ``paper-like`` means meet the calibration targets of issue 4
+mean. Then states whether the ``paper-like`` means meet the calibration targets
 (:data:`~trackref3d.synth.stats.PAPER_LIKE_TARGETS`); exit code 1 if they do not.
 """
 
@@ -81,7 +81,7 @@ def main() -> int:
             means[preset] = mean
             print(_row("mean", mean))
         if generation:
-            # Issue 4: a 6-object, 48-view, 160x120 scene in under 60 s on the 2-core machine.
+            # Target: a 6-object, 48-view, 160x120 scene in under 60 s on the 2-core machine.
             print(f"\nsynth make: {min(generation):.1f}-{max(generation):.1f} s per scene "
                   f"(mean {np.mean(generation):.1f} s; the bound for 6 objects, 48 views, 160x120 is 60 s)")  # fmt: skip
         if "paper-like" not in means:

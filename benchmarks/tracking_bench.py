@@ -10,12 +10,12 @@
    per seed and on average IDF1, ID switches, purity and fragmentation
    (:mod:`trackref3d.tracking.metrics`), with the oracle's IDF1 (ground-truth tracks, false
    positives as singletons: the ceiling the detections allow). States whether the Gaussian
-   tracker's mean IDF1 is at least 0.9 and above the flow tracker's (issue 6); exit code 1 if not.
+   tracker's mean IDF1 is at least 0.9 and above the flow tracker's (the targets); exit code 1 if not.
 2. **Scale.** :func:`~trackref3d.tracking.synthetic.synthetic_supports` with 20 objects and 20
    masks per view for each ``--scale`` view count; times ``GaussianIdTracker.track`` alone on one
    core (the supports are inputs) and prints the time ratios between consecutive sizes (about 2
-   for doubling when the time grows linearly). The issue's bound, tracking plus consensus for
-   1000 views x 20 masks, is 60 s; this aims at under 20 s for tracking.
+   for doubling when the time grows linearly). Target: tracking plus consensus for 1000 views
+   x 20 masks in under 60 s; this aims at under 20 s for tracking.
 """
 
 from __future__ import annotations

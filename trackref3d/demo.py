@@ -33,7 +33,6 @@ from trackref3d.errors import ConfigError, TrackRef3DError
 
 #: ``progress(stage, done, total)``; stages: scene, label, contributions, train, queries, eval.
 Progress = Callable[[str, int, int], None]
-STAGES = ("scene", "label", "train", "queries", "eval", "report")
 
 
 @dataclass(frozen=True)
