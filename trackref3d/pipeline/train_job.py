@@ -16,16 +16,13 @@ import math
 import os
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from trackref3d import storage
 from trackref3d.dataset.store import FIELD_FILE, FIELDS_DIR
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED
-
-RUNNING = "running"
-Log = Callable[[str], None]
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, RUNNING, SKIPPED, Log, error_message, write_snapshot
 
 
 @dataclass
@@ -65,6 +62,13 @@ class TrainJobSummary:
         counts = {s: sum(f.status == s for f in self.fields) for s in (PUBLISHED, SKIPPED, FAILED)}
         return {"job_id": self.job_id, "state": self.state, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
                 "totals": {"fields": len(self.fields), **counts}, "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
+
+
+def trained_line(rep: FieldReport) -> str:
+    """The log line of a field trained and written; ``final loss n/a`` when ``final_loss`` is None:
+    the trainer's history is empty (it took no step, as for training views that hold no texts)."""
+    loss = "n/a" if rep.final_loss is None else f"{rep.final_loss:.4f}"
+    return f"trained {rep.scene_id}: {rep.steps} steps, final loss {loss} in {rep.seconds:.1f} s; wrote {rep.field_uri}"
 
 
 def train_one(dataset_uri: str, field_uri: str, config, device: str | None, threads: int, resume: bool) -> dict:
@@ -119,7 +123,6 @@ def run_train_job(
     """
     from trackref3d.field import TrainConfig
     from trackref3d.pipeline.cluster import connect
-    from trackref3d.pipeline.label_job import _problem, _write_snapshot
 
     say: Log = log or (lambda line: None)
     uris = [storage.normalize(d) for d in ([datasets] if isinstance(datasets, str) else datasets)]
@@ -157,7 +160,7 @@ def run_train_job(
         if state == "finished":
             storage.write_json(summary.summary_uri, summary.to_dict())
         else:
-            _write_snapshot(summary.summary_uri, summary, say)
+            write_snapshot(summary.summary_uri, summary, say)
 
     snapshot("running")
     if todo:
@@ -180,7 +183,7 @@ def run_train_job(
                 try:
                     got = ray.get(ready[0])
                 except Exception as exc:  # noqa: BLE001 - the scene's own failure
-                    rep.status, rep.error = FAILED, _problem(exc)
+                    rep.status, rep.error = FAILED, error_message(exc)
                     say(f"FAILED {rep.scene_id}: {rep.error}")
                 else:
                     rep.status, rep.steps, rep.final_loss, rep.seconds = (
@@ -189,8 +192,7 @@ def run_train_job(
                         got["final_loss"],
                         got["seconds"],
                     )
-                    say(f"trained {rep.scene_id}: {rep.steps} steps, final loss {rep.final_loss:.4f} in {rep.seconds:.1f} s; "
-                        f"wrote {rep.field_uri}")  # fmt: skip
+                    say(trained_line(rep))
                 snapshot("running")
     snapshot("finished")
     return summary
