@@ -14,7 +14,7 @@ runs where:
   scene stream through the same pools; each actor holds at most two calls so none idles
   (the scheduling: :class:`~trackref3d.pipeline.driver.LabelDriver`).
 - ``finish_scene`` (a task per scene, submitted as soon as the scene's last chunk is done):
-  :func:`~trackref3d.labeling.label_detections` (tracking, consensus; keyframe captioning goes back
+  :func:`~trackref3d.pipeline.local.label_detections` (tracking, consensus; keyframe captioning goes back
   to the captioner pool) and the atomic publish of the dataset.
 
 Failures: actors restart (``actor_restarts``) and Ray retries the call that was running; a chunk that

@@ -24,18 +24,17 @@ if TYPE_CHECKING:
 def prepare_scene(uri: str, config: LabelJobConfig) -> tuple[dict, Any]:
     """Read and check a scene; returns ``(meta, scene)``. Runs where the scene is readable (a worker)."""
     from trackref3d.dataset.store import scene_uri as dataset_scene_uri
-    from trackref3d.labeling import check_tracker
     from trackref3d.perception.registry import spec_for_scene
     from trackref3d.pipeline.cache import StageCache, backend_fingerprint, cache_root
+    from trackref3d.pipeline.local import NothingToLabelError
     from trackref3d.scene import load_scene
+    from trackref3d.tracking import check_tracker
 
     t0 = time.perf_counter()
     scene = load_scene(uri)
-    check_tracker(scene, config.tracker)
+    check_tracker(config.tracker, scene)
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
-        from trackref3d.labeling import NothingToLabelError
-
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
     dest = dataset_scene_uri(config.out, config.dataset, scene.scene_id)
     meta = {"scene_id": scene.scene_id, "dataset_uri": dest, "views": views, "cached": {}, "fingerprints": {}}
@@ -92,7 +91,7 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     """Tracking, consensus and descriptions on a scene's detections, then the atomic publish.
     Returns the dataset's URI and counts."""
     from trackref3d.dataset import write_dataset
-    from trackref3d.labeling import label_detections
+    from trackref3d.pipeline.local import label_detections
     from trackref3d.perception.registry import spec_for_scene
 
     t0 = time.perf_counter()
