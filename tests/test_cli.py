@@ -86,7 +86,7 @@ def test_version_and_help():
 
 
 def test_comma_list_joins_option_values():
-    from trackref3d.cli_common import comma_list
+    from trackref3d.cli._ui import comma_list
 
     assert comma_list("0001, 0002", None, " ,0005,") == ["0001", "0002", "0005"]
     assert comma_list() == [] and comma_list("") == []

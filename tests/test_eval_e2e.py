@@ -8,7 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from trackref3d import cli_eval, storage
+from trackref3d import storage
+from trackref3d.cli import eval as cli_eval
 from trackref3d.cli import main
 from trackref3d.errors import StorageError
 from trackref3d.eval import (

@@ -12,13 +12,12 @@ import signal
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from trackref3d.cli._ui import err, out
 from trackref3d.errors import ConfigError
 
-err = Console(stderr=True, soft_wrap=True)
 #: A label job's pools take a CPU per actor and each scene task one more: on a 2-core machine a
 #: local Ray with 2 logical CPUs would leave a job's scene tasks waiting forever.
 LOCAL_RAY_MIN_CPUS = 8
@@ -161,7 +160,7 @@ def token_list(database: DatabaseOption = None) -> None:
     for t in store.list_tokens():
         grants = ", ".join(g.prefix + ("" if g.write else " (ro)") for g in t.grants)
         table.add_row(t.id, escape(t.name), escape(grants), t.created_at, t.revoked_at or "")
-    Console().print(table)
+    out.print(table)
 
 
 @token_app.command("revoke")

@@ -1,4 +1,4 @@
-"""``trackref3d dataset ...``: inspect consensus datasets (registered by :mod:`trackref3d.cli`)."""
+"""``trackref3d dataset show``: inspect consensus datasets."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ import json
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from trackref3d.cli._ui import out
+
 dataset_app = typer.Typer(help="Consensus datasets written by `trackref3d label`.", no_args_is_help=True)
-out = Console(soft_wrap=True)
 
 
 def _clip(text: str, n: int) -> str:
@@ -118,3 +118,7 @@ def _print(s: dict, n_desc: int) -> None:
             escape(desc + (f" (+{more})" if more > 0 else "")),
         )  # fmt: skip
     out.print(t)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(dataset_app, name="dataset")

@@ -1,9 +1,9 @@
 """``trackref3d eval``: score a referring field (or the rendering ceiling) on a scene's views.
 
-The typer command is a thin shell over :func:`~trackref3d.eval.plan.plan_eval` and
+The command is a thin shell over :func:`~trackref3d.eval.plan.plan_eval` and
 :func:`~trackref3d.eval.plan.run_eval`, which take any :class:`~trackref3d.eval.MaskPredictor`;
 the field behind ``--field`` is loaded by :func:`load_field_predictor` (``trackref3d.field`` is
-imported only there). Like the other commands, it imports the library (and torch) only when run.
+imported only there).
 """
 
 from __future__ import annotations
@@ -12,25 +12,16 @@ import json
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from trackref3d.cli_common import comma_list
-from trackref3d.errors import ConfigError
-
-out = Console(soft_wrap=True)
-err = Console(stderr=True, soft_wrap=True)
+from trackref3d.cli._ui import comma_list, err, out, progress
 
 
 def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None):
     """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``)."""
-    try:
-        from trackref3d.field import load_predictor
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("trackref3d.field", "trackref3d"):
-            raise
-        raise ConfigError("--field", "this installation has no referring field (trackref3d.field); use --oracle") from exc
+    from trackref3d.field import load_predictor
+
     return load_predictor(field_uri, scene_uri=scene_uri, device=device)
 
 
@@ -72,7 +63,7 @@ def print_tables(ev, title: str) -> None:
         out.print(c)
 
 
-def eval_command(
+def evaluate(
     scene: Annotated[Optional[str], typer.Option("--scene", help="The scene (default: the field's own scene).")] = None,
     field: Annotated[Optional[str], typer.Option("--field", help="A trained referring field (local path or s3:// URI).")] = None,
     oracle: Annotated[
@@ -96,10 +87,11 @@ def eval_command(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
-    from trackref3d.cli import _progress
     from trackref3d.eval import GaussianLabelPredictor, summary
     from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
     from trackref3d.synth import is_synthref, load_synthref
+
+    from trackref3d.errors import ConfigError
 
     if oracle == (field is not None):
         raise ConfigError("--field / --oracle", "give exactly one: --field URI (a trained field) or --oracle (the ceiling)")
@@ -121,7 +113,7 @@ def eval_command(
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
         plan = plan_eval(opts, predictor.scene, synth)
         title = f"mIoU: {field}"
-    with _progress("evaluating views") as advance:
+    with progress("evaluating views") as advance:
         ev, written = run_eval(predictor, plan, opts, synth=synth, progress=advance)
     if as_json:
         print(json.dumps({"protocol": ev.protocol, **ev.meta, "views": ev.views, "summary": summary(ev)}, indent=2))
@@ -130,3 +122,7 @@ def eval_command(
     secs = ev.meta["seconds"]
     note = f"; wrote {escape(written)}" if written else ""
     err.print(f"evaluated {len(ev.pairs)} (view, query) pairs in {secs['total']:.1f} s{note}", highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(evaluate)

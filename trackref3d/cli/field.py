@@ -1,52 +1,19 @@
-"""``trackref3d train``, ``query`` and ``select``: the referring field (registered by :mod:`trackref3d.cli`)."""
+"""``trackref3d train``, ``train-bulk``, ``query`` and ``select``: the referring field.
+
+``train-bulk`` trains one field per published scene of a dataset as Ray tasks (``jobs/train_fields.py``).
+"""
 
 from __future__ import annotations
 
-import contextlib
 import posixpath
 import time
-from collections.abc import Iterator
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from trackref3d.cli_common import comma_list
+from trackref3d.cli._ui import RayAddressOption, comma_list, err, say, training_progress
 from trackref3d.errors import ConfigError, FormatError, StorageError
-
-err = Console(stderr=True, soft_wrap=True)
-
-
-@contextlib.contextmanager
-def _training_progress() -> Iterator:
-    """``progress(stage, done, total, record)``: a bar with the loss terms on a terminal, one line per
-    epoch otherwise."""
-    if not err.is_terminal:
-        state = {"last": 0.0}
-
-        def report(stage, done, total, rec):
-            if stage == "train" and (done == total or time.perf_counter() - state["last"] > 30):
-                state["last"] = time.perf_counter()
-                err.print(f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
-                          highlight=False)  # fmt: skip
-
-        yield report
-        return
-    columns = (TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
-    with Progress(*columns, console=err, transient=True) as bar:
-        tasks: dict[str, int] = {}
-
-        def report(stage, done, total, rec):
-            if stage not in tasks:
-                label = "contribution lists" if stage == "contributions" else "training"
-                tasks[stage] = bar.add_task(label, total=total, losses="")
-            losses = f"loss {rec['loss']:.4f} bce {rec['seg']:.4f} con {rec['con']:.4f}" if rec else ""
-            bar.update(tasks[stage], completed=done, total=total, losses=losses)
-
-        yield report
 
 
 def train(
@@ -94,7 +61,7 @@ def train(
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, aliases=not no_aliases)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
-    with _training_progress() as report:
+    with training_progress() as report:
         trainer = train_field(dataset, out_uri, config, scene_uri=scene, views=chosen, device=device, cache_uri=cache,
                               resume=resume and storage.exists(out_uri), progress=report)  # fmt: skip
     last = trainer.history[-1] if trainer.history else {}
@@ -208,8 +175,47 @@ def select(
     err.print(f"{text!r} selects {n:,} of {len(chosen):,} Gaussians; wrote {escape(out_uri)}", highlight=False)
 
 
+def train_bulk(
+    datasets: Annotated[
+        list[str], typer.Option("--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")
+    ],
+    out_uri: Annotated[
+        Optional[str], typer.Option("--out", help="Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).")
+    ] = None,
+    scenes: Annotated[Optional[str], typer.Option("--scenes", help="Comma-separated scene ids (default: all published).")] = None,
+    objective: Annotated[str, typer.Option("--objective", help="hts or descriptions-only.")] = "hts",
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Passes over the (view, text) pairs.")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seeds initialisation, data order and pixel sampling.")] = 0,
+    ray_address: RayAddressOption = None,
+    cpus_per_task: Annotated[float, typer.Option("--cpus-per-task", min=0, help="CPUs each training task requests.")] = 1.0,
+    gpus_per_task: Annotated[float, typer.Option("--gpus-per-task", min=0, help="GPUs each training task requests.")] = 0.0,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda (default: CUDA if the task has one).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Retrain scenes that already have a field.")] = False,
+    summary_uri: Annotated[Optional[str], typer.Option("--summary", help="Where to write the job summary JSON.")] = None,
+) -> None:
+    """Train one referring field per published scene of a dataset, as parallel Ray tasks."""
+    from trackref3d.field import TrainConfig
+    from trackref3d.pipeline.train_job import run_train_job
+
+    options = {"objective": objective, "epochs": epochs, "seed": seed}
+    config = TrainConfig(**{k: v for k, v in options.items() if v is not None})
+    summary = run_train_job(
+        datasets, config, out=out_uri, scenes=comma_list(scenes) if scenes else None, ray_address=ray_address,
+        cpus_per_task=cpus_per_task, gpus_per_task=gpus_per_task, device=device, overwrite=overwrite,
+        summary_uri=summary_uri, log=say,
+    )  # fmt: skip
+    totals = summary.to_dict()["totals"]
+    err.print(
+        f"{totals['published']} trained, {totals['skipped']} skipped, {totals['failed']} failed of {totals['fields']} scenes "
+        f"in {summary.seconds:.1f} s; fields under {escape(summary.out)}; summary: {escape(summary.summary_uri)}",
+        highlight=False,
+    )
+    if not summary.ok:
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``train``, ``query`` and ``select`` to the ``trackref3d`` app."""
     app.command("train")(train)
+    app.command("train-bulk")(train_bulk)
     app.command("query")(query)
     app.command("select")(select)

@@ -5,12 +5,10 @@ from __future__ import annotations
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-err = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
+from trackref3d.cli._ui import err, out, parse_size, quiet_downloads_off_terminal, stage_progress
 
 STAGE_LABELS = {
     "scene": "generating the SynthRef scene",
@@ -22,7 +20,7 @@ STAGE_LABELS = {
 }
 
 
-def demo_command(
+def demo(
     out_uri: Annotated[
         str, typer.Option("--out", help="Output folder (local path or s3:// URI); a re-run replaces it.")
     ] = "demo-out",
@@ -42,18 +40,14 @@ def demo_command(
     in_process: Annotated[bool, typer.Option("--in-process", help="Label in this process, without Ray.")] = False,
 ) -> None:
     """Generate a scene, label it, train a referring field, query it, evaluate it and write a report."""
-    import os
-
-    from trackref3d.cli import _parse_size, _stage_progress
     from trackref3d.demo import DemoConfig, run_demo
 
-    if not err.is_terminal:
-        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
-    width, height = _parse_size(size)
+    quiet_downloads_off_terminal()
+    width, height = parse_size(size)
     config = DemoConfig(seed=seed, objects=objects, views=views, width=width, height=height, profile=profile,
                         epochs=epochs, device=device, ray_address=ray_address, workers=workers,
                         in_process=in_process)  # fmt: skip
-    with _stage_progress(STAGE_LABELS) as report:
+    with stage_progress(STAGE_LABELS) as report:
         last = {"stage": None}
 
         def progress(stage: str, done: int, total: int) -> None:
@@ -71,3 +65,7 @@ def demo_command(
     times = ", ".join(f"{k} {v:.0f} s" for k, v in result.timings.items() if k != "total")
     err.print(f"demo finished in {result.timings['total']:.0f} s ({times})", highlight=False)
     out.print(f"report: {escape(result.report_html)}  (markdown: {escape(result.report_md)})", highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo)

@@ -1,0 +1,155 @@
+"""What every command module shares: the two consoles, progress bars, and option parsing helpers.
+
+Progress goes to stderr and is shown only on a terminal: pipes and logs get one summary line per
+command instead (and the Hugging Face download bars are switched off there too).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable, Iterator
+from typing import Annotated, Optional
+
+import typer
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from trackref3d.errors import TrackRef3DError
+
+#: Results (tables, JSON) go to stdout; progress, summaries and errors to stderr.
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+RayAddressOption = Annotated[
+    Optional[str],
+    typer.Option(
+        "--ray-address",
+        help="Ray cluster to run on ('auto', 'HOST:6379', 'ray://HOST:10001'). Default: the Ray job's cluster "
+        "when run by 'ray job submit', else a local Ray started on 127.0.0.1 for this command.",
+    ),
+]
+WorkersOption = Annotated[
+    int, typer.Option("--workers", min=1, help="Actors in each perception pool (detector, segmenter, captioner).")
+]
+
+
+def say(line: str) -> None:
+    """One plain line on stderr (no markup, no highlighting): a job's log line."""
+    err.print(escape(line), highlight=False)
+
+
+def quiet_downloads_off_terminal() -> None:
+    """Like our own bars: no Hugging Face progress bars in pipes and logs."""
+    if not err.is_terminal:
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+
+
+@contextlib.contextmanager
+def progress(label: str) -> Iterator[Callable[[int, int], None]]:
+    """``advance(done, total)`` driving a transient progress bar on stderr, shown only on a terminal."""
+    if not err.is_terminal:
+        yield lambda done, total: None
+        return
+    with Progress(
+        TextColumn(f"[cyan]{label}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        console=err, transient=True,
+    ) as bar:  # fmt: skip
+        task = bar.add_task(label, total=None)
+
+        def advance(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield advance
+
+
+@contextlib.contextmanager
+def stage_progress(labels: dict[str, str]) -> Iterator[Callable[[str, int, int], None]]:
+    """``report(stage, done, total)`` showing one :func:`progress` bar per stage, one after another."""
+    state: dict = {"stage": None, "bar": None, "advance": None}
+
+    def report(stage: str, done: int, total: int) -> None:
+        if state["stage"] != stage:
+            if state["bar"] is not None:
+                state["bar"].__exit__(None, None, None)
+            state["stage"], state["bar"] = stage, progress(labels.get(stage, stage))
+            state["advance"] = state["bar"].__enter__()
+        state["advance"](done, total)
+
+    try:
+        yield report
+    finally:
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
+
+
+@contextlib.contextmanager
+def job_progress() -> Iterator[Callable[[str, int, int], None]]:
+    """``report(stage, done, total)`` for the ``views`` and ``scenes`` of a job: two bars on a terminal."""
+    if not err.is_terminal:
+        yield lambda stage, done, total: None
+        return
+    with Progress(TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err, transient=True) as bar:  # fmt: skip
+        tasks = {"views": bar.add_task("views", total=None), "scenes": bar.add_task("scenes", total=None)}
+
+        def report(stage: str, done: int, total: int) -> None:
+            if stage in tasks:
+                bar.update(tasks[stage], completed=done, total=total)
+
+        yield report
+
+
+@contextlib.contextmanager
+def training_progress() -> Iterator[Callable]:
+    """``report(stage, done, total, record)``: a bar with the loss terms on a terminal, a line every
+    30 s (and at the end) otherwise."""
+    if not err.is_terminal:
+        state = {"last": 0.0}
+
+        def report(stage, done, total, rec):
+            if stage == "train" and (done == total or time.perf_counter() - state["last"] > 30):
+                state["last"] = time.perf_counter()
+                err.print(f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
+                          highlight=False)  # fmt: skip
+
+        yield report
+        return
+    columns = (TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
+    with Progress(*columns, console=err, transient=True) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage, done, total, rec):
+            if stage not in tasks:
+                label = "contribution lists" if stage == "contributions" else "training"
+                tasks[stage] = bar.add_task(label, total=total, losses="")
+            losses = f"loss {rec['loss']:.4f} bce {rec['seg']:.4f} con {rec['con']:.4f}" if rec else ""
+            bar.update(tasks[stage], completed=done, total=total, losses=losses)
+
+        yield report
+
+
+def comma_list(*texts: str | None) -> list[str]:
+    """The items of comma-separated option values, stripped, empty ones dropped:
+    ``comma_list("0001, 0002", "0005")`` is ``["0001", "0002", "0005"]``."""
+    return [v.strip() for text in texts if text for v in text.split(",") if v.strip()]
+
+
+def optional_spec(spec: str | None) -> str | None:
+    """A backend option's spec, or None when it is not given or says ``none`` (``--segmenter none``)."""
+    return None if spec in (None, "none") else spec
+
+
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``"160x120"`` -> ``(160, 120)``; TrackRef3DError naming ``option`` otherwise."""
+    w, sep, h = text.lower().partition("x")
+    try:
+        if not sep:
+            raise ValueError
+        return int(w), int(h)
+    except ValueError:
+        raise TrackRef3DError(option, f"expected WIDTHxHEIGHT such as 160x120, got {text!r}") from None
