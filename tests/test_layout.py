@@ -1,0 +1,169 @@
+"""The rules the tree must show, checked on the source with ``ast`` (every import counts: module level,
+inside functions and under ``TYPE_CHECKING``):
+
+- no import cycle between modules, and none between the packages of ``trackref3d`` (the layers);
+- ``trackref3d.synth`` (the SynthRef benchmark) is imported only by itself, ``eval``, the CLI and the demo;
+- no name starting with ``_`` is imported from another module.
+
+Each check also runs on a small tree made to break it, so none of them can pass vacuously.
+"""
+
+from __future__ import annotations
+
+import ast
+import collections
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("trackref3d", "services")
+#: Who may import the benchmark: the benchmark itself, the evaluation on its scenes, the command line, the demo.
+MAY_IMPORT_SYNTH = ("trackref3d.synth", "trackref3d.eval", "trackref3d.cli", "trackref3d.demo", "trackref3d.demo_report")
+
+
+def modules(root: Path, packages=PACKAGES) -> dict[str, Path]:
+    """Dotted module name -> file, for every .py file of ``packages`` under ``root``."""
+    out = {}
+    for pkg in packages:
+        for path in sorted((root / pkg).rglob("*.py")):
+            name = ".".join(path.relative_to(root).with_suffix("").parts)
+            out[name.removesuffix(".__init__")] = path
+    return out
+
+
+def imports(mods: dict[str, Path]) -> dict[str, list[tuple[str, str | None, int]]]:
+    """Per module, what it imports from the tree: (target module, imported name or None, line)."""
+
+    def resolve(name: str) -> str | None:
+        parts = name.split(".")
+        while parts:
+            if ".".join(parts) in mods:
+                return ".".join(parts)
+            parts.pop()
+        return None
+
+    out: dict[str, list[tuple[str, str | None, int]]] = {}
+    for mod, path in mods.items():
+        found = []
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                found += [(t, None, node.lineno) for a in node.names if (t := resolve(a.name))]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                for a in node.names:
+                    sub = resolve(f"{base}.{a.name}")
+                    if sub == f"{base}.{a.name}":  # `from pkg import module`
+                        found.append((sub, None, node.lineno))
+                    elif t := resolve(base):
+                        found.append((t, a.name, node.lineno))
+        out[mod] = [f for f in found if f[0] != mod]
+    return out
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one node (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def layer(module: str) -> str:
+    """The package a module belongs to as a layer: ``trackref3d.render.cached`` -> ``trackref3d.render``."""
+    parts = module.split(".")
+    return ".".join(parts[:2])
+
+
+def problems(root: Path, packages=PACKAGES) -> list[str]:
+    mods = modules(root, packages)
+    graph = imports(mods)
+    out = []
+    edges = {m: {t for t, _, _ in found} for m, found in graph.items()}
+    out += [f"import cycle between modules: {' <-> '.join(c)}" for c in cycles(edges)]
+    layers: dict[str, set[str]] = collections.defaultdict(set)
+    for m, targets in edges.items():
+        for t in targets:
+            if layer(t) != layer(m) and t != "trackref3d" and layer(m) != "trackref3d":
+                layers[layer(m)].add(layer(t))
+    out += [f"import cycle between packages: {' <-> '.join(c)}" for c in cycles(layers)]
+    for m, found in graph.items():
+        for target, name, line in found:
+            where = f"{mods[m].relative_to(root)}:{line}"
+            if layer(target) == "trackref3d.synth" and not m.startswith(MAY_IMPORT_SYNTH):
+                out.append(f"{where}: {m} imports the benchmark ({target})")
+            if name is not None and name.startswith("_") and not name.startswith("__"):
+                out.append(f"{where}: {m} imports the private name {name} from {target}")
+    return list(dict.fromkeys(out))
+
+
+def test_the_tree_keeps_its_import_rules():
+    found = problems(ROOT)
+    assert not found, "\n".join(found)
+
+
+def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
+    for name, text in files.items():
+        path = tmp_path / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    ("files", "words"),
+    [
+        ({"trackref3d/__init__.py": "", "trackref3d/a.py": "def f():\n    from trackref3d import b\n",
+          "trackref3d/b.py": "import trackref3d.a\n"}, "import cycle between modules"),
+        ({"trackref3d/__init__.py": "", "trackref3d/p/__init__.py": "", "trackref3d/q/__init__.py": "",
+          "trackref3d/p/x.py": "from trackref3d.q.y import g\n", "trackref3d/q/y.py": "g = 1\n",
+          "trackref3d/q/z.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from trackref3d.p import x\n"},
+         "import cycle between packages"),
+        ({"trackref3d/__init__.py": "", "trackref3d/synth/__init__.py": "", "trackref3d/perception/__init__.py": "",
+          "trackref3d/perception/registry.py": "def load():\n    from trackref3d.synth import simulated\n",
+          "trackref3d/synth/simulated.py": ""}, "imports the benchmark"),
+        ({"trackref3d/__init__.py": "", "trackref3d/a.py": "def _helper():\n    pass\n",
+          "trackref3d/b.py": "from trackref3d.a import _helper\n"}, "private name _helper"),
+    ],
+    ids=["module cycle", "package cycle", "benchmark import", "private name"],
+)  # fmt: skip
+def test_each_rule_fails_on_a_tree_that_breaks_it(tmp_path, files, words):
+    found = problems(_tree(tmp_path, files), packages=("trackref3d",))
+    assert any(words in p for p in found), found
+
+
+def test_a_clean_tree_passes(tmp_path):
+    files = {"trackref3d/__init__.py": "", "trackref3d/synth/__init__.py": "from trackref3d.rle import encode\n",
+             "trackref3d/rle.py": "def encode():\n    pass\n", "trackref3d/eval/__init__.py": "from trackref3d import synth\n"}  # fmt: skip
+    assert problems(_tree(tmp_path, files), packages=("trackref3d",)) == []
