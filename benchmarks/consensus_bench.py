@@ -45,7 +45,7 @@ from synthref_scenes import add_scene_arguments, published_scene, scene_root
 
 from trackref3d import storage
 from trackref3d.consensus import ConsensusConfig, GeometryDescriber, normalize_label, run_consensus
-from trackref3d.consensus.colors import ColorNamer
+from trackref3d.language.colors import ColorNamer
 from trackref3d.perception import load_text_encoder
 from trackref3d.synth import load_synthref
 from trackref3d.synth.groundtruth import GT_DIR, SCENE_JSON

@@ -16,8 +16,8 @@ from PIL import Image, ImageDraw, ImageFont
 
 from services.auth import ApiError
 from trackref3d import storage
-from trackref3d.consensus.colors import erode
 from trackref3d.errors import TrackRef3DError
+from trackref3d.language.colors import erode
 
 _CACHE: OrderedDict[tuple[str, bytes], object] = OrderedDict()
 _CACHE_LOCK = threading.Lock()

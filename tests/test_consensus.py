@@ -13,7 +13,6 @@ import torch
 from trackref3d.consensus import (
     ABSTAIN,
     CaptionerDescriber,
-    ColorNamer,
     Consensus,
     ConsensusConfig,
     GeometryDescriber,
@@ -30,10 +29,11 @@ from trackref3d.consensus import (
 )
 from trackref3d.consensus.aliases import TrackLabels, scene_aliases
 from trackref3d.errors import ConfigError
+from trackref3d.language.colors import BASIC_PALETTE as PALETTE
+from trackref3d.language.colors import ColorNamer
+from trackref3d.language.predicates import Layout, Thresholds
+from trackref3d.language.referring import ObjectFacts, referring_records
 from trackref3d.perception.records import ViewDetections
-from trackref3d.synth.categories import PALETTE
-from trackref3d.synth.predicates import Layout, Thresholds
-from trackref3d.synth.referring import ObjectFacts, referring_records
 from trackref3d.tracking.records import UNTRACKED, TrackSet
 
 # -- a text encoder whose embeddings the test controls -------------------------------------------

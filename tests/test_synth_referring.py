@@ -9,9 +9,9 @@ import random
 import numpy as np
 import pytest
 
-from trackref3d.synth.phrasing import indefinite, number_word, plural
-from trackref3d.synth.predicates import Clause, Layout, Mention
-from trackref3d.synth.referring import KINDS, ObjectFacts, Thresholds, referring_expressions, referring_records
+from trackref3d.language.phrasing import indefinite, number_word, plural
+from trackref3d.language.predicates import Clause, Layout, Mention
+from trackref3d.language.referring import KINDS, ObjectFacts, Thresholds, referring_expressions, referring_records
 
 TABLE = (1.0, 0.7)
 TH = Thresholds()

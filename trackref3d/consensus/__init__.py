@@ -13,7 +13,6 @@ from trackref3d.consensus.clustering import (
     normalize_label,
     synonym_clusters,
 )
-from trackref3d.consensus.colors import ColorNamer, color_name
 from trackref3d.consensus.consensus import ConsensusConfig, run_consensus
 from trackref3d.consensus.describe import CaptionerDescriber, Describer, GeometryDescriber, Subject
 from trackref3d.consensus.keyframe import STRATEGIES, select_keyframe, visibility_scores
@@ -24,7 +23,6 @@ __all__ = [
     "ABSTAIN",
     "STRATEGIES",
     "CaptionerDescriber",
-    "ColorNamer",
     "Consensus",
     "ConsensusConfig",
     "Describer",
@@ -34,7 +32,6 @@ __all__ = [
     "TrackConsensus",
     "Vote",
     "cluster_members",
-    "color_name",
     "embed_labels",
     "identity_clusters",
     "normalize_label",

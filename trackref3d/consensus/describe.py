@@ -2,9 +2,9 @@
 knows about the scene's tracks (:class:`Subject`) into referring texts, short to long.
 
 - :class:`GeometryDescriber` (the default; offline, any scene): per track the canonical label, a
-  colour name read from its keyframe mask's pixels (:mod:`trackref3d.consensus.colors`) and, when the
-  tracker knows them, its 3D centroid and extent; the SynthRef referring engine
-  (:func:`trackref3d.synth.referring.referring_records`, ``main`` style) then says what is true of
+  colour name read from its keyframe mask's pixels (:mod:`trackref3d.language.colors`) and, when the
+  tracker knows them, its 3D centroid and extent; the referring engine
+  (:func:`trackref3d.language.referring.referring_records`, ``main`` style) then says what is true of
   each track and of no other track: category, colour, size and position superlatives among tracks of
   the same label, relations to the nearest nameable neighbours, comparatives, "between", places on
   the table.
@@ -16,7 +16,7 @@ front, +y behind, +z up, horizontal relations on x and y. SynthRef captures are 
 frame (table top at z = 0, centred on the origin). For other captures the words are only as right
 as the world frame; ``table_extent`` (width along x, depth along y, centred on the origin) is None
 unless known, and then nothing is said about places on the table. The engine's thresholds
-(:class:`~trackref3d.synth.predicates.Thresholds`: 4 cm margins, 10 cm "next to", ...) are metres;
+(:class:`~trackref3d.language.predicates.Thresholds`: 4 cm margins, 10 cm "next to", ...) are metres;
 for a capture in other units pass ``thresholds`` scaled to them.
 
 **Without geometry**: a track that lacks ``centroid`` or ``extent`` (a flow tracker, the no-tracking
@@ -43,11 +43,11 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from trackref3d.consensus.colors import ColorNamer
 from trackref3d.errors import ConfigError
+from trackref3d.language.colors import ColorNamer
+from trackref3d.language.predicates import Layout
+from trackref3d.language.referring import KINDS, ObjectFacts, ReferringExpression, Thresholds, referring_records
 from trackref3d.perception.base import Captioner
-from trackref3d.synth.predicates import Layout
-from trackref3d.synth.referring import KINDS, ObjectFacts, ReferringExpression, Thresholds, referring_records
 
 ATTRIBUTE_KINDS = ("category", "color")  # the engine's kinds that need no geometry
 
@@ -108,8 +108,8 @@ class GeometryDescriber:
         max_per_track: at most this many descriptions per track (the engine's ``max_per_object``).
         table_extent: (width along x, depth along y) of a table top centred on the origin, world units;
             None when unknown.
-        namer: how colours are named (default :class:`~trackref3d.consensus.colors.ColorNamer`).
-        thresholds: the engine's predicate thresholds (default :class:`~trackref3d.synth.predicates.Thresholds`).
+        namer: how colours are named (default :class:`~trackref3d.language.colors.ColorNamer`).
+        thresholds: the engine's predicate thresholds (default :class:`~trackref3d.language.predicates.Thresholds`).
         max_references: the engine's number of nearest neighbours a relation may name.
     """
 

@@ -8,19 +8,16 @@ See ``docs/synthref.md``; the on-disk layout and the canonical frame are documen
 - :func:`load_synthref`: a scene and its ground truth (:class:`SynthRef`, :class:`SynthObject`, :class:`Visibility`).
 - :class:`SimulatedDetector`, :class:`SimulatedSegmenter`, :class:`NoiseProfile`: the ``simulated`` backends.
 - :func:`noise_statistics`: how noisy detections are against the ground truth.
-- :func:`referring_expressions` over :class:`ObjectFacts`: true, unambiguous descriptions.
 """
 
 from trackref3d.synth.generate import SceneParams, make_scene
 from trackref3d.synth.groundtruth import SynthObject, SynthRef, Visibility, is_synthref, load_synthref
 from trackref3d.synth.noise import NoiseProfile
-from trackref3d.synth.referring import ObjectFacts, referring_expressions
 from trackref3d.synth.simulated import SimulatedDetector, SimulatedSegmenter
 from trackref3d.synth.stats import noise_statistics
 
 __all__ = [
     "NoiseProfile",
-    "ObjectFacts",
     "SceneParams",
     "SimulatedDetector",
     "SimulatedSegmenter",
@@ -31,5 +28,4 @@ __all__ = [
     "load_synthref",
     "make_scene",
     "noise_statistics",
-    "referring_expressions",
 ]

@@ -30,23 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trackref3d.language.colors import BASIC_PALETTE
 from trackref3d.synth.surfels import Surfels, box, revolve, tube
 
-#: Named colours (linear RGB in [0, 1]); the names are the ground-truth colour words.
-PALETTE: dict[str, tuple[float, float, float]] = {
-    "red": (0.80, 0.12, 0.12),
-    "orange": (0.95, 0.50, 0.08),
-    "yellow": (0.95, 0.82, 0.15),
-    "green": (0.20, 0.60, 0.22),
-    "blue": (0.15, 0.33, 0.80),
-    "purple": (0.50, 0.22, 0.65),
-    "pink": (0.95, 0.55, 0.72),
-    "white": (0.93, 0.93, 0.91),
-    "black": (0.10, 0.10, 0.11),
-    "gray": (0.52, 0.52, 0.54),
-    "brown": (0.45, 0.27, 0.13),
-    "teal": (0.08, 0.55, 0.55),
-}
+#: The colours objects are painted with; the names are the ground-truth colour words.
+PALETTE = BASIC_PALETTE
 
 #: Fixed colours of non-body parts, by part index > 0 (per category below).
 CAP_GRAY = (0.25, 0.25, 0.27)

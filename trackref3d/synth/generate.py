@@ -20,6 +20,7 @@ import torch
 
 from trackref3d import __version__, storage
 from trackref3d.errors import ConfigError, StorageError
+from trackref3d.language.referring import ObjectFacts, referring_expressions
 from trackref3d.perception.base import mask_box
 from trackref3d.render import rasterize
 from trackref3d.render.projection import NEAR_PLANE
@@ -40,7 +41,6 @@ from trackref3d.synth.groundtruth import (
     SynthObject,
     Visibility,
 )
-from trackref3d.synth.referring import ObjectFacts, referring_expressions
 from trackref3d.synth.surfels import shade, to_gaussians
 
 INSTANCE_THRESHOLD = 0.5

@@ -1,20 +1,20 @@
 """Referring expressions: for each object, descriptions that are true of it and of no other object.
 
-The engine works on plain facts (:class:`~trackref3d.synth.predicates.ObjectFacts`: category,
-colour, bounding-box centre and size in the canonical scene frame), so it serves SynthRef ground
-truth and, later, the geometry describer on tracks. It is a small predicate engine:
+The engine works on plain facts (:class:`~trackref3d.language.predicates.ObjectFacts`: category,
+colour, bounding-box centre and size in the canonical scene frame), so it serves both SynthRef's
+ground truth and the geometry describer of the consensus on tracks. It is a small predicate engine:
 
 1. For each object it builds candidate *logical forms*, conjunctions of clauses
-   (:class:`~trackref3d.synth.predicates.Clause`): category; colour + category; size or position
+   (:class:`~trackref3d.language.predicates.Clause`): category; colour + category; size or position
    superlatives within the category ("the largest mug", "the left mug" of two); superlatives over
    all objects ("the tallest object"); a relation to one of its nearest nameable neighbours ("next
    to", "left of", "in front of", "on", "larger than"); "between A and B"; a place on the table;
    "the mug closest to the bowl"; and combinations of two modifiers.
 2. A form is kept for object o only if o satisfies every clause strictly and every other object
-   fails at least one clause even loosely (:meth:`~trackref3d.synth.predicates.Layout.is_unique`).
+   fails at least one clause even loosely (:meth:`~trackref3d.language.predicates.Layout.is_unique`).
    Other objects are named only by a unique mention ("the bowl", else "the blue bowl"); a relation
    whose reference cannot be named so is not said.
-3. Each kept form is worded by the templates of a style (:mod:`trackref3d.synth.phrasing`);
+3. Each kept form is worded by the templates of a style (:mod:`trackref3d.language.phrasing`);
    texts are picked round-robin over the kinds (:data:`KINDS`), then over forms, then over
    template variants, up to ``max_per_object``, and returned short to long (words, characters,
    then alphabetically). A text that two objects could both receive is dropped for both; in the
@@ -30,8 +30,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import combinations
 
-from trackref3d.synth.phrasing import STYLES, Phrasing
-from trackref3d.synth.predicates import (
+from trackref3d.language.phrasing import STYLES, Phrasing
+from trackref3d.language.predicates import (
     COMPARISONS,
     DIRECTIONS,
     EDGES,
@@ -82,7 +82,7 @@ class ReferringExpression:
 @dataclass(frozen=True)
 class _Form:
     """A logical form kept for a target, and how to word it: ``spec[0]`` names a
-    :class:`~trackref3d.synth.phrasing.Phrasing` method, the rest are its arguments."""
+    :class:`~trackref3d.language.phrasing.Phrasing` method, the rest are its arguments."""
 
     kind: str
     clauses: tuple[Clause, ...]
@@ -227,7 +227,7 @@ def referring_records(
             shared with ``main`` for the same scene).
         thresholds: the predicates' thresholds (default :class:`Thresholds`).
         synonyms: category -> noun for the paraphrase style (default
-            :data:`~trackref3d.synth.phrasing.DEFAULT_SYNONYMS`).
+            :data:`~trackref3d.language.phrasing.DEFAULT_SYNONYMS`).
         max_references: relations and "closest to" name only this many of the object's nearest
             nameable neighbours (one more for "between").
 

@@ -4,7 +4,7 @@
 templates and word choices (category synonyms, "on the left-hand side of" for "to the left of",
 "of all the mugs, the one furthest left" for "the leftmost mug"), for a held-out paraphrase set.
 Every template of a predicate is true under that predicate's semantics
-(:mod:`trackref3d.synth.predicates`); templates only choose words.
+(:mod:`trackref3d.language.predicates`); templates only choose words.
 
 Also: English articles (``a`` / ``an``), plurals and number words.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 
-from trackref3d.synth.predicates import Clause, Mention
+from trackref3d.language.predicates import Clause, Mention
 
 STYLES = ("main", "paraphrase")
 

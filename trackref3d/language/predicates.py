@@ -1,10 +1,10 @@
 """The semantics of referring expressions: predicates over plain object facts.
 
-Every spatial, size and table word that :mod:`trackref3d.synth.referring` may say is one
-predicate here, evaluated on :class:`ObjectFacts` (no SynthRef file is read, so the geometry
-describer can reuse it on tracks).
+Every spatial, size and table word that :mod:`trackref3d.language.referring` may say is one
+predicate here, evaluated on :class:`ObjectFacts` (plain facts: no scene file is read, so SynthRef's
+ground truth and the geometry describer's tracks are described alike).
 
-**Frame**: the canonical scene frame of :mod:`trackref3d.synth.groundtruth`: metres, origin at
+**Frame**: the canonical scene frame (SynthRef's ground-truth frame): metres, origin at
 the centre of the table top, ``+z`` up, ``+x`` right, ``-x`` left, ``-y`` in front (towards the
 viewer at the table's front edge), ``+y`` behind. Distances and directions are horizontal (x, y)
 unless stated; an object's *footprint* is its bounding box projected on the table, and the *gap*
@@ -414,4 +414,3 @@ _PREDICATES = {
     "table_region": _table_region, "table_edge": _table_edge, "extreme": _extreme,
     "closest_to": _closest, "farthest_from": _closest,
 }  # fmt: skip
-PREDICATES = tuple(_PREDICATES)

@@ -1,7 +1,7 @@
 """Colour names of masked pixels: the nearest basic colour term, robust to shading.
 
-The palette is :data:`trackref3d.synth.categories.PALETTE` (12 names: red, orange, yellow, green,
-blue, purple, pink, white, black, gray, brown, teal) unless another is given. Shading multiplies a
+The palette is :data:`BASIC_PALETTE` (12 names: red, orange, yellow, green, blue, purple, pink,
+white, black, gray, brown, teal; SynthRef paints its objects with these colours) unless another is given. Shading multiplies a
 surface's colour by a factor (SynthRef bakes ``0.62 .. 1``), which leaves hue and saturation
 unchanged and scales the value, so:
 
@@ -34,7 +34,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.synth.categories import PALETTE
+
+#: Named colours (RGB in [0, 1], the colour of a fully lit surface); the names are basic colour words.
+BASIC_PALETTE: dict[str, tuple[float, float, float]] = {
+    "red": (0.80, 0.12, 0.12),
+    "orange": (0.95, 0.50, 0.08),
+    "yellow": (0.95, 0.82, 0.15),
+    "green": (0.20, 0.60, 0.22),
+    "blue": (0.15, 0.33, 0.80),
+    "purple": (0.50, 0.22, 0.65),
+    "pink": (0.95, 0.55, 0.72),
+    "white": (0.93, 0.93, 0.91),
+    "black": (0.10, 0.10, 0.11),
+    "gray": (0.52, 0.52, 0.54),
+    "brown": (0.45, 0.27, 0.13),
+    "teal": (0.08, 0.55, 0.55),
+}
 
 
 @dataclass(frozen=True)
@@ -63,7 +78,7 @@ class ColorNamer:
     min_pixels: int = 4
 
     def __post_init__(self) -> None:
-        palette = dict(PALETTE if self.palette is None else self.palette)
+        palette = dict(BASIC_PALETTE if self.palette is None else self.palette)
         if not palette:
             raise ConfigError("colour namer", "the palette is empty")
         for name, rgb in palette.items():

@@ -1,0 +1,33 @@
+"""What describes and names things: colour names of pixels and referring expressions over object facts.
+
+Used alike by SynthRef (the ground-truth descriptions of generated scenes) and by the consensus (the
+geometry describer of tracks); it knows nothing of either. It depends on numpy only.
+
+- :class:`ColorNamer` (:mod:`trackref3d.language.colors`): the colour name of masked pixels.
+- :func:`referring_expressions` / :func:`referring_records` over :class:`ObjectFacts`
+  (:mod:`trackref3d.language.referring`): true, unambiguous descriptions; the predicates they are made of
+  (:class:`Layout`, :class:`Clause`, :class:`Thresholds`) are in :mod:`trackref3d.language.predicates`,
+  the templates that word them in :mod:`trackref3d.language.phrasing`.
+"""
+
+from trackref3d.language.colors import BASIC_PALETTE, ColorNamer, color_name, erode
+from trackref3d.language.phrasing import STYLES
+from trackref3d.language.predicates import Clause, Layout, Mention, ObjectFacts, Thresholds
+from trackref3d.language.referring import KINDS, ReferringExpression, referring_expressions, referring_records
+
+__all__ = [
+    "BASIC_PALETTE",
+    "KINDS",
+    "STYLES",
+    "Clause",
+    "ColorNamer",
+    "Layout",
+    "Mention",
+    "ObjectFacts",
+    "ReferringExpression",
+    "Thresholds",
+    "color_name",
+    "erode",
+    "referring_expressions",
+    "referring_records",
+]
