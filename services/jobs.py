@@ -96,7 +96,12 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
             datasets[name] = canonical
         _exist(inputs, "a dataset folder <root>/<dataset>")
         config = request.config.model_dump(mode="json")
-        fields_uri = storage.join(inputs[0], FIELDS_DIR)
+        if request.config.out is not None:
+            if len(inputs) > 1:
+                raise ApiError(400, "bad_request", "config.out is for one dataset; with several, each dataset's fields go to "
+                                                   "<dataset>/_fields")  # fmt: skip
+            config["out"] = caller.require(request.config.out, "config.out", write=True)
+        fields_uri = config["out"] or storage.join(inputs[0], FIELDS_DIR)
         outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": fields_uri}
     job = JobRecord(
         id=job_id, token_id=caller.token.id, kind=request.kind, state=QUEUED, inputs=inputs, config=config,
@@ -129,32 +134,16 @@ def _name_free(name: str, uri: str, registered: dict[str, str]) -> None:
 
 
 def entrypoint(job: JobRecord, python: str = "python") -> str:
-    """The shell command of ``job``'s Ray job (every argument quoted)."""
-    c = job.config
-    if job.kind == "label":
-        args = ["label-bulk"]
-        for uri in job.inputs:
-            args += ["--scenes", uri]
-        args += ["--out", c["out"], "--dataset", c["dataset"], "--detector", c["detector"],
-                 "--segmenter", c["segmenter"] or "none", "--captioner", c["captioner"] or "none",
-                 "--tracker", c["tracker"], "--text-encoder", c["text_encoder"], "--batch-size", str(c["batch_size"]),
-                 "--workers", str(c["workers"]), "--pipeline-depth", str(c["pipeline_depth"]),
-                 "--cpus-per-worker", str(c["cpus_per_worker"]), "--gpus-per-worker", str(c["gpus_per_worker"]),
-                 "--max-failed-views", c["max_failed_views"], "--retries", str(c["retries"]),
-                 "--summary", job.outputs["summary_uri"]]  # fmt: skip
-        args += ["--overwrite"] if c["overwrite"] else []
-        args += [] if c["cache"] else ["--no-cache"]
-    else:
-        args = ["train-bulk"]
-        for uri in job.inputs:
-            args += ["--datasets", uri]
-        args += ["--objective", c["objective"], "--seed", str(c["seed"]), "--cpus-per-task", str(c["cpus_per_task"]),
-                 "--gpus-per-task", str(c["gpus_per_task"]), "--summary", job.outputs["summary_uri"]]  # fmt: skip
-        args += ["--epochs", str(c["epochs"])] if c.get("epochs") else []
-        args += ["--scenes", ",".join(c["scenes"])] if c.get("scenes") else []
-        args += ["--overwrite"] if c["overwrite"] else []
-    if c.get("device"):
-        args += ["--device", c["device"]]
+    """The shell command of ``job``'s Ray job (every argument quoted): its inputs, then its options
+    record as the command line writes it (:func:`trackref3d.pipeline.options.to_argv`)."""
+    from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, from_dict, to_argv
+
+    command, record, repeat = {"label": ("label-bulk", LabelJobConfig, "--scenes"),
+                               "train": ("train-bulk", TrainJobConfig, "--datasets")}[job.kind]  # fmt: skip
+    args = [command]
+    for uri in job.inputs:
+        args += [repeat, uri]
+    args += to_argv(from_dict(record, job.config)) + ["--summary", job.outputs["summary_uri"]]
     return " ".join(shlex.quote(a) for a in [python, "-m", "trackref3d.cli", *args])
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 #: What every URI field must look like (the finer rules, e.g. no '..' segments, are checked by services.auth).
 URI_PATTERN = r"^(/|file:///|s3://)[^\x00-\x1f\x7f]+$"
@@ -39,39 +39,47 @@ class OverlayQuery(Strict):
     labels: bool = Field(True, description="Draw the canonical labels.")
 
 
-class LabelOptions(Strict):
-    """Options of a label job (``trackref3d label-bulk``)."""
+def options_model(name: str, record: type, doc: str) -> type[Strict]:
+    """The request model of a job's options: one field per field of ``record`` (a job's options
+    record, :mod:`trackref3d.pipeline.options`), with its default, bounds, choices and help."""
+    from trackref3d.pipeline.options import option_fields
 
-    out: Uri = Field(description="Dataset root: scenes publish at <out>/<dataset>/<scene id>.")
-    dataset: Name = "default"
-    detector: Spec = Field(description="e.g. florence2:/models/Florence-2-large; 'simulated' for SynthRef scenes.")
-    segmenter: Spec | None = None
-    captioner: Spec | None = None
-    tracker: Literal["gaussian", "flow", "none", "oracle"] = "gaussian"
-    text_encoder: Spec = "minilm"
-    batch_size: int = Field(4, ge=1, le=256)
-    workers: int = Field(1, ge=1, le=256)
-    pipeline_depth: int = Field(1, ge=1, le=8)
-    cpus_per_worker: float = Field(1.0, ge=0, le=256)
-    gpus_per_worker: float = Field(0.0, ge=0, le=16)
-    max_failed_views: str = Field("10%", pattern=r"^[0-9]{1,6}%?$")
-    retries: int = Field(2, ge=0, le=10)
-    overwrite: bool = False
-    cache: bool = True
-    device: Literal["cpu", "cuda"] | None = None
+    fields = {}
+    for f in option_fields(record):
+        info = f.info
+        kinds = {"uri": Uri, "spec": Spec, "name": Name}
+        limits: dict = {"description": info.help}
+        if f.base in (int, float) and f.base is not bool:
+            limits.update(ge=info.minimum, le=info.maximum)
+        annotation: Any = kinds.get(info.kind, f.base)
+        allowed = info.allowed()
+        if allowed is not None:
+            annotation = Literal[allowed]  # type: ignore[valid-type]
+        elif info.pattern is not None:
+            annotation = Annotated[str, Field(pattern=f"^(?:{info.pattern})$")]
+        if info.many:
+            annotation = Annotated[list[annotation], Field(max_length=10000)]  # type: ignore[valid-type]
+        if f.optional:
+            annotation = annotation | None
+        default = ... if f.required else (list(f.default) if info.many and f.default is not None else f.default)
+        fields[f.name] = (annotation, Field(default, **limits))
+    return create_model(name, __base__=Strict, __doc__=doc, **fields)
 
 
-class TrainOptions(Strict):
-    """Options of a train job (``trackref3d train-bulk``)."""
+def _label_options() -> type[Strict]:
+    from trackref3d.pipeline.options import LabelJobConfig
 
-    scenes: list[Name] | None = Field(None, max_length=10000, description="Scene ids (default: all published).")
-    objective: Literal["hts", "descriptions-only"] = "hts"
-    epochs: int | None = Field(None, ge=1, le=1000)
-    seed: int = Field(0, ge=0, le=2**31 - 1)
-    cpus_per_task: float = Field(1.0, ge=0, le=256)
-    gpus_per_task: float = Field(0.0, ge=0, le=16)
-    device: Literal["cpu", "cuda"] | None = None
-    overwrite: bool = False
+    return options_model("LabelOptions", LabelJobConfig, "Options of a label job (``trackref3d label-bulk``).")
+
+
+def _train_options() -> type[Strict]:
+    from trackref3d.pipeline.options import TrainJobConfig
+
+    return options_model("TrainOptions", TrainJobConfig, "Options of a train job (``trackref3d train-bulk``).")
+
+
+LabelOptions = _label_options()
+TrainOptions = _train_options()
 
 
 class LabelJobRequest(Strict):

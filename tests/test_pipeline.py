@@ -23,7 +23,7 @@ from trackref3d.perception.records import ViewDetections, to_table
 from trackref3d.perception.registry import spec_for_scene
 from trackref3d.pipeline import JobSummary, LabelJobConfig, SceneReport, resolve_scenes
 from trackref3d.pipeline.cache import StageCache, backend_fingerprint, cache_root, count_entries
-from trackref3d.pipeline.label_job import failed_view_limit
+from trackref3d.pipeline.options import failed_view_limit
 from trackref3d.pipeline.stages import Chunk, DetectStage, SegmentStage, StageOutput
 from trackref3d.pipeline.summary import PUBLISHED, error_message, write_snapshot
 from trackref3d.pipeline.train_job import FieldReport, trained_line

@@ -92,7 +92,8 @@ def test_the_ray_command_quotes_every_argument():
     assert args[:4] == ["/venv/bin/python", "-m", "trackref3d.cli", "label-bulk"]
     assert args[args.index("--detector") + 1] == "florence2:/models/F2$(rm -rf ~)?max_new_tokens=64"
     assert [args[i + 1] for i, a in enumerate(args) if a == "--scenes"] == ["/d/scenes/a b", "/d/s;x"]
-    assert "--overwrite" in args and "--no-cache" in args and args[args.index("--segmenter") + 1] == "none"
+    assert "--overwrite" in args and "--no-cache" in args
+    assert "--segmenter" not in args  # an option that is not set is left to the command's default (none)
     # and it parses as label-bulk's own options
     from typer.main import get_command
 
@@ -100,6 +101,7 @@ def test_the_ray_command_quotes_every_argument():
 
     ctx = get_command(app).commands["label-bulk"].make_context("label-bulk", args[4:], resilient_parsing=True)
     assert ctx.params["scenes"] == ["/d/scenes/a b", "/d/s;x"] and ctx.params["summary_uri"] == job.outputs["summary_uri"]
+    assert ctx.params["overwrite"] is True and ctx.params["cache"] is False and ctx.params["segmenter"] is None
 
 
 def test_progress_from_running_and_final_summaries():

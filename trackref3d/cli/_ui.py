@@ -32,9 +32,6 @@ RayAddressOption = Annotated[
         "when run by 'ray job submit', else a local Ray started on 127.0.0.1 for this command.",
     ),
 ]
-WorkersOption = Annotated[
-    int, typer.Option("--workers", min=1, help="Actors in each perception pool (detector, segmenter, captioner).")
-]
 
 
 def say(line: str) -> None:

@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 import typer
 from rich.markup import escape
 
+from trackref3d.cli._options import keyword, options_command
 from trackref3d.cli._ui import RayAddressOption, comma_list, err, say, training_progress
 from trackref3d.errors import ConfigError, FormatError, StorageError
 
@@ -175,35 +176,11 @@ def select(
     err.print(f"{text!r} selects {n:,} of {len(chosen):,} Gaussians; wrote {escape(out_uri)}", highlight=False)
 
 
-def train_bulk(
-    datasets: Annotated[
-        list[str], typer.Option("--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")
-    ],
-    out_uri: Annotated[
-        Optional[str], typer.Option("--out", help="Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).")
-    ] = None,
-    scenes: Annotated[Optional[str], typer.Option("--scenes", help="Comma-separated scene ids (default: all published).")] = None,
-    objective: Annotated[str, typer.Option("--objective", help="hts or descriptions-only.")] = "hts",
-    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Passes over the (view, text) pairs.")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seeds initialisation, data order and pixel sampling.")] = 0,
-    ray_address: RayAddressOption = None,
-    cpus_per_task: Annotated[float, typer.Option("--cpus-per-task", min=0, help="CPUs each training task requests.")] = 1.0,
-    gpus_per_task: Annotated[float, typer.Option("--gpus-per-task", min=0, help="GPUs each training task requests.")] = 0.0,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda (default: CUDA if the task has one).")] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Retrain scenes that already have a field.")] = False,
-    summary_uri: Annotated[Optional[str], typer.Option("--summary", help="Where to write the job summary JSON.")] = None,
-) -> None:
-    """Train one referring field per published scene of a dataset, as parallel Ray tasks."""
-    from trackref3d.field import TrainConfig
+def _train_bulk(values: dict, *, datasets: list[str], ray_address: str | None, summary_uri: str | None) -> None:
+    from trackref3d.pipeline.options import TrainJobConfig
     from trackref3d.pipeline.train_job import run_train_job
 
-    options = {"objective": objective, "epochs": epochs, "seed": seed}
-    config = TrainConfig(**{k: v for k, v in options.items() if v is not None})
-    summary = run_train_job(
-        datasets, config, out=out_uri, scenes=comma_list(scenes) if scenes else None, ray_address=ray_address,
-        cpus_per_task=cpus_per_task, gpus_per_task=gpus_per_task, device=device, overwrite=overwrite,
-        summary_uri=summary_uri, log=say,
-    )  # fmt: skip
+    summary = run_train_job(datasets, TrainJobConfig(**values), ray_address=ray_address, summary_uri=summary_uri, log=say)
     totals = summary.to_dict()["totals"]
     err.print(
         f"{totals['published']} trained, {totals['skipped']} skipped, {totals['failed']} failed of {totals['fields']} scenes "
@@ -214,8 +191,21 @@ def train_bulk(
         raise typer.Exit(1)
 
 
+def _train_bulk_command():
+    from trackref3d.pipeline.options import TrainJobConfig
+
+    datasets = keyword("datasets", Annotated[list[str], typer.Option(
+        "--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")])  # fmt: skip
+    summary = keyword("summary_uri", Annotated[Optional[str], typer.Option(
+        "--summary", help="Where to write the job summary JSON.")], None)  # fmt: skip
+    return options_command(
+        TrainJobConfig, _train_bulk, name="train-bulk", extra=[datasets, keyword("ray_address", RayAddressOption, None), summary],
+        doc="Train one referring field per published scene of a dataset, as parallel Ray tasks.",
+    )
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train)
-    app.command("train-bulk")(train_bulk)
+    app.command("train-bulk")(_train_bulk_command())
     app.command("query")(query)
     app.command("select")(select)

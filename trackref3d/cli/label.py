@@ -11,20 +11,19 @@ from typing import Annotated, Optional
 import typer
 from rich.markup import escape
 
+from trackref3d.cli._options import keyword, options_command
 from trackref3d.cli._ui import (
     err,
     job_progress,
     optional_spec,
     progress,
     RayAddressOption,
-    WorkersOption,
     quiet_downloads_off_terminal,
     say,
     stage_progress,
 )
 from trackref3d.errors import ConfigError, TrackRef3DError
 
-# `detect` and `label` take the same segmenter option.
 SegmenterOption = Annotated[
     Optional[str],
     typer.Option("--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."),
@@ -94,70 +93,36 @@ def detect(
     )
 
 
-def label(
-    scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
-    out_uri: Annotated[str, typer.Option("--out", help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).")],
-    detector: Annotated[
-        str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large; 'simulated' on SynthRef.")
-    ],
-    dataset: Annotated[str, typer.Option("--dataset", help="Dataset name (a folder under --out).")] = "default",
-    segmenter: SegmenterOption = None,
-    captioner: Annotated[
-        Optional[str],
-        typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from the scene's geometry."),
-    ] = None,
-    tracker: Annotated[
-        str, typer.Option("--tracker", help="gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).")
-    ] = "gaussian",
-    text_encoder: Annotated[str, typer.Option("--text-encoder", help="Text encoder spec for synonym clustering.")] = "minilm",
-    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Views per detector batch.")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
-    ray_address: RayAddressOption = None,
-    workers: WorkersOption = 1,
-    in_process: Annotated[
-        bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")
-    ] = False,
-) -> None:
-    """Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
-
-    Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)
-    unless --in-process."""
+def _label(values: dict, *, scene: str, ray_address: str | None, in_process: bool) -> None:
+    """``trackref3d label``: one scene through the label job (``label_bulk``'s), or in this process."""
     quiet_downloads_off_terminal()
     from trackref3d import storage
     from trackref3d.dataset import scene_uri, write_dataset
-    from trackref3d.labeling import TRACKERS, label_scene
+    from trackref3d.pipeline import LabelJobConfig
+    from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
+    from trackref3d.tracking import check_tracker
 
-    if tracker not in TRACKERS:
-        raise TrackRef3DError("--tracker", f"unknown tracker {tracker!r} (choose from {', '.join(TRACKERS)})")
-    if in_process and (ray_address is not None or workers != 1):
+    config = LabelJobConfig(**values)
+    if in_process and (ray_address is not None or config.workers != 1):
         raise TrackRef3DError("--in-process", "runs without Ray: --ray-address and --workers do not apply")
     # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
     s = load_scene(scene)
-    dest = scene_uri(out_uri, dataset, s.scene_id)
-    if storage.is_published(dest) and not overwrite:
+    check_tracker(config.tracker, s)  # before Ray starts: bad input costs no cluster
+    dest = scene_uri(config.out, config.dataset, s.scene_id)
+    if storage.is_published(dest) and not config.overwrite:
         raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")
-    if not in_process:  # checked above, before Ray starts: bad input costs no cluster
-        from trackref3d.labeling import check_tracker
-
-        check_tracker(s, tracker)
-        run_label(
-            [scene], out=out_uri, dataset=dataset, detector=detector,
-            segmenter=optional_spec(segmenter), captioner=optional_spec(captioner), tracker=tracker, text_encoder=text_encoder,
-            batch_size=batch_size or 4, device=device, workers=workers, overwrite=overwrite, ray_address=ray_address,
-            summary_uri=None, single=True,
-        )  # fmt: skip
+    if not in_process:
+        run_label([scene], config, ray_address=ray_address, summary_uri=None, single=True)
         return
-    stages = {"detect": "detecting", "track": f"tracking ({tracker})", "consensus": "consensus + descriptions"}
+    stages = {"detect": "detecting", "track": f"tracking ({config.tracker})", "consensus": "consensus + descriptions"}
     with stage_progress(stages) as report:
         result = label_scene(
-            s, detector=detector, segmenter=optional_spec(segmenter), captioner=optional_spec(captioner),
-            tracker=tracker, text_encoder=text_encoder,
-            batch_size=batch_size, device=device, progress=report,
+            s, detector=config.detector, segmenter=config.segmenter, captioner=config.captioner, tracker=config.tracker,
+            text_encoder=config.text_encoder, batch_size=config.batch_size, device=config.device, progress=report,
         )  # fmt: skip
-    ds = result.to_dataset(dataset)
-    uri = write_dataset(ds, out_uri, overwrite=overwrite)
+    ds = result.to_dataset(config.dataset)
+    uri = write_dataset(ds, config.out, overwrite=config.overwrite)
     c = ds.counts()
     agreement = sum(t.agreement for t in ds.tracks) / max(1, len(ds.tracks))
     err.print(
@@ -168,14 +133,11 @@ def label(
     )
 
 
-def run_label(scenes: list[str], *, single: bool = False, **options):
-    """Run a label job from CLI options, print its summary line, exit 1 when a scene failed
-    (``single``: raise the one scene's error, exit code 2 as for any bad input); returns the
-    :class:`~trackref3d.pipeline.JobSummary`."""
-    from trackref3d.pipeline import LabelJobConfig, run_label_job
+def run_label(scenes: list[str], config, *, ray_address: str | None, summary_uri: str | None, single: bool = False):
+    """Run a label job, print its summary line, exit 1 when a scene failed (``single``: raise the one
+    scene's error, exit code 2 as for any bad input); returns the :class:`~trackref3d.pipeline.JobSummary`."""
+    from trackref3d.pipeline import run_label_job
 
-    ray_address, summary_uri = options.pop("ray_address"), options.pop("summary_uri")
-    config = LabelJobConfig(**options)
     with job_progress() as report:
         summary = run_label_job(scenes, config, ray_address=ray_address, summary_uri=summary_uri, progress=report, log=say)
     t = summary.totals()
@@ -194,75 +156,57 @@ def run_label(scenes: list[str], *, single: bool = False, **options):
     return summary
 
 
-def label_bulk(
-    scenes: Annotated[
-        list[str],
-        typer.Option(
-            "--scenes",
-            help="A scene, a file listing scene URIs (one per line), or a folder / s3:// prefix of scenes; repeatable.",
-        ),
-    ],
-    out_uri: Annotated[str, typer.Option("--out", help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).")],
-    detector: Annotated[
-        str, typer.Option("--detector", help="Detector spec, e.g. florence2:/models/Florence-2-large; 'simulated' on SynthRef.")
-    ],
-    dataset: Annotated[str, typer.Option("--dataset", help="Dataset name (a folder under --out).")] = "default",
-    segmenter: Annotated[
-        Optional[str],
-        typer.Option("--segmenter", help="Segmenter spec (e.g. sam2:/models/sam2.1-hiera-large); 'none': the detector's masks."),
-    ] = None,
-    captioner: Annotated[
-        Optional[str], typer.Option("--captioner", help="Captioner spec for descriptions; 'none' describes from geometry.")
-    ] = None,
-    tracker: Annotated[str, typer.Option("--tracker", help="gaussian, flow, none or oracle.")] = "gaussian",
-    text_encoder: Annotated[str, typer.Option("--text-encoder", help="Text encoder spec for synonym clustering.")] = "minilm",
-    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Views per perception call.")] = 4,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda (default: CUDA where a worker has a GPU).")] = None,
-    ray_address: RayAddressOption = None,
-    workers: WorkersOption = 1,
-    pipeline_depth: Annotated[
-        int, typer.Option("--pipeline-depth", min=1, help="Chunks in flight per worker (2: a worker's stages overlap).")
-    ] = 1,
-    cpus_per_worker: Annotated[
-        float, typer.Option("--cpus-per-worker", min=0, help="CPUs each perception actor requests.")
-    ] = 1.0,
-    gpus_per_worker: Annotated[
-        float, typer.Option("--gpus-per-worker", min=0, help="GPUs each perception actor requests (fractions share a GPU).")
-    ] = 0.0,
-    max_failed_views: Annotated[
-        str, typer.Option("--max-failed-views", help="A scene with more failed views does not publish: a count or a share (10%).")
-    ] = "10%",
-    retries: Annotated[
-        int, typer.Option("--retries", min=0, help="Extra attempts of a failing view before it is quarantined.")
-    ] = 2,
-    overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Re-label scenes already published (default: skip them).")
-    ] = False,
-    no_cache: Annotated[bool, typer.Option("--no-cache", help="Neither read nor write the per-view cache.")] = False,
-    summary_uri: Annotated[
-        Optional[str], typer.Option("--summary", help="Where to write the job summary JSON (default <out>/<dataset>/_jobs/).")
-    ] = None,
-) -> None:
-    """Label many scenes in one Ray job: perception in actor pools, tracking + consensus per scene, atomic publish."""
-    from trackref3d.pipeline import resolve_scenes
+def _label_bulk(values: dict, *, scenes: list[str], ray_address: str | None, summary_uri: str | None) -> None:
+    from trackref3d.pipeline import LabelJobConfig, resolve_scenes
 
     quiet_downloads_off_terminal()
+    config = LabelJobConfig(**values)
     uris: list[str] = []
     for source in scenes:
         for uri in resolve_scenes(source):
             if uri in uris:
                 raise ConfigError(source, f"names the scene {uri} again (it is already in this job)")
             uris.append(uri)
-    run_label(
-        uris, out=out_uri, dataset=dataset, detector=detector,
-        segmenter=optional_spec(segmenter), captioner=optional_spec(captioner), tracker=tracker, text_encoder=text_encoder,
-        batch_size=batch_size, device=device, workers=workers, pipeline_depth=pipeline_depth, cpus_per_worker=cpus_per_worker,
-        gpus_per_worker=gpus_per_worker, max_failed_views=max_failed_views, retries=retries, overwrite=overwrite,
-        cache=not no_cache, ray_address=ray_address, summary_uri=summary_uri,
+    run_label(uris, config, ray_address=ray_address, summary_uri=summary_uri)
+
+
+def _commands():
+    from trackref3d.pipeline.options import LabelJobConfig
+
+    scene = keyword("scene", Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")])
+    in_process = keyword(
+        "in_process",
+        Annotated[bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")],
+        False,
     )  # fmt: skip
+    label = options_command(
+        LabelJobConfig, _label, name="label", extra=[scene, keyword("ray_address", RayAddressOption, None), in_process],
+        only=("out", "detector", "dataset", "segmenter", "captioner", "tracker", "text_encoder", "batch_size", "device",
+              "workers", "overwrite"),
+        doc="""Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
+
+    Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)
+    unless --in-process.""",
+    )  # fmt: skip
+    scenes = keyword(
+        "scenes",
+        Annotated[list[str], typer.Option("--scenes", help="A scene, a file listing scene URIs (one per line), or a folder / "
+                                          "s3:// prefix of scenes; repeatable.")],
+    )  # fmt: skip
+    summary = keyword(
+        "summary_uri",
+        Annotated[Optional[str], typer.Option("--summary", help="Where to write the job summary JSON (default <out>/<dataset>/_jobs/).")],
+        None,
+    )  # fmt: skip
+    label_bulk = options_command(
+        LabelJobConfig, _label_bulk, name="label-bulk", extra=[scenes, keyword("ray_address", RayAddressOption, None), summary],
+        doc="Label many scenes in one Ray job: perception in actor pools, tracking + consensus per scene, atomic publish.",
+    )  # fmt: skip
+    return label, label_bulk
 
 
 def register(app: typer.Typer) -> None:
+    label, label_bulk = _commands()
     app.command("detect")(detect)
     app.command("label")(label)
     app.command("label-bulk")(label_bulk)

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.label_job import LabelJobConfig, Progress, failed_view_limit
+from trackref3d.pipeline.options import LabelJobConfig, failed_view_limit
 from trackref3d.pipeline.scene_tasks import finish_scene, prepare_scene
-from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, SceneReport, error_message
+from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, Progress, SceneReport, error_message
 
 #: Calls queued per actor: one running, one waiting, so an actor never waits for the driver.
 CALLS_PER_ACTOR = 2

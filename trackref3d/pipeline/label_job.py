@@ -1,7 +1,7 @@
 """The bulk label job on Ray: perception in actor pools, tracking + consensus per scene as tasks.
 
 :func:`run_label_job` is the driver behind ``trackref3d label-bulk``, ``trackref3d label
---ray-address`` and ``jobs/label_scenes.py``; :class:`LabelJobConfig` holds its parameters. What
+--ray-address`` and ``jobs/label_scenes.py``; :class:`~trackref3d.pipeline.options.LabelJobConfig` holds its options. What
 runs where:
 
 - ``prepare_scene`` (a task per scene, :mod:`~trackref3d.pipeline.scene_tasks`): read the scene,
@@ -30,111 +30,17 @@ import math
 import os
 import time
 import uuid
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.summary import JobSummary, Log, SceneReport, write_snapshot
+from trackref3d.pipeline.options import LabelJobConfig, as_dict
+from trackref3d.pipeline.summary import JobSummary, Log, Progress, SceneReport, write_snapshot
 
 #: Seconds between the progress snapshots written to the summary URI while a job runs.
 LIVE_SUMMARY_EVERY_S = 2.0
-#: ``progress(stage, done, total)``: ``stage`` is ``views`` or ``scenes``.
-Progress = Callable[[str, int, int], None]
-
-
-@dataclass(frozen=True)
-class LabelJobConfig:
-    """A bulk label job's parameters.
-
-    Attributes:
-        out: dataset root (local path or ``s3://``); scenes publish at ``<out>/<dataset>/<scene id>``.
-        detector, segmenter, captioner, text_encoder: backend specs (see :mod:`trackref3d.perception.registry`);
-            a bare ``simulated`` means each SynthRef scene's own ground truth.
-        tracker: ``gaussian``, ``flow``, ``none`` or ``oracle``.
-        consensus: a :class:`~trackref3d.consensus.ConsensusConfig` (None: the paper's defaults).
-        batch_size: views per perception call (a chunk).
-        device: for the backends (``cpu``, ``cuda``; None: CUDA where the actor has a GPU).
-        workers: actors per perception pool, and perception workers: at most ``workers x pipeline_depth``
-            chunks are in perception at once.
-        pipeline_depth: chunks in flight per worker. 1: a chunk goes through the detector and the
-            segmenter before the worker takes the next, so a worker keeps one model busy at a time
-            (throughput scales with ``workers``, each worker's compute stays within one actor's
-            CPUs/GPUs). 2: a worker's detector starts the next chunk while its segmenter works on
-            the last (fills a GPU shared by the pools; on CPUs it runs two actors' compute at once).
-        cpus_per_worker, gpus_per_worker: each actor's Ray resource request (GPUs may be fractional).
-        max_failed_views: a scene with more quarantined views does not publish: a count (``3``) or a
-            share of its views (``"10%"``).
-        retries: extra attempts of a failing view before it is quarantined.
-        actor_restarts: restarts of a perception actor whose process died (Ray retries its call).
-        cache: read and write the per-view cache under ``<out>/<dataset>/_cache``.
-        overwrite: re-label scenes already published (else they are skipped).
-        max_active_scenes: scenes read and in perception at once (bounds the driver's memory).
-        scene_cpus: CPUs of each scene's prepare and finish task.
-        ready_timeout: seconds to wait for the pools' actors to be placed and load their models.
-    """
-
-    out: str
-    detector: str
-    dataset: str = "default"
-    segmenter: str | None = None
-    captioner: str | None = None
-    tracker: str = "gaussian"
-    text_encoder: str = "minilm"
-    consensus: Any = None
-    batch_size: int = 4
-    device: str | None = None
-    workers: int = 1
-    pipeline_depth: int = 1
-    cpus_per_worker: float = 1.0
-    gpus_per_worker: float = 0.0
-    max_failed_views: int | str = "10%"
-    retries: int = 2
-    actor_restarts: int = 3
-    cache: bool = True
-    overwrite: bool = False
-    max_active_scenes: int = 4
-    scene_cpus: float = 1.0
-    ready_timeout: float = 900.0
-
-    def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ConfigError("--workers", f"must be at least 1, got {self.workers}")
-        if self.pipeline_depth < 1:
-            raise ConfigError("--pipeline-depth", f"must be at least 1, got {self.pipeline_depth}")
-        if self.batch_size < 1:
-            raise ConfigError("--batch-size", f"must be at least 1, got {self.batch_size}")
-        if self.cpus_per_worker < 0 or self.gpus_per_worker < 0:
-            raise ConfigError("--cpus-per-worker/--gpus-per-worker", "resource requests cannot be negative")
-        if self.retries < 0 or self.actor_restarts < 0:
-            raise ConfigError("--retries", "retries and restarts cannot be negative")
-        failed_view_limit(self.max_failed_views, 10)  # validates
-
-    @property
-    def pools(self) -> list[str]:
-        return ["detect"] + (["segment"] if self.segmenter else []) + (["caption"] if self.captioner else [])
-
-    def cluster_cpus(self) -> float:
-        """Logical CPUs the job's actors and two scene tasks need at once (a local Ray gets at least this many)."""
-        return self.workers * self.cpus_per_worker * len(self.pools) + 2 * self.scene_cpus
-
-
-def failed_view_limit(limit: int | str, n_views: int) -> int:
-    """How many quarantined views a scene of ``n_views`` may have: ``limit`` as a count or ``"P%"``."""
-    text = str(limit).strip()
-    try:
-        if text.endswith("%"):
-            share = float(text[:-1])
-            if not 0 <= share <= 100:
-                raise ValueError
-            return int(math.floor(n_views * share / 100.0))
-        count = int(text)
-        if count < 0:
-            raise ValueError
-        return count
-    except ValueError:
-        raise ConfigError("--max-failed-views", f"expected a count (3) or a share of the views (10%), got {limit!r}") from None
 
 
 def run_label_job(
@@ -156,7 +62,7 @@ def run_label_job(
 
     Raises ConfigError for bad parameters; a scene's own failure is reported in the summary instead.
     """
-    from trackref3d.dataset.store import check_name
+    from trackref3d.dataset.store import JOBS_DIR, check_name
     from trackref3d.pipeline.cache import cache_root
     from trackref3d.pipeline.cluster import connect
     from trackref3d.pipeline.driver import LabelDriver
@@ -166,7 +72,7 @@ def run_label_job(
     check_name(config.dataset, "dataset name")
     config = replace(config, out=storage.normalize(config.out))
     job_id = job_id or f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    summary_uri = summary_uri or storage.join(config.out, config.dataset, "_jobs", f"{job_id}.json")
+    summary_uri = summary_uri or storage.join(config.out, config.dataset, JOBS_DIR, f"{job_id}.json")
     say: Log = log or (lambda line: None)
     user_report: Progress = progress or (lambda stage, done, total: None)
     t_job = time.perf_counter()
@@ -178,7 +84,7 @@ def run_label_job(
     def summarise(reports: list[SceneReport], state: str) -> JobSummary:
         first, last = live["driver"].perception_span if live["driver"] else (None, None)
         return JobSummary(job_id, config.dataset, config.out, reports, config.workers, backends,
-                          time.perf_counter() - t_job, summary_uri,
+                          time.perf_counter() - t_job, summary_uri, options=as_dict(config),
                           perception_seconds=(last - first) if first is not None and last is not None else 0.0,
                           ray=live["ray"], state=state)  # fmt: skip
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from trackref3d import storage
 
 if TYPE_CHECKING:
-    from trackref3d.pipeline.label_job import LabelJobConfig
+    from trackref3d.pipeline.options import LabelJobConfig
 
 
 def prepare_scene(uri: str, config: LabelJobConfig) -> tuple[dict, Any]:

@@ -19,6 +19,8 @@ PUBLISHED, FAILED, SKIPPED = "published", "failed", "skipped"
 #: A train job's field while its task runs.
 RUNNING = "running"
 Log = Callable[[str], None]
+#: ``progress(stage, done, total)``: ``stage`` is ``views`` or ``scenes``.
+Progress = Callable[[str, int, int], None]
 
 
 def error_message(exc: BaseException) -> str:
@@ -97,6 +99,8 @@ class JobSummary:
     ray: dict = field(default_factory=dict)  # the cluster's GCS address, and whether this job started it
     #: ``running`` for the snapshots written while the job runs, ``finished`` for the last one.
     state: str = "finished"
+    #: The job's options record (:func:`trackref3d.pipeline.options.as_dict`): what ran, as it was asked for.
+    options: dict = field(default_factory=dict)
 
     def by_status(self, status: str) -> list[SceneReport]:
         return [s for s in self.scenes if s.status == status]
@@ -131,6 +135,7 @@ class JobSummary:
             "backends": self.backends,
             "seconds": self.seconds,
             "ray": self.ray,
+            "options": self.options,
             "totals": self.totals(),
             "scenes": [s.to_dict() for s in self.scenes],
         }

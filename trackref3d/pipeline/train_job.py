@@ -20,8 +20,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from trackref3d import storage
-from trackref3d.dataset.store import FIELD_FILE, FIELDS_DIR
+from trackref3d.dataset.store import FIELD_FILE, FIELDS_DIR, JOBS_DIR
 from trackref3d.errors import ConfigError
+from trackref3d.pipeline.options import TrainJobConfig, as_dict
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, RUNNING, SKIPPED, Log, error_message, write_snapshot
 
 
@@ -53,6 +54,8 @@ class TrainJobSummary:
     seconds: float = 0.0
     summary_uri: str | None = None
     state: str = "finished"  # "running" in the snapshots written while the job runs
+    #: The job's options record (:func:`trackref3d.pipeline.options.as_dict`).
+    options: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -61,7 +64,8 @@ class TrainJobSummary:
     def to_dict(self) -> dict:
         counts = {s: sum(f.status == s for f in self.fields) for s in (PUBLISHED, SKIPPED, FAILED)}
         return {"job_id": self.job_id, "state": self.state, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
-                "totals": {"fields": len(self.fields), **counts}, "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
+                "options": self.options, "totals": {"fields": len(self.fields), **counts},
+                "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
 
 
 def trained_line(rep: FieldReport) -> str:
@@ -98,32 +102,27 @@ def _epochs_done(field_uri: str) -> float | None:
 
 def run_train_job(
     datasets: str | Sequence[str],
-    config=None,
+    options: TrainJobConfig | None = None,
     *,
-    out: str | None = None,
-    scenes: list[str] | None = None,
     ray_address: str | None = None,
-    cpus_per_task: float = 1.0,
-    gpus_per_task: float = 0.0,
-    device: str | None = None,
-    retries: int = 1,
-    overwrite: bool = False,
     summary_uri: str | None = None,
     log: Log | None = None,
 ) -> TrainJobSummary:
     """Train a field for every published scene of the dataset(s) at ``datasets`` (``<root>/<dataset>``,
-    one URI or several).
+    one URI or several), with ``options`` (a :class:`~trackref3d.pipeline.options.TrainJobConfig`;
+    None: the defaults).
 
-    ``scenes`` limits it to those scene ids. ``config`` is a :class:`~trackref3d.field.TrainConfig`
-    (None: the defaults). Fields go to ``<dataset>/_fields/<scene id>/field.pt``, or ``<out>/<scene
-    id>/field.pt`` (one dataset only). The summary goes to ``summary_uri`` (default
-    ``<out or first dataset's _fields>/_jobs/<job id>.json``), also while the job runs (``state``
-    ``running``, rewritten as each field finishes). Raises ConfigError when there is nothing to
-    train; a scene's own failure is reported instead.
+    ``options.scenes`` limits it to those scene ids; each field trains with ``options.train_config()``.
+    Fields go to ``<dataset>/_fields/<scene id>/field.pt``, or ``<options.out>/<scene id>/field.pt``
+    (one dataset only). The summary goes to ``summary_uri`` (default ``<out or first dataset's
+    _fields>/_jobs/<job id>.json``), also while the job runs (``state`` ``running``, rewritten as each
+    field finishes). Raises ConfigError when there is nothing to train; a scene's own failure is
+    reported instead.
     """
-    from trackref3d.field import TrainConfig
     from trackref3d.pipeline.cluster import connect
 
+    options = options or TrainJobConfig()
+    out, scenes, overwrite = options.out, options.scenes, options.overwrite
     say: Log = log or (lambda line: None)
     uris = [storage.normalize(d) for d in ([datasets] if isinstance(datasets, str) else datasets)]
     if not uris:
@@ -133,11 +132,12 @@ def run_train_job(
     if out and len(uris) > 1:
         raise ConfigError("--out", "is for one dataset; with several, each dataset's fields go to <dataset>/_fields")
     found = _published_scenes(uris, scenes)
-    config = config or TrainConfig()
+    config = options.train_config()
     job_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
     first_out = storage.normalize(out) if out else storage.join(uris[0], FIELDS_DIR)
     summary = TrainJobSummary(job_id, uris[0] if len(uris) == 1 else ",".join(uris), first_out,
-                              summary_uri=summary_uri or storage.join(first_out, "_jobs", f"{job_id}.json"))  # fmt: skip
+                              summary_uri=summary_uri or storage.join(first_out, JOBS_DIR, f"{job_id}.json"),
+                              options=as_dict(options))  # fmt: skip
     t0 = time.perf_counter()
     todo = []
     for dataset_uri, sid in found:
@@ -164,17 +164,18 @@ def run_train_job(
 
     snapshot("running")
     if todo:
-        local_cpus = max(os.cpu_count() or 1, math.ceil(cpus_per_task))
+        local_cpus = max(os.cpu_count() or 1, math.ceil(options.cpus_per_task))
         with connect(ray_address, num_cpus=local_cpus):
             import ray
 
-            task = ray.remote(train_one).options(num_cpus=cpus_per_task, num_gpus=gpus_per_task, max_retries=retries)
-            threads = max(1, int(cpus_per_task))
+            task = ray.remote(train_one).options(num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task,
+                                                max_retries=options.retries)  # fmt: skip
+            threads = max(1, int(options.cpus_per_task))
             refs = {}
             for rep in todo:
                 if not rep.resumed and storage.exists(rep.field_uri):
                     storage.remove(rep.field_uri)  # train afresh, do not resume an older field
-                refs[task.remote(rep.dataset_uri, rep.field_uri, config, device, threads, rep.resumed)] = rep
+                refs[task.remote(rep.dataset_uri, rep.field_uri, config, options.device, threads, rep.resumed)] = rep
                 rep.status = RUNNING
             snapshot("running")
             while refs:

@@ -1,0 +1,87 @@
+"""Command-line options derived from a job's options record (:mod:`trackref3d.pipeline.options`).
+
+:func:`options_command` builds a typer command whose options are the record's fields: the flag,
+help, default and bounds come from the field's :class:`~trackref3d.pipeline.options.Option`, so
+``label-bulk --help`` and the service's request model cannot disagree.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Sequence
+from typing import Annotated, Any, Optional
+
+import typer
+
+from trackref3d.cli._ui import comma_list, optional_spec
+from trackref3d.pipeline.options import OptionField, option_fields
+
+
+def keyword(name: str, annotation: Any, default: Any = inspect.Parameter.empty) -> inspect.Parameter:
+    """A keyword-only parameter of a command built by :func:`options_command` (``annotation`` carries
+    its ``typer.Option``)."""
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
+
+
+def typer_parameter(f: OptionField) -> inspect.Parameter:
+    """The keyword parameter typer reads as the command-line option of ``f``."""
+    info = f.info
+    if f.base is bool:
+        flags = [f"{f.flag}/--no-{f.flag[2:]}"] if f.default is True else [f.flag]
+        annotation: Any = Annotated[bool, typer.Option(*flags, help=info.help)]
+        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=bool(f.default), annotation=annotation)
+    base = str if info.many else f.base
+    bounds = {}
+    if base in (int, float):
+        bounds = {"min": info.minimum, "max": info.maximum}
+    help_text = info.help
+    allowed = info.choices if isinstance(info.choices, tuple) else None
+    if allowed and not any(c in help_text for c in allowed):
+        help_text += f" One of: {', '.join(allowed)}."
+    opt = typer.Option(f.flag, help=help_text, **bounds)
+    if f.required:
+        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[base, opt])
+    default = f.default
+    if info.many and default is not None:
+        default = ",".join(default)
+    return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=Annotated[Optional[base], opt])
+
+
+def option_values(fields: Sequence[OptionField], given: dict[str, Any]) -> dict[str, Any]:
+    """The record's keyword arguments from the parsed options: comma lists split, ``none`` specs as None."""
+    out = {}
+    for f in fields:
+        v = given[f.name]
+        if f.info.many and isinstance(v, str):
+            v = tuple(comma_list(v)) or None
+        elif f.info.kind == "spec" and f.optional:
+            v = optional_spec(v)
+        out[f.name] = v
+    return out
+
+
+def options_command(
+    record: type,
+    run: Callable[..., Any],
+    *,
+    name: str,
+    doc: str,
+    extra: Sequence[inspect.Parameter] = (),
+    only: Sequence[str] | None = None,
+) -> Callable[..., Any]:
+    """A typer command: the ``extra`` parameters, then one option per field of ``record`` (or those
+    named in ``only``, in the record's order). Calls ``run(values, **extra_values)`` with ``values``
+    the record's keyword arguments."""
+    fields = [f for f in option_fields(record) if only is None or f.name in only]
+    params = [*extra, *(typer_parameter(f) for f in fields)]
+    names = {f.name for f in fields}
+
+    def command(**kwargs: Any) -> Any:
+        given = {k: kwargs.pop(k) for k in list(kwargs) if k in names}
+        return run(option_values(fields, given), **kwargs)
+
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    command.__name__ = command.__qualname__ = name.replace("-", "_")
+    command.__doc__ = doc
+    return command
