@@ -54,7 +54,7 @@ def detect(
 
     from trackref3d import storage
     from trackref3d.perception import load_detector, load_segmenter, spec_for_scene, to_table
-    from trackref3d.perception.base import segment_views
+    from trackref3d.pipeline.local import detect_views
     from trackref3d.scene import load_scene
 
     if not out_uri.lower().endswith(".parquet"):
@@ -68,20 +68,9 @@ def detect(
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
     det = load_detector(spec_for_scene(detector, s.uri), **options)
     seg = None if optional_spec(segmenter) is None else load_segmenter(spec_for_scene(segmenter, s.uri), **options)
-    views_per_step = batch_size or getattr(det, "batch_size", None) or 4
-    results = []
     start = time.perf_counter()
     with progress("detecting") as advance:
-        advance(0, len(views))
-        for first in range(0, len(views), views_per_step):
-            chunk = views[first : first + views_per_step]
-            images = [s.load_image(v) for v in chunk]
-            found = det.detect(images, [v.view_id for v in chunk])
-            if seg is not None:
-                masks = segment_views(seg, images, [d.boxes for d in found])
-                found = [d.with_masks(m) for d, m in zip(found, masks)]
-            results.extend(found)
-            advance(len(results), len(views))
+        results = list(detect_views(s, views, det, seg, batch_size, lambda _stage, done, total: advance(done, total)).values())
     elapsed = time.perf_counter() - start
     storage.write_parquet(out_uri, to_table(results))  # local: temp file + rename; S3: one PUT
     n = sum(len(d) for d in results)

@@ -33,7 +33,7 @@ from trackref3d.perception.registry import Spec, load_captioner, load_detector, 
 from trackref3d.tracking import check_tracker, track_scene
 from trackref3d.versions import package_versions
 
-__all__ = ["LabelResult", "NothingToLabelError", "label_detections", "label_scene"]
+__all__ = ["LabelResult", "NothingToLabelError", "detect_views", "label_detections", "label_scene"]
 
 Progress = Callable[[str, int, int], None]
 
@@ -83,21 +83,42 @@ class LabelResult:
         )  # fmt: skip
 
 
-def _detect(scene, views, det, seg, batch_size: int, progress: Progress) -> dict[str, ViewDetections]:
+def detect_views(
+    scene, views, detector, segmenter=None, batch_size: int | None = None, progress: Progress | None = None
+) -> dict[str, ViewDetections]:
+    """Run a built detector (and segmenter) over ``views`` of ``scene``, ``batch_size`` views per call.
+
+    Args:
+        scene: the :class:`~trackref3d.scene.Scene` whose images are loaded (``scene.load_image``).
+        views: the views to detect in, each with an image; processed in this order.
+        detector: a built detector (``detect(images, view_ids) -> [ViewDetections]``).
+        segmenter: a built segmenter refining the detector's boxes into masks; None keeps the detector's masks.
+        batch_size: views per call (default: the detector's ``batch_size``, else 4).
+        progress: ``progress("detect", done, total)`` before the first and after each batch.
+
+    Returns:
+        ``{view id: ViewDetections}`` in the order of ``views``.
+
+    Raises:
+        ConfigError: the detector answered for another view than the one asked.
+    """
+    report: Progress = progress or (lambda stage, done, total: None)
+    step = batch_size or getattr(detector, "batch_size", None) or 4
     out: dict[str, ViewDetections] = {}
-    progress("detect", 0, len(views))
-    for first in range(0, len(views), batch_size):
-        chunk = views[first : first + batch_size]
+    report("detect", 0, len(views))
+    for first in range(0, len(views), step):
+        chunk = views[first : first + step]
         images = [scene.load_image(v) for v in chunk]
-        found = det.detect(images, [v.view_id for v in chunk])
-        if seg is not None:
-            masks = segment_views(seg, images, [d.boxes for d in found])
+        found = detector.detect(images, [v.view_id for v in chunk])
+        if segmenter is not None:
+            masks = segment_views(segmenter, images, [d.boxes for d in found])
             found = [d.with_masks(m) for d, m in zip(found, masks)]
         for v, d in zip(chunk, found):
             if d.view_id != v.view_id:
-                raise ConfigError(_describe_backend(det) or "detector", f"returned view {d.view_id!r} for view {v.view_id!r}")
+                where = _describe_backend(detector) or "detector"
+                raise ConfigError(where, f"returned view {d.view_id!r} for view {v.view_id!r}")
             out[v.view_id] = d
-        progress("detect", len(out), len(views))
+        report("detect", len(out), len(views))
     return out
 
 
@@ -153,7 +174,7 @@ def label_scene(
     cap, cap_name = build(captioner, load_captioner, {"device": device})
     timings: dict[str, float] = {"load": time.perf_counter() - start}
     t0 = time.perf_counter()
-    dets = _detect(scene, views, det, seg, batch_size or getattr(det, "batch_size", None) or 4, report)
+    dets = detect_views(scene, views, det, seg, batch_size, report)
     timings["detect"] = time.perf_counter() - t0
     names = {"detector": det_name, "segmenter": seg_name, "captioner": cap_name}
     describer = CaptionerDescriber(cap) if cap is not None else None
