@@ -139,7 +139,7 @@ def _check_value(s: OptionField, v: Any) -> None:
             raise ConfigError(s.flag, f"must be at most {s.info.maximum:g}, got {v:g}")
     allowed = s.info.allowed()
     if allowed is not None and v not in allowed:
-        raise ConfigError(s.flag, f"unknown value {v!r} (choose from {', '.join(allowed)})")
+        raise ConfigError(s.flag, f"unknown {s.name.replace('_', ' ')} {v!r} (choose from {', '.join(allowed)})")
     if s.info.pattern is not None and not re.fullmatch(s.info.pattern, str(v)):
         raise ConfigError(s.flag, f"expected {s.info.pattern_help or s.info.pattern}, got {v!r}")
 
