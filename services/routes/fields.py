@@ -8,8 +8,8 @@ from services import models
 from services.deps import QueriesDep, StoreDep, Who
 from services.errors import ERRORS
 from services.fields import field_id, parse_field_id, trained_scenes
-from trackref3d.dataset.store import field_uri
 from services.routes.datasets import dataset_uri, published_scenes
+from trackref3d.dataset.store import field_uri
 
 router = APIRouter(tags=["fields"])
 

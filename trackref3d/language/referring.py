@@ -29,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import combinations
+from typing import Any
 
 from trackref3d.language.phrasing import STYLES, Phrasing
 from trackref3d.language.predicates import (
@@ -254,19 +255,7 @@ def referring_records(
     return {oid: _select(fs, phrasing, oid, banned, max_per_object) for oid, fs in forms.items()}
 
 
-def referring_expressions(
-    objects: Iterable[ObjectFacts],
-    *,
-    max_per_object: int = 16,
-    table_extent: tuple[float, float] | None = None,
-    style: str = "main",
-    thresholds: Thresholds | None = None,
-    synonyms: Mapping[str, str] | None = None,
-    max_references: int = 3,
-) -> dict[int, list[str]]:
-    """The texts of :func:`referring_records` (same arguments): ``{object id: [text, ...]}``, short to long."""
-    records = referring_records(
-        objects, max_per_object=max_per_object, table_extent=table_extent, style=style,
-        thresholds=thresholds, synonyms=synonyms, max_references=max_references,
-    )  # fmt: skip
-    return {oid: [e.text for e in recs] for oid, recs in records.items()}
+def referring_expressions(objects: Iterable[ObjectFacts], **options: Any) -> dict[int, list[str]]:
+    """The texts of :func:`referring_records` (the same keyword arguments): ``{object id: [text, ...]}``,
+    short to long."""
+    return {oid: [e.text for e in recs] for oid, recs in referring_records(objects, **options).items()}
