@@ -28,7 +28,8 @@ Targets (issue 6, means over >= 5 seeds): full >= 0.95 and raw <= clustering onl
 exit code 1 if they fail. Also printed: keyframe statistics per strategy (full consensus), alias
 statistics (aliases per object track; share of aliases that are synonyms of the object's category per
 ``trackref3d.synth.noise.VOCABULARY``: the category or one of its variants), colour naming accuracy
-(keyframe colour vs ground truth, and on ground-truth masks) and descriptions per track.
+(keyframe colour's head term vs ground truth, and on ground-truth masks; ``benchmarks/colour_bench.py``
+compares namers) and descriptions per track.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from synthref_scenes import add_scene_arguments, published_scene, scene_root
 
 from trackref3d import storage
 from trackref3d.consensus import ConsensusConfig, GeometryDescriber, normalize_label, run_consensus
-from trackref3d.language.colors import ColorNamer
+from trackref3d.language.colors import ColorNamer, basic_term
 from trackref3d.perception import load_text_encoder
 from trackref3d.synth import load_synthref
 from trackref3d.synth.groundtruth import GT_DIR, SCENE_JSON
@@ -131,7 +132,7 @@ def keyframe_stats(cons, sr, dets, obj_of, namer: ColorNamer) -> dict:
         merged += any(
             k != oid and 2 * (mask & (inst == k)).sum() >= max(1, (inst == k).sum()) for k in objects if (inst == k).any()
         )
-        colour_ok += namer.of_mask(sr.scene.load_image(t.keyframe_view), mask) == objects[oid].color
+        colour_ok += basic_term(namer.of_mask(sr.scene.load_image(t.keyframe_view), mask) or "") == objects[oid].color
         n += 1
     return {"visible": float(np.mean(vis)), "iou": float(np.mean(ious)), "merged": merged / n, "colour": colour_ok / n}
 
@@ -174,14 +175,15 @@ def description_stats(cons, sr, obj_of) -> list[int]:
 
 
 def gt_colour_accuracy(sr, namer: ColorNamer, min_pixels: int = 20) -> tuple[int, int]:
-    """Colour naming on the ground-truth visible masks (objects with >= ``min_pixels`` pixels), every view."""
+    """Colour naming on the ground-truth visible masks (objects with >= ``min_pixels`` pixels), every view:
+    right when the name's head term ("light red" -> "red") is the object's colour."""
     ok = n = 0
     for v in sr.view_ids:
         inst, image = sr.instance_map(v), sr.scene.load_image(v)
         for o in sr.objects:
             m = inst == o.id
             if m.sum() >= min_pixels:
-                ok += namer.of_mask(image, m) == o.color
+                ok += basic_term(namer.of_mask(image, m) or "") == o.color
                 n += 1
     return ok, n
 

@@ -30,7 +30,7 @@ from trackref3d.consensus import (
 from trackref3d.consensus.aliases import TrackLabels, scene_aliases
 from trackref3d.errors import ConfigError
 from trackref3d.language.colors import BASIC_PALETTE as PALETTE
-from trackref3d.language.colors import ColorNamer
+from trackref3d.language.colors import ColorNamer, basic_term
 from trackref3d.language.predicates import Layout, Thresholds
 from trackref3d.language.referring import ObjectFacts, referring_records
 from trackref3d.perception.records import ViewDetections
@@ -282,35 +282,6 @@ def test_scene_aliases_drop_names_shared_by_different_identities():
     assert scene_aliases(tracks, phi, emb) == {1: (), 2: ()}
     tracks = {1: TrackLabels({"apple": 8, "fruit": 3}, "apple"), 2: TrackLabels({"apple": 8, "fruit": 2}, "apple")}
     assert scene_aliases(tracks, phi, emb) == {1: ("fruit",), 2: ("fruit",)}
-
-
-# -- colours -----------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("name", sorted(PALETTE))
-def test_colour_names_of_shaded_palette_colours(name):
-    namer = ColorNamer()
-    for shade in (0.62, 0.8, 1.0):  # SynthRef's shading range
-        assert namer.name(np.asarray(PALETTE[name]) * shade) == name, shade
-    rng = np.random.default_rng(0)  # an object: shading varies over its pixels, plus the generator's 4% noise
-    shades = rng.uniform(0.62, 1.0, (300, 1)) * (1 + rng.normal(0, 0.04, (300, 1)))
-    pixels = np.clip(np.asarray(PALETTE[name]) * shades, 0, 1)
-    assert namer.of_pixels((pixels * 255).round().astype(np.uint8)) == name
-
-
-def test_colour_of_mask_ignores_background_rim_and_small_masks():
-    image = np.zeros((20, 20, 3), np.uint8)
-    image[:] = (150, 100, 60)  # a wooden table
-    mask = np.zeros((20, 20), bool)
-    mask[4:14, 4:14] = True
-    image[5:13, 5:13] = (np.asarray(PALETTE["blue"]) * 0.9 * 255).astype(np.uint8)  # the mask's rim is table
-    namer = ColorNamer()
-    assert namer.of_mask(image, mask) == "blue"
-    tiny = np.zeros((20, 20), bool)
-    tiny[0, :3] = True
-    assert namer.of_mask(image, tiny) is None
-    with pytest.raises(ValueError, match="do not match"):
-        namer.of_mask(image, mask[:10])
 
 
 # -- descriptions ------------------------------------------------------------------------------
@@ -677,15 +648,11 @@ def test_synthref_colour_naming_on_ground_truth_masks(small_synthref):
         inst, image = sr.instance_map(vid), sr.scene.load_image(vid)
         for o in sr.objects:
             if (inst == o.id).sum() >= 20:
-                hits.append(namer.of_mask(image, inst == o.id) == o.color)
-    # measured 59/61: the misses are views that show only a can's metal lid (1412/1412 on the benchmark's scenes)
+                hits.append(basic_term(namer.of_mask(image, inst == o.id) or "") == o.color)
+    # measured 59/61 (PaletteColorNamer too): the misses are views that show only a can's metal lid
     assert len(hits) >= 30 and np.mean(hits) >= 0.9, (len(hits), np.mean(hits))
 
 
-def test_describer_and_namer_options_are_checked():
+def test_describer_options_are_checked():
     with pytest.raises(ConfigError, match="max_per_track"):
         GeometryDescriber(max_per_track=-1)
-    with pytest.raises(ConfigError, match="shade_min"):
-        ColorNamer(shade_min=0.0)
-    with pytest.raises(ConfigError, match="palette"):
-        ColorNamer(palette={})

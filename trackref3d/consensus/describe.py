@@ -2,7 +2,8 @@
 knows about the scene's tracks (:class:`Subject`) into referring texts, short to long.
 
 - :class:`GeometryDescriber` (the default; offline, any scene): per track the canonical label, a
-  colour name read from its keyframe mask's pixels (:mod:`trackref3d.language.colors`) and, when the
+  colour name read from its keyframe mask's pixels (:mod:`trackref3d.language.colors`: the nearest
+  colour term of the xkcd survey in CIELAB, such as "red" or "light blue") and, when the
   tracker knows them, its 3D centroid and extent; the referring engine
   (:func:`trackref3d.language.referring.referring_records`, ``main`` style) then says what is true of
   each track and of no other track: category, colour, size and position superlatives among tracks of
@@ -44,7 +45,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.language.colors import ColorNamer
+from trackref3d.language.colors import ColorNamer, PaletteColorNamer
 from trackref3d.language.predicates import Layout
 from trackref3d.language.referring import KINDS, ObjectFacts, ReferringExpression, Thresholds, referring_records
 from trackref3d.perception.base import Captioner
@@ -108,7 +109,8 @@ class GeometryDescriber:
         max_per_track: at most this many descriptions per track (the engine's ``max_per_object``).
         table_extent: (width along x, depth along y) of a table top centred on the origin, world units;
             None when unknown.
-        namer: how colours are named (default :class:`~trackref3d.language.colors.ColorNamer`).
+        namer: how colours are named (default :class:`~trackref3d.language.colors.ColorNamer`; a
+            :class:`~trackref3d.language.colors.PaletteColorNamer` names by a fixed palette).
         thresholds: the engine's predicate thresholds (default :class:`~trackref3d.language.predicates.Thresholds`).
         max_references: the engine's number of nearest neighbours a relation may name.
     """
@@ -120,7 +122,7 @@ class GeometryDescriber:
         *,
         max_per_track: int = 16,
         table_extent: tuple[float, float] | None = None,
-        namer: ColorNamer | None = None,
+        namer: ColorNamer | PaletteColorNamer | None = None,
         thresholds: Thresholds | None = None,
         max_references: int = 3,
     ):
