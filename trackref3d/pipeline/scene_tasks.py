@@ -104,7 +104,7 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     describer = PoolDescriber(captioners, scene.uri) if captioners else None
     result = label_detections(
         scene, ordered, tracker=config.tracker, text_encoder=config.text_encoder, describer=describer,
-        config=config.consensus, device=config.device, backends=names, timings=timings, quarantined=quarantined,
+        device=config.device, backends=names, timings=timings, quarantined=quarantined,
     )  # fmt: skip
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
