@@ -13,7 +13,6 @@ from collections.abc import Callable, Iterator
 from typing import Annotated, Optional
 
 import typer
-
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn

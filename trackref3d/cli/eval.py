@@ -16,6 +16,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from trackref3d.cli._ui import comma_list, err, out, progress
+from trackref3d.errors import ConfigError
 
 
 def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None):
@@ -90,8 +91,6 @@ def evaluate(
     from trackref3d.eval import GaussianLabelPredictor, summary
     from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
     from trackref3d.synth import is_synthref, load_synthref
-
-    from trackref3d.errors import ConfigError
 
     if oracle == (field is not None):
         raise ConfigError("--field / --oracle", "give exactly one: --field URI (a trained field) or --oracle (the ceiling)")

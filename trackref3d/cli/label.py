@@ -13,11 +13,11 @@ from rich.markup import escape
 
 from trackref3d.cli._options import keyword, options_command
 from trackref3d.cli._ui import (
+    RayAddressOption,
     err,
     job_progress,
     optional_spec,
     progress,
-    RayAddressOption,
     quiet_downloads_off_terminal,
     say,
     stage_progress,

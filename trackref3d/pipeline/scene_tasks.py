@@ -91,8 +91,8 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     """Tracking, consensus and descriptions on a scene's detections, then the atomic publish.
     Returns the dataset's URI and counts."""
     from trackref3d.dataset import write_dataset
-    from trackref3d.pipeline.local import label_detections
     from trackref3d.perception.registry import spec_for_scene
+    from trackref3d.pipeline.local import label_detections
 
     t0 = time.perf_counter()
     ordered = {v.view_id: detections[v.view_id] for v in scene.views if v.view_id in detections}
