@@ -656,3 +656,17 @@ def test_synthref_colour_naming_on_ground_truth_masks(small_synthref):
 def test_describer_options_are_checked():
     with pytest.raises(ConfigError, match="max_per_track"):
         GeometryDescriber(max_per_track=-1)
+
+
+def test_geometry_describer_says_the_basic_colour_term_unless_asked_for_modifiers():
+    from trackref3d.consensus.describe import Subject
+    from trackref3d.language.colors import ColorNamer, default_terms
+
+    namer, terms = ColorNamer(), default_terms()
+    light = "light blue"  # a survey colour, lit as the survey showed it
+    rgb = np.round(np.asarray(terms[light]) * 255).astype(np.uint8)
+    image = np.broadcast_to(rgb, (8, 8, 3)).copy()
+    subject = Subject(track_id=1, label="mug", keyframe_view="0000", mask=np.ones((8, 8), bool), image=image)
+    assert namer.of_mask(image, subject.mask) == light
+    assert GeometryDescriber().color(subject) == light.split()[1]
+    assert GeometryDescriber(color_modifiers=True).color(subject) == light

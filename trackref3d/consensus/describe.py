@@ -3,7 +3,7 @@ knows about the scene's tracks (:class:`Subject`) into referring texts, short to
 
 - :class:`GeometryDescriber` (the default; offline, any scene): per track the canonical label, a
   colour name read from its keyframe mask's pixels (:mod:`trackref3d.language.colors`: the nearest
-  colour term of the xkcd survey in CIELAB, such as "red" or "light blue") and, when the
+  colour term of the xkcd survey in CIELAB, said as its basic term: "blue" for "light blue") and, when the
   tracker knows them, its 3D centroid and extent; the referring engine
   (:func:`trackref3d.language.referring.referring_records`, ``main`` style) then says what is true of
   each track and of no other track: category, colour, size and position superlatives among tracks of
@@ -45,7 +45,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from trackref3d.errors import ConfigError
-from trackref3d.language.colors import ColorNamer, PaletteColorNamer
+from trackref3d.language.colors import ColorNamer, PaletteColorNamer, basic_term
 from trackref3d.language.predicates import Layout
 from trackref3d.language.referring import KINDS, ObjectFacts, ReferringExpression, Thresholds, referring_records
 from trackref3d.perception.base import Captioner
@@ -113,6 +113,10 @@ class GeometryDescriber:
             :class:`~trackref3d.language.colors.PaletteColorNamer` names by a fixed palette).
         thresholds: the engine's predicate thresholds (default :class:`~trackref3d.language.predicates.Thresholds`).
         max_references: the engine's number of nearest neighbours a relation may name.
+        color_modifiers: say the namer's "light" / "dark" modifier ("the dark yellow banana"); off by
+            default, the basic term is said ("the yellow banana"): measured with ``field_bench`` (seeds
+            0-1, HTS), training texts with modifiers scored held-out paraphrases 0.755 / 0.476 against
+            0.769 / 0.555 without, as people name objects by the basic term.
     """
 
     name = "geometry"
@@ -125,6 +129,7 @@ class GeometryDescriber:
         namer: ColorNamer | PaletteColorNamer | None = None,
         thresholds: Thresholds | None = None,
         max_references: int = 3,
+        color_modifiers: bool = False,
     ):
         if isinstance(max_per_track, bool) or not isinstance(max_per_track, int) or max_per_track < 0:
             raise ConfigError("geometry describer", f"max_per_track must be a whole number >= 0, got {max_per_track!r}")
@@ -133,12 +138,14 @@ class GeometryDescriber:
         self.namer = namer or ColorNamer()
         self.thresholds = thresholds
         self.max_references = max_references
+        self.color_modifiers = color_modifiers
 
     def color(self, subject: Subject) -> str | None:
         """The colour name of the subject's keyframe mask, None without image or mask (or too few pixels)."""
         if subject.image is None or subject.mask is None:
             return None
-        return self.namer.of_mask(subject.image, subject.mask)
+        name = self.namer.of_mask(subject.image, subject.mask)
+        return name if name is None or self.color_modifiers else basic_term(name)
 
     def _facts(self, subjects: Sequence[Subject], colors: Mapping[int, str | None], geometric: bool) -> list[ObjectFacts]:
         out = []
