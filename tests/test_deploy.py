@@ -193,7 +193,7 @@ def cli_command(name: str):
 
     commands = typer.main.get_command(app).commands
     assert name in commands, (
-        f"`trackref3d {name}` does not exist (trackref3d/cli.py has: {', '.join(sorted(commands))}); "
+        f"`trackref3d {name}` does not exist (trackref3d.cli has: {', '.join(sorted(commands))}); "
         f"deploy/ runs {', '.join(s for s, c in JOB_COMMANDS.items() if c == name)} with its options"
     )
     return commands[name]
