@@ -170,7 +170,7 @@ def test_cli_field_goes_through_the_loader(scene_uri, synth, tmp_path, capsys, m
     assert s["all"]["pairs"] + s["all"]["skipped"] == 2 * len(synth.objects) and s["groups"]["custom"]["miou"] >= 0.99
 
 
-def test_cli_errors(scene_uri, tmp_path, capsys, monkeypatch):
+def test_cli_errors(scene_uri, tmp_path, capsys):
     code, _, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--views", "0003,9999")
     assert code == 2 and "unknown view id(s) '9999'" in err
     bad = tmp_path / "bad.json"
@@ -183,9 +183,8 @@ def test_cli_errors(scene_uri, tmp_path, capsys, monkeypatch):
     assert code == 2 and "queries[1] ('that one')" in err and "two targets" in err
     code, _, err = cli(capsys, "eval", "--oracle", "--field", "x", "--scene", scene_uri)
     assert code == 2 and "exactly one" in err
-    monkeypatch.setitem(__import__("sys").modules, "trackref3d.field", None)  # a build without the field
-    code, _, err = cli(capsys, "eval", "--field", "x", "--scene", scene_uri)
-    assert code == 2 and "no referring field" in err
+    code, _, err = cli(capsys, "eval", "--field", str(tmp_path / "missing.pt"), "--scene", scene_uri)
+    assert code == 2 and "missing.pt" in err
     code, _, err = cli(capsys, "eval", "--oracle", "--scene", scene_uri, "--protocol", "lerf-ovs")
     assert code == 2 and "needs --gt" in err
     assert not any(p.name.startswith(".staging") for p in tmp_path.iterdir())
