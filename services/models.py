@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, option_fields
+
 #: What every URI field must look like (the finer rules, e.g. no '..' segments, are checked by services.auth).
 URI_PATTERN = r"^(/|file:///|s3://)[^\x00-\x1f\x7f]+$"
 Uri = Annotated[
@@ -42,14 +44,12 @@ class OverlayQuery(Strict):
 def options_model(name: str, record: type, doc: str) -> type[Strict]:
     """The request model of a job's options: one field per field of ``record`` (a job's options
     record, :mod:`trackref3d.pipeline.options`), with its default, bounds, choices and help."""
-    from trackref3d.pipeline.options import option_fields
-
+    kinds = {"uri": Uri, "spec": Spec, "name": Name}
     fields = {}
     for f in option_fields(record):
         info = f.info
-        kinds = {"uri": Uri, "spec": Spec, "name": Name}
         limits: dict = {"description": info.help}
-        if f.base in (int, float) and f.base is not bool:
+        if f.base in (int, float):
             limits.update(ge=info.minimum, le=info.maximum)
         annotation: Any = kinds.get(info.kind, f.base)
         allowed = info.allowed()
@@ -66,20 +66,8 @@ def options_model(name: str, record: type, doc: str) -> type[Strict]:
     return create_model(name, __base__=Strict, __doc__=doc, **fields)
 
 
-def _label_options() -> type[Strict]:
-    from trackref3d.pipeline.options import LabelJobConfig
-
-    return options_model("LabelOptions", LabelJobConfig, "Options of a label job (``trackref3d label-bulk``).")
-
-
-def _train_options() -> type[Strict]:
-    from trackref3d.pipeline.options import TrainJobConfig
-
-    return options_model("TrainOptions", TrainJobConfig, "Options of a train job (``trackref3d train-bulk``).")
-
-
-LabelOptions = _label_options()
-TrainOptions = _train_options()
+LabelOptions = options_model("LabelOptions", LabelJobConfig, "Options of a label job (``trackref3d label-bulk``).")
+TrainOptions = options_model("TrainOptions", TrainJobConfig, "Options of a train job (``trackref3d train-bulk``).")
 
 
 class LabelJobRequest(Strict):
