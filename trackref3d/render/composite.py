@@ -1,4 +1,4 @@
-"""Tile-based front-to-back alpha compositing that records every contribution.
+"""Front-to-back alpha compositing that records every contribution.
 
 One pass over a view produces, for every pixel, the list of Gaussians that contribute to it
 in compositing order with their blend weights ``w = alpha * T`` (alpha of the Gaussian at the
@@ -9,11 +9,26 @@ renders of later stages all share this one pass.
 The compositing rule is that of the 3DGS CUDA rasterizer (and gsplat's): pixel centres at
 ``(x + 0.5, y + 0.5)``; ``alpha = min(alpha_max, opacity * exp(-sigma))``; a Gaussian with
 ``sigma < 0`` or ``alpha < 1/255`` is skipped; compositing stops, exclusive of the Gaussian
-that triggers it, once the transmittance would fall to ``1e-4`` or below.
+that triggers it, once the transmittance would fall to ``1e-4`` or below. A pixel's
+Gaussians are taken in depth order (stable: equal depths keep id order), as in the tile
+lists of those rasterizers.
 
-Work is vectorised over (tiles x 256 pixels x a chunk of each tile's depth-sorted list);
-the Python loop runs over chunks and tile batches only, and tiles whose pixels have all
-saturated drop out.
+The work is Gaussian-major rather than tile-major: each Gaussian is evaluated only at the
+pixel centres inside the bounding box of its ellipse ``{sigma <= ln(opacity / alpha_min)}``
+(outside it alpha < alpha_min), vectorised over Gaussians of the same box size (sizes
+rounded up to a geometric ladder, see :func:`_size_ladder`). The surviving
+(pixel, Gaussian) candidates are sorted by (pixel, depth rank), and each pixel's
+transmittance is a segmented product taken as a float64 cumulative sum of ``log(1 - alpha)``.
+Since T only falls along a pixel's list, the stopping rule keeps exactly the candidates
+whose transmittance after them stays above ``1e-4``: a prefix of each list.
+
+Precision: sigma, falloff and alpha are computed in the cloud's dtype with the same float
+operations as a per-pixel loop would, so the set of candidates is that of the 3DGS rule
+evaluated in that dtype; the transmittances are float64 whatever the dtype. With float32
+clouds the weights differ from a float64 run of the same cloud by at most
+``WEIGHT_ERROR_BOUND`` (measured below 1e-6 on dense test scenes; the tests hold it), and a
+pixel's list can differ from the float64 one only where a float32 sigma, alpha or
+transmittance lies within rounding of a threshold (``alpha_min``, ``1e-4``).
 """
 
 from __future__ import annotations
@@ -25,16 +40,19 @@ import torch
 from torch import Tensor
 
 from .csr import offsets_from_counts, rows_of
-from .projection import EXTENT_SIGMAS, Projection
+from .projection import Projection
 
-TILE_SIZE = 16
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 TRANSMITTANCE_MIN = 1e-4
-#: Gaussians per tile handled in one vectorised step.
-CHUNK = 64
-#: Upper bound on (tiles x pixels x chunk) elements per step; bounds peak memory (~40 B each).
+#: Upper bound on the Gaussian-pixel evaluations (and on the sorted candidates) per vectorised step;
+#: bounds the temporaries (~40 B each).
 STEP_ELEMENTS = 1 << 22
+#: Max abs difference between the weights of a float32 cloud and of the same cloud in float64.
+WEIGHT_ERROR_BOUND = 2e-6
+#: Box half-extents are widened by this relative and absolute margin (pixels) so that rounding
+#: in the box never drops a pixel centre where alpha reaches alpha_min.
+_BOX_MARGIN = (1e-4, 1e-3)
 
 
 @dataclass(frozen=True)
@@ -48,9 +66,11 @@ class Entries:
         falloffs: (E,) ``exp(-sigma)``: with the opacity ``o`` it gives ``alpha = min(alpha_max, o * falloff)``,
             which lets the weights be recomputed differentiably w.r.t. opacities.
         transmittance: (P,) transmittance left after the pixel's last contribution.
-        stats: work counters: ``visible`` Gaussians, tile ``intersections``, Gaussian-pixel
-            ``evaluations`` (intersections x tile pixels, before early stopping), ``evaluated``
-            (what the chunked loop actually computed, padding included), ``steps``.
+        stats: work counters: ``visible`` Gaussians (not culled, opacity >= alpha_min),
+            ``intersections`` (those whose box holds at least one pixel centre), Gaussian-pixel
+            ``evaluations`` (pixel centres inside the boxes), ``evaluated`` (what was computed,
+            size-class padding included), ``candidates`` (pairs with alpha >= alpha_min, before
+            the stopping rule), ``steps`` (vectorised evaluation steps).
     """
 
     width: int
@@ -68,49 +88,91 @@ class Entries:
         return rows_of(self.offsets)
 
 
-def tile_lists(
-    proj: Projection, opacities: Tensor, width: int, height: int, *, tile_size: int = TILE_SIZE, alpha_min: float = ALPHA_MIN
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Assign Gaussians to the tiles their screen boxes touch, each tile's list sorted by depth.
+def _size_ladder(limit: int) -> Tensor:
+    """(S,) int64 box sizes 1..4 then growing by 50%, up to at least ``limit``.
 
-    The box is the 3.33-sigma box shrunk where the opacity makes alpha fall below ``alpha_min``
-    sooner (``sqrt(2 ln(o / alpha_min))`` sigmas); outside it alpha < ``alpha_min`` everywhere,
-    so the choice of box never changes the image, only the work.
-
-    Returns ``(gaussian_ids, tile_offsets, tiles_x)``: (M,) int64 ids grouped by tile (row-major
-    tiles) and, within a tile, front to back; (T + 1,) int64 offsets into them; tiles per row.
+    Coarser rungs mean fewer, larger vectorised steps (each step has a fixed cost of some
+    tens of small tensor ops) at the price of more padding (at most 2.25x in area).
     """
-    tiles_x, tiles_y = math.ceil(width / tile_size), math.ceil(height / tile_size)
-    n_tiles = tiles_x * tiles_y
-    device = proj.means2d.device
-    keep = proj.visible & (opacities >= alpha_min)
-    ids = torch.nonzero(keep).squeeze(1)
-    if len(ids) == 0:
-        return ids, torch.zeros(n_tiles + 1, dtype=torch.int64, device=device), tiles_x
+    sizes = [1, 2, 3, 4]
+    while sizes[-1] < limit:
+        sizes.append(math.ceil(sizes[-1] * 1.5))
+    return torch.tensor(sizes)
 
-    sigmas = torch.sqrt(2.0 * torch.log(opacities[ids] / alpha_min)).clamp(max=EXTENT_SIGMAS)
-    radius = torch.ceil(sigmas[:, None] * torch.sqrt(proj.cov2d_diagonal()[ids]))
-    centre = proj.means2d[ids]
-    lo = torch.floor((centre - radius) / tile_size)
-    hi = torch.ceil((centre + radius) / tile_size)
-    x0, x1 = lo[:, 0].clamp(0, tiles_x).long(), hi[:, 0].clamp(0, tiles_x).long()
-    y0, y1 = lo[:, 1].clamp(0, tiles_y).long(), hi[:, 1].clamp(0, tiles_y).long()
+
+def pixel_boxes(
+    proj: Projection, opacities: Tensor, ids: Tensor, width: int, height: int, *, alpha_min: float = ALPHA_MIN
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(x0, x1, y0, y1)``: (M,) int64 half-open pixel ranges whose centres may see Gaussians ``ids``.
+
+    The box bounds the ellipse ``sigma <= ln(o / alpha_min)`` (half extents
+    ``sqrt(2 ln(o / alpha_min) var)`` per axis), widened by ``_BOX_MARGIN`` and clipped to the
+    image; every pixel centre outside it has alpha < ``alpha_min``. Empty boxes have ``x1 <= x0``
+    or ``y1 <= y0``.
+    """
+    rel, abs_ = _BOX_MARGIN
+    half = torch.sqrt(2.0 * torch.log(opacities[ids] / alpha_min)[:, None] * proj.cov2d_diagonal()[ids]) * (1 + rel) + abs_
+    centre = proj.means2d[ids] - 0.5  # pixel x covers centre x + 0.5
+    lo = torch.ceil(centre - half)
+    hi = torch.floor(centre + half) + 1
+    x0, x1 = lo[:, 0].clamp(0, width).long(), hi[:, 0].clamp(0, width).long()
+    y0, y1 = lo[:, 1].clamp(0, height).long(), hi[:, 1].clamp(0, height).long()
+    return x0, x1, y0, y1
+
+
+def _candidates(
+    means2d: Tensor, conics: Tensor, opacities: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor], width: int, *,
+    alpha_min: float, alpha_max: float, step_elements: int,
+) -> tuple[Tensor, Tensor, dict]:
+    """Every (pixel, Gaussian) pair with ``sigma >= 0`` and ``alpha >= alpha_min``, unsorted.
+
+    Inputs are per Gaussian in depth-rank order (M rows). Returns ``(keys, falloffs, counters)``:
+    (K,) int64 ``pixel * M + rank`` and (K,) ``exp(-sigma)``.
+    """
+    dtype = means2d.dtype
+    n = len(opacities)
+    x0, x1, y0, y1 = boxes
     nx, ny = (x1 - x0).clamp(min=0), (y1 - y0).clamp(min=0)
-    per_gaussian = nx * ny
-
-    # Depth rank of each kept Gaussian (stable, so equal depths keep id order).
-    rank = torch.empty_like(ids)
-    rank[torch.argsort(proj.depths[ids], stable=True)] = torch.arange(len(ids), device=device)
-
-    # One (Gaussian, tile) pair per tile of each box, enumerated row-major within the box.
-    starts = offsets_from_counts(per_gaussian)
-    owner = rows_of(starts)
-    local = torch.arange(len(owner), device=device) - starts[owner]
-    tx = x0[owner] + local % nx[owner]
-    ty = y0[owner] + local // nx[owner]
-    tile = ty * tiles_x + tx
-    order = torch.argsort(tile * len(ids) + rank[owner])
-    return ids[owner[order]], offsets_from_counts(torch.bincount(tile, minlength=n_tiles)), tiles_x
+    reached = (nx > 0) & (ny > 0)
+    ladder = _size_ladder(int(max(int(nx.max()), int(ny.max()))) if n else 1).to(means2d.device)
+    members = torch.nonzero(reached).squeeze(1)
+    size_class = torch.bucketize(ny[members], ladder) * len(ladder) + torch.bucketize(nx[members], ladder)
+    order = torch.argsort(size_class, stable=True)
+    members, size_class = members[order], size_class[order]
+    classes, class_counts = torch.unique_consecutive(size_class, return_counts=True)
+    mx, my = means2d.unbind(-1)
+    a, b, c = conics.unbind(-1)
+    # The same float operations, in the same order, as a per-pixel evaluation of
+    # dx * (0.5 * a * dx + b * dy) + (0.5 * c) * dy * dy: the candidates do not depend on the batching.
+    half_a, half_c = 0.5 * a, 0.5 * c
+    keys, falloffs = [], []
+    evaluated = steps = 0
+    start = 0
+    for cls, count in zip(classes.tolist(), class_counts.tolist()):
+        sy, sx = int(ladder[cls // len(ladder)]), int(ladder[cls % len(ladder)])
+        per_step = max(1, step_elements // (sx * sy))
+        for part in torch.split(members[start : start + count], per_step):
+            evaluated += len(part) * sx * sy
+            steps += 1
+            gx = x0[part, None] + torch.arange(sx, device=part.device)  # (g, sx) pixel columns
+            gy = y0[part, None] + torch.arange(sy, device=part.device)  # (g, sy) pixel rows
+            # Padding columns and rows get an infinite offset: sigma becomes inf or nan there and
+            # fails the tests below, so no mask is needed.
+            dx = (mx[part, None] - (gx.to(dtype) + 0.5)).masked_fill_(gx >= x1[part, None], math.inf)
+            dy = (my[part, None] - (gy.to(dtype) + 0.5)).masked_fill_(gy >= y1[part, None], math.inf)
+            sigma = (half_a[part, None] * dx)[:, None, :] + (b[part, None] * dy)[:, :, None]  # (g, sy, sx)
+            sigma.mul_(dx[:, None, :]).add_((half_c[part, None] * dy * dy)[:, :, None])
+            falloff = torch.exp(-sigma)
+            alpha = (opacities[part, None, None] * falloff).clamp_(max=alpha_max)
+            live = (sigma >= 0).logical_and_(alpha >= alpha_min)
+            key = ((gy * width) * n + part[:, None])[:, :, None] + (gx * n)[:, None, :]
+            keys.append(torch.masked_select(key, live))
+            falloffs.append(torch.masked_select(falloff, live))
+        start += count
+    counters = {"intersections": len(members), "evaluations": int((nx * ny).sum()), "evaluated": evaluated, "steps": steps}
+    if not keys:
+        return torch.zeros(0, dtype=torch.int64, device=means2d.device), torch.zeros(0, dtype=dtype, device=means2d.device), counters
+    return torch.cat(keys), torch.cat(falloffs), counters
 
 
 @torch.no_grad()
@@ -120,11 +182,9 @@ def composite(
     width: int,
     height: int,
     *,
-    tile_size: int = TILE_SIZE,
     alpha_min: float = ALPHA_MIN,
     alpha_max: float = ALPHA_MAX,
     transmittance_min: float = TRANSMITTANCE_MIN,
-    chunk: int = CHUNK,
     step_elements: int = STEP_ELEMENTS,
 ) -> Entries:
     """Composite one view front to back and return every contribution (see :class:`Entries`).
@@ -134,75 +194,58 @@ def composite(
     """
     device, dtype = proj.means2d.device, proj.means2d.dtype
     opacities = opacities.detach().to(dtype)
-    sorted_ids, tile_offsets, tiles_x = tile_lists(proj, opacities, width, height, tile_size=tile_size, alpha_min=alpha_min)
-    n_tiles = len(tile_offsets) - 1
-    tile_counts = tile_offsets[1:] - tile_offsets[:-1]
-    n_pix = tile_size * tile_size
-
-    # Pixel grid of every tile: (T, 256) pixel ids (-1 outside the image) and centres.
-    tile_ids = torch.arange(n_tiles, device=device)
-    local = torch.arange(n_pix, device=device)
-    px = (tile_ids % tiles_x)[:, None] * tile_size + local % tile_size
-    py = (tile_ids // tiles_x)[:, None] * tile_size + local // tile_size
-    inside = (px < width) & (py < height)
-    pixel_ids = torch.where(inside, py * width + px, torch.full_like(px, -1))
-    centres_x, centres_y = px.to(dtype) + 0.5, py.to(dtype) + 0.5
-
-    means2d = proj.means2d.detach()
-    conics = proj.conics.detach()
-    transmittance = torch.ones(n_tiles, n_pix, dtype=dtype, device=device)
-    done = ~inside
-    found: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
-    arange_chunk = torch.arange(chunk, device=device)
-    batch = max(1, step_elements // (n_pix * chunk))
-    evaluated = steps = 0
-
-    for step in range(0, int(tile_counts.max().item()) if n_tiles else 0, chunk):
-        active = torch.nonzero((tile_counts > step) & ~done.all(dim=1)).squeeze(1)
-        for part in torch.split(active, batch):
-            evaluated += len(part) * n_pix * chunk
-            steps += 1
-            position = step + arange_chunk  # (C,) position in each tile's list
-            listed = position[None, :] < tile_counts[part, None]  # (b, C)
-            slot = (tile_offsets[part, None] + position[None, :]).clamp(max=max(len(sorted_ids) - 1, 0))
-            gid = sorted_ids[slot]  # (b, C)
-            a, b, c = conics[gid].unbind(-1)
-            mean = means2d[gid]
-            dx = mean[..., 0][:, None, :] - centres_x[part][:, :, None]  # (b, 256, C)
-            dy = mean[..., 1][:, None, :] - centres_y[part][:, :, None]
-            sigma = dx * (0.5 * a[:, None, :] * dx + b[:, None, :] * dy) + (0.5 * c[:, None, :]) * dy * dy
-            falloff = torch.exp(-sigma)
-            alpha = (opacities[gid][:, None, :] * falloff).clamp(max=alpha_max)
-            live = (sigma >= 0) & (alpha >= alpha_min) & listed[:, None, :] & ~done[part][:, :, None]
-            alpha = alpha * live  # skipped Gaussians pass light through untouched
-            one_minus = 1.0 - alpha
-            t_before = transmittance[part]
-            t_after = t_before[:, :, None] * torch.cumprod(one_minus, dim=-1)
-            taken = live & (t_after > transmittance_min)
-            # Transmittance in front of each Gaussian; 1 - alpha >= 1 - alpha_max, so this divides safely.
-            weight = alpha * (t_after / one_minus)
-            transmittance[part] = t_before * torch.where(taken, one_minus, 1.0).prod(dim=-1)
-            done[part] |= (live & ~taken).any(dim=-1)
-            bi, pi, ci = torch.nonzero(taken, as_tuple=True)
-            if len(bi):
-                found.append((pixel_ids[part][bi, pi], gid[bi, ci], weight[bi, pi, ci], falloff[bi, pi, ci]))
+    ids = torch.nonzero(proj.visible & (opacities >= alpha_min)).squeeze(1)
+    ids = ids[torch.argsort(proj.depths[ids], stable=True)]  # rank -> Gaussian id, front to back
+    n = len(ids)
+    opac = opacities[ids]
+    boxes = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+    keys, falloffs, stats = _candidates(proj.means2d.detach()[ids], proj.conics.detach()[ids], opac, boxes, width,
+                                        alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
+    stats = {"visible": n, **stats, "candidates": len(keys)}
+    keys, order = torch.sort(keys)
+    falloffs = falloffs[order]
+    del order
 
     n_pixels = width * height
+    counts = torch.zeros(n_pixels, dtype=torch.int64, device=device)
+    transmittance = torch.ones(n_pixels, dtype=dtype, device=device)
+    found: list[tuple[Tensor, Tensor, Tensor]] = []
+    log_t_min = math.log(transmittance_min)
+    start = 0
+    while start < len(keys):
+        # A slice of whole pixels: end it at the first candidate of the pixel it would cut.
+        stop = min(start + step_elements, len(keys))
+        if stop < len(keys):
+            cut = int(torch.searchsorted(keys, (keys[stop] // n) * n))
+            stop = cut if cut > start else int(torch.searchsorted(keys, (keys[start] // n + 1) * n))
+        key = keys[start:stop]
+        pixel = key // n
+        rank = key - pixel * n
+        falloff = falloffs[start:stop]
+        alpha = (opac[rank] * falloff).clamp_(max=alpha_max)
+        log_through = torch.log1p(-alpha.double())
+        log_after = torch.cumsum(log_through, 0)
+        seg_pixels, seg_counts = torch.unique_consecutive(pixel, return_counts=True)
+        seg_start = offsets_from_counts(seg_counts)[:-1]
+        # Exclusive prefix at each pixel's first candidate: subtracting it restarts the product per pixel.
+        log_after -= torch.repeat_interleave(log_after[seg_start] - log_through[seg_start], seg_counts)
+        # T falls along a pixel's list, so the candidates kept by the stopping rule are a prefix.
+        taken = log_after > log_t_min
+        n_taken = torch.zeros(len(seg_pixels), dtype=torch.int64, device=device)
+        n_taken.index_add_(0, torch.repeat_interleave(torch.arange(len(seg_pixels), device=device), seg_counts), taken.long())
+        last = (seg_start + n_taken - 1).clamp(min=0)
+        transmittance[seg_pixels] = torch.where(n_taken > 0, torch.exp(log_after[last]), 1.0).to(dtype)
+        counts[seg_pixels] = n_taken
+        weight = alpha * torch.exp(log_after.sub_(log_through)).to(dtype)
+        found.append((ids[rank[taken]], weight[taken], falloff[taken]))
+        start = stop
+    del keys, falloffs
     if found:
-        pixel, gid, weight, falloff = (torch.cat(column) for column in zip(*found))
-        # Entries come out tile batch by tile batch and chunk by chunk: a stable sort by pixel
-        # groups them while keeping each pixel's front-to-back order.
-        order = torch.argsort(pixel, stable=True)
-        pixel, gid, weight, falloff = pixel[order], gid[order], weight[order], falloff[order]
+        gid, weight, falloff = (torch.cat(column) for column in zip(*found))
     else:
-        pixel = gid = torch.zeros(0, dtype=torch.int64, device=device)
+        gid = torch.zeros(0, dtype=torch.int64, device=device)
         weight = falloff = torch.zeros(0, dtype=dtype, device=device)
-    offsets = offsets_from_counts(torch.bincount(pixel, minlength=n_pixels))
-    per_pixel_t = torch.ones(n_pixels, dtype=dtype, device=device)
-    per_pixel_t[pixel_ids[inside]] = transmittance[inside]
-    stats = {"visible": int((proj.visible & (opacities >= alpha_min)).sum()), "intersections": len(sorted_ids),
-             "evaluations": len(sorted_ids) * n_pix, "evaluated": evaluated, "steps": steps}  # fmt: skip
-    return Entries(width, height, offsets, gid, weight, falloff, per_pixel_t, stats)
+    return Entries(width, height, offsets_from_counts(counts), gid, weight, falloff, transmittance, stats)
 
 
 def differentiable_weights(entries: Entries, opacities: Tensor, *, alpha_max: float = ALPHA_MAX) -> Tensor:

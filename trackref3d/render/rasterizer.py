@@ -11,12 +11,14 @@ from ..errors import ConfigError
 from ..scene.camera import Camera
 from ..scene.gaussians import GaussianCloud
 from .cached import Contributions, weighted_sum
-from .composite import ALPHA_MAX, TILE_SIZE, Entries, composite, differentiable_weights
+from .composite import ALPHA_MAX, Entries, composite, differentiable_weights
 from .gsplat_backend import gsplat_available, rasterize_gsplat
 from .projection import EPS_2D, FAR_PLANE, NEAR_PLANE, Projection, camera_matrices, covariances, project
 from .sh import sh_to_rgb
 
 BACKENDS = ("auto", "torch", "gsplat")
+#: gsplat's tile edge in pixels (the torch compositor does not tile).
+TILE_SIZE = 16
 
 
 @dataclass(frozen=True)
@@ -49,13 +51,9 @@ def project_gaussians(gaussians: GaussianCloud, camera: Camera, *, eps2d: float 
                        eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
 
 
-def _entries(
-    gaussians: GaussianCloud, camera: Camera, *, alpha_max: float, tile_size: int, **projection
-) -> tuple[Entries, Projection]:
+def _entries(gaussians: GaussianCloud, camera: Camera, *, alpha_max: float, **projection) -> tuple[Entries, Projection]:
     proj = project_gaussians(gaussians, camera, **projection)
-    return composite(
-        proj, gaussians.opacities.detach(), camera.width, camera.height, alpha_max=alpha_max, tile_size=tile_size
-    ), proj
+    return composite(proj, gaussians.opacities.detach(), camera.width, camera.height, alpha_max=alpha_max), proj
 
 
 def _pick_backend(backend: str, gaussians: GaussianCloud) -> str:
@@ -97,7 +95,7 @@ def rasterize(
         near_plane, far_plane: camera-z culling bounds (world units).
         eps2d: low-pass variance added to projected covariances (px^2).
         alpha_max: clamp of a single Gaussian's alpha (3DGS: 0.99; gsplat's kernels use 0.999).
-        tile_size: tile edge in pixels.
+        tile_size: gsplat's tile edge in pixels (the torch backend does not tile).
 
     Differentiable w.r.t. ``features``, the SH coefficients and the opacities (through the
     opacity logits); geometry (means, scales, rotations) gets no gradient.
@@ -121,7 +119,7 @@ def rasterize(
             feats = feats.reshape((camera.height, camera.width) + tuple(features.shape[1:]))
         return RenderOutput(rgb, depth, alpha, feats, "gsplat")
 
-    entries, proj = _entries(gaussians, camera, alpha_max=alpha_max, tile_size=tile_size,
+    entries, proj = _entries(gaussians, camera, alpha_max=alpha_max,
                              eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
     opacities = gaussians.opacities
     if opacities.requires_grad and torch.is_grad_enabled():
@@ -158,7 +156,6 @@ def contributions(
     far_plane: float = FAR_PLANE,
     eps2d: float = EPS_2D,
     alpha_max: float = ALPHA_MAX,
-    tile_size: int = TILE_SIZE,
 ) -> Contributions:
     """Every pixel's contributors (ids and weights ``alpha * T``, front to back) for ``camera``.
 
@@ -166,6 +163,6 @@ def contributions(
     ``k`` keeps each pixel's ``k`` largest weights and records the dropped weight. Always
     computed by the torch compositor, on the cloud's device.
     """
-    entries, _ = _entries(gaussians, camera, alpha_max=alpha_max, tile_size=tile_size,
+    entries, _ = _entries(gaussians, camera, alpha_max=alpha_max,
                           eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
     return Contributions.from_entries(entries, len(gaussians), k=k)
