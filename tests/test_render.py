@@ -18,7 +18,8 @@ from trackref3d.render import (
     render_cached,
     sh_to_rgb,
 )
-from trackref3d.render.projection import camera_matrices
+from trackref3d.render.composite import ALPHA_MIN, WEIGHT_ERROR_BOUND, composite, pixel_boxes
+from trackref3d.render.projection import Projection, camera_matrices
 from trackref3d.scene.camera import Camera
 
 from render_reference import brute_force_render, random_camera, random_cloud
@@ -162,6 +163,95 @@ def test_gradcheck_features_and_opacities():
 
     assert float(render(feats, logits, sh)[1].detach().mean()) > 0.1
     assert torch.autograd.gradcheck(render, (feats, logits, sh), eps=1e-6, atol=1e-5)
+
+
+def anisotropic_projection(n: int, seed: int, width: int, height: int) -> tuple[Projection, torch.Tensor]:
+    """Random screen-space Gaussians: thin and wide ellipses at any angle, some off-screen, opacities near alpha_min too."""
+    g = torch.Generator().manual_seed(seed)
+    means2d = torch.rand(n, 2, generator=g) * torch.tensor([width + 20.0, height + 20.0]) - 10.0
+    angle = torch.rand(n, generator=g) * torch.pi
+    std = torch.exp(torch.empty(n, 2).uniform_(-1.0, 2.5, generator=g))  # 0.37-12 px per axis
+    rot = torch.stack([torch.cos(angle), -torch.sin(angle), torch.sin(angle), torch.cos(angle)], -1).reshape(n, 2, 2)
+    cov = rot @ torch.diag_embed(std**2 + 0.3) @ rot.transpose(1, 2)
+    inv = torch.linalg.inv(cov.double()).float()
+    conics = torch.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
+    opacities = torch.where(torch.rand(n, generator=g) < 0.3, ALPHA_MIN * (1 + 0.05 * torch.rand(n, generator=g)), torch.rand(n, generator=g))
+    depths = torch.rand(n, generator=g) + 1.0
+    depths[: n // 10] = depths[n // 10 : 2 * (n // 10)]  # ties: equal depths keep id order
+    radii = torch.full((n, 2), 5, dtype=torch.int32)
+    return Projection(means2d, conics, depths, radii), opacities
+
+
+def per_pixel_entries(proj: Projection, opacities: torch.Tensor, width: int, height: int) -> tuple[list, list]:
+    """Each pixel's (ids, weights) the slow way: every Gaussian at every pixel, depth order, no boxes."""
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    cx, cy = xs.reshape(-1).float() + 0.5, ys.reshape(-1).float() + 0.5
+    t = torch.ones(len(cx), dtype=torch.float64)
+    done = torch.zeros(len(cx), dtype=torch.bool)
+    ids: list[list[int]] = [[] for _ in cx]
+    weights: list[list[float]] = [[] for _ in cx]
+    for i in torch.argsort(proj.depths, stable=True).tolist():
+        if not (proj.visible[i] and opacities[i] >= ALPHA_MIN):
+            continue
+        a, b, c = proj.conics[i]
+        dx, dy = proj.means2d[i, 0] - cx, proj.means2d[i, 1] - cy
+        sigma = dx * (0.5 * a * dx + b * dy) + (0.5 * c) * dy * dy
+        alpha = (opacities[i] * torch.exp(-sigma)).clamp(max=0.99)
+        live = (sigma >= 0) & (alpha >= ALPHA_MIN) & ~done
+        after = t * (1 - alpha.double())
+        done |= live & (after <= 1e-4)
+        for p in torch.nonzero(live & (after > 1e-4)).squeeze(1).tolist():
+            ids[p].append(i)
+            weights[p].append(float(alpha[p]) * float(t[p]))
+        t = torch.where(live & ~done, after, t)
+    return ids, weights
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pixel_boxes_drop_no_contributing_pair(seed):
+    w, h = 45, 37
+    proj, opacities = anisotropic_projection(300, seed, w, h)
+    ids = torch.arange(len(opacities))[opacities >= ALPHA_MIN]
+    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, w, h)
+    # Every pixel centre where alpha reaches alpha_min (float64, no boxes) lies inside the Gaussian's box.
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    px, py = xs.reshape(-1), ys.reshape(-1)
+    m, (a, b, c) = proj.means2d[ids].double(), proj.conics[ids].double().unbind(-1)
+    dx, dy = m[:, :1] - (px.double() + 0.5), m[:, 1:] - (py.double() + 0.5)
+    sigma = 0.5 * (a[:, None] * dx * dx + c[:, None] * dy * dy) + b[:, None] * dx * dy
+    reach = opacities[ids, None].double() * torch.exp(-sigma) >= ALPHA_MIN * (1 - 1e-5)
+    inside = (px >= x0[:, None]) & (px < x1[:, None]) & (py >= y0[:, None]) & (py < y1[:, None])
+    assert int(reach.sum()) > 1000 and not (reach & ~inside).any()
+    # The boxes are tight: a box holds not much more than the ellipse it bounds (4 / pi for a circle, more when thin).
+    assert int(inside.sum()) < 3 * int(reach.sum())
+    # And the compositor's entries are those of a per-pixel loop over every Gaussian, in the same order.
+    entries = composite(proj, opacities, w, h)
+    ref_ids, ref_weights = per_pixel_entries(proj, opacities, w, h)
+    assert entries.offsets.diff().tolist() == [len(r) for r in ref_ids]
+    assert entries.ids.tolist() == [i for r in ref_ids for i in r]
+    ref_w = torch.tensor([x for r in ref_weights for x in r], dtype=torch.float64)
+    assert float((entries.weights.double() - ref_w).abs().max()) < WEIGHT_ERROR_BOUND
+    assert entries.stats["candidates"] >= len(entries.ids) and entries.stats["evaluated"] >= entries.stats["evaluations"]
+
+
+def test_float32_weights_within_the_stated_bound(dense_view):
+    g, cam = dense_view
+    p32 = project_gaussians(g, cam)
+    p64 = Projection(p32.means2d.double(), p32.conics.double(), p32.depths.double(), p32.radii)
+    e32 = composite(p32, g.opacities, cam.width, cam.height)
+    e64 = composite(p64, g.opacities.double(), cam.width, cam.height)
+    assert torch.equal(e32.offsets, e64.offsets) and torch.equal(e32.ids, e64.ids)
+    assert e32.weights.dtype == torch.float32 and e64.weights.dtype == torch.float64
+    assert float((e32.weights.double() - e64.weights).abs().max()) < WEIGHT_ERROR_BOUND
+    assert float((e32.transmittance.double() - e64.transmittance).abs().max()) < WEIGHT_ERROR_BOUND
+    # Small steps (size classes split, many pixel slices) change the entries not at all and the
+    # weights only by the rounding of a float64 prefix sum taken over other slices.
+    small = composite(p32, g.opacities, cam.width, cam.height, step_elements=20_000, band_elements=100_000)
+    assert small.stats["steps"] > e32.stats["steps"] and small.stats["bands"] > 1
+    for name in ("offsets", "ids", "falloffs"):
+        assert torch.equal(getattr(small, name), getattr(e32, name)), name
+    torch.testing.assert_close(small.weights, e32.weights, rtol=0, atol=1e-7)
+    torch.testing.assert_close(small.transmittance, e32.transmittance, rtol=0, atol=1e-7)
 
 
 # --------------------------------------------------------------------------- backends

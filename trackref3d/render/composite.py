@@ -24,11 +24,15 @@ whose transmittance after them stays above ``1e-4``: a prefix of each list.
 
 Precision: sigma, falloff and alpha are computed in the cloud's dtype with the same float
 operations as a per-pixel loop would, so the set of candidates is that of the 3DGS rule
-evaluated in that dtype; the transmittances are float64 whatever the dtype. With float32
-clouds the weights differ from a float64 run of the same cloud by at most
-``WEIGHT_ERROR_BOUND`` (measured below 1e-6 on dense test scenes; the tests hold it), and a
-pixel's list can differ from the float64 one only where a float32 sigma, alpha or
-transmittance lies within rounding of a threshold (``alpha_min``, ``1e-4``).
+evaluated in that dtype; the transmittances are float64 whatever the dtype. On a float32
+projection the weights differ from a float64 composite of the same projection by at most
+``WEIGHT_ERROR_BOUND`` (measured: 1.0e-7 on a dense 64x48 test view and on a SynthRef
+160x120 view; transmittances 4e-8; the tests hold the bound), and a pixel's list can differ
+from the float64 one only where a float32 sigma, alpha or transmittance lies within rounding
+of a threshold (``sigma = 0``, ``alpha_min``, ``1e-4``). Against a per-pixel float32
+product of ``1 - alpha`` (the tile compositor this replaces) the sets differ only at such
+transmittance ties; the float32 projection itself adds an error of its own (centres carry
+~6e-8 relative rounding, i.e. ~6e-5 px at x = 960).
 """
 
 from __future__ import annotations
@@ -48,8 +52,10 @@ TRANSMITTANCE_MIN = 1e-4
 #: Upper bound on the Gaussian-pixel evaluations (and on the sorted candidates) per vectorised step;
 #: bounds the temporaries (~40 B each).
 STEP_ELEMENTS = 1 << 22
-#: Max abs difference between the weights of a float32 cloud and of the same cloud in float64.
-WEIGHT_ERROR_BOUND = 2e-6
+#: Gaussian-pixel evaluations per band of rows; bounds the candidates sorted at once (~30 B each).
+BAND_ELEMENTS = 1 << 24
+#: Max abs difference between the weights of a float32 projection and of the same projection in float64.
+WEIGHT_ERROR_BOUND = 1e-6
 #: Box half-extents are widened by this relative and absolute margin (pixels) so that rounding
 #: in the box never drops a pixel centre where alpha reaches alpha_min.
 _BOX_MARGIN = (1e-4, 1e-3)
@@ -70,7 +76,7 @@ class Entries:
             ``intersections`` (those whose box holds at least one pixel centre), Gaussian-pixel
             ``evaluations`` (pixel centres inside the boxes), ``evaluated`` (what was computed,
             size-class padding included), ``candidates`` (pairs with alpha >= alpha_min, before
-            the stopping rule), ``steps`` (vectorised evaluation steps).
+            the stopping rule), ``steps`` (vectorised evaluation steps), ``bands`` (row bands).
     """
 
     width: int
@@ -121,41 +127,39 @@ def pixel_boxes(
 
 
 def _candidates(
-    means2d: Tensor, conics: Tensor, opacities: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor], width: int, *,
-    alpha_min: float, alpha_max: float, step_elements: int,
+    means2d: Tensor, conics: Tensor, opacities: Tensor, ranks: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor],
+    width: int, *, alpha_min: float, alpha_max: float, step_elements: int,
 ) -> tuple[Tensor, Tensor, dict]:
     """Every (pixel, Gaussian) pair with ``sigma >= 0`` and ``alpha >= alpha_min``, unsorted.
 
-    Inputs are per Gaussian in depth-rank order (M rows). Returns ``(keys, falloffs, counters)``:
-    (K,) int64 ``pixel * M + rank`` and (K,) ``exp(-sigma)``.
+    ``means2d``, ``conics``, ``opacities`` are per Gaussian in depth-rank order (M rows);
+    ``ranks`` (B,) picks the Gaussians to evaluate, with their (B,) non-empty pixel boxes.
+    Returns ``(keys, falloffs, counters)``: (K,) int64 ``pixel * M + rank`` and (K,) ``exp(-sigma)``.
     """
-    dtype = means2d.dtype
+    dtype, device = means2d.dtype, means2d.device
     n = len(opacities)
     x0, x1, y0, y1 = boxes
-    nx, ny = (x1 - x0).clamp(min=0), (y1 - y0).clamp(min=0)
-    reached = (nx > 0) & (ny > 0)
-    ladder = _size_ladder(int(max(int(nx.max()), int(ny.max()))) if n else 1).to(means2d.device)
-    members = torch.nonzero(reached).squeeze(1)
-    size_class = torch.bucketize(ny[members], ladder) * len(ladder) + torch.bucketize(nx[members], ladder)
-    order = torch.argsort(size_class, stable=True)
-    members, size_class = members[order], size_class[order]
-    classes, class_counts = torch.unique_consecutive(size_class, return_counts=True)
-    mx, my = means2d.unbind(-1)
-    a, b, c = conics.unbind(-1)
+    nx, ny = x1 - x0, y1 - y0
+    ladder = _size_ladder(max(int(nx.max()), int(ny.max())) if len(ranks) else 1).to(device)
+    size_class = torch.bucketize(ny, ladder) * len(ladder) + torch.bucketize(nx, ladder)
+    members = torch.argsort(size_class, stable=True)
+    classes, class_counts = torch.unique_consecutive(size_class[members], return_counts=True)
+    mx, my = means2d[ranks].unbind(-1)
+    a, b, c = conics[ranks].unbind(-1)
     # The same float operations, in the same order, as a per-pixel evaluation of
     # dx * (0.5 * a * dx + b * dy) + (0.5 * c) * dy * dy: the candidates do not depend on the batching.
     half_a, half_c = 0.5 * a, 0.5 * c
+    opac = opacities[ranks]
     keys, falloffs = [], []
     evaluated = steps = 0
     start = 0
     for cls, count in zip(classes.tolist(), class_counts.tolist()):
         sy, sx = int(ladder[cls // len(ladder)]), int(ladder[cls % len(ladder)])
-        per_step = max(1, step_elements // (sx * sy))
-        for part in torch.split(members[start : start + count], per_step):
+        for part in torch.split(members[start : start + count], max(1, step_elements // (sx * sy))):
             evaluated += len(part) * sx * sy
             steps += 1
-            gx = x0[part, None] + torch.arange(sx, device=part.device)  # (g, sx) pixel columns
-            gy = y0[part, None] + torch.arange(sy, device=part.device)  # (g, sy) pixel rows
+            gx = x0[part, None] + torch.arange(sx, device=device)  # (g, sx) pixel columns
+            gy = y0[part, None] + torch.arange(sy, device=device)  # (g, sy) pixel rows
             # Padding columns and rows get an infinite offset: sigma becomes inf or nan there and
             # fails the tests below, so no mask is needed.
             dx = (mx[part, None] - (gx.to(dtype) + 0.5)).masked_fill_(gx >= x1[part, None], math.inf)
@@ -163,16 +167,31 @@ def _candidates(
             sigma = (half_a[part, None] * dx)[:, None, :] + (b[part, None] * dy)[:, :, None]  # (g, sy, sx)
             sigma.mul_(dx[:, None, :]).add_((half_c[part, None] * dy * dy)[:, :, None])
             falloff = torch.exp(-sigma)
-            alpha = (opacities[part, None, None] * falloff).clamp_(max=alpha_max)
+            alpha = (opac[part, None, None] * falloff).clamp_(max=alpha_max)
             live = (sigma >= 0).logical_and_(alpha >= alpha_min)
-            key = ((gy * width) * n + part[:, None])[:, :, None] + (gx * n)[:, None, :]
+            key = ((gy * width) * n + ranks[part, None])[:, :, None] + (gx * n)[:, None, :]
             keys.append(torch.masked_select(key, live))
             falloffs.append(torch.masked_select(falloff, live))
         start += count
-    counters = {"intersections": len(members), "evaluations": int((nx * ny).sum()), "evaluated": evaluated, "steps": steps}
+    counters = {"evaluated": evaluated, "steps": steps}
     if not keys:
-        return torch.zeros(0, dtype=torch.int64, device=means2d.device), torch.zeros(0, dtype=dtype, device=means2d.device), counters
-    return torch.cat(keys), torch.cat(falloffs), counters
+        return torch.zeros(0, dtype=torch.int64, device=device), torch.zeros(0, dtype=dtype, device=device), counters
+    keys_cat = torch.cat(keys)
+    keys.clear()
+    return keys_cat, torch.cat(falloffs), counters
+
+
+def _row_bands(boxes: tuple[Tensor, Tensor, Tensor, Tensor], height: int, band_elements: int) -> list[tuple[int, int]]:
+    """Row ranges ``[r0, r1)`` splitting the boxes' pixel evaluations into parts of about ``band_elements``."""
+    x0, x1, y0, y1 = boxes
+    per_row = torch.zeros(height + 1, dtype=torch.int64, device=x0.device)
+    per_row.index_add_(0, y0, x1 - x0).index_add_(0, y1, x0 - x1)
+    cumulative = torch.cumsum(per_row[:-1], 0).cumsum(0)  # evaluations in rows [0, r]
+    total = int(cumulative[-1]) if height else 0
+    n_bands = max(1, math.ceil(total / band_elements))
+    cuts = torch.searchsorted(cumulative, torch.arange(1, n_bands, device=x0.device) * (total / n_bands)).tolist()
+    edges = sorted({0, height, *(min(height, c + 1) for c in cuts)})
+    return list(zip(edges[:-1], edges[1:]))
 
 
 @torch.no_grad()
@@ -186,11 +205,14 @@ def composite(
     alpha_max: float = ALPHA_MAX,
     transmittance_min: float = TRANSMITTANCE_MIN,
     step_elements: int = STEP_ELEMENTS,
+    band_elements: int = BAND_ELEMENTS,
 ) -> Entries:
     """Composite one view front to back and return every contribution (see :class:`Entries`).
 
     ``opacities`` is (N,) in [0, 1]; the result is not differentiable (see
-    :func:`differentiable_weights` for gradients w.r.t. opacities).
+    :func:`differentiable_weights` for gradients w.r.t. opacities). The image is done in bands
+    of rows holding about ``band_elements`` Gaussian-pixel evaluations each (bounding the
+    candidates held and sorted at once), each band in steps of at most ``step_elements``.
     """
     device, dtype = proj.means2d.device, proj.means2d.dtype
     opacities = opacities.detach().to(dtype)
@@ -198,19 +220,50 @@ def composite(
     ids = ids[torch.argsort(proj.depths[ids], stable=True)]  # rank -> Gaussian id, front to back
     n = len(ids)
     opac = opacities[ids]
-    boxes = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
-    keys, falloffs, stats = _candidates(proj.means2d.detach()[ids], proj.conics.detach()[ids], opac, boxes, width,
-                                        alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
-    stats = {"visible": n, **stats, "candidates": len(keys)}
-    keys, order = torch.sort(keys)
-    falloffs = falloffs[order]
-    del order
+    means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
+    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+    reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
+    boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
+    stats = {"visible": n, "intersections": len(reached), "evaluations": int(((x1 - x0) * (y1 - y0))[reached].sum()),
+             "evaluated": 0, "steps": 0, "candidates": 0, "bands": 0}  # fmt: skip
 
     n_pixels = width * height
     counts = torch.zeros(n_pixels, dtype=torch.int64, device=device)
     transmittance = torch.ones(n_pixels, dtype=dtype, device=device)
     found: list[tuple[Tensor, Tensor, Tensor]] = []
+    for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
+        bx0, bx1, by0, by1 = boxes
+        in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
+        band_boxes = (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
+        keys, falloffs, counters = _candidates(means2d, conics, opac, reached[in_band], band_boxes, width,
+                                               alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
+        for name, value in (*counters.items(), ("candidates", len(keys)), ("bands", 1)):
+            stats[name] += value
+        keys, order = torch.sort(keys)
+        falloffs = falloffs[order]
+        del order
+        found += _resolve(keys, falloffs, opac, ids, counts, transmittance,
+                          alpha_max=alpha_max, transmittance_min=transmittance_min, step_elements=step_elements)  # fmt: skip
+    if found:
+        gid, weight, falloff = (torch.cat(column) for column in zip(*found))
+    else:
+        gid = torch.zeros(0, dtype=torch.int64, device=device)
+        weight = falloff = torch.zeros(0, dtype=dtype, device=device)
+    return Entries(width, height, offsets_from_counts(counts), gid, weight, falloff, transmittance, stats)
+
+
+def _resolve(
+    keys: Tensor, falloffs: Tensor, opac: Tensor, ids: Tensor, counts: Tensor, transmittance: Tensor, *,
+    alpha_max: float, transmittance_min: float, step_elements: int,
+) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """Apply the compositing rule to (K,) sorted candidate keys (``pixel * M + rank``) and their falloffs.
+
+    Writes each touched pixel's entry count into ``counts`` and its final transmittance into
+    ``transmittance``; returns the kept ``(ids, weights, falloffs)`` in (pixel, rank) order, in parts.
+    """
+    n, device, dtype = len(opac), keys.device, transmittance.dtype
     log_t_min = math.log(transmittance_min)
+    found = []
     start = 0
     while start < len(keys):
         # A slice of whole pixels: end it at the first candidate of the pixel it would cut.
@@ -239,13 +292,7 @@ def composite(
         weight = alpha * torch.exp(log_after.sub_(log_through)).to(dtype)
         found.append((ids[rank[taken]], weight[taken], falloff[taken]))
         start = stop
-    del keys, falloffs
-    if found:
-        gid, weight, falloff = (torch.cat(column) for column in zip(*found))
-    else:
-        gid = torch.zeros(0, dtype=torch.int64, device=device)
-        weight = falloff = torch.zeros(0, dtype=dtype, device=device)
-    return Entries(width, height, offsets_from_counts(counts), gid, weight, falloff, transmittance, stats)
+    return found
 
 
 def differentiable_weights(entries: Entries, opacities: Tensor, *, alpha_max: float = ALPHA_MAX) -> Tensor:
