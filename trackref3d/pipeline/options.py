@@ -230,6 +230,9 @@ class LabelJobConfig:
         detector, segmenter, captioner, text_encoder: backend specs (see :mod:`trackref3d.perception.registry`);
             a bare ``simulated`` means each SynthRef scene's own ground truth.
         tracker: ``gaussian``, ``flow``, ``none``, or a plugin's (``oracle``: SynthRef ground truth).
+        support_size: the Gaussian tracker's working resolution, the long side in pixels (each view's
+            camera scaled down to it and its masks area-resampled, :mod:`trackref3d.tracking.supports`);
+            None: full resolution. Other trackers ignore it.
         batch_size: views per perception call (a chunk).
         device: for the backends (``cpu``, ``cuda``; None: CUDA where the actor has a GPU).
         workers: actors per perception pool, and perception workers: at most ``workers x pipeline_depth``
@@ -261,6 +264,8 @@ class LabelJobConfig:
                                    kind="spec")  # fmt: skip
     tracker: str = option("gaussian", "gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).",
                           choices=_trackers)  # fmt: skip
+    support_size: int | None = option(None, "Gaussian tracker: compute mask supports at this long side in pixels "
+                                      "(views scale down, never up; default: full resolution).", minimum=16)  # fmt: skip
     text_encoder: str = option("minilm", "Text encoder spec for synonym clustering.", kind="spec")
     batch_size: int = option(4, "Views per perception call.", minimum=1, maximum=256)
     device: str | None = option(None, "cpu, cuda or cuda:N (default: CUDA where a worker has a GPU).", pattern=DEVICE_PATTERN,
@@ -285,6 +290,12 @@ class LabelJobConfig:
     def __post_init__(self) -> None:
         check(self)
         failed_view_limit(self.max_failed_views, 10)  # a share above 100 %
+
+    def tracker_options(self) -> dict[str, Any]:
+        """The keyword options of :func:`trackref3d.tracking.track_scene` this record sets (none at the defaults)."""
+        if self.tracker == "gaussian" and self.support_size is not None:
+            return {"support_size": self.support_size}
+        return {}
 
     @property
     def pools(self) -> list[str]:

@@ -104,7 +104,8 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     describer = PoolDescriber(captioners, scene.uri) if captioners else None
     result = label_detections(
         scene, ordered, tracker=config.tracker, text_encoder=config.text_encoder, describer=describer,
-        device=config.device, backends=names, timings=timings, quarantined=quarantined,
+        tracker_options=config.tracker_options(), device=config.device, backends=names, timings=timings,
+        quarantined=quarantined,
     )  # fmt: skip
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)

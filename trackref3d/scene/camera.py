@@ -106,6 +106,19 @@ def rotmats_to_quats(m: np.ndarray) -> np.ndarray:
     return np.where(q[:, :1] < 0, -q, q)
 
 
+def fit_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    """``(width, height)`` scaled so that the long side is ``long_side`` pixels, the aspect ratio kept
+    to the nearest pixel (each side at least 1); unchanged when the long side is already at most
+    ``long_side`` (never upscaled)."""
+    if long_side < 1:
+        raise ValueError(f"long_side must be a positive number of pixels, got {long_side}")
+    longest = max(width, height)
+    if longest <= long_side:
+        return int(width), int(height)
+    scale = long_side / longest
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
 #: Multiply a camera-to-world matrix on the right by this to swap OpenGL camera axes
 #: (x right, y up, z backward) for OpenCV ones (x right, y down, z forward); it is its own inverse.
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -216,6 +229,36 @@ class Camera:
             model=self.model,
             distortion=self.distortion,
         )
+
+    def resized(self, width: int, height: int) -> Camera:
+        """The same camera for its image resampled to ``width x height`` pixels.
+
+        ``fx, cx`` scale by ``width / self.width`` and ``fy, cy`` by ``height / self.height``, so the
+        new pixel ``(u, v)``, centre ``(u + 0.5, v + 0.5)``, covers exactly the old image's area
+        ``[u, u + 1) * self.width / width`` by ``[v, v + 1) * self.height / height`` (what an area
+        resample of the image gives). Distortion coefficients act on normalised coordinates and stay.
+        """
+        width, height = int(width), int(height)
+        if width < 1 or height < 1:
+            raise ValueError(f"a camera needs at least 1x1 pixels, got {width}x{height}")
+        sx, sy = width / self.width, height / self.height
+        return Camera(
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=self.cx * sx,
+            cy=self.cy * sy,
+            width=width,
+            height=height,
+            world_to_camera=self.world_to_camera.copy(),
+            model=self.model,
+            distortion=self.distortion,
+        )
+
+    def fit(self, long_side: int) -> Camera:
+        """This camera with its long side at most ``long_side`` pixels (:func:`fit_size`); itself
+        when it already fits (never upscaled)."""
+        width, height = fit_size(self.width, self.height, long_side)
+        return self if (width, height) == (self.width, self.height) else self.resized(width, height)
 
     @classmethod
     def look_at(

@@ -19,7 +19,7 @@ from trackref3d.tracking.records import TrackSet
 #: ``tracker(scene, detections, **options) -> TrackSet``; ``detections`` maps view ids of the scene
 #: to their detections (views without detections may be missing).
 Tracker = Callable[..., TrackSet]
-_GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "progress")
+_GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "support_size", "support_method", "progress")
 
 
 def _options(name: str, cls, options: dict, extra: Sequence[str] = ()) -> tuple[dict, dict]:
@@ -123,7 +123,8 @@ def track_scene(
             track: the no-tracking ablation), or one of :func:`trackers` added by a plugin (SynthRef's
             ``"oracle"``: the ground truth's tracks).
         **options: the chosen tracker's parameters; ``"gaussian"`` also takes ``min_weight``,
-            ``min_visible`` (:mod:`~trackref3d.tracking.supports`) and ``progress``.
+            ``min_visible``, ``support_size``, ``support_method`` (:mod:`~trackref3d.tracking.supports`)
+            and ``progress``.
 
     Raises:
         ConfigError: unknown tracker or option, a bad parameter value, or ``"gaussian"`` on a scene

@@ -142,17 +142,21 @@ class GaussianIdTracker:
         *,
         min_weight: float = MIN_WEIGHT,
         min_visible: float = MIN_VISIBLE,
+        support_size: int | None = None,
+        support_method: str = "auto",
         progress=None,
     ) -> TrackSet:
-        """Render the contributions of every view with detections from ``scene`` (a Scene with
-        Gaussians), compute the supports (:func:`~trackref3d.tracking.supports.scene_supports`) and track."""
+        """Compute the supports of every view with detections from ``scene`` (a Scene with Gaussians;
+        :func:`~trackref3d.tracking.supports.scene_supports`, at the working resolution ``support_size``,
+        the long side in pixels, None: full; ``support_method``: its ``method``) and track."""
         view_ids = [v.view_id for v in scene.views]
         _check_views(view_ids, detections)
         t0 = time.perf_counter()
         needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
         supports = scene_supports(
-            scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=needed, progress=progress
-        )
+            scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=needed,
+            support_size=support_size, method=support_method, progress=progress,
+        )  # fmt: skip
         seconds = time.perf_counter() - t0
         out = self.track(view_ids, detections, supports, means=scene.gaussians.means.detach().cpu().numpy())
         out.stats["supports_s"] = seconds

@@ -21,6 +21,29 @@ meaningful:
 A Gaussian seen only through an object (the table under a plate's surfels, measured on SynthRef:
 up to a fifth of a plate's support mass) has all its weight inside the object's mask and
 belongs to its support, consistently from every view; the track's centroid barely moves.
+
+**Working resolution.** :func:`scene_supports` with ``support_size=S`` computes each view for its
+camera scaled to a long side of ``S`` pixels (:meth:`~trackref3d.scene.Camera.fit`; views already
+that small are unchanged) with the masks reduced by :func:`area_resample` to fractional coverages
+``c_p`` in [0, 1]: ``support_m(g) = sum_p c_p w_pg / sum_p w_pg`` at that resolution. Rendering cost
+and the contribution lists shrink with the pixel count; the shares change only at mask boundaries.
+``W_g`` and ``min_visible`` are then in working-resolution pixels.
+
+**Two ways to compute** ``sum_p w_pg v_p`` (``method``):
+
+- ``"csr"``: :func:`trackref3d.render.contributions` builds the view's lists, then
+  :meth:`~trackref3d.render.Contributions.backproject` (the torch compositor, CPU or CUDA).
+- ``"render"``: the same sums as a gradient. With per-Gaussian features ``F`` (N, C) and the rendered
+  feature image ``F_p = sum_g w_pg F_g``, ``d/dF_g (sum_p v_p . F_p) = sum_p w_pg v_p``: one feature
+  render of the ``M + 1`` channels (ones, then the masks) and one backward pass give the numerators
+  and the denominator of every mask of the view (:func:`render_backproject`), through
+  :func:`trackref3d.render.rasterize` (gsplat on CUDA, the torch backend elsewhere), no lists kept.
+  gsplat clamps a Gaussian's alpha at 0.999, the torch backend at 0.99: behind a nearly opaque
+  Gaussian the transmittance left is 0.001 instead of 0.01, so under gsplat hidden Gaussians have
+  about ten times less total weight (more of them fall under ``min_visible``) and the front one
+  slightly more; the shares of the Gaussians seen in front change little.
+- ``"auto"``: ``"render"`` on gsplat when it is available (a CUDA device and an importable gsplat;
+  the Gaussians are copied to the GPU once per scene), else ``"csr"``.
 """
 
 from __future__ import annotations
@@ -37,6 +60,7 @@ from trackref3d.tracking.records import GaussianSupport
 
 MIN_WEIGHT = 0.05
 MIN_VISIBLE = 0.05
+METHODS = ("auto", "csr", "render")
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,15 +89,97 @@ def _check(min_weight: float, min_visible: float) -> None:
         raise ValueError(f"min_visible must be >= 0 (pixels of weight), got {min_visible}")
 
 
-def _masks_array(masks: np.ndarray | Sequence[np.ndarray], contributions: Contributions) -> np.ndarray:
-    arr = np.asarray(masks, dtype=bool) if len(masks) else np.zeros((0, contributions.height, contributions.width), bool)
+def _masks_array(masks: np.ndarray | Sequence[np.ndarray], height: int, width: int) -> np.ndarray:
+    """(M, H, W) float32 coverages in [0, 1] of bool masks or fractional ones (:func:`area_resample`)."""
+    arr = np.asarray(masks) if len(masks) else np.zeros((0, height, width), np.float32)
     if arr.ndim == 2:
         arr = arr[None]
-    if arr.ndim != 3 or arr.shape[1:] != (contributions.height, contributions.width):
-        raise ValueError(
-            f"masks have shape {arr.shape}; expected (M, {contributions.height}, {contributions.width}) for this view"
-        )
+    if arr.ndim != 3 or arr.shape[1:] != (height, width):
+        raise ValueError(f"masks have shape {arr.shape}; expected (M, {height}, {width}) for this view")
+    if arr.dtype.kind in "biu":  # bool or integer: a pixel is in the mask or not
+        arr = arr.astype(bool, copy=False)
+    else:
+        arr = arr.astype(np.float32, copy=False)
+        if arr.size and not (np.isfinite(arr).all() and arr.min() >= 0.0 and arr.max() <= 1.0):
+            raise ValueError("fractional masks must hold coverages in [0, 1]")
     return arr
+
+
+def _channels(arr: np.ndarray) -> torch.Tensor:
+    """(H, W, M + 1) float32 pixel values: ones (the total weights), then the masks."""
+    m, h, w = arr.shape
+    channels = np.empty((h, w, m + 1), dtype=np.float32)
+    channels[..., 0] = 1.0
+    if m:
+        channels[..., 1:] = np.moveaxis(arr, 0, -1)
+    return torch.from_numpy(channels)
+
+
+def _from_backprojection(back: np.ndarray, *, min_weight: float, min_visible: float, view_id: str) -> ViewSupports:
+    """:class:`ViewSupports` from ``back`` (N, M + 1) float64: each Gaussian's total weight, then its
+    weight inside each mask (pixels)."""
+    total = back[:, 0]
+    visible = np.flatnonzero(total > min_visible)
+    share = back[visible, 1:] / total[visible, None]  # (V, M)
+    supports = []
+    for i in range(back.shape[1] - 1):
+        keep = share[:, i] >= max(min_weight, 1e-12)
+        supports.append(GaussianSupport(visible[keep], np.minimum(share[keep, i], 1.0)))
+    return ViewSupports(str(view_id), tuple(supports), GaussianSupport(visible, total[visible]))
+
+
+def area_resample(masks: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Masks reduced to ``size = (h, w)`` by exact area averaging: each output pixel's value is the
+    mean of the input over the area it covers (fractions of input pixels at its edges), for any ratio.
+
+    Args:
+        masks: (M, H, W) bool or float values (coverages in [0, 1] stay in [0, 1]).
+        size: ``(h, w)`` of the output; output pixel ``(y, x)`` covers the input's
+            ``[y, y + 1) * H / h`` by ``[x, x + 1) * W / w`` (:meth:`~trackref3d.scene.Camera.resized`).
+
+    Returns:
+        (M, h, w) float32 ``Ry @ m @ Rx^T`` with ``Ry`` (h, H) and ``Rx`` (w, W) the overlap matrices
+        (:func:`overlap_matrix`). The mean value is preserved (every input pixel's area is shared out
+        completely); with an integer factor, each output pixel is the mean of its block.
+    """
+    from scipy import sparse
+
+    arr = np.asarray(masks)
+    if arr.ndim != 3:
+        raise ValueError(f"masks must be (M, H, W), got shape {arr.shape}")
+    m, height, width = arr.shape
+    h, w = int(size[0]), int(size[1])
+    if (h, w) == (height, width):
+        return arr.astype(np.float32)
+    ry = sparse.csr_matrix(overlap_matrix(height, h))  # (h, H)
+    rx = sparse.csr_matrix(overlap_matrix(width, w))  # (w, W)
+    flat = arr.astype(np.float32).reshape(m * height, width)
+    cols = np.asarray(rx @ flat.T)  # (w, M * H)
+    rows = cols.reshape(w, m, height).transpose(2, 1, 0).reshape(height, m * w)  # (H, M * w)
+    out = np.asarray(ry @ rows)  # (h, M * w)
+    return np.ascontiguousarray(out.reshape(h, m, w).transpose(1, 0, 2), dtype=np.float32).clip(0.0, 1.0)
+
+
+def overlap_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float64: entry ``(i, j)`` is the share of output cell ``i`` (the interval
+    ``[i, i + 1) * n_in / n_out``) that input cell ``[j, j + 1)`` covers. Rows sum to 1; each column
+    sums to ``n_out / n_in`` (every input cell is shared out completely)."""
+    if n_in < 1 or n_out < 1:
+        raise ValueError(f"sizes must be positive, got {n_in} -> {n_out}")
+    step = n_in / n_out
+    lo = np.arange(n_out) * step
+    hi = lo + step
+    hi[-1] = n_in  # the last edge exactly, whatever the rounding of i * step
+    first = np.floor(lo).astype(np.int64)
+    span = int(np.ceil(step)) + 1
+    j = first[:, None] + np.arange(span)[None, :]  # (n_out, span) candidate input cells
+    cover = np.clip(np.minimum(hi[:, None], j + 1) - np.maximum(lo[:, None], j), 0.0, None)
+    cover[j >= n_in] = 0.0
+    out = np.zeros((n_out, n_in))
+    rows = np.repeat(np.arange(n_out), span)
+    ok = (j < n_in).ravel()
+    out[rows[ok], j.ravel()[ok]] = cover.ravel()[ok]
+    return out / out.sum(axis=1, keepdims=True)
 
 
 def view_supports(
@@ -84,27 +190,37 @@ def view_supports(
     min_visible: float = MIN_VISIBLE,
     view_id: str = "",
 ) -> ViewSupports:
-    """Supports of ``masks`` (bool ``(M, H, W)``) and the visible Gaussians of one view.
+    """Supports of ``masks`` (bool ``(M, H, W)``, or float coverages in [0, 1]) and the visible
+    Gaussians of one view.
 
     One :meth:`Contributions.backproject` call for all masks (as channels, plus a channel of
     ones for the total weights). See the module docstring for the thresholds.
     """
     _check(min_weight, min_visible)
-    arr = _masks_array(masks, contributions)
-    m = arr.shape[0]
-    channels = np.empty((contributions.height, contributions.width, m + 1), dtype=np.float32)
-    channels[..., 0] = 1.0
-    if m:
-        channels[..., 1:] = np.moveaxis(arr, 0, -1)
-    back = contributions.backproject(torch.from_numpy(channels)).cpu().numpy().astype(np.float64)  # (N, M + 1)
-    total = back[:, 0]
-    visible = np.flatnonzero(total > min_visible)
-    share = back[visible, 1:] / total[visible, None]  # (V, M)
-    supports = []
-    for i in range(m):
-        keep = share[:, i] >= max(min_weight, 1e-12)
-        supports.append(GaussianSupport(visible[keep], np.minimum(share[keep, i], 1.0)))
-    return ViewSupports(str(view_id), tuple(supports), GaussianSupport(visible, total[visible]))
+    arr = _masks_array(masks, contributions.height, contributions.width)
+    back = contributions.backproject(_channels(arr)).cpu().numpy().astype(np.float64)  # (N, M + 1)
+    return _from_backprojection(back, min_weight=min_weight, min_visible=min_visible, view_id=view_id)
+
+
+def render_backproject(gaussians, camera, pixel_values: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
+    """(N, C) ``sum_p w_pg v_p`` of (H, W, C) ``pixel_values`` for ``camera`` (H x W), as the gradient
+    of ``sum_p v_p . F_p`` with respect to per-Gaussian features ``F`` (N, C) at 0, where
+    ``F_p = sum_g w_pg F_g`` is rendered by :func:`trackref3d.render.rasterize` with ``backend``
+    (module docstring). Float32 on the Gaussians' device."""
+    from trackref3d.render import rasterize
+    from trackref3d.scene import GaussianCloud
+
+    h, w = camera.height, camera.width
+    if tuple(pixel_values.shape[:2]) != (h, w) or pixel_values.ndim != 3:
+        raise ValueError(f"pixel_values has shape {tuple(pixel_values.shape)}; expected ({h}, {w}, C)")
+    # geometry and opacities are constants here: only the features carry a gradient
+    cloud = GaussianCloud(*(t.detach() for t in (gaussians.means, gaussians.quats, gaussians.log_scales,
+                                                 gaussians.opacity_logits, gaussians.sh)))  # fmt: skip
+    features = torch.zeros(len(cloud), pixel_values.shape[2], dtype=torch.float32, device=cloud.device, requires_grad=True)
+    with torch.enable_grad():
+        rendered = rasterize(cloud, camera, features=features, backend=backend).features  # (H, W, C)
+        (rendered * pixel_values.to(device=rendered.device, dtype=rendered.dtype)).sum().backward()
+    return features.grad
 
 
 def mask_supports(
@@ -127,6 +243,17 @@ def visible_gaussians(contributions: Contributions, *, min_visible: float = MIN_
                          min_visible=min_visible).visible  # fmt: skip
 
 
+def support_method(method: str, gaussians=None) -> str:
+    """``"csr"`` or ``"render"`` for ``method`` (``auto``: ``render`` where gsplat can render, module docstring)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown supports method {method!r}; choose one of {', '.join(METHODS)}")
+    if method != "auto":
+        return method
+    from trackref3d.render.gsplat_backend import gsplat_available
+
+    return "render" if gsplat_available() else "csr"
+
+
 def scene_supports(
     scene,
     detections: Mapping[str, ViewDetections],
@@ -134,23 +261,37 @@ def scene_supports(
     min_weight: float = MIN_WEIGHT,
     min_visible: float = MIN_VISIBLE,
     view_ids: Sequence[str] | None = None,
+    support_size: int | None = None,
+    method: str = "auto",
+    backend: str = "auto",
     progress=None,
 ) -> dict[str, ViewSupports]:
-    """Supports of every view's masks, rendering each view's contributions from the scene's
-    Gaussians and cameras (:func:`trackref3d.render.contributions`, about 0.3 s per 160x120 view
-    on one core; the lists are not kept).
+    """Supports of every view's masks, computed from the scene's Gaussians and cameras one view at
+    a time (``method="csr"``: :func:`trackref3d.render.contributions`, about 0.3 s per 160x120 view on
+    one core, the lists dropped after the view; ``"render"``: :func:`render_backproject`).
 
     Args:
         scene: a :class:`~trackref3d.scene.Scene` with Gaussians.
-        detections: view id -> detections with masks; views missing here get no masks (their
-            visible Gaussians are still computed).
+        detections: view id -> detections with masks at the camera's size; views missing here get
+            no masks (their visible Gaussians are still computed).
         view_ids: the views to compute (default every view of the scene).
+        support_size: working resolution, the long side in pixels: each view at its camera scaled
+            down to it (never up) with the masks area-resampled (module docstring); None: full resolution.
+        method: ``"auto"``, ``"csr"`` or ``"render"`` (module docstring).
+        backend: the renderer backend of ``method="render"`` (``auto``, ``torch``, ``gsplat``).
         progress: optional callable ``(done, total)`` after each view.
     """
     from trackref3d.render import contributions as render_contributions
 
     if scene.gaussians is None:
         raise ValueError(f"scene {scene.scene_id!r} has no Gaussians")
+    if support_size is not None and (isinstance(support_size, bool) or not isinstance(support_size, int) or support_size < 1):
+        raise ValueError(f"support_size must be a positive number of pixels or None, got {support_size!r}")
+    _check(min_weight, min_visible)
+    chosen = support_method(method)
+    gaussians = scene.gaussians
+    if method == "auto" and chosen == "render" and gaussians.device.type != "cuda":
+        gaussians = gaussians.to("cuda")  # once per scene: gsplat renders CUDA tensors only
     ids = list(view_ids) if view_ids is not None else [v.view_id for v in scene.views]
     out: dict[str, ViewSupports] = {}
     with torch.no_grad():
@@ -162,8 +303,16 @@ def scene_supports(
                     f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}"
                 )
             masks = _detection_masks(det, (camera.height, camera.width))
-            contrib = render_contributions(scene.gaussians, camera)
-            out[vid] = view_supports(contrib, masks, min_weight=min_weight, min_visible=min_visible, view_id=vid)
+            work = camera if support_size is None else camera.fit(support_size)
+            if work is not camera:
+                masks = area_resample(masks, (work.height, work.width))
+            arr = _masks_array(masks, work.height, work.width)
+            if chosen == "csr":
+                back = render_contributions(gaussians, work).backproject(_channels(arr))
+            else:
+                back = render_backproject(gaussians, work, _channels(arr), backend=backend)
+            out[vid] = _from_backprojection(back.cpu().numpy().astype(np.float64), min_weight=min_weight,
+                                            min_visible=min_visible, view_id=vid)  # fmt: skip
             if progress is not None:
                 progress(i + 1, len(ids))
     return out
