@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/consensus_bench.py [--seeds 20] [--objects 6] [--views 48] [--size 160x120]
                                                    [--profile paper-like] [--workdir DIR] [--tracker oracle|gaussian]
+                                                   [--support-size PX]
 
 Per seed: a SynthRef scene (generated into ``--workdir`` and reused there, or a temporary folder),
 ``simulated`` detections with the profile (detector seed = scene seed), tracks, then
@@ -12,7 +13,8 @@ no voting), clustering only, voting only, and clustering + voting (full).
 :func:`trackref3d.synth.stats.assign_objects`; the detections of one object form one track (if a view
 had two, the one covering more of the object's pixels; the other becomes a track of its own), each
 false positive its own track; object tracks carry the object's ground-truth bounding-box centre and
-size as centroid and extent. ``gaussian``: :func:`trackref3d.tracking.track_scene` (the Gaussian-ID tracker).
+size as centroid and extent. ``gaussian``: :func:`trackref3d.tracking.track_scene` (the Gaussian-ID tracker;
+``--support-size``: its supports at that working resolution).
 
 **Supervision label accuracy.** Over the *object masks* (detections whose ground-truth object is not
 0; false positives have no correct label): the share whose final label (``MaskLabel.canonical_label``)
@@ -91,10 +93,11 @@ def oracle_tracks(sr, dets: dict) -> tuple[TrackSet, dict[tuple[str, int], int]]
     return TrackSet.from_assignment(sr.view_ids, assignment, "oracle", fields), obj_of
 
 
-def real_tracks(sr, dets: dict, tracker: str) -> TrackSet:
+def real_tracks(sr, dets: dict, tracker: str, support_size: int | None = None) -> TrackSet:
     from trackref3d.tracking import track_scene
 
-    return track_scene(sr.scene, dets, tracker=tracker)
+    options = {"support_size": support_size} if support_size is not None else {}
+    return track_scene(sr.scene, dets, tracker=tracker, **options)
 
 
 def accuracy(cons, sr, obj_of: dict, raw_labels: set[str]) -> float:
@@ -246,6 +249,7 @@ def main() -> int:
     add_scene_arguments(ap, seeds=20)
     ap.add_argument("--profile", default="paper-like")
     ap.add_argument("--tracker", default="oracle", choices=("oracle", "gaussian"))
+    ap.add_argument("--support-size", type=int, help="gaussian tracker: supports at this long side in pixels (default: full)")
     ap.add_argument("--timing", action="store_true", help="only time the consensus on synthetic 250/500/1000-view sets")
     ap.add_argument("--alias-min-share", type=float, default=ConsensusConfig.alias_min_share)
     ap.add_argument("--alias-min-similarity", type=float, default=ConsensusConfig.alias_min_similarity)
@@ -266,7 +270,7 @@ def main() -> int:
             detector = SimulatedDetector(sr, profile=args.profile, seed=seed)
             dets = {v: detector.detect_view(v) for v in sr.view_ids}
             oracle, obj_of = oracle_tracks(sr, dets)
-            tracks = oracle if args.tracker == "oracle" else real_tracks(sr, dets, args.tracker)
+            tracks = oracle if args.tracker == "oracle" else real_tracks(sr, dets, args.tracker, args.support_size)
             raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
             row = {"seed": seed}
             for name, switches in ABLATION.items():

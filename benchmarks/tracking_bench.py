@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/tracking_bench.py [--seeds 5] [--objects 6] [--views 48] [--size 160x120]
                                                   [--workdir DIR] [--scale 250,500,1000] [--skip-scenes | --skip-scale]
+                                                  [--support-size 80,120]
 
 1. **Quality.** One SynthRef scene per seed (generated into a temporary folder, or ``--workdir``,
    where published scenes are reused; about 25-45 s each), ``simulated`` detections with the
@@ -11,6 +12,12 @@
    (:mod:`trackref3d.tracking.metrics`), with the oracle's IDF1 (ground-truth tracks, false
    positives as singletons: the ceiling the detections allow). States whether the Gaussian
    tracker's mean IDF1 is at least 0.9 and above the flow tracker's (the targets); exit code 1 if not.
+   With ``--support-size S[,S...]`` the quality part compares working resolutions instead: per seed, the
+   Gaussian tracker with supports at full resolution and at each long side ``S`` (pixels;
+   :func:`~trackref3d.tracking.supports.scene_supports`), side by side: IDF1, the supports' seconds
+   and the supervision label accuracy of the full consensus on those tracks (clustering + voting, no
+   descriptions; as ``benchmarks/consensus_bench.py`` computes it). Target: IDF1 and accuracy within
+   0.01 of full resolution on average; exit code 1 if not.
 2. **Scale.** :func:`~trackref3d.tracking.synthetic.synthetic_supports` with 20 objects and 20
    masks per view for each ``--scale`` view count; times ``GaussianIdTracker.track`` alone on one
    core (the supports are inputs) and prints the time ratios between consecutive sizes (about 2
@@ -41,6 +48,7 @@ from trackref3d.tracking import FlowTracker, GaussianIdTracker, tracking_metrics
 from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
 IDF1_TARGET = 0.9
+SUPPORT_SIZE_TOLERANCE = 0.01
 SCALE_AIM_S = 20.0
 COLUMNS = (("idf1", "IDF1", ".3f"), ("id_switches", "IDsw", "d"), ("purity", "purity", ".3f"),
            ("fragmentation", "frag", ".2f"), ("tracks", "tracks", "d"))  # fmt: skip
@@ -91,6 +99,56 @@ def quality(args, root: Path) -> bool:
     return ok
 
 
+def compare_support_sizes(args, root: Path) -> bool:
+    """The Gaussian tracker at full resolution and at each ``--support-size``, side by side (module docstring)."""
+    from consensus_bench import accuracy, oracle_tracks as object_of_detections
+
+    from trackref3d.consensus import ConsensusConfig, normalize_label, run_consensus
+    from trackref3d.perception import load_text_encoder
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    sizes = [int(v) for v in args.support_size.split(",") if v.strip()]
+    encoder = load_text_encoder("minilm")
+    width, height = image_size(args)
+    names = ["full", *(f"S={n}" for n in sizes)]
+    print(f"support sizes: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
+          f"paper-like detections; Gaussian tracker at full resolution and at long side S (pixels)")  # fmt: skip
+    print(f"{'seed':>6}  " + "  ".join(f"{'IDF1 ' + n:>11}" for n in names) + "  |  "
+          + "  ".join(f"{'acc ' + n:>10}" for n in names) + "  |  " + "  ".join(f"{'sup s ' + n:>11}" for n in names))  # fmt: skip
+    idf1, acc = {n: [] for n in names}, {n: [] for n in names}
+    secs: dict[str, list[float]] = {n: [] for n in names}
+    for seed in range(args.seeds):
+        uri, _ = published_scene(root, seed, args)
+        sr = load_synthref(uri)
+        detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
+        dets = {v: detector.detect_view(v) for v in sr.view_ids}
+        gt = synthref_ground_truth(sr, dets)
+        _, obj_of = object_of_detections(sr, dets)
+        raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
+        cfg = ConsensusConfig(descriptions=False, aliases=False)
+        for name, size in zip(names, [None, *sizes]):
+            ts = GaussianIdTracker().track_scene(sr.scene, dets, support_size=size)
+            idf1[name].append(tracking_metrics(ts, gt)["idf1"])
+            acc[name].append(accuracy(run_consensus(ts, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels))
+            secs[name].append(ts.stats["supports_s"])
+        print(f"{seed:>6}  " + "  ".join(f"{idf1[n][-1]:>11.3f}" for n in names) + "  |  "
+              + "  ".join(f"{acc[n][-1]:>10.3f}" for n in names) + "  |  "
+              + "  ".join(f"{secs[n][-1]:>11.1f}" for n in names), flush=True)  # fmt: skip
+    mean = {k: {n: float(np.mean(v[n])) for n in names} for k, v in (("idf1", idf1), ("acc", acc), ("secs", secs))}
+    print(f"{'mean':>6}  " + "  ".join(f"{mean['idf1'][n]:>11.3f}" for n in names) + "  |  "
+          + "  ".join(f"{mean['acc'][n]:>10.3f}" for n in names) + "  |  "
+          + "  ".join(f"{mean['secs'][n]:>11.1f}" for n in names))  # fmt: skip
+    ok = True
+    for n in names[1:]:
+        d_idf1, d_acc = mean["idf1"][n] - mean["idf1"]["full"], mean["acc"][n] - mean["acc"]["full"]
+        met = abs(d_idf1) <= SUPPORT_SIZE_TOLERANCE and abs(d_acc) <= SUPPORT_SIZE_TOLERANCE
+        ok &= met
+        print(f"{n}: IDF1 {d_idf1:+.3f}, supervision label accuracy {d_acc:+.3f} vs full resolution; supports "
+              f"{mean['secs']['full'] / max(mean['secs'][n], 1e-9):.2f}x faster (target within {SUPPORT_SIZE_TOLERANCE}: "
+              f"{'met' if met else 'NOT met'})")  # fmt: skip
+    return ok
+
+
 def scale(args) -> None:
     torch.set_num_threads(1)
     sizes = [int(v) for v in args.scale.split(",") if v.strip()]
@@ -129,10 +187,13 @@ def main() -> int:
     ap.add_argument("--scale", default="250,500,1000", help="view counts of the scale part")
     ap.add_argument("--skip-scenes", action="store_true", help="only the scale part")
     ap.add_argument("--skip-scale", action="store_true", help="only the quality part")
+    ap.add_argument("--support-size", help="comma-separated long sides (px): compare the Gaussian tracker at these "
+                    "working resolutions with full resolution instead of the quality part")  # fmt: skip
     args = ap.parse_args()
     root = scene_root(args, "tracking-bench-")
     try:
-        ok = True if args.skip_scenes else quality(args, root)
+        part = compare_support_sizes if args.support_size else quality
+        ok = True if args.skip_scenes else part(args, root)
         if not args.skip_scale:
             scale(args)
         return 0 if ok else 1
