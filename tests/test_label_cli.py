@@ -171,6 +171,18 @@ def test_a_view_without_detections_is_labelled(scene, tmp_path):
     assert [t.descriptions for t in ds.tracks] == [tuple(result.consensus.tracks[t.track_id].descriptions) for t in ds.tracks]
 
 
+def test_label_at_a_working_resolution(scene, tmp_path, capsys):
+    root = str(tmp_path / "out")
+    code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", root, "--dataset", "w", "--detector",
+                             "simulated?profile=paper-like&seed=1", "--support-size", "48", "--in-process")  # fmt: skip
+    assert code in (0, None), stderr
+    m = read_manifest(storage.join(root, "w", "s0"))
+    assert m["backends"]["tracker"] == "gaussian" and m["backends"]["tracker_options"] == {"support_size": 48}
+    code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", root, "--detector", "simulated",
+                             "--support-size", "8", "--in-process")  # fmt: skip
+    assert code == 2 and "--support-size" in stderr
+
+
 def main_exit(capsys, *args: str) -> tuple[int, str]:
     """Run the real command in this process (the subprocesses above cover the installed entry point)."""
     from trackref3d.cli import main
