@@ -114,7 +114,8 @@ def compare_support_sizes(args, root: Path) -> bool:
     print(f"support sizes: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
           f"paper-like detections; Gaussian tracker at full resolution and at long side S (pixels)")  # fmt: skip
     print(f"{'seed':>6}  " + "  ".join(f"{'IDF1 ' + n:>11}" for n in names) + "  |  "
-          + "  ".join(f"{'acc ' + n:>10}" for n in names) + "  |  " + "  ".join(f"{'sup s ' + n:>11}" for n in names))  # fmt: skip
+          + "  ".join(f"{'acc ' + n:>10}" for n in names) + "  |  "
+          + "  ".join(f"{'sup s ' + n:>11}" for n in names))  # fmt: skip
     idf1, acc = {n: [] for n in names}, {n: [] for n in names}
     secs: dict[str, list[float]] = {n: [] for n in names}
     for seed in range(args.seeds):
