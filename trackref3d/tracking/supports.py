@@ -248,7 +248,7 @@ def visible_gaussians(contributions: Contributions, *, min_visible: float = MIN_
                          min_visible=min_visible).visible  # fmt: skip
 
 
-def support_method(method: str, gaussians=None) -> str:
+def support_method(method: str) -> str:
     """``"csr"`` or ``"render"`` for ``method`` (``auto``: ``render`` where gsplat can render, module docstring)."""
     if method not in METHODS:
         raise ValueError(f"unknown supports method {method!r}; choose one of {', '.join(METHODS)}")
