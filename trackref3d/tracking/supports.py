@@ -25,12 +25,11 @@ belongs to its support, consistently from every view; the track's centroid barel
 **Working resolution.** :func:`scene_supports` with ``support_size=S`` computes each view for its
 camera scaled to a long side of ``S`` pixels (:meth:`~trackref3d.scene.Camera.fit`; views already
 that small are unchanged) with the masks reduced by :func:`area_resample` to fractional coverages
-``c_p`` in [0, 1]: ``support_m(g) = sum_p c_p w_pg / sum_p w_pg`` at that resolution. The
-contribution lists shrink with the pixel count; the shares change mostly at mask boundaries.
-``W_g`` and ``min_visible`` stay in the camera's (full-resolution) pixels: a working pixel counts as
-the area it covers, so a Gaussian is visible at every working resolution when it covers about as
-much of the image (in working pixels, its total weight shrinks with the area; kept in working
-pixels, the visibility threshold would rise with the reduction and drop fine Gaussians).
+``c_p`` in [0, 1]: ``support_m(g) = sum_p c_p w_pg / sum_p w_pg`` at that resolution. Rendering cost
+and the contribution lists shrink with the pixel count; the shares change only at mask boundaries.
+``W_g`` and ``min_visible`` are then in working-resolution pixels: the ratio's noise depends on the
+weight in the rendered pixels (counting a working pixel as the full-resolution area it covers makes
+fainter Gaussians visible, and cut SynthRef seed 0's IDF1 at 160x120 -> 80x60 from 0.983 to 0.944).
 
 **Two ways to compute** ``sum_p w_pg v_p`` (``method``):
 
@@ -118,19 +117,17 @@ def _channels(arr: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(channels)
 
 
-def _from_backprojection(back: np.ndarray, *, min_weight: float, min_visible: float, view_id: str,
-                         pixel_area: float = 1.0) -> ViewSupports:  # fmt: skip
+def _from_backprojection(back: np.ndarray, *, min_weight: float, min_visible: float, view_id: str) -> ViewSupports:
     """:class:`ViewSupports` from ``back`` (N, M + 1) float64: each Gaussian's total weight, then its
-    weight inside each mask (pixels of the rendered image, each ``pixel_area`` pixels of the view's
-    camera: totals and ``min_visible`` are in the camera's pixels)."""
+    weight inside each mask (pixels)."""
     total = back[:, 0]
-    visible = np.flatnonzero(total * pixel_area > min_visible)
+    visible = np.flatnonzero(total > min_visible)
     share = back[visible, 1:] / total[visible, None]  # (V, M)
     supports = []
     for i in range(back.shape[1] - 1):
         keep = share[:, i] >= max(min_weight, 1e-12)
         supports.append(GaussianSupport(visible[keep], np.minimum(share[keep, i], 1.0)))
-    return ViewSupports(str(view_id), tuple(supports), GaussianSupport(visible, total[visible] * pixel_area))
+    return ViewSupports(str(view_id), tuple(supports), GaussianSupport(visible, total[visible]))
 
 
 def area_resample(masks: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -316,9 +313,8 @@ def scene_supports(
                 back = render_contributions(gaussians, work).backproject(_channels(arr))
             else:
                 back = render_backproject(gaussians, work, _channels(arr), backend=backend)
-            area = (camera.width * camera.height) / (work.width * work.height)
             out[vid] = _from_backprojection(back.cpu().numpy().astype(np.float64), min_weight=min_weight,
-                                            min_visible=min_visible, view_id=vid, pixel_area=area)  # fmt: skip
+                                            min_visible=min_visible, view_id=vid)  # fmt: skip
             if progress is not None:
                 progress(i + 1, len(ids))
     return out
