@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -235,6 +236,24 @@ def test_bad_parameters_and_existing_output(tmp_path):
     assert len(load_synthref(str(tmp_path / "x")).objects) == 2
 
 
+def test_large_profile_is_a_room_scale_capture():
+    """``--profile large``: at least 1M Gaussians, 200 views at 960x720; explicit options override it."""
+    params = SceneParams.profile("large")
+    assert (params.objects, params.views, params.width, params.height) == (12, 200, 960, 720)
+    built = build_scene(replace(params, views=2))
+    assert len(built.gaussians) >= 1_000_000 and len(built.objects) == 12
+    small = SceneParams.profile("large", views=3, width=48, height=32, spacing=0.005, background_spacing_scale=None)
+    assert (small.views, small.width, small.spacing, small.background_spacing_scale) == (3, 48, 0.005, 0.25)
+    # A finer background multiplies the table's and room's surfels; the objects are unchanged.
+    coarse, fine = (build_scene(SceneParams(seed=1, views=2, background_spacing_scale=s)) for s in (1.0, 0.5))
+    n_objects = [o.gaussians[1] - o.gaussians[0] for o in coarse.objects]
+    assert n_objects == [o.gaussians[1] - o.gaussians[0] for o in fine.objects]
+    bg = coarse.objects[0].gaussians[0], fine.objects[0].gaussians[0]
+    assert 3.5 < bg[1] / bg[0] < 4.5
+    with pytest.raises(ConfigError, match="background spacing scale"):
+        SceneParams(background_spacing_scale=0.01).check()
+
+
 def test_reader_names_the_broken_file(tmp_path):
     with pytest.raises(SceneFormatError, match="not a SynthRef scene"):
         load_synthref(str(tmp_path))
@@ -269,6 +288,7 @@ def test_cli_synth_make(tmp_path):
     for args, message in (
         (["--size", "48by32"], "expected WIDTHxHEIGHT"),
         (["--objects", "99"], "--objects must be 1-40"),
+        (["--profile", "huge"], "unknown profile 'huge'; choose one of small, large"),
         ([], "already holds a published scene"),
     ):
         bad = subprocess.run(base + args, capture_output=True, text=True, timeout=120)

@@ -17,17 +17,34 @@ synth_app = typer.Typer(help="SynthRef: procedural benchmark scenes with exact g
 def synth_make(
     out_uri: Annotated[str, typer.Option("--out", help="Scene folder to publish (local path, file:// or s3:// URI).")],
     seed: Annotated[int, typer.Option("--seed", help="Random seed: the scene is a function of it and the options.")] = 0,
-    objects: Annotated[int, typer.Option("--objects", help="Objects on the table (1-40).")] = 6,
-    views: Annotated[int, typer.Option("--views", help="Cameras along the orbit, in capture order.")] = 48,
-    size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT.")] = "160x120",
+    profile: Annotated[
+        str,
+        typer.Option("--profile", help="small: 6 objects, 48 views at 160x120, ~31k Gaussians. large: 12 objects, "
+                     "200 views at 960x720, 1.0-1.1M Gaussians (a room-scale capture). Options below override it."),
+    ] = "small",
+    objects: Annotated[Optional[int], typer.Option("--objects", help="Objects on the table (1-40).")] = None,
+    views: Annotated[Optional[int], typer.Option("--views", help="Cameras along the orbit, in capture order.")] = None,
+    size: Annotated[Optional[str], typer.Option("--size", help="Image size WIDTHxHEIGHT.")] = None,
+    spacing: Annotated[
+        Optional[float], typer.Option("--spacing", help="Surfel spacing on objects in metres (0.0005-0.05; small: 0.005).")
+    ] = None,
+    background_spacing_scale: Annotated[
+        Optional[float],
+        typer.Option("--background-spacing-scale", help="Multiplies the table's and room's surfel spacings (0.05-4)."),
+    ] = None,
     test_every: Annotated[int, typer.Option("--test-every", help="Every n-th view is a test view (0: none).")] = 8,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
 ) -> None:
-    """Generate a SynthRef tabletop scene: images, cameras, Gaussians and ground truth."""
+    """Generate a SynthRef tabletop scene: images, cameras, Gaussians and ground truth.
+
+    Views are rendered and written one at a time, so memory follows one view and the cloud.
+    """
     from trackref3d.synth.generate import SceneParams, make_scene
 
-    width, height = parse_size(size)
-    params = SceneParams(seed=seed, objects=objects, views=views, width=width, height=height, test_every=test_every)
+    width, height = parse_size(size) if size is not None else (None, None)
+    params = SceneParams.profile(profile, seed=seed, objects=objects, views=views, width=width, height=height,
+                                 spacing=spacing, background_spacing_scale=background_spacing_scale,
+                                 test_every=test_every)  # fmt: skip
     with progress("rendering views") as advance:
         summary = make_scene(out_uri, params, overwrite=overwrite, progress=advance)
     err.print(

@@ -148,27 +148,39 @@ def wood_texture(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(np.asarray(TABLE_COLOR)[None] * tone[:, None], 0, 1)
 
 
-def background_surfels(rng: np.random.Generator, table_size: tuple[float, float]) -> tuple[Surfels, np.ndarray]:
-    """The table (textured top, edges, legs) and the room (tiled floor, tinted walls), with colours."""
+#: Surfel spacings of the background (metres) at ``spacing_scale=1``: table top, table edges,
+#: legs, floor, walls. The walls and floor are far and seen at a glancing angle: coarse is enough
+#: at 160x120, and a finer scale keeps them gap-free at higher resolutions.
+BACKGROUND_SPACINGS = {"top": 0.008, "edge": 0.01, "leg": 0.02, "floor": 0.06, "wall": 0.08}
+
+
+def background_surfels(
+    rng: np.random.Generator, table_size: tuple[float, float], *, spacing_scale: float = 1.0
+) -> tuple[Surfels, np.ndarray]:
+    """The table (textured top, edges, legs) and the room (tiled floor, tinted walls), with colours.
+
+    ``spacing_scale`` multiplies every spacing of :data:`BACKGROUND_SPACINGS` (0.25: 16x the surfels).
+    """
     w, d = table_size
+    spacing = {k: v * spacing_scale for k, v in BACKGROUND_SPACINGS.items()}
     items: list[tuple[Surfels, np.ndarray]] = []
     # The top's Gaussians lie just below z = 0 so that objects' bottoms (at z = 0) are in front
     # of them seen from above: coplanar surfels would z-fight through bowls and mugs.
-    top = plane((-w / 2, -d / 2, -TOP_INSET), (w, 0, 0), (0, d, 0), 0.008, rng)
+    top = plane((-w / 2, -d / 2, -TOP_INSET), (w, 0, 0), (0, d, 0), spacing["top"], rng)
     items.append((top, wood_texture(top.points, rng)))
     edge_color = np.asarray(TABLE_COLOR) * 0.8
     for origin, u in (((-w / 2, -d / 2, -TABLE_THICKNESS), (w, 0, 0)), ((-w / 2, d / 2, -TABLE_THICKNESS), (w, 0, 0)),
                       ((-w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0)), ((w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0))):  # fmt: skip
-        e = plane(origin, u, (0, 0, TABLE_THICKNESS), 0.01, rng)
+        e = plane(origin, u, (0, 0, TABLE_THICKNESS), spacing["edge"], rng)
         items.append((e, np.broadcast_to(edge_color, e.points.shape)))
     leg_h = TABLE_HEIGHT - TABLE_THICKNESS
     for sx in (-1, 1):
         for sy in (-1, 1):
-            leg = box((0.05, 0.05, leg_h), 0.02, rng)
+            leg = box((0.05, 0.05, leg_h), spacing["leg"], rng)
             leg = leg.transformed(np.eye(3), np.array([sx * (w / 2 - 0.06), sy * (d / 2 - 0.06), -TABLE_HEIGHT]))
             items.append((leg, np.broadcast_to(edge_color * 0.85, leg.points.shape)))
     floor_z = -TABLE_HEIGHT
-    floor = plane((-ROOM_HALF, -ROOM_HALF, floor_z), (2 * ROOM_HALF, 0, 0), (0, 2 * ROOM_HALF, 0), 0.06, rng)
+    floor = plane((-ROOM_HALF, -ROOM_HALF, floor_z), (2 * ROOM_HALF, 0, 0), (0, 2 * ROOM_HALF, 0), spacing["floor"], rng)
     tiles = (np.floor(floor.points[:, 0] / 0.5) + np.floor(floor.points[:, 1] / 0.5)) % 2
     floor_rgb = np.where(tiles[:, None] > 0, [[0.42, 0.40, 0.38]], [[0.55, 0.53, 0.50]])
     items.append((floor, floor_rgb))
@@ -176,7 +188,7 @@ def background_surfels(rng: np.random.Generator, table_size: tuple[float, float]
     walls = (((-ROOM_HALF, -ROOM_HALF), (2 * ROOM_HALF, 0)), ((-ROOM_HALF, ROOM_HALF), (2 * ROOM_HALF, 0)),
              ((-ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)), ((ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)))  # fmt: skip
     for (o, u), tint in zip(walls, tints):
-        wall = plane((o[0], o[1], floor_z), (u[0], u[1], 0), (0, 0, ROOM_HEIGHT), 0.08, rng)
+        wall = plane((o[0], o[1], floor_z), (u[0], u[1], 0), (0, 0, ROOM_HEIGHT), spacing["wall"], rng)
         # A soft vertical gradient: darker near the floor.
         shade = 0.8 + 0.2 * (wall.points[:, 2] - floor_z) / ROOM_HEIGHT
         items.append((wall, np.asarray(tint)[None] * shade[:, None]))

@@ -62,6 +62,8 @@ class SceneParams:
         spacing: surfel spacing on objects (Gaussians are ~0.6x this wide).
         test_every: every n-th view is a test view (0 or 1: no test views).
         fov_x_deg: horizontal field of view.
+        background_spacing_scale: multiplies the table's and the room's surfel spacings
+            (:data:`~trackref3d.synth.compose.BACKGROUND_SPACINGS`); below 1 the background gets finer.
     """
 
     seed: int = 0
@@ -72,6 +74,7 @@ class SceneParams:
     spacing: float = 0.005
     test_every: int = 8
     fov_x_deg: float = 60.0
+    background_spacing_scale: float = 1.0
 
     def check(self) -> None:
         where = "synth make"
@@ -81,10 +84,29 @@ class SceneParams:
             raise ConfigError(where, f"--views must be at least 1, got {self.views}")
         if not (8 <= self.width <= 4096 and 8 <= self.height <= 4096):
             raise ConfigError(where, f"--size must be between 8x8 and 4096x4096, got {self.width}x{self.height}")
-        if not 0.001 <= self.spacing <= 0.05:
-            raise ConfigError(where, f"spacing must be 0.001-0.05 m, got {self.spacing}")
+        if not 0.0005 <= self.spacing <= 0.05:
+            raise ConfigError(where, f"spacing must be 0.0005-0.05 m, got {self.spacing}")
         if not 10.0 <= self.fov_x_deg <= 120.0:
             raise ConfigError(where, f"fov_x_deg must be 10-120, got {self.fov_x_deg}")
+        if not 0.05 <= self.background_spacing_scale <= 4.0:
+            raise ConfigError(where, f"background spacing scale must be 0.05-4, got {self.background_spacing_scale}")
+
+    @classmethod
+    def profile(cls, name: str, **overrides) -> SceneParams:
+        """The parameters of a named profile (:data:`PROFILES`), with ``overrides`` (None: the profile's)."""
+        if name not in PROFILES:
+            raise ConfigError("synth make", f"unknown profile {name!r}; choose one of {', '.join(PROFILES)}")
+        return replace(cls(**PROFILES[name]), **{k: v for k, v in overrides.items() if v is not None})
+
+
+#: Named scene sizes. ``small`` is the default benchmark scene (about 31k Gaussians, 160x120).
+#: ``large`` is the size of a room-scale capture a user brings (LERF / Ref-LERF: 1-6M Gaussians,
+#: 150-300 views near 1000x730): twelve objects at 0.9 mm surfel spacing and a background four
+#: times finer, 1.0-1.1M Gaussians (seeds 0-2), 200 views at 960x720.
+PROFILES: dict[str, dict] = {
+    "small": {},
+    "large": {"objects": 12, "views": 200, "width": 960, "height": 720, "spacing": 0.0009, "background_spacing_scale": 0.25},
+}
 
 
 @dataclass
@@ -118,7 +140,7 @@ def build_scene(params: SceneParams) -> BuiltScene:
     picks = choose_objects(rng, params.objects)
     models = [(cat, color, size, CATEGORIES[cat].make(rng, size, params.spacing, color)) for cat, color, size in picks]
     layout = place_objects(rng, models)
-    bg, bg_rgb = background_surfels(rng, layout.table_size)
+    bg, bg_rgb = background_surfels(rng, layout.table_size, spacing_scale=params.background_spacing_scale)
     parts = [to_gaussians(bg, shade(bg_rgb, bg.normals, ambient=0.8), normal_scale=0.004)]
     start = len(bg)
     objects = []
