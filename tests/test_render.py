@@ -417,3 +417,22 @@ def test_corrupt_contributions_file_is_a_format_error(tmp_path, dense_view):
     bad.write_bytes(buf.getvalue())
     with pytest.raises(FormatError, match="ids outside"):
         Contributions.load(str(bad))
+
+
+def test_group_alphas_are_each_group_rendered_alone():
+    """Order-free accumulated opacity per group = the alpha of the group rendered alone (where the
+    stopping rule has not ended the pixel), and the same pixels at any threshold up to 0.99."""
+    from trackref3d.render.composite import group_alphas
+
+    g = random_cloud(400, seed=5, spread=1.2, log_scale=(-3.5, -1.5), opacity_logit=(-1.0, 6.0))
+    cam = random_camera(5, width=64, height=48)
+    groups = torch.arange(400) % 4 - 1  # group -1 (no group) and groups 0-2
+    alone = group_alphas(project_gaussians(g, cam), g.opacities, groups, 3, 64, 48)
+    assert alone.shape == (3, 48, 64)
+    for k in range(3):
+        ref = rasterize(g.subset(torch.nonzero(groups == k).squeeze(1)), cam, backend="torch").alpha
+        assert 0.1 < float((ref >= 0.5).float().mean()) < 0.9
+        unstopped = ref < 0.99
+        torch.testing.assert_close(alone[k][unstopped], ref[unstopped], rtol=0, atol=1e-5)
+        for threshold in (0.1, 0.5, 0.9):
+            assert torch.equal(alone[k] >= threshold, ref >= threshold)

@@ -197,7 +197,7 @@ def test_visible_fraction_counts_occlusion_and_truncation(synthref_scene):
     for o in s.objects:
         vis = s.visibility[view.view_id][o.id]
         ext = _extended(view.camera, 0.5)
-        alone = rasterize(built.object_clouds[o.id], ext).alpha.numpy() >= 0.5
+        alone = rasterize(built.gaussians.subset(torch.arange(*o.gaussians)), ext).alpha.numpy() >= 0.5
         assert int(alone.sum()) == vis.amodal_pixels or vis.amodal_pixels == vis.visible_pixels
         my, mx = (ext.height - view.camera.height) // 2, (ext.width - view.camera.width) // 2
         in_frame = alone[my : my + view.camera.height, mx : mx + view.camera.width]

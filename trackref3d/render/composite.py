@@ -310,3 +310,53 @@ def differentiable_weights(entries: Entries, opacities: Tensor, *, alpha_max: fl
     row_start = entries.offsets[:-1][rows]
     log_t = exclusive - exclusive[row_start]
     return alpha * torch.exp(log_t).to(alpha.dtype)
+
+
+@torch.no_grad()
+def group_alphas(
+    proj: Projection,
+    opacities: Tensor,
+    groups: Tensor,
+    num_groups: int,
+    width: int,
+    height: int,
+    *,
+    alpha_min: float = ALPHA_MIN,
+    alpha_max: float = ALPHA_MAX,
+    step_elements: int = STEP_ELEMENTS,
+    band_elements: int = BAND_ELEMENTS,
+) -> Tensor:
+    """(G, H, W) float32: the accumulated opacity ``1 - prod (1 - alpha)`` that each group of
+    Gaussians would have in the view if it were rendered alone (an object's amodal silhouette).
+
+    ``groups`` is (N,) int64, the group of every Gaussian in ``[0, num_groups)`` or -1 for none.
+    The product does not depend on the order, so nothing is sorted: one pass over every grouped
+    Gaussian's pixels gives all groups at once. It is the ``alpha`` of :func:`composite` of the
+    group alone except for the stopping rule, which ends a pixel only once T would fall to 1e-4 or
+    below, i.e. while T is at most 1e-2 (``alpha <= alpha_max = 0.99``): any threshold of at most
+    0.99 on the two selects the same pixels.
+    """
+    device, dtype = proj.means2d.device, proj.means2d.dtype
+    opacities = opacities.detach().to(dtype)
+    n_pixels = width * height
+    log_t = torch.zeros(num_groups * n_pixels, dtype=torch.float64, device=device)
+    ids = torch.nonzero(proj.visible & (opacities >= alpha_min) & (groups >= 0)).squeeze(1)
+    n = len(ids)
+    if n:
+        opac = opacities[ids]
+        means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
+        x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+        reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
+        boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
+        base = groups[ids].long() * n_pixels
+        for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
+            bx0, bx1, by0, by1 = boxes
+            in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
+            band_boxes = (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
+            keys, falloffs, _ = _candidates(means2d, conics, opac, reached[in_band], band_boxes, width,
+                                            alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
+            pixel = keys // n
+            rank = keys - pixel * n
+            alpha = (opac[rank] * falloffs).clamp_(max=alpha_max)
+            log_t.index_add_(0, base[rank] + pixel, torch.log1p(-alpha.double()))
+    return (1.0 - torch.exp(log_t)).to(torch.float32).reshape(num_groups, height, width)

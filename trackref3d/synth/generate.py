@@ -22,8 +22,8 @@ from trackref3d import __version__, storage
 from trackref3d.errors import ConfigError, StorageError
 from trackref3d.language.referring import ObjectFacts, referring_expressions
 from trackref3d.perception.base import mask_box
-from trackref3d.render import rasterize
-from trackref3d.render.projection import NEAR_PLANE
+from trackref3d.render import project_gaussians, rasterize
+from trackref3d.render.composite import group_alphas
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.gaussians import GaussianCloud
 from trackref3d.scene.ply import ply_bytes
@@ -128,9 +128,14 @@ class BuiltScene:
         return onehot
 
     @cached_property
-    def object_clouds(self) -> dict[int, GaussianCloud]:
-        """Each object's Gaussians alone, by object id (rendered for the amodal silhouettes)."""
-        return {o.id: self.gaussians.subset(torch.arange(o.gaussians[0], o.gaussians[1])) for o in self.objects}
+    def object_cloud(self) -> tuple[GaussianCloud, torch.Tensor]:
+        """Every object's Gaussians (they follow the background, contiguous) and the (M,) int64
+        object index (id - 1) of each: what the amodal silhouettes render."""
+        start = self.objects[0].gaussians[0] if self.objects else len(self.gaussians)
+        index = torch.full((len(self.gaussians) - start,), -1, dtype=torch.int64)
+        for o in self.objects:
+            index[o.gaussians[0] - start : o.gaussians[1] - start] = o.id - 1
+        return self.gaussians.subset(torch.arange(start, len(self.gaussians))), index
 
 
 def build_scene(params: SceneParams) -> BuiltScene:
@@ -177,22 +182,6 @@ def _extended(camera: Camera, margin: float) -> Camera:
                   camera.world_to_camera)  # fmt: skip
 
 
-def _crop_to(camera: Camera, bbox_min, bbox_max, pad: int = 8) -> Camera | None:
-    """``camera`` (an extended canvas) cut down to the pixels a 3D box can cover, plus ``pad``;
-    the pixel grid is unchanged (integer shifts). None when the box is wholly outside."""
-    corners = np.array([[x, y, z] for x in (bbox_min[0], bbox_max[0]) for y in (bbox_min[1], bbox_max[1])
-                        for z in (bbox_min[2], bbox_max[2])])  # fmt: skip
-    uv, depth = camera.project(corners)
-    if (depth <= NEAR_PLANE).any():
-        return camera  # straddles the camera plane: keep the whole canvas
-    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - pad
-    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + pad
-    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, camera.width), min(v1, camera.height)
-    if u1 <= u0 or v1 <= v0:
-        return None
-    return Camera(camera.fx, camera.fy, camera.cx - u0, camera.cy - v0, u1 - u0, v1 - v0, camera.world_to_camera)
-
-
 def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANCE_THRESHOLD) -> RenderedView:
     """Render a view and derive its instance map and per-object visibility (module docs of groundtruth)."""
     with torch.no_grad():
@@ -201,18 +190,19 @@ def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANC
     best = weights.argmax(axis=2)
     owned = np.take_along_axis(weights, best[..., None], axis=2)[..., 0] >= threshold
     instances = np.where(owned, best + 1, 0).astype(np.uint16)
+    # Amodal silhouettes: each object's alpha alone, on a canvas grown by AMODAL_MARGIN, all objects
+    # in one order-free pass (group_alphas).
     ext = _extended(camera, AMODAL_MARGIN)
+    cloud, index = built.object_cloud
+    with torch.no_grad():
+        alone = group_alphas(project_gaussians(cloud, ext), cloud.opacities, index, len(built.objects), ext.width, ext.height)
+    amodal = (alone >= threshold).sum(dim=(1, 2)).tolist()
     visibility = {}
     for o in built.objects:
         visible = instances == o.id
         n_vis = int(visible.sum())
-        crop = _crop_to(ext, o.bbox_min, o.bbox_max)
-        n_amodal = 0
-        if crop is not None:
-            with torch.no_grad():
-                n_amodal = int((rasterize(built.object_clouds[o.id], crop, backend="torch").alpha >= threshold).sum())
         # The object alone covers at least what it shows, up to anti-aliasing at the silhouette.
-        n_amodal = max(n_amodal, n_vis)
+        n_amodal = max(int(amodal[o.id - 1]), n_vis)
         visibility[o.id] = Visibility(n_vis, n_amodal, round(n_vis / n_amodal, 6) if n_amodal else 0.0, mask_box(visible))
     rgb = (out.rgb.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
     return RenderedView(rgb, instances, visibility)
