@@ -73,6 +73,7 @@ class TrainConfig:
     ratio_every: int = RATIO_EVERY
     ratio_floor: float = RATIO_FLOOR
     pixels_per_step: int | None = None
+    max_pixels_per_step: int | None = 65536
     weight_share: float = 0.999
     aliases: bool = True
     sentence_token: bool = False
@@ -90,7 +91,7 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "pixels_per_step"):
+        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")

@@ -2,8 +2,9 @@
 
 - :func:`load_field` rebuilds the :class:`ReferringField` from a checkpoint and its scene.
 - :class:`FieldPredictor`: ``predict_logits(camera, texts) -> (T, H, W)`` logits,
-  ``predict(camera, texts) -> (T, H, W)`` probabilities (``>= 0.5`` is the mask), per-Gaussian
-  ``responses(texts)`` and ``select(text)``.
+  ``predict(camera, texts) -> (T, H, W)`` probabilities (``>= 0.5`` is the mask),
+  ``iter_predict(cameras, texts)`` one camera at a time, per-Gaussian ``responses(texts)`` and
+  ``select(text)``. A view's query runs the field only on the Gaussians visible in it.
 - :func:`load_predictor` is the entry point for evaluation.
 
 Rendering has no background term, so a pixel no Gaussian covers has logit 0 (probability 0.5):
@@ -13,7 +14,7 @@ Rendering has no background term, so a pixel no Gaussian covers has logit 0 (pro
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -30,8 +31,13 @@ from trackref3d.scene.scene import Scene
 
 #: Texts per forward pass (bounds memory: Gaussians x texts x words).
 TEXT_CHUNK = 16
+#: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
+GAUSSIAN_CHUNK = 2**18
 #: Bytes of per-Gaussian responses kept per predictor (responses do not depend on the camera).
 RESPONSE_CACHE_BYTES = 2**27
+#: Bytes of whole views' contribution lists a predictor keeps in memory (about two 960x720 views
+#: of a million Gaussians; every view of a SynthRef scene).
+VIEW_CACHE_BYTES = 2**30
 
 
 def build_field(state: dict, gaussians, device: torch.device, where: str) -> ReferringField:
@@ -54,14 +60,16 @@ class FieldPredictor:
         state: the checkpoint dictionary (``seen``, training metadata); optional.
         device: where the field runs.
         cache_uri: optional folder for contribution lists of the cameras queried.
+        local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
     """
 
     def __init__(self, model: ReferringField, encoder, scene: Scene, *, state: dict | None = None,
-                 device: torch.device | str = "cpu", cache_uri: str | None = None) -> None:  # fmt: skip
+                 device: torch.device | str = "cpu", cache_uri: str | None = None,
+                 local_dir: str | None = None) -> None:  # fmt: skip
         self.model, self.encoder, self.scene = model, encoder, scene
         self.state = state or {}
         self.device = torch.device(device)
-        self.views = ViewCache(scene.gaussians.to(self.device), cache_uri)
+        self.views = ViewCache(scene.gaussians.to(self.device), cache_uri, local_dir=local_dir, max_bytes=VIEW_CACHE_BYTES)
         self._words: dict[str, tuple[Tensor, Tensor]] = {}
         self.sentence_token = bool(self.state.get("config", {}).get("sentence_token", False))
         self._responses: dict[str, Tensor] = {}
@@ -116,6 +124,23 @@ class FieldPredictor:
         return r if index is None else r[index]
 
     @torch.no_grad()
+    def _view_responses(self, texts: list[str], index: Tensor) -> Tensor:
+        """(n, T) responses of the Gaussians ``index`` only (a view's visible ones), chunked over
+        Gaussians; texts whose all-Gaussian responses are kept reuse them."""
+        out = torch.empty(len(index), len(texts), device=self.device)
+        todo = [i for i, t in enumerate(texts) if t not in self._responses]
+        for i, t in enumerate(texts):
+            if t in self._responses:
+                out[:, i] = self._responses[t][index]
+        for start in range(0, len(todo), TEXT_CHUNK):
+            cols = todo[start : start + TEXT_CHUNK]
+            encoded = self._texts([texts[i] for i in cols])
+            for g in range(0, len(index), GAUSSIAN_CHUNK):
+                part = index[g : g + GAUSSIAN_CHUNK]
+                out[g : g + len(part), cols] = self.model.responses(encoded, part).r
+        return out
+
+    @torch.no_grad()
     def predict_logits(self, camera: Camera, texts: Sequence[str]) -> Tensor:
         """(T, H, W) float32 rendered logits of ``texts`` in ``camera``."""
         if isinstance(texts, str):
@@ -124,7 +149,7 @@ class FieldPredictor:
         view = self.views.get(camera)
         if not texts:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
-        r = self.responses(texts, view.visible)
+        r = self._view_responses(texts, view.visible)
         return view.render(r).reshape(len(texts), camera.height, camera.width)
 
     def predict(self, camera: Camera, texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
@@ -139,9 +164,17 @@ class FieldPredictor:
             prob = prob * covered.reshape(1, camera.height, camera.width).to(prob.dtype)
         return prob.cpu().numpy().astype(np.float32)
 
+    def iter_predict(self, cameras: Sequence[Camera], texts: Sequence[str], *, min_alpha: float = 0.5) -> Iterator[np.ndarray]:
+        """:meth:`predict` of every camera in turn: one (T, H, W) array at a time (memory of one view)."""
+        if isinstance(texts, str):
+            raise TypeError("texts must be a sequence of strings, not one string")
+        texts = list(texts)
+        for camera in cameras:
+            yield self.predict(camera, texts, min_alpha=min_alpha)
+
     def predict_many(self, cameras: Sequence[Camera], texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
-        """(V, T, H, W) probabilities for every camera (all of one size) and text."""
-        return np.stack([self.predict(c, texts, min_alpha=min_alpha) for c in cameras])
+        """(V, T, H, W) probabilities for every camera (all of one size) and text (see :meth:`iter_predict`)."""
+        return np.stack(list(self.iter_predict(cameras, texts, min_alpha=min_alpha)))
 
     @property
     def seen(self) -> Tensor:

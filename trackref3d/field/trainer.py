@@ -2,8 +2,11 @@
 
 One epoch goes over every (training view, text) pair once: each view's texts are shuffled and
 cut into batches of ``texts_per_step``, and the batches of all views are shuffled. A step
-embeds only the Gaussians visible in its view, renders every text's responses through the
-view's cached contributions, and minimises ``BCE + lambda * L_con`` (:mod:`trackref3d.field.losses`).
+renders every text's responses through the view's cached contributions and minimises
+``BCE + lambda * L_con`` (:mod:`trackref3d.field.losses`). A full-image step embeds the
+Gaussians visible in its view; a step that samples pixels (``pixels_per_step``, or images
+larger than ``max_pixels_per_step``) reads only those pixels' contribution rows and embeds only
+the Gaussians that reach them, so its cost follows the pixels sampled, not the view.
 
 Determinism: the initialisation is seeded, the order of an epoch is a function of
 ``(seed, epoch)`` and the pixels sampled at a step of ``(seed, step)``, so a run resumed from a
@@ -117,6 +120,8 @@ class Trainer:
         self.step = 0
         self.history: list[dict] = []
         self._epoch_chunks: tuple[int, list] | None = None
+        self._seen = torch.zeros(self.model.num_gaussians, dtype=torch.bool, device=self.device)
+        self._seen_views: set[str] = set()
 
     @property
     def total_steps(self) -> int:
@@ -128,21 +133,27 @@ class Trainer:
 
     # ---- data
     def prepare(self, progress: Progress | None = None) -> float:
-        """Compute (or read from the cache) every training view's contributions; returns seconds."""
+        """Compute (or find in the cache) every training view's contributions and store them,
+        one view in memory at a time; returns seconds. Also records which Gaussians each view reaches."""
         t0 = time.perf_counter()
         views = self.data.views
         for i, v in enumerate(views):
-            self.cache.get(self.cameras[v.view_id])
+            self._note_seen(v.view_id, self.cache.prepare(self.cameras[v.view_id]))
             if progress:
-                progress("contributions", i + 1, len(views), {})
+                progress("contributions", i + 1, len(views), {"computed": self.cache.computed})
         return time.perf_counter() - t0
+
+    def _note_seen(self, view_id: str, visible: torch.Tensor) -> None:
+        if view_id not in self._seen_views:
+            self._seen[visible.to(self.device)] = True
+            self._seen_views.add(view_id)
 
     def seen(self) -> torch.Tensor:
         """(N,) bool: Gaussians visible in at least one training view (what training reached)."""
-        out = torch.zeros(self.model.num_gaussians, dtype=torch.bool, device=self.device)
         for v in self.data.views:
-            out[self.cache.get(self.cameras[v.view_id]).visible] = True
-        return out
+            if v.view_id not in self._seen_views:
+                self._note_seen(v.view_id, self.cache.prepare(self.cameras[v.view_id]))
+        return self._seen.clone()
 
     def chunks(self, epoch: int) -> list[tuple[int, torch.Tensor]]:
         """The epoch's steps: (index into the training views, rows of that view's texts)."""
@@ -159,7 +170,10 @@ class Trainer:
         return out
 
     def _pixels(self, num_pixels: int) -> torch.Tensor | None:
+        """(S,) ascending pixels the step trains on, or None for the whole image."""
         n = self.config.pixels_per_step
+        if n is None:
+            n = self.config.max_pixels_per_step
         if n is None or n >= num_pixels:
             return None
         g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step)
@@ -183,22 +197,33 @@ class Trainer:
         cfg = self.config
         view_index, rows = self.chunks(self.step // self.steps_per_epoch)[self.step % self.steps_per_epoch]
         targets_of = self.data.views[view_index]
-        view = self.cache.get(self.cameras[targets_of.view_id])
+        camera = self.cameras[targets_of.view_id]
         rows = rows.to(self.device)
         ids = targets_of.text_ids.to(self.device)[rows]
         words, mask = self.words.batch(ids)
         if cfg.word_dropout > 0:
             mask = self._drop_words(mask)
         texts = self.model.encode_texts(words, mask)
-        resp = self.model.responses(texts, view.visible)
-        pixels = self._pixels(view.local.num_pixels)
-        logits = view.render(resp.r, pixels)
-        target = targets_of.targets(rows)
-        if pixels is not None:
-            target = target[:, pixels]
+        pixels = self._pixels(camera.width * camera.height)
+        if pixels is None:
+            view = self.cache.get(camera)
+            index = view.visible
+            resp = self.model.responses(texts, index)
+            logits = view.render(resp.r)
+            target = targets_of.targets(rows)
+        else:
+            # The BCE at the sampled pixels depends only on the Gaussians that reach them: embedding
+            # those alone gives the BCE and gradients of embedding the whole view (f_q's top share
+            # is taken among them too).
+            sampled = self.cache.sample(camera, pixels)
+            index = sampled.reach
+            resp = self.model.responses(texts, index)
+            logits = sampled.render(resp.r)
+            masks = targets_of.masks[:, pixels].to(torch.float32)
+            target = (targets_of.membership[rows].to(torch.float32) @ masks).clamp_max(1.0)
         seg = segmentation_loss(logits, target, cfg.pos_weight)
         ratio = top_ratio(self.step, cfg.ratio_start, cfg.ratio_decay, cfg.ratio_every, cfg.ratio_floor)
-        if cfg.lambda_con > 0:
+        if cfg.lambda_con > 0 and len(index):
             fq = self.model.query_features(resp, texts, select_top(resp.r, ratio))
             con = contrastive_loss(fq, texts.embedding, positive_pairs(self.incidence[ids]), cfg.tau)
         else:
@@ -210,7 +235,8 @@ class Trainer:
         self.optimizer.step()
         self.step += 1
         record = {"step": self.step, "loss": loss.item(), "seg": seg.item(), "con": con.item(), "ratio": ratio,
-                  "texts": int(len(ids)), "gaussians": int(len(view.visible))}  # fmt: skip
+                  "texts": int(len(ids)), "gaussians": int(len(index)),
+                  "pixels": camera.width * camera.height if pixels is None else int(len(pixels))}  # fmt: skip
         self.history.append(record)
         return record
 

@@ -1,26 +1,51 @@
-"""Per-view contribution lists restricted to the Gaussians visible in the view.
+"""Per-view contribution lists restricted to the Gaussians visible in the view, stored per view.
 
 The field's forward pass (MLPs, attention) is the expensive part of a training step, and only
 the Gaussians that contribute to a view's pixels matter for its render. :class:`ViewCache`
 keeps, per view, the complete contribution lists (:func:`trackref3d.render.contributions`)
-re-indexed to that view's visible Gaussians, so a step embeds only those.
+re-indexed to that view's visible Gaussians.
+
+A real view (960x720 px over a million Gaussians) holds about 25M entries (300 MB), so lists
+are never all in memory: every view is written once as raw arrays (:class:`StoredView`, one
+folder per view) and memory-mapped, a step that samples pixels gathers only their rows
+(:class:`SampledView`: the pages those rows live on are all that is read), and whole views in
+memory (:class:`VisibleView`, for full-image steps and queries) are an LRU bounded in bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
+import tempfile
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from trackref3d import storage
 from trackref3d.errors import FormatError
 from trackref3d.render import Contributions, contributions
+from trackref3d.render.cached import weighted_sum
 from trackref3d.render.csr import offsets_from_counts, rows_of
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.gaussians import GaussianCloud
+
+#: The per-view layout's name and version (``meta.json`` of every stored view).
+LAYOUT = "trackref3d.view-lists"
+LAYOUT_VERSION = 1
+#: Arrays of a stored view: name -> dtype (``ids`` index into ``visible``).
+ARRAYS = {"visible": np.int64, "offsets": np.int64, "ids": np.int32, "weights": np.float32,
+          "transmittance": np.float32, "dropped": np.float32}  # fmt: skip
+#: Whole views kept in memory by default (bytes): every SynthRef view (160x120, about 8 MB
+#: each) of a scene, or two 960x720 views of a million Gaussians.
+MAX_BYTES = 2**30
+#: Memory-mapped views kept open (their touched pages count as resident memory).
+MAX_OPEN = 4
 
 
 @dataclass
@@ -42,6 +67,11 @@ class VisibleView:
     @property
     def height(self) -> int:
         return self.local.height
+
+    @property
+    def nbytes(self) -> int:
+        c = self.local
+        return sum(int(t.numel() * t.element_size()) for t in (self.visible, c.offsets, c.ids, c.weights, c.transmittance, c.dropped))
 
     def render(self, values: Tensor, pixels: Tensor | None = None) -> Tensor:
         """(n, T) per-visible-Gaussian values -> (T, H*W) (or (T, S) at ``pixels``), no background term."""
@@ -77,55 +107,326 @@ class VisibleView:
         return cls(visible, local)
 
 
+@dataclass
+class SampledView:
+    """The contribution rows of some pixels of a view, over the Gaussians that reach those pixels.
+
+    Attributes:
+        pixels: (S,) int64 flat pixel indices ``y * width + x``.
+        reach: (m,) int64 ids (into the scene's cloud) of the Gaussians with an entry in those rows, ascending.
+        offsets: (S + 1,) int64 row offsets; ids: (E,) int64 entries' Gaussians as indices into ``reach``;
+        weights: (E,) float32 blend weights; transmittance: (S,) float32 background weight of each row.
+    """
+
+    pixels: Tensor
+    reach: Tensor
+    offsets: Tensor
+    ids: Tensor
+    weights: Tensor
+    transmittance: Tensor
+
+    def render(self, values: Tensor) -> Tensor:
+        """(m, T) values of the ``reach`` Gaussians -> (T, S), no background term (differentiable)."""
+        if values.shape[0] != len(self.reach):
+            raise ValueError(f"values has {values.shape[0]} rows, {len(self.reach)} Gaussians reach the sampled pixels")
+        return weighted_sum(self.offsets, self.ids, self.weights, values, len(self.reach)).T
+
+
+@dataclass
+class StoredView:
+    """One view's lists as stored: numpy arrays, memory-mapped from the view's folder.
+
+    Attributes:
+        width, height: image size; k: the lists' cap (None: complete).
+        arrays: the :data:`ARRAYS` (``ids`` index into ``visible``; ``offsets`` has ``P + 1`` rows).
+    """
+
+    width: int
+    height: int
+    k: int | None
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def visible(self) -> np.ndarray:
+        return self.arrays["visible"]
+
+    def full(self, device, where: str = "view") -> VisibleView:
+        """The whole view read into memory (checks every id)."""
+        a = self.arrays
+        n = len(a["visible"])
+        ids = np.asarray(a["ids"])
+        if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= n):
+            raise FormatError(where, f"corrupt view lists: ids outside [0, {n})")
+
+        def t(name, dtype=None):
+            return torch.from_numpy(np.array(a[name], dtype=dtype or ARRAYS[name])).to(device)
+
+        local = Contributions(self.width, self.height, n, t("offsets"), t("ids", np.int64), t("weights"),
+                              t("transmittance"), t("dropped"), self.k)  # fmt: skip
+        return VisibleView(t("visible"), local)
+
+    def sample(self, pixels: Tensor, device, where: str = "view") -> SampledView:
+        """The rows of ``pixels`` ((S,) int64, ascending for locality) over the Gaussians reaching them."""
+        a = self.arrays
+        px = pixels.detach().cpu().numpy().astype(np.int64)
+        if len(px) and (px.min() < 0 or px.max() >= self.width * self.height):
+            raise ValueError(f"pixel indices must lie in [0, {self.width * self.height})")
+        starts, ends = a["offsets"][px], a["offsets"][px + 1]
+        counts = ends - starts
+        sub = np.zeros(len(px) + 1, dtype=np.int64)
+        np.cumsum(counts, out=sub[1:])
+        entries = np.repeat(starts - sub[:-1], counts) + np.arange(sub[-1], dtype=np.int64)
+        ids = np.asarray(a["ids"][entries], dtype=np.int64)
+        n = len(a["visible"])
+        if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= n):
+            raise FormatError(where, f"corrupt view lists: ids outside [0, {n})")
+        # Which visible Gaussians the rows touch, and each one's index among them (ascending ids).
+        touched = np.zeros(n, dtype=bool)
+        touched[ids] = True
+        local = np.cumsum(touched, dtype=np.int64) - 1
+        reach = np.asarray(a["visible"])[touched]
+
+        def t(x, dtype):
+            return torch.from_numpy(np.ascontiguousarray(x, dtype=dtype)).to(device)
+
+        return SampledView(pixels.to(device), t(reach, np.int64), t(sub, np.int64), t(local[ids], np.int64),
+                           t(a["weights"][entries], np.float32), t(a["transmittance"][px], np.float32))  # fmt: skip
+
+
 def camera_key(camera: Camera) -> str:
     """A short hash of a camera's intrinsics, size and pose (keys the on-disk cache)."""
     return hashlib.sha256(json.dumps(camera.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
+def write_view(folder: str, view: VisibleView, num_gaussians: int, weight_share: float) -> None:
+    """Write ``view`` as the :data:`LAYOUT` into local ``folder`` (``meta.json`` last: it marks a complete view)."""
+    os.makedirs(folder, exist_ok=True)
+    c = view.local
+    arrays = {"visible": view.visible, "offsets": c.offsets, "ids": c.ids, "weights": c.weights,
+              "transmittance": c.transmittance, "dropped": c.dropped}  # fmt: skip
+    meta_path = os.path.join(folder, "meta.json")
+    if os.path.exists(meta_path):
+        os.remove(meta_path)
+    for name, tensor in arrays.items():
+        tmp = os.path.join(folder, f".{name}.npy.tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, tensor.detach().cpu().numpy().astype(ARRAYS[name], copy=False))
+        os.replace(tmp, os.path.join(folder, f"{name}.npy"))
+    meta = {"format": LAYOUT, "version": LAYOUT_VERSION, "width": c.width, "height": c.height,
+            "num_gaussians": int(num_gaussians), "visible": int(len(view.visible)), "entries": int(len(c.ids)),
+            "weight_share": float(weight_share), "k": c.k}  # fmt: skip
+    with open(meta_path + ".tmp", "w") as f:
+        json.dump(meta, f)
+    os.replace(meta_path + ".tmp", meta_path)
+
+
+def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_share: float) -> StoredView:
+    """Memory-map the view stored in local ``folder``; :class:`FormatError` when it is incomplete,
+    damaged or not of this cloud, size and weight share (checks shapes and offsets, not every id)."""
+    try:
+        with open(os.path.join(folder, "meta.json")) as f:
+            meta = json.load(f)
+        if meta.get("format") != LAYOUT or meta.get("version") != LAYOUT_VERSION:
+            raise FormatError(folder, f"unsupported view lists {meta.get('format')!r} version {meta.get('version')!r}")
+        arrays = {}
+        for name, dtype in ARRAYS.items():
+            path = os.path.join(folder, f"{name}.npy")
+            try:
+                arr = np.load(path, mmap_mode="r", allow_pickle=False)
+            except ValueError:  # an empty array cannot be memory-mapped
+                arr = np.load(path, allow_pickle=False)
+            if arr.dtype != dtype or arr.ndim != 1:
+                raise FormatError(folder, f"{name}.npy is {arr.dtype} {arr.shape}, expected 1-d {np.dtype(dtype)}")
+            arrays[name] = arr
+        w, h = int(meta["width"]), int(meta["height"])
+    except FormatError:
+        raise
+    except Exception as exc:  # missing files, bad json or npy headers all mean the same here
+        raise FormatError(folder, f"not a stored view ({type(exc).__name__}: {exc})") from None
+    p, offsets, vis = w * h, arrays["offsets"], arrays["visible"]
+    problems = []
+    if meta["num_gaussians"] != num_gaussians or (w, h) != tuple(size) or meta["weight_share"] != float(weight_share):
+        problems.append("of another cloud, image size or weight share")
+    elif len(offsets) != p + 1 or len(arrays["transmittance"]) != p or len(arrays["dropped"]) != p:
+        problems.append(f"per-pixel arrays do not have {w}x{h} = {p} rows")
+    elif len(arrays["ids"]) != len(arrays["weights"]) or offsets[0] != 0 or offsets[-1] != len(arrays["ids"]):
+        problems.append("row offsets do not match the entries")
+    elif np.any(np.diff(offsets) < 0):
+        problems.append("row offsets decrease")
+    elif len(vis) != meta["visible"] or (len(vis) and (vis[0] < 0 or vis[-1] >= num_gaussians or np.any(np.diff(vis) <= 0))):
+        problems.append(f"visible ids are not ascending ids in [0, {num_gaussians})")
+    if problems:
+        raise FormatError(folder, "corrupt view lists: " + "; ".join(problems))
+    return StoredView(w, h, meta["k"], arrays)
+
+
 class ViewCache:
-    """Contributions of cameras of one frozen cloud, computed once per camera.
+    """Contributions of cameras of one frozen cloud, computed once per camera and stored per view.
+
+    Every view's lists are written once (:func:`write_view`) into a local folder and
+    memory-mapped from there. Remote caches (``s3://...``) are mirrored: a view is copied into
+    ``local_dir`` (default: a temporary folder) when first needed, and a computed one is
+    uploaded. Whole views in memory are an LRU of at most ``max_bytes``; at most ``max_open``
+    memory-mapped views stay open.
 
     Args:
         gaussians: the scene's cloud (its device is where lists are computed and kept).
         cache_uri: optional folder (any storage URI) where lists are stored as
-            ``<gaussians hash[:16]>/<camera hash>.npz`` and reused across runs.
+            ``<gaussians hash[:16]>/<camera hash>-w<weight share>/`` and reused across runs
+            (a ``<camera hash>.npz`` of :meth:`Contributions.save` found there is reused too).
+            Without it, views live in a temporary folder removed with the cache.
         weight_share: see :meth:`VisibleView.from_contributions` (1: complete lists).
+        local_dir: the local mirror of a remote ``cache_uri`` (default: a temporary folder).
+        max_bytes, max_open: the memory bounds above.
     """
 
-    def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0) -> None:
+    def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0, *,
+                 local_dir: str | None = None, max_bytes: int = MAX_BYTES, max_open: int = MAX_OPEN) -> None:  # fmt: skip
+        if not 0 < weight_share <= 1:
+            raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
         self.gaussians = gaussians
-        self.cache_uri = cache_uri
+        self.cache_uri = None if cache_uri is None else storage.normalize(cache_uri)
         self.weight_share = float(weight_share)
-        self._views: dict[str, VisibleView] = {}
+        self.max_bytes, self.max_open = int(max_bytes), max(1, int(max_open))
+        self._full: OrderedDict[str, VisibleView] = OrderedDict()
+        self._open: OrderedDict[str, StoredView] = OrderedDict()
         self._cloud_key: str | None = None
+        self.remote = self.cache_uri is not None and storage.scheme(self.cache_uri) != "file"
+        if self.cache_uri is not None and not self.remote:
+            self.local_root = self.cache_uri
+        elif local_dir is not None:
+            self.local_root = storage.normalize(local_dir)
+        else:
+            self.local_root = tempfile.mkdtemp(prefix="trackref3d-views-")
+            weakref.finalize(self, shutil.rmtree, self.local_root, True)
+        self.computed = 0  # views whose lists this cache computed (the others were read)
 
-    def _disk_uri(self, key: str) -> str | None:
-        if self.cache_uri is None:
-            return None
+    # ---- where views live
+    def _cloud(self) -> str:
         if self._cloud_key is None:
             self._cloud_key = self.gaussians.content_hash()[:16]
-        return storage.join(self.cache_uri, self._cloud_key, f"{key}.npz")
+        return self._cloud_key
+
+    def _name(self, key: str) -> str:
+        return f"{key}-w{self.weight_share:.6g}"
+
+    def _local(self, key: str) -> str:
+        return os.path.join(self.local_root, self._cloud(), self._name(key))
+
+    def _remote(self, key: str) -> str:
+        return storage.join(self.cache_uri, self._cloud(), self._name(key))
+
+    def _fetch(self, key: str) -> bool:
+        """Copy a remote view into the local mirror; False when the remote has none."""
+        remote = self._remote(key)
+        if not storage.exists(storage.join(remote, "meta.json")):
+            return False
+        local = self._local(key)
+        os.makedirs(local, exist_ok=True)
+        for name in [*(f"{n}.npy" for n in ARRAYS), "meta.json"]:
+            with open(os.path.join(local, name), "wb") as f:
+                f.write(storage.read_bytes(storage.join(remote, name)))
+        return True
+
+    def _compute(self, camera: Camera, key: str) -> VisibleView:
+        """Lists of ``camera`` (from a ``.npz`` in the cache, else rendered), written to the store."""
+        c = None
+        if self.cache_uri is not None:
+            npz = storage.join(self.cache_uri, self._cloud(), f"{key}.npz")
+            if storage.exists(npz):
+                try:
+                    c = Contributions.load(npz).to(self.gaussians.device)
+                except FormatError:
+                    c = None  # a damaged entry is recomputed
+                if c is not None and (c.num_gaussians != len(self.gaussians) or (c.width, c.height) != (camera.width, camera.height)):
+                    c = None
+        if c is None:
+            c = contributions(self.gaussians, camera)
+            self.computed += 1
+        view = VisibleView.from_contributions(c, self.weight_share)
+        del c
+        local = self._local(key)
+        write_view(local, view, len(self.gaussians), self.weight_share)
+        if self.remote:
+            remote = self._remote(key)
+            for name in [*(f"{n}.npy" for n in ARRAYS), "meta.json"]:
+                with open(os.path.join(local, name), "rb") as f:
+                    storage.write_bytes(storage.join(remote, name), f.read())
+        return view
+
+    def _opened(self, camera: Camera, key: str) -> StoredView | None:
+        """The stored view of ``camera`` (fetched from a remote cache), or None when there is none or it is damaged."""
+        size = (camera.width, camera.height)
+        local = self._local(key)
+        if not os.path.exists(os.path.join(local, "meta.json")) and not (self.remote and self._fetch(key)):
+            return None
+        try:
+            return open_view(local, len(self.gaussians), size, self.weight_share)
+        except FormatError:
+            return None
+
+    # ---- views
+    def stored(self, camera: Camera) -> StoredView:
+        """The memory-mapped lists of ``camera`` (computed and stored first when missing or damaged)."""
+        key = camera_key(camera)
+        if key in self._open:
+            self._open.move_to_end(key)
+            return self._open[key]
+        view = self._opened(camera, key)
+        if view is None:
+            self._compute(camera, key)
+            view = open_view(self._local(key), len(self.gaussians), (camera.width, camera.height), self.weight_share)
+        self._open[key] = view
+        while len(self._open) > self.max_open:
+            self._open.popitem(last=False)
+        return view
 
     def get(self, camera: Camera) -> VisibleView:
+        """The whole view of ``camera`` in memory (kept in the LRU while it fits ``max_bytes``)."""
         key = camera_key(camera)
-        if key not in self._views:
-            uri = self._disk_uri(key)
-            c = None
-            if uri is not None and storage.exists(uri):
-                try:
-                    c = Contributions.load(uri).to(self.gaussians.device)
-                except FormatError:
-                    c = None  # a damaged cache entry is recomputed and rewritten
-                if c is not None and (
-                    c.num_gaussians != len(self.gaussians) or (c.width, c.height) != (camera.width, camera.height)
-                ):
-                    c = None
-            if c is None:
-                c = contributions(self.gaussians, camera)
-                if uri is not None:
-                    c.save(uri)
-            self._views[key] = VisibleView.from_contributions(c, self.weight_share)
-        return self._views[key]
+        if key in self._full:
+            self._full.move_to_end(key)
+            return self._full[key]
+        view = None
+        stored = self._opened(camera, key)
+        if stored is not None:
+            try:
+                view = stored.full(self.gaussians.device, where=self._local(key))
+            except FormatError:
+                view = None
+            del stored
+        if view is None:
+            self._open.pop(key, None)
+            view = self._compute(camera, key)
+        self._full[key] = view
+        total = sum(v.nbytes for v in self._full.values())
+        while len(self._full) > 1 and total > self.max_bytes:
+            total -= self._full.popitem(last=False)[1].nbytes
+        return view
+
+    def sample(self, camera: Camera, pixels: Tensor) -> SampledView:
+        """The rows of ``pixels`` of ``camera``'s view, read from its memory-mapped lists.
+
+        A damaged stored view (ids out of range) is recomputed once."""
+        key = camera_key(camera)
+        try:
+            return self.stored(camera).sample(pixels, self.gaussians.device, where=self._local(key))
+        except FormatError:
+            self._open.pop(key, None)
+            self._compute(camera, key)
+            return self.stored(camera).sample(pixels, self.gaussians.device, where=self._local(key))
+
+    def prepare(self, camera: Camera) -> Tensor:
+        """Make sure ``camera``'s lists are stored (computing them, holding one view at a time);
+        returns its (n,) int64 visible Gaussian ids."""
+        key = camera_key(camera)
+        if key in self._full:
+            return self._full[key].visible
+        view = self._opened(camera, key)
+        if view is None:
+            return self._compute(camera, key).visible
+        return torch.from_numpy(np.array(view.visible)).to(self.gaussians.device)
 
     def __len__(self) -> int:
-        return len(self._views)
+        """Whole views held in memory."""
+        return len(self._full)

@@ -1,0 +1,175 @@
+"""Per-view contribution lists at scale: the memory-mapped per-view store (round trip, damaged
+views recomputed, sampled rows equal to the full render's), the bounded in-memory LRU, sampled
+training steps restricted to the Gaussians reaching the sampled pixels, and streamed queries."""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import numpy as np
+import pytest
+import torch
+from field_fixtures import tiny_cameras, tiny_cloud, tiny_inputs
+
+from trackref3d.dataset import read_dataset
+from trackref3d.field import TrainConfig, Trainer, load_predictor, train_field
+from trackref3d.field.views import ViewCache, VisibleView, camera_key
+from trackref3d.perception import load_text_encoder
+from trackref3d.render import contributions
+from trackref3d.scene import load_scene
+
+FAST = dict(texts_per_step=6, width=32, hidden=32, attn_dim=16, mlp_lr=3e-3, feature_lr=1e-2, word_dropout=0.0)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    inputs = tiny_inputs(tmp_path_factory, "field_views")
+    return {**inputs, "encoder": load_text_encoder(inputs["bert"])}
+
+
+@pytest.fixture
+def memo(monkeypatch):
+    """Rendering the lists dominates these tests: each camera's are rendered once per module."""
+    import trackref3d.field.views as views
+
+    def cached(cloud, camera):
+        key = (id(cloud), camera_key(camera))
+        if key not in _LISTS:
+            _LISTS[key] = contributions(cloud, camera)
+        return _LISTS[key]
+
+    monkeypatch.setattr(views, "contributions", cached)
+    return cached
+
+
+_LISTS: dict = {}
+CLOUD, _ = tiny_cloud()
+
+
+def _same_view(a: VisibleView, b: VisibleView) -> None:
+    assert torch.equal(a.visible, b.visible)
+    for name in ("offsets", "ids", "weights", "transmittance", "dropped"):
+        x, y = getattr(a.local, name), getattr(b.local, name)
+        assert x.dtype == y.dtype and torch.equal(x, y), name
+
+
+def test_stored_views_round_trip_and_damage(tmp_path, memo):
+    cloud = CLOUD
+    cam = tiny_cameras()[1][1]
+    expected = VisibleView.from_contributions(memo(cloud, cam), 0.999)
+    cache = ViewCache(cloud, str(tmp_path), 0.999)
+    _same_view(cache.get(cam), expected)
+    assert cache.computed == 1
+    fresh = ViewCache(cloud, str(tmp_path), 0.999)  # read back from the store, not recomputed
+    _same_view(fresh.get(cam), expected)
+    assert torch.equal(fresh.prepare(cam), expected.visible) and fresh.computed == 0
+    # The sampled rows are the rows of the full render, over the Gaussians that reach them.
+    pixels = torch.tensor([0, 5, 300, 301, 900, cam.width * cam.height - 1])
+    sampled = fresh.sample(cam, pixels)
+    values = torch.randn(len(expected.visible), 3, dtype=torch.float64)
+    pos = torch.searchsorted(expected.visible, sampled.reach)
+    assert torch.equal(expected.visible[pos], sampled.reach)
+    torch.testing.assert_close(sampled.render(values[pos]), expected.render(values, pixels), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(sampled.transmittance, expected.local.transmittance[pixels], rtol=0, atol=0)
+    # A damaged view (truncated array, ids out of range) is recomputed and rewritten.
+    folder = fresh._local(camera_key(cam))
+    with open(os.path.join(folder, "weights.npy"), "r+b") as f:
+        f.truncate(64)
+    damaged = ViewCache(cloud, str(tmp_path), 0.999)
+    _same_view(damaged.get(cam), expected)
+    assert damaged.computed == 1
+    ids = np.load(os.path.join(folder, "ids.npy"))
+    ids[:] = len(expected.visible) + 7
+    np.save(os.path.join(folder, "ids.npy"), ids)
+    broken = ViewCache(cloud, str(tmp_path), 0.999)
+    torch.testing.assert_close(broken.sample(cam, pixels).render(values[pos]), expected.render(values, pixels))
+    assert broken.computed == 1
+    # Another weight share is another stored view.
+    complete = ViewCache(cloud, str(tmp_path), 1.0)
+    _same_view(complete.get(cam), VisibleView.from_contributions(memo(cloud, cam), 1.0))
+    assert complete.computed == 1
+
+
+def test_view_cache_is_bounded(memo):
+    cloud = CLOUD
+    cams = [c for _, c in tiny_cameras()][:5]
+    one = ViewCache(cloud, None).get(cams[0]).nbytes
+    cache = ViewCache(cloud, None, max_bytes=int(2.5 * one), max_open=2)
+    for cam in cams:
+        cache.get(cam)
+        cache.sample(cam, torch.arange(10))
+    assert 1 <= len(cache) <= 3 and len(cache._open) == 2
+    assert cache.computed == len(cams)
+    again = [cache.get(c) for c in cams[:2]]  # evicted views come back from the store, not recomputed
+    assert cache.computed == len(cams)
+    _same_view(again[0], VisibleView.from_contributions(memo(cloud, cams[0])))
+    root = cache.local_root
+    assert os.path.isdir(root)
+    del cache, again
+    assert not os.path.exists(root)  # the temporary store goes with the cache
+
+
+def _trainer(tiny, **cfg) -> Trainer:
+    ds = read_dataset(tiny["dataset"])
+    return Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], **{**FAST, **cfg}), encoder=tiny["encoder"])
+
+
+def test_sampled_step_restricted_to_reaching_gaussians_is_exact(tiny):
+    trainer = _trainer(tiny, pixels_per_step=200, lambda_con=0.0)
+    trainer.prepare()
+    for _ in range(3):  # a few steps in, so that features and MLPs are not at their initial values
+        trainer.train_step()
+    reference = copy.deepcopy(trainer.model)
+    view_index, rows = trainer.chunks(trainer.step // trainer.steps_per_epoch)[trainer.step % trainer.steps_per_epoch]
+    targets_of = trainer.data.views[view_index]
+    camera = trainer.cameras[targets_of.view_id]
+    pixels = trainer._pixels(camera.width * camera.height)
+    # The unrestricted sampled step: every visible Gaussian embedded, the sampled rows rendered.
+    view = trainer.cache.get(camera)
+    ids = targets_of.text_ids[rows]
+    texts = reference.encode_texts(*trainer.words.batch(ids))
+    resp = reference.responses(texts, view.visible)
+    from trackref3d.field.losses import segmentation_loss
+
+    loss = segmentation_loss(view.render(resp.r, pixels), targets_of.targets(rows)[:, pixels], trainer.config.pos_weight)
+    loss.backward()
+    record = trainer.train_step()  # restricted: only the Gaussians reaching the pixels
+    assert record["gaussians"] < len(view.visible) and record["pixels"] == 200
+    assert record["seg"] == pytest.approx(loss.item(), rel=1e-6, abs=1e-7)
+    # Gradients of the restricted step (recomputed on the model before its update) match.
+    restricted = copy.deepcopy(reference)
+    restricted.zero_grad(set_to_none=True)
+    sampled = trainer.cache.sample(camera, pixels)
+    texts2 = restricted.encode_texts(*trainer.words.batch(ids))
+    target = targets_of.targets(rows)[:, pixels]
+    segmentation_loss(sampled.render(restricted.responses(texts2, sampled.reach).r), target, trainer.config.pos_weight).backward()
+    for (name, a), (_, b) in zip(reference.named_parameters(), restricted.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-7, msg=name)
+    assert torch.equal(trainer.seen(), trainer.seen()) and int(trainer.seen().sum()) > 0
+
+
+def test_large_views_sample_pixels_by_default(tiny):
+    trainer = _trainer(tiny, max_pixels_per_step=300)
+    trainer.prepare()
+    assert trainer.train_step()["pixels"] == 300
+    small = _trainer(tiny)  # 48x36 views are far below the default budget: whole images
+    assert small._pixels(48 * 36) is None and small.train_step()["pixels"] == 48 * 36
+
+
+def test_iter_predict_equals_predict(tiny, tmp_path):
+    out = str(tmp_path / "field.pt")
+    train_field(tiny["dataset"], out, TrainConfig(epochs=1, text_encoder=tiny["bert"], **FAST), encoder=tiny["encoder"])
+    predictor = load_predictor(out, encoder=tiny["encoder"])
+    cams = [predictor.scene.view(v).camera for v in ("0007", "0003", "0001")]
+    texts = ["the green ball", "mug"]
+    streamed = list(predictor.iter_predict(cams, texts))
+    assert len(streamed) == 3
+    for cam, got in zip(cams, streamed):
+        np.testing.assert_array_equal(got, predictor.predict(cam, texts))
+    np.testing.assert_array_equal(predictor.predict_many(cams, texts), np.stack(streamed))
+    # Only the view's visible Gaussians are run, and they answer as in the all-Gaussian pass.
+    view = predictor.views.get(cams[0])
+    logits = predictor.predict_logits(cams[0], texts)
+    full = view.render(predictor.responses(texts, view.visible)).reshape(logits.shape)
+    torch.testing.assert_close(logits, full, rtol=1e-5, atol=1e-5)
