@@ -12,6 +12,7 @@ import pytest
 import torch
 from field_fixtures import tiny_cameras, tiny_cloud, tiny_inputs
 
+from trackref3d import storage
 from trackref3d.dataset import read_dataset
 from trackref3d.field import TrainConfig, Trainer, load_predictor, train_field
 from trackref3d.field.views import ViewCache, VisibleView, camera_key
@@ -89,6 +90,18 @@ def test_stored_views_round_trip_and_damage(tmp_path, memo):
     complete = ViewCache(cloud, str(tmp_path), 1.0)
     _same_view(complete.get(cam), VisibleView.from_contributions(memo(cloud, cam), 1.0))
     assert complete.computed == 1
+
+
+def test_remote_cache_is_mirrored_locally(s3_bucket, tmp_path, memo):
+    cam = tiny_cameras()[2][1]
+    uri = f"{s3_bucket}/views"
+    first = ViewCache(CLOUD, uri, 0.999, local_dir=str(tmp_path / "a"))
+    expected = first.get(cam)
+    assert first.computed == 1 and storage.exists(storage.join(first._remote(camera_key(cam)), "meta.json"))
+    other = ViewCache(CLOUD, uri, 0.999, local_dir=str(tmp_path / "b"))  # another machine: fetched, not computed
+    _same_view(other.get(cam), expected)
+    assert other.computed == 0 and os.path.isfile(os.path.join(other._local(camera_key(cam)), "ids.npy"))
+    torch.testing.assert_close(other.sample(cam, torch.arange(40)).transmittance, expected.local.transmittance[:40])
 
 
 def test_view_cache_is_bounded(memo):
