@@ -34,10 +34,10 @@ def memo(monkeypatch):
     """Rendering the lists dominates these tests: each camera's are rendered once per module."""
     import trackref3d.field.views as views
 
-    def cached(cloud, camera):
-        key = (id(cloud), camera_key(camera))
+    def cached(cloud, camera, k=None):
+        key = (id(cloud), camera_key(camera), k)
         if key not in _LISTS:
-            _LISTS[key] = contributions(cloud, camera)
+            _LISTS[key] = contributions(cloud, camera, k=k)
         return _LISTS[key]
 
     monkeypatch.setattr(views, "contributions", cached)
@@ -166,6 +166,9 @@ def test_large_views_sample_pixels_by_default(tiny):
     trainer = _trainer(tiny, max_pixels_per_step=300)
     trainer.prepare()
     assert trainer.train_step()["pixels"] == 300
+    capped = _trainer(tiny, pixels_per_step=300, max_contributors=4)  # capped lists report the weight they drop
+    record = capped.train_step()
+    assert 0 < record["dropped"] < 1 and "dropped" not in trainer.history[-1]
     small = _trainer(tiny)  # 48x36 views are far below the default budget: whole images
     assert small._pixels(48 * 36) is None and small.train_step()["pixels"] == 48 * 36
 

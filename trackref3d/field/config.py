@@ -39,11 +39,23 @@ class TrainConfig:
             (short queries 0.77 -> 0.95 on seed 1, 0.95-0.96 -> 0.96-0.97 on seeds 0 and 2).
         ratio_start, ratio_decay, ratio_every, ratio_floor: the share of Gaussians (by response)
             whose mean ``g'`` is ``f_q``: 0.1, times 0.6 every 2000 steps, at least 0.005.
-        pixels_per_step: None trains the BCE on every pixel of the view; a number samples that
-            many pixels per step (shared by the step's texts).
+        pixels_per_step: None trains the BCE on every pixel of the view (up to
+            ``max_pixels_per_step``); a number samples that many pixels per step (shared by the
+            step's texts). A sampled step reads only those pixels' contribution rows and embeds
+            only the Gaussians that reach them: the BCE and its gradients are those of embedding
+            every visible Gaussian, and the contrastive ``f_q`` takes its top share among them.
+        max_pixels_per_step: with ``pixels_per_step`` None, a view with more pixels samples this
+            many per step instead of training on the whole image (None: always the whole image).
+            65536 leaves SynthRef's 160x120 views (19,200 px) whole, so their training is
+            unchanged, and bounds a step of a 960x720 view (691,200 px): at a million Gaussians
+            its whole image embeds about 560k Gaussians (every visible one) per step, 65536 random
+            pixels about 300k (random pixels still reach most Gaussians: each covers about 40 px)
+            and reading 5 % of the lists instead of all of them.
         weight_share: each training view keeps only the Gaussians holding this share of its blend
             weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
             change by 0.1 % of the image's weight) and makes every step that much cheaper.
+        max_contributors: keep only each pixel's ``k`` largest weights in the lists (None: the
+            complete lists); steps then record the mean weight the cap dropped at their pixels.
         aliases: False leaves the aliases out of the hts texts (ablation).
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off: on SynthRef seed 0 it left held-out paraphrases where they were, 0.555 vs 0.558).
@@ -75,6 +87,7 @@ class TrainConfig:
     pixels_per_step: int | None = None
     max_pixels_per_step: int | None = 65536
     weight_share: float = 0.999
+    max_contributors: int | None = None
     aliases: bool = True
     sentence_token: bool = False
     word_dropout: float = 0.0
@@ -91,7 +104,7 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step"):
+        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step", "max_contributors"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")

@@ -113,7 +113,7 @@ class Trainer:
             {"params": [self.model.features], "lr": config.feature_lr},
             {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
         ])  # fmt: skip
-        self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri, config.weight_share)
+        self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri, config.weight_share, k=config.max_contributors)
         self.cameras = {vid: scene.view(vid).camera for vid in self.view_ids}
         b = config.texts_per_step
         self.steps_per_epoch = sum(math.ceil(len(v.text_ids) / b) for v in self.data.views)
@@ -207,7 +207,7 @@ class Trainer:
         pixels = self._pixels(camera.width * camera.height)
         if pixels is None:
             view = self.cache.get(camera)
-            index = view.visible
+            index, dropped = view.visible, view.local.dropped
             resp = self.model.responses(texts, index)
             logits = view.render(resp.r)
             target = targets_of.targets(rows)
@@ -216,7 +216,7 @@ class Trainer:
             # those alone gives the BCE and gradients of embedding the whole view (f_q's top share
             # is taken among them too).
             sampled = self.cache.sample(camera, pixels)
-            index = sampled.reach
+            index, dropped = sampled.reach, sampled.dropped
             resp = self.model.responses(texts, index)
             logits = sampled.render(resp.r)
             masks = targets_of.masks[:, pixels].to(torch.float32)
@@ -237,6 +237,8 @@ class Trainer:
         record = {"step": self.step, "loss": loss.item(), "seg": seg.item(), "con": con.item(), "ratio": ratio,
                   "texts": int(len(ids)), "gaussians": int(len(index)),
                   "pixels": camera.width * camera.height if pixels is None else int(len(pixels))}  # fmt: skip
+        if cfg.max_contributors is not None:
+            record["dropped"] = float(dropped.mean()) if len(dropped) else 0.0
         self.history.append(record)
         return record
 

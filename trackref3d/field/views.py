@@ -115,7 +115,8 @@ class SampledView:
         pixels: (S,) int64 flat pixel indices ``y * width + x``.
         reach: (m,) int64 ids (into the scene's cloud) of the Gaussians with an entry in those rows, ascending.
         offsets: (S + 1,) int64 row offsets; ids: (E,) int64 entries' Gaussians as indices into ``reach``;
-        weights: (E,) float32 blend weights; transmittance: (S,) float32 background weight of each row.
+        weights: (E,) float32 blend weights; transmittance: (S,) float32 background weight of each row;
+        dropped: (S,) float32 weight a cap ``k`` left out of each row (zeros for complete lists).
     """
 
     pixels: Tensor
@@ -124,6 +125,7 @@ class SampledView:
     ids: Tensor
     weights: Tensor
     transmittance: Tensor
+    dropped: Tensor
 
     def render(self, values: Tensor) -> Tensor:
         """(m, T) values of the ``reach`` Gaussians -> (T, S), no background term (differentiable)."""
@@ -190,7 +192,8 @@ class StoredView:
             return torch.from_numpy(np.ascontiguousarray(x, dtype=dtype)).to(device)
 
         return SampledView(pixels.to(device), t(reach, np.int64), t(sub, np.int64), t(local[ids], np.int64),
-                           t(a["weights"][entries], np.float32), t(a["transmittance"][px], np.float32))  # fmt: skip
+                           t(a["weights"][entries], np.float32), t(a["transmittance"][px], np.float32),
+                           t(a["dropped"][px], np.float32))  # fmt: skip
 
 
 def camera_key(camera: Camera) -> str:
@@ -220,9 +223,9 @@ def write_view(folder: str, view: VisibleView, num_gaussians: int, weight_share:
     os.replace(meta_path + ".tmp", meta_path)
 
 
-def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_share: float) -> StoredView:
+def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_share: float, k: int | None = None) -> StoredView:
     """Memory-map the view stored in local ``folder``; :class:`FormatError` when it is incomplete,
-    damaged or not of this cloud, size and weight share (checks shapes and offsets, not every id)."""
+    damaged or not of this cloud, size, weight share and cap (checks shapes and offsets, not every id)."""
     try:
         with open(os.path.join(folder, "meta.json")) as f:
             meta = json.load(f)
@@ -245,8 +248,9 @@ def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_sha
         raise FormatError(folder, f"not a stored view ({type(exc).__name__}: {exc})") from None
     p, offsets, vis = w * h, arrays["offsets"], arrays["visible"]
     problems = []
-    if meta["num_gaussians"] != num_gaussians or (w, h) != tuple(size) or meta["weight_share"] != float(weight_share):
-        problems.append("of another cloud, image size or weight share")
+    if (meta["num_gaussians"] != num_gaussians or (w, h) != tuple(size) or meta["weight_share"] != float(weight_share)
+            or meta["k"] != k):  # fmt: skip
+        problems.append("of another cloud, image size, weight share or cap")
     elif len(offsets) != p + 1 or len(arrays["transmittance"]) != p or len(arrays["dropped"]) != p:
         problems.append(f"per-pixel arrays do not have {w}x{h} = {p} rows")
     elif len(arrays["ids"]) != len(arrays["weights"]) or offsets[0] != 0 or offsets[-1] != len(arrays["ids"]):
@@ -272,21 +276,23 @@ class ViewCache:
     Args:
         gaussians: the scene's cloud (its device is where lists are computed and kept).
         cache_uri: optional folder (any storage URI) where lists are stored as
-            ``<gaussians hash[:16]>/<camera hash>-w<weight share>/`` and reused across runs
+            ``<gaussians hash[:16]>/<camera hash>-w<weight share>[-k<k>]/`` and reused across runs
             (a ``<camera hash>.npz`` of :meth:`Contributions.save` found there is reused too).
             Without it, views live in a temporary folder removed with the cache.
         weight_share: see :meth:`VisibleView.from_contributions` (1: complete lists).
+        k: keep each pixel's ``k`` largest weights (:func:`trackref3d.render.contributions`), or None.
         local_dir: the local mirror of a remote ``cache_uri`` (default: a temporary folder).
         max_bytes, max_open: the memory bounds above.
     """
 
     def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0, *,
-                 local_dir: str | None = None, max_bytes: int = MAX_BYTES, max_open: int = MAX_OPEN) -> None:  # fmt: skip
+                 k: int | None = None, local_dir: str | None = None, max_bytes: int = MAX_BYTES, max_open: int = MAX_OPEN) -> None:  # fmt: skip
         if not 0 < weight_share <= 1:
             raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
         self.gaussians = gaussians
         self.cache_uri = None if cache_uri is None else storage.normalize(cache_uri)
         self.weight_share = float(weight_share)
+        self.k = None if k is None else int(k)
         self.max_bytes, self.max_open = int(max_bytes), max(1, int(max_open))
         self._full: OrderedDict[str, VisibleView] = OrderedDict()
         self._open: OrderedDict[str, StoredView] = OrderedDict()
@@ -308,7 +314,7 @@ class ViewCache:
         return self._cloud_key
 
     def _name(self, key: str) -> str:
-        return f"{key}-w{self.weight_share:.6g}"
+        return f"{key}-w{self.weight_share:.6g}" + ("" if self.k is None else f"-k{self.k}")
 
     def _local(self, key: str) -> str:
         return os.path.join(self.local_root, self._cloud(), self._name(key))
@@ -338,10 +344,11 @@ class ViewCache:
                     c = Contributions.load(npz).to(self.gaussians.device)
                 except FormatError:
                     c = None  # a damaged entry is recomputed
-                if c is not None and (c.num_gaussians != len(self.gaussians) or (c.width, c.height) != (camera.width, camera.height)):
+                if c is not None and (c.num_gaussians != len(self.gaussians) or (c.width, c.height) != (camera.width, camera.height)
+                                      or c.k != self.k):  # fmt: skip
                     c = None
         if c is None:
-            c = contributions(self.gaussians, camera)
+            c = contributions(self.gaussians, camera, k=self.k)
             self.computed += 1
         view = VisibleView.from_contributions(c, self.weight_share)
         del c
@@ -361,7 +368,7 @@ class ViewCache:
         if not os.path.exists(os.path.join(local, "meta.json")) and not (self.remote and self._fetch(key)):
             return None
         try:
-            return open_view(local, len(self.gaussians), size, self.weight_share)
+            return open_view(local, len(self.gaussians), size, self.weight_share, self.k)
         except FormatError:
             return None
 
@@ -375,7 +382,7 @@ class ViewCache:
         view = self._opened(camera, key)
         if view is None:
             self._compute(camera, key)
-            view = open_view(self._local(key), len(self.gaussians), (camera.width, camera.height), self.weight_share)
+            view = open_view(self._local(key), len(self.gaussians), (camera.width, camera.height), self.weight_share, self.k)
         self._open[key] = view
         while len(self._open) > self.max_open:
             self._open.popitem(last=False)
