@@ -125,7 +125,8 @@ def test_view_cache_is_bounded(memo):
 
 def _trainer(tiny, **cfg) -> Trainer:
     ds = read_dataset(tiny["dataset"])
-    return Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], **{**FAST, **cfg}), encoder=tiny["encoder"])
+    config = TrainConfig(text_encoder=tiny["bert"], **{**FAST, **cfg})
+    return Trainer(ds, load_scene(tiny["scene"]), config, encoder=tiny["encoder"])
 
 
 def test_sampled_step_restricted_to_reaching_gaussians_is_exact(tiny):

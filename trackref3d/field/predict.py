@@ -211,7 +211,7 @@ def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None
 
 
 def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, *,
-                   encoder=None, cache_uri: str | None = None) -> FieldPredictor:  # fmt: skip
+                   encoder=None, cache_uri: str | None = None, local_dir: str | None = None) -> FieldPredictor:  # fmt: skip
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
     Args:
@@ -220,6 +220,7 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
         device: ``cpu``, ``cuda``, ... (default: CUDA when available).
         encoder: an already built text encoder (default: rebuilt from the checkpoint's spec).
         cache_uri: optional folder for the queried cameras' contribution lists.
+        local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
     """
     from trackref3d.perception.registry import load_text_encoder
 
@@ -230,4 +231,4 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
     dim = int(getattr(encoder, "dim", model.text_dim))
     if dim != model.text_dim:
         raise ConfigError(field_uri, f"the text encoder gives {dim}-d words, the field was trained on {model.text_dim}-d")
-    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri)
+    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir)

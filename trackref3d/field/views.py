@@ -71,7 +71,8 @@ class VisibleView:
     @property
     def nbytes(self) -> int:
         c = self.local
-        return sum(int(t.numel() * t.element_size()) for t in (self.visible, c.offsets, c.ids, c.weights, c.transmittance, c.dropped))
+        tensors = (self.visible, c.offsets, c.ids, c.weights, c.transmittance, c.dropped)
+        return sum(int(t.numel() * t.element_size()) for t in tensors)
 
     def render(self, values: Tensor, pixels: Tensor | None = None) -> Tensor:
         """(n, T) per-visible-Gaussian values -> (T, H*W) (or (T, S) at ``pixels``), no background term."""
@@ -286,7 +287,8 @@ class ViewCache:
     """
 
     def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0, *,
-                 k: int | None = None, local_dir: str | None = None, max_bytes: int = MAX_BYTES, max_open: int = MAX_OPEN) -> None:  # fmt: skip
+                 k: int | None = None, local_dir: str | None = None, max_bytes: int = MAX_BYTES,
+                 max_open: int = MAX_OPEN) -> None:  # fmt: skip
         if not 0 < weight_share <= 1:
             raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
         self.gaussians = gaussians
@@ -344,8 +346,8 @@ class ViewCache:
                     c = Contributions.load(npz).to(self.gaussians.device)
                 except FormatError:
                     c = None  # a damaged entry is recomputed
-                if c is not None and (c.num_gaussians != len(self.gaussians) or (c.width, c.height) != (camera.width, camera.height)
-                                      or c.k != self.k):  # fmt: skip
+                size = (camera.width, camera.height)
+                if c is not None and (c.num_gaussians != len(self.gaussians) or (c.width, c.height) != size or c.k != self.k):
                     c = None
         if c is None:
             c = contributions(self.gaussians, camera, k=self.k)
