@@ -81,15 +81,16 @@ def test_stored_views_round_trip_and_damage(tmp_path, memo):
     _same_view(damaged.get(cam), expected)
     assert damaged.computed == 1
     ids = np.load(os.path.join(folder, "ids.npy"))
-    ids[:] = len(expected.visible) + 7
+    ids[:] = 10**6  # beyond every visible Gaussian
     np.save(os.path.join(folder, "ids.npy"), ids)
     broken = ViewCache(cloud, str(tmp_path), 0.999)
     torch.testing.assert_close(broken.sample(cam, pixels).render(values[pos]), expected.render(values, pixels))
     assert broken.computed == 1
-    # Another weight share is another stored view.
-    complete = ViewCache(cloud, str(tmp_path), 1.0)
-    _same_view(complete.get(cam), VisibleView.from_contributions(memo(cloud, cam), 1.0))
-    assert complete.computed == 1
+    # Every weight share reads the one stored view (queries use the complete lists training stored).
+    for share in (1.0, 0.99):
+        other = ViewCache(cloud, str(tmp_path), share)
+        _same_view(other.get(cam), VisibleView.from_contributions(memo(cloud, cam), share))
+        assert other.computed == 0
 
 
 def test_remote_cache_is_mirrored_locally(s3_bucket, tmp_path, memo):

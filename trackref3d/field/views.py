@@ -88,16 +88,9 @@ class VisibleView:
         approximation (0.999 leaves about a fifth of a SynthRef view's Gaussians out, their
         weight is 0.1 % of the image's).
         """
-        if not 0 < weight_share <= 1:
-            raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
         ids, weights, offsets = c.ids, c.weights, c.offsets
-        if weight_share < 1 and len(ids):
-            total = torch.zeros(c.num_gaussians, dtype=torch.float64, device=ids.device).index_add_(0, ids, weights.double())
-            order = torch.argsort(total, descending=True)
-            cum = torch.cumsum(total[order], 0)
-            n_keep = int(torch.searchsorted(cum, weight_share * cum[-1])) + 1
-            keep_g = torch.zeros(c.num_gaussians, dtype=torch.bool, device=ids.device)
-            keep_g[order[:n_keep]] = True
+        keep_g = heaviest(c, weight_share)
+        if keep_g is not None:
             keep = keep_g[ids]
             rows = rows_of(offsets)[keep]
             offsets = offsets_from_counts(torch.bincount(rows, minlength=c.num_pixels))
@@ -106,6 +99,37 @@ class VisibleView:
         local = Contributions(c.width, c.height, int(len(visible)), offsets, local_ids.to(torch.int64), weights,
                               c.transmittance, c.dropped, c.k)  # fmt: skip
         return cls(visible, local)
+
+    def kept(self, keep: Tensor) -> VisibleView:
+        """The view without the entries of the Gaussians where (n,) bool ``keep`` is False.
+
+        With ``keep = heaviest(c, share)[visible]`` of the complete view of ``c`` it equals
+        ``from_contributions(c, share)`` exactly.
+        """
+        c = self.local
+        keep_e = keep[c.ids]
+        rows = rows_of(c.offsets)[keep_e]
+        offsets = offsets_from_counts(torch.bincount(rows, minlength=c.num_pixels))
+        local_ids = (torch.cumsum(keep.to(torch.int64), 0) - 1)[c.ids[keep_e]]
+        visible = self.visible[keep]
+        return VisibleView(visible, Contributions(c.width, c.height, int(len(visible)), offsets, local_ids, c.weights[keep_e],
+                                                  c.transmittance, c.dropped, c.k))  # fmt: skip
+
+
+def heaviest(c: Contributions, weight_share: float) -> Tensor | None:
+    """(N,) bool: the fewest Gaussians holding ``weight_share`` of the view's blend weight
+    (heaviest first); None when that is every Gaussian with an entry (``weight_share`` 1)."""
+    if not 0 < weight_share <= 1:
+        raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
+    if weight_share == 1 or not len(c.ids):
+        return None
+    total = torch.zeros(c.num_gaussians, dtype=torch.float64, device=c.ids.device).index_add_(0, c.ids, c.weights.double())
+    order = torch.argsort(total, descending=True)
+    cum = torch.cumsum(total[order], 0)
+    n_keep = int(torch.searchsorted(cum, weight_share * cum[-1])) + 1
+    keep = torch.zeros(c.num_gaussians, dtype=torch.bool, device=c.ids.device)
+    keep[order[:n_keep]] = True
+    return keep
 
 
 @dataclass
@@ -141,17 +165,23 @@ class StoredView:
 
     Attributes:
         width, height: image size; k: the lists' cap (None: complete).
-        arrays: the :data:`ARRAYS` (``ids`` index into ``visible``; ``offsets`` has ``P + 1`` rows).
+        arrays: the :data:`ARRAYS` of every visible Gaussian (``ids`` index into ``visible``;
+            ``offsets`` has ``P + 1`` rows).
+        keep: optional (n,) bool over ``visible``: the Gaussians a weight share keeps (the others'
+            entries are left out of :meth:`full` and :meth:`sample`).
     """
 
     width: int
     height: int
     k: int | None
     arrays: dict[str, np.ndarray]
+    keep: np.ndarray | None = None
 
     @property
     def visible(self) -> np.ndarray:
-        return self.arrays["visible"]
+        """(n,) int64 ids of the Gaussians the view keeps, ascending."""
+        vis = np.asarray(self.arrays["visible"])
+        return vis if self.keep is None else vis[self.keep]
 
     def full(self, device, where: str = "view") -> VisibleView:
         """The whole view read into memory (checks every id)."""
@@ -166,7 +196,8 @@ class StoredView:
 
         local = Contributions(self.width, self.height, n, t("offsets"), t("ids", np.int64), t("weights"),
                               t("transmittance"), t("dropped"), self.k)  # fmt: skip
-        return VisibleView(t("visible"), local)
+        view = VisibleView(t("visible"), local)
+        return view if self.keep is None else view.kept(torch.from_numpy(np.array(self.keep)).to(device))
 
     def sample(self, pixels: Tensor, device, where: str = "view") -> SampledView:
         """The rows of ``pixels`` ((S,) int64, ascending for locality) over the Gaussians reaching them."""
@@ -183,6 +214,11 @@ class StoredView:
         n = len(a["visible"])
         if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= n):
             raise FormatError(where, f"corrupt view lists: ids outside [0, {n})")
+        if self.keep is not None:  # leave out the entries of the Gaussians the weight share drops
+            kept = self.keep[ids]
+            rows = np.repeat(np.arange(len(px)), counts)[kept]
+            np.cumsum(np.bincount(rows, minlength=len(px)), out=sub[1:])
+            entries, ids = entries[kept], ids[kept]
         # Which visible Gaussians the rows touch, and each one's index among them (ascending ids).
         touched = np.zeros(n, dtype=bool)
         touched[ids] = True
@@ -202,8 +238,21 @@ def camera_key(camera: Camera) -> str:
     return hashlib.sha256(json.dumps(camera.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def write_view(folder: str, view: VisibleView, num_gaussians: int, weight_share: float) -> None:
-    """Write ``view`` as the :data:`LAYOUT` into local ``folder`` (``meta.json`` last: it marks a complete view)."""
+def write_keep(folder: str, keep: np.ndarray, weight_share: float) -> None:
+    """Write (n,) bool ``keep`` (the Gaussians ``weight_share`` keeps) beside the view in ``folder``."""
+    tmp = os.path.join(folder, f".keep-{weight_share:.6g}.npy.tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, np.asarray(keep, dtype=bool))
+    os.replace(tmp, os.path.join(folder, keep_name(weight_share)))
+
+
+def keep_name(weight_share: float) -> str:
+    return f"keep-w{weight_share:.6g}.npy"
+
+
+def write_view(folder: str, view: VisibleView, num_gaussians: int) -> None:
+    """Write the complete ``view`` as the :data:`LAYOUT` into local ``folder`` (``meta.json`` last:
+    it marks a complete view; the weight shares' keep files of an older view there are removed)."""
     os.makedirs(folder, exist_ok=True)
     c = view.local
     arrays = {"visible": view.visible, "offsets": c.offsets, "ids": c.ids, "weights": c.weights,
@@ -211,6 +260,9 @@ def write_view(folder: str, view: VisibleView, num_gaussians: int, weight_share:
     meta_path = os.path.join(folder, "meta.json")
     if os.path.exists(meta_path):
         os.remove(meta_path)
+    for name in os.listdir(folder):
+        if name.startswith("keep-w"):
+            os.remove(os.path.join(folder, name))
     for name, tensor in arrays.items():
         tmp = os.path.join(folder, f".{name}.npy.tmp")
         with open(tmp, "wb") as f:
@@ -218,15 +270,15 @@ def write_view(folder: str, view: VisibleView, num_gaussians: int, weight_share:
         os.replace(tmp, os.path.join(folder, f"{name}.npy"))
     meta = {"format": LAYOUT, "version": LAYOUT_VERSION, "width": c.width, "height": c.height,
             "num_gaussians": int(num_gaussians), "visible": int(len(view.visible)), "entries": int(len(c.ids)),
-            "weight_share": float(weight_share), "k": c.k}  # fmt: skip
+            "k": c.k}  # fmt: skip
     with open(meta_path + ".tmp", "w") as f:
         json.dump(meta, f)
     os.replace(meta_path + ".tmp", meta_path)
 
 
-def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_share: float, k: int | None = None) -> StoredView:
+def open_view(folder: str, num_gaussians: int, size: tuple[int, int], k: int | None = None) -> StoredView:
     """Memory-map the view stored in local ``folder``; :class:`FormatError` when it is incomplete,
-    damaged or not of this cloud, size, weight share and cap (checks shapes and offsets, not every id)."""
+    damaged or not of this cloud, size and cap (checks shapes and offsets, not every id)."""
     try:
         with open(os.path.join(folder, "meta.json")) as f:
             meta = json.load(f)
@@ -249,9 +301,8 @@ def open_view(folder: str, num_gaussians: int, size: tuple[int, int], weight_sha
         raise FormatError(folder, f"not a stored view ({type(exc).__name__}: {exc})") from None
     p, offsets, vis = w * h, arrays["offsets"], arrays["visible"]
     problems = []
-    if (meta["num_gaussians"] != num_gaussians or (w, h) != tuple(size) or meta["weight_share"] != float(weight_share)
-            or meta["k"] != k):  # fmt: skip
-        problems.append("of another cloud, image size, weight share or cap")
+    if meta["num_gaussians"] != num_gaussians or (w, h) != tuple(size) or meta["k"] != k:
+        problems.append("of another cloud, image size or cap")
     elif len(offsets) != p + 1 or len(arrays["transmittance"]) != p or len(arrays["dropped"]) != p:
         problems.append(f"per-pixel arrays do not have {w}x{h} = {p} rows")
     elif len(arrays["ids"]) != len(arrays["weights"]) or offsets[0] != 0 or offsets[-1] != len(arrays["ids"]):
@@ -277,10 +328,12 @@ class ViewCache:
     Args:
         gaussians: the scene's cloud (its device is where lists are computed and kept).
         cache_uri: optional folder (any storage URI) where lists are stored as
-            ``<gaussians hash[:16]>/<camera hash>-w<weight share>[-k<k>]/`` and reused across runs
+            ``<gaussians hash[:16]>/<camera hash>[-k<k>]/`` and reused across runs
             (a ``<camera hash>.npz`` of :meth:`Contributions.save` found there is reused too).
             Without it, views live in a temporary folder removed with the cache.
-        weight_share: see :meth:`VisibleView.from_contributions` (1: complete lists).
+        weight_share: see :meth:`VisibleView.from_contributions` (1: complete lists). The
+            complete lists are stored, and beside them which Gaussians each weight share keeps
+            (``keep-w<share>.npy``), so training and queries share one stored view.
         k: keep each pixel's ``k`` largest weights (:func:`trackref3d.render.contributions`), or None.
         local_dir: the local mirror of a remote ``cache_uri`` (default: a temporary folder).
         max_bytes, max_open: the memory bounds above.
@@ -316,7 +369,7 @@ class ViewCache:
         return self._cloud_key
 
     def _name(self, key: str) -> str:
-        return f"{key}-w{self.weight_share:.6g}" + ("" if self.k is None else f"-k{self.k}")
+        return key if self.k is None else f"{key}-k{self.k}"
 
     def _local(self, key: str) -> str:
         return os.path.join(self.local_root, self._cloud(), self._name(key))
@@ -336,6 +389,41 @@ class ViewCache:
                 f.write(storage.read_bytes(storage.join(remote, name)))
         return True
 
+    def _upload(self, key: str, names: list[str]) -> None:
+        if self.remote:
+            for name in names:
+                with open(os.path.join(self._local(key), name), "rb") as f:
+                    storage.write_bytes(storage.join(self._remote(key), name), f.read())
+
+    def _keep_of(self, key: str, view: StoredView) -> StoredView:
+        """``view`` with the Gaussians this cache's weight share keeps (read, or derived once and stored)."""
+        if self.weight_share == 1:
+            return view
+        name = keep_name(self.weight_share)
+        path = os.path.join(self._local(key), name)
+        if not os.path.exists(path) and self.remote and storage.exists(storage.join(self._remote(key), name)):
+            with open(path, "wb") as f:
+                f.write(storage.read_bytes(storage.join(self._remote(key), name)))
+        keep = None
+        if os.path.exists(path):
+            try:
+                keep = np.load(path, allow_pickle=False)
+            except Exception:  # a damaged keep file is derived again
+                keep = None
+            if keep is not None and (keep.dtype != bool or keep.shape != view.arrays["visible"].shape):
+                keep = None
+        if keep is None:
+            complete = view.full(self.gaussians.device, where=self._local(key))
+            c = complete.local
+            glob = Contributions(c.width, c.height, len(self.gaussians), c.offsets, complete.visible[c.ids], c.weights,
+                                 c.transmittance, c.dropped, c.k)  # fmt: skip
+            mask = heaviest(glob, self.weight_share)
+            keep = np.ones(len(complete.visible), bool) if mask is None else mask[complete.visible].cpu().numpy()
+            write_keep(self._local(key), keep, self.weight_share)
+            self._upload(key, [name])
+        view.keep = keep
+        return view
+
     def _compute(self, camera: Camera, key: str) -> VisibleView:
         """Lists of ``camera`` (from a ``.npz`` in the cache, else rendered), written to the store."""
         c = None
@@ -352,15 +440,18 @@ class ViewCache:
         if c is None:
             c = contributions(self.gaussians, camera, k=self.k)
             self.computed += 1
-        view = VisibleView.from_contributions(c, self.weight_share)
+        view = VisibleView.from_contributions(c, 1.0)
+        mask = heaviest(c, self.weight_share)
         del c
         local = self._local(key)
-        write_view(local, view, len(self.gaussians), self.weight_share)
-        if self.remote:
-            remote = self._remote(key)
-            for name in [*(f"{n}.npy" for n in ARRAYS), "meta.json"]:
-                with open(os.path.join(local, name), "rb") as f:
-                    storage.write_bytes(storage.join(remote, name), f.read())
+        write_view(local, view, len(self.gaussians))
+        names = [f"{n}.npy" for n in ARRAYS]
+        if mask is not None:
+            keep = mask[view.visible]
+            write_keep(local, keep.cpu().numpy(), self.weight_share)
+            names.append(keep_name(self.weight_share))
+            view = view.kept(keep)
+        self._upload(key, [*names, "meta.json"])
         return view
 
     def _opened(self, camera: Camera, key: str) -> StoredView | None:
@@ -370,7 +461,7 @@ class ViewCache:
         if not os.path.exists(os.path.join(local, "meta.json")) and not (self.remote and self._fetch(key)):
             return None
         try:
-            return open_view(local, len(self.gaussians), size, self.weight_share, self.k)
+            return self._keep_of(key, open_view(local, len(self.gaussians), size, self.k))
         except FormatError:
             return None
 
@@ -384,7 +475,7 @@ class ViewCache:
         view = self._opened(camera, key)
         if view is None:
             self._compute(camera, key)
-            view = open_view(self._local(key), len(self.gaussians), (camera.width, camera.height), self.weight_share, self.k)
+            view = self._keep_of(key, open_view(self._local(key), len(self.gaussians), (camera.width, camera.height), self.k))
         self._open[key] = view
         while len(self._open) > self.max_open:
             self._open.popitem(last=False)
