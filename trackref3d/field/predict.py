@@ -146,6 +146,8 @@ class FieldPredictor:
         if isinstance(texts, str):
             raise TypeError("texts must be a sequence of strings, not one string")
         texts = list(texts)
+        if any(not isinstance(t, str) for t in texts):
+            raise TypeError("texts must be a sequence of strings")
         view = self.views.get(camera)
         if not texts:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
