@@ -9,10 +9,10 @@ this tree and once with ``git archive <base> trackref3d`` (PYTHONPATH), and prin
 (``ru_maxrss``) side by side with their ratio:
 
 - ``prepare``: one training view's contribution lists computed (and stored);
-- ``step``: mean seconds of ``--steps`` training steps on that view, at the defaults (``default``) and
-  with ``pixels_per_step=65536`` (``sampled``); the Gaussians each step embeds;
-- ``query``: :meth:`FieldPredictor.predict` of 4 texts on another view with its lists already computed,
-  then 4 new texts on the same view.
+- ``step``: median seconds of ``--steps`` training steps on that view, at the defaults (``default``) and
+  with ``pixels_per_step`` 4096 (small) or 65536 (large) (``sampled``); the Gaussians each step embeds;
+- ``query``: in a fresh process, the view's stored lists read (``lists_s``), then
+  :meth:`FieldPredictor.predict` of 4 texts on it, then of 4 new texts.
 
 The training input is a one-view consensus dataset over the scene's objects: a rectangle mask per
 object (the box of its projected centres), its category as the label and two descriptions; what the
@@ -34,7 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SCALES = {"small": {"objects": 6, "spacing": 0.005, "width": 160, "height": 120},
           "large": {"objects": 22, "spacing": 0.001, "width": 960, "height": 720}}
-MODES = {"default": {}, "sampled": {"pixels_per_step": 65536}}
+#: Training configurations: the defaults, and pixels sampled at a fixed count (4096 px at 160x120).
+MODES = {"default": lambda scale: {}, "sampled": lambda scale: {"pixels_per_step": 4096 if scale == "small" else 65536}}
 
 
 def _scene(scale: str):
@@ -70,7 +71,8 @@ def _scene(scale: str):
                                 None, encode(m)))  # fmt: skip
         descriptions = (f"the {o.color} {o.category}", f"a {o.category} that is {o.color}")
         tracks.append(TrackRecord(o.id, label, 1.0, {label: 1}, "0000", descriptions, (), 1))
-    records = tuple(ViewRecord(v.view_id, None, v.camera.width, v.camera.height, v.camera.K, v.camera.world_to_camera) for v in views)
+    records = tuple(ViewRecord(v.view_id, None, v.camera.width, v.camera.height, v.camera.K, v.camera.world_to_camera)
+                    for v in views)
     ds = ConsensusDataset("bench", "bench", "unchecked", records, tuple(masks), tuple(tracks), scene_uri=scene.uri)
     return scene, ds
 
@@ -89,12 +91,13 @@ def worker(scale: str, mode: str, steps: int, cache: str) -> dict:
     scene, ds = _scene(scale)
     out: dict = {"gaussians": len(scene.gaussians), "build_s": time.perf_counter() - t0}
     known = {f.name for f in dataclasses.fields(TrainConfig)}
-    cfg = TrainConfig(**{k: v for k, v in MODES.get(mode, {}).items() if k in known})
+    options = MODES[mode](scale) if mode in MODES else {}
+    cfg = TrainConfig(**{k: v for k, v in options.items() if k in known})
     encoder = load_text_encoder("minilm", device="cpu")
     trainer = Trainer(ds, scene, cfg, device="cpu", encoder=encoder, cache_uri=cache, check_scene=False)
     if mode == "query":
         predictor = FieldPredictor(trainer.model, encoder, scene, device="cpu", cache_uri=cache)
-        cam = scene.view("0001").camera
+        cam = scene.view("0000").camera
         t = time.perf_counter()
         predictor.views.get(cam)
         out["lists_s"] = time.perf_counter() - t
@@ -113,7 +116,8 @@ def worker(scale: str, mode: str, steps: int, cache: str) -> dict:
             rec = trainer.train_step()
             times.append(time.perf_counter() - t)
             reached.append(rec["gaussians"])
-        out.update(step_s=sum(times) / len(times), steps=times, reached=reached, texts=rec["texts"])
+        # The median: the first step of a process also pays for allocations the others reuse.
+        out.update(step_s=sorted(times)[len(times) // 2], steps=times, reached=reached, texts=rec["texts"])
     out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
