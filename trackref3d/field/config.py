@@ -49,9 +49,9 @@ class TrainConfig:
             65536 leaves SynthRef's 160x120 views (19,200 px) whole, so their training is
             unchanged, and bounds a step of a 960x720 view (691,200 px). On a 970k-Gaussian
             SynthRef-like scene (benchmarks/field_scale_bench.py, 2 shared CPU cores, 52 texts) the
-            whole image embeds the 576k visible Gaussians per step (56 s, 5.9 GB peak); 65536
-            random pixels reach 298k of them (24 s): each Gaussian covers about 27 px, so random
-            pixels still reach many (32768 px: 186k, 16384 px: 112k, for cheaper, noisier steps).
+            whole image embeds the 576k visible Gaussians per step (38-56 s, 5.9 GB peak); 65536
+            random pixels reach 298k of them (15-24 s, 2.3-2.6x less): each Gaussian covers about
+            27 px, so random pixels still reach many (32768 px: 186k, 16384 px: 112k Gaussians).
         weight_share: each training view keeps only the Gaussians holding this share of its blend
             weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
             change by 0.1 % of the image's weight) and makes every step that much cheaper.
