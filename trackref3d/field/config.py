@@ -39,11 +39,24 @@ class TrainConfig:
             (short queries 0.77 -> 0.95 on seed 1, 0.95-0.96 -> 0.96-0.97 on seeds 0 and 2).
         ratio_start, ratio_decay, ratio_every, ratio_floor: the share of Gaussians (by response)
             whose mean ``g'`` is ``f_q``: 0.1, times 0.6 every 2000 steps, at least 0.005.
-        pixels_per_step: None trains the BCE on every pixel of the view; a number samples that
-            many pixels per step (shared by the step's texts).
+        pixels_per_step: None trains the BCE on every pixel of the view (up to
+            ``max_pixels_per_step``); a number samples that many pixels per step (shared by the
+            step's texts). A sampled step reads only those pixels' contribution rows and embeds
+            only the Gaussians that reach them: the BCE and its gradients are those of embedding
+            every visible Gaussian, and the contrastive ``f_q`` takes its top share among them.
+        max_pixels_per_step: with ``pixels_per_step`` None, a view with more pixels samples this
+            many per step instead of training on the whole image (None: always the whole image).
+            65536 leaves SynthRef's 160x120 views (19,200 px) whole, so their training is
+            unchanged, and bounds a step of a 960x720 view (691,200 px). On a 970k-Gaussian
+            SynthRef-like scene (benchmarks/field_scale_bench.py, 2 shared CPU cores, 52 texts) the
+            whole image embeds the 576k visible Gaussians per step (38-56 s, 5.9 GB peak); 65536
+            random pixels reach 298k of them (15-24 s, 2.3-2.6x less): each Gaussian covers about
+            27 px, so random pixels still reach many (32768 px: 186k, 16384 px: 112k Gaussians).
         weight_share: each training view keeps only the Gaussians holding this share of its blend
             weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
             change by 0.1 % of the image's weight) and makes every step that much cheaper.
+        max_contributors: keep only each pixel's ``k`` largest weights in the lists (None: the
+            complete lists); steps then record the mean weight the cap dropped at their pixels.
         aliases: False leaves the aliases out of the hts texts (ablation).
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off: on SynthRef seed 0 it left held-out paraphrases where they were, 0.555 vs 0.558).
@@ -73,7 +86,9 @@ class TrainConfig:
     ratio_every: int = RATIO_EVERY
     ratio_floor: float = RATIO_FLOOR
     pixels_per_step: int | None = None
+    max_pixels_per_step: int | None = 65536
     weight_share: float = 0.999
+    max_contributors: int | None = None
     aliases: bool = True
     sentence_token: bool = False
     word_dropout: float = 0.0
@@ -90,7 +105,7 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "pixels_per_step"):
+        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step", "max_contributors"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")
