@@ -30,7 +30,7 @@ projection the weights differ from a float64 composite of the same projection by
 160x120 view; transmittances 4e-8; the tests hold the bound), and a pixel's list can differ
 from the float64 one only where a float32 sigma, alpha or transmittance lies within rounding
 of a threshold (``sigma = 0``, ``alpha_min``, ``1e-4``). Against a per-pixel float32
-product of ``1 - alpha`` (the tile compositor this replaces) the sets differ only at such
+product of ``1 - alpha`` (a tile rasterizer's) the sets differ only at such
 transmittance ties; the float32 projection itself adds an error of its own (centres carry
 ~6e-8 relative rounding, i.e. ~6e-5 px at x = 960).
 """
