@@ -38,6 +38,7 @@ transmittance ties; the float32 projection itself adds an error of its own (cent
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import torch
@@ -194,6 +195,28 @@ def _row_bands(boxes: tuple[Tensor, Tensor, Tensor, Tensor], height: int, band_e
     return list(zip(edges[:-1], edges[1:]))
 
 
+def _banded_boxes(
+    proj: Projection, opacities: Tensor, ids: Tensor, width: int, height: int, *, alpha_min: float, band_elements: int
+) -> tuple[int, int, Iterator[tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]]]:
+    """The non-empty pixel boxes of Gaussians ``ids``, cut into bands of rows for :func:`_candidates`.
+
+    Returns ``(reached, evaluations, bands)``: how many of ``ids`` have a non-empty box, the pixels
+    of those boxes together, and an iterator of
+    ``(ranks, boxes)`` per band of about ``band_elements`` evaluations: the (B,) positions in
+    ``ids`` of the Gaussians whose boxes meet the band, and those boxes clipped to it.
+    """
+    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+    reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
+    bx0, bx1, by0, by1 = boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
+
+    def bands():
+        for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
+            in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
+            yield reached[in_band], (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
+
+    return len(reached), int(((bx1 - bx0) * (by1 - by0)).sum()), bands()
+
+
 @torch.no_grad()
 def composite(
     proj: Projection,
@@ -221,21 +244,17 @@ def composite(
     n = len(ids)
     opac = opacities[ids]
     means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
-    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
-    reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
-    boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
-    stats = {"visible": n, "intersections": len(reached), "evaluations": int(((x1 - x0) * (y1 - y0))[reached].sum()),
-             "evaluated": 0, "steps": 0, "candidates": 0, "bands": 0}  # fmt: skip
+    reached, evaluations, bands = _banded_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min,
+                                                band_elements=band_elements)  # fmt: skip
+    stats = {"visible": n, "intersections": reached, "evaluations": evaluations, "evaluated": 0, "steps": 0,
+             "candidates": 0, "bands": 0}  # fmt: skip
 
     n_pixels = width * height
     counts = torch.zeros(n_pixels, dtype=torch.int64, device=device)
     transmittance = torch.ones(n_pixels, dtype=dtype, device=device)
     found: list[tuple[Tensor, Tensor, Tensor]] = []
-    for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
-        bx0, bx1, by0, by1 = boxes
-        in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
-        band_boxes = (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
-        keys, falloffs, counters = _candidates(means2d, conics, opac, reached[in_band], band_boxes, width,
+    for ranks, boxes in bands:
+        keys, falloffs, counters = _candidates(means2d, conics, opac, ranks, boxes, width,
                                                alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
         for name, value in (*counters.items(), ("candidates", len(keys)), ("bands", 1)):
             stats[name] += value
@@ -345,15 +364,10 @@ def group_alphas(
     if n:
         opac = opacities[ids]
         means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
-        x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
-        reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
-        boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
         base = groups[ids].long() * n_pixels
-        for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
-            bx0, bx1, by0, by1 = boxes
-            in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
-            band_boxes = (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
-            keys, falloffs, _ = _candidates(means2d, conics, opac, reached[in_band], band_boxes, width,
+        _, _, bands = _banded_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min, band_elements=band_elements)
+        for ranks, boxes in bands:
+            keys, falloffs, _ = _candidates(means2d, conics, opac, ranks, boxes, width,
                                             alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
             pixel = keys // n
             rank = keys - pixel * n
