@@ -67,17 +67,22 @@ def _mean(rows: list[dict]) -> dict:
     return {k: float(np.nanmean([r[k] for r in rows])) for k, _, _ in COLUMNS}
 
 
+def _seed_inputs(root: Path, seed: int, args):
+    """``(scene, detections, ground truth)`` of one seed: the published SynthRef scene, its
+    ``paper-like`` simulated detections (detector seed = scene seed) and their ground-truth tracks."""
+    sr = load_synthref(published_scene(root, seed, args)[0])
+    detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
+    dets = {v: detector.detect_view(v) for v in sr.view_ids}
+    return sr, dets, synthref_ground_truth(sr, dets)
+
+
 def quality(args, root: Path) -> bool:
     width, height = image_size(args)
     print(f"quality: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
           f"paper-like detections\n{_header()}")  # fmt: skip
     gauss_rows, flow_rows, oracle, wins = [], [], [], 0
     for seed in range(args.seeds):
-        uri, _ = published_scene(root, seed, args)
-        sr = load_synthref(uri)
-        detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
-        dets = {v: detector.detect_view(v) for v in sr.view_ids}
-        gt = synthref_ground_truth(sr, dets)
+        sr, dets, gt = _seed_inputs(root, seed, args)
         g = GaussianIdTracker().track_scene(sr.scene, dets)
         f = FlowTracker().track(sr.view_ids, dets, sr.scene)
         o = oracle_tracks(sr.view_ids, dets, gt)
@@ -101,7 +106,8 @@ def quality(args, root: Path) -> bool:
 
 def compare_support_sizes(args, root: Path) -> bool:
     """The Gaussian tracker at full resolution and at each ``--support-size``, side by side (module docstring)."""
-    from consensus_bench import accuracy, oracle_tracks as object_of_detections
+    from consensus_bench import accuracy
+    from consensus_bench import oracle_tracks as object_of_detections
 
     from trackref3d.consensus import ConsensusConfig, normalize_label, run_consensus
     from trackref3d.perception import load_text_encoder
@@ -119,11 +125,7 @@ def compare_support_sizes(args, root: Path) -> bool:
     idf1, acc = {n: [] for n in names}, {n: [] for n in names}
     secs: dict[str, list[float]] = {n: [] for n in names}
     for seed in range(args.seeds):
-        uri, _ = published_scene(root, seed, args)
-        sr = load_synthref(uri)
-        detector = SimulatedDetector(sr, profile="paper-like", seed=seed)
-        dets = {v: detector.detect_view(v) for v in sr.view_ids}
-        gt = synthref_ground_truth(sr, dets)
+        sr, dets, gt = _seed_inputs(root, seed, args)
         _, obj_of = object_of_detections(sr, dets)
         raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
         cfg = ConsensusConfig(descriptions=False, aliases=False)
