@@ -71,7 +71,7 @@ def worker(stage: str, tier: str, width: int, height: int, support_size: int) ->
 
     from trackref3d.render import contributions
     from trackref3d.scene.ply import read_ply, write_ply
-    from trackref3d.tracking.supports import area_resample, view_supports
+    from trackref3d.tracking.supports import camera_supports
 
     built, camera = _cloud_and_camera(tier, width, height)
     extra: dict = {"gaussians": len(built.gaussians)}
@@ -91,13 +91,12 @@ def worker(stage: str, tier: str, width: int, height: int, support_size: int) ->
             extra["entries"] = c.num_entries
         else:
             masks = _object_masks(built, camera)
+            size = None if stage == "supports" else support_size
             start = time.perf_counter()
-            work = camera if stage == "supports" else camera.fit(support_size)
-            if work is not camera:
-                masks = area_resample(masks, (work.height, work.width))
-            s = view_supports(contributions(built.gaussians, work), masks)
+            s = camera_supports(built.gaussians, camera, masks, support_size=size)
             seconds = time.perf_counter() - start
             extra["support_entries"] = sum(len(x) for x in s.supports)
+            work = camera if size is None else camera.fit(size)
             extra["pixels"] = work.width * work.height
     return {"seconds": seconds, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, **extra}
 

@@ -3,7 +3,7 @@
 - :func:`track_scene`: the label driver's entry point (``tracker="gaussian" | "flow" | "none"``, or a
   plugin's from :func:`register_tracker`; :func:`trackers` lists them, :func:`check_tracker` checks one).
 - :class:`GaussianIdTracker`: masks of any two views compared through their Gaussian supports
-  (:func:`mask_supports`, :func:`scene_supports`).
+  (:func:`mask_supports`, :func:`camera_supports` for one view, :func:`scene_supports`).
 - :class:`FlowTracker`: DEVA-style optical-flow propagation and IoU matching.
 - :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation) against ground-truth object ids.
 """
@@ -13,7 +13,14 @@ from trackref3d.tracking.flow import FlowTracker
 from trackref3d.tracking.gaussian import GaussianIdTracker
 from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics
 from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, TrackSet
-from trackref3d.tracking.supports import ViewSupports, mask_supports, scene_supports, view_supports, visible_gaussians
+from trackref3d.tracking.supports import (
+    ViewSupports,
+    camera_supports,
+    mask_supports,
+    scene_supports,
+    view_supports,
+    visible_gaussians,
+)
 
 __all__ = [
     "UNTRACKED",
@@ -23,6 +30,7 @@ __all__ = [
     "Track",
     "TrackSet",
     "ViewSupports",
+    "camera_supports",
     "check_tracker",
     "fragmentation",
     "id_switches",

@@ -256,6 +256,35 @@ def support_method(method: str) -> str:
     return "render" if gsplat_available() else "csr"
 
 
+def camera_supports(
+    gaussians,
+    camera,
+    masks: np.ndarray | Sequence[np.ndarray],
+    *,
+    support_size: int | None = None,
+    method: str = "csr",
+    backend: str = "auto",
+    min_weight: float = MIN_WEIGHT,
+    min_visible: float = MIN_VISIBLE,
+    view_id: str = "",
+) -> ViewSupports:
+    """Supports of one camera's ``masks`` (bool ``(M, H, W)`` at the camera's size) rendered from
+    ``gaussians``, at the working resolution ``support_size`` (long side; None: full), by ``method``
+    ``"csr"`` or ``"render"`` (module docstring). :func:`scene_supports` calls it per view."""
+    from trackref3d.render import contributions as render_contributions
+
+    work = camera if support_size is None else camera.fit(support_size)
+    if work is not camera:
+        masks = area_resample(np.asarray(masks), (work.height, work.width))
+    arr = _masks_array(masks, work.height, work.width)
+    if method == "csr":
+        back = render_contributions(gaussians, work).backproject(_channels(arr))
+    else:
+        back = render_backproject(gaussians, work, _channels(arr), backend=backend)
+    return _from_backprojection(back.cpu().numpy().astype(np.float64), min_weight=min_weight, min_visible=min_visible,
+                                view_id=view_id)  # fmt: skip
+
+
 def scene_supports(
     scene,
     detections: Mapping[str, ViewDetections],
@@ -283,8 +312,6 @@ def scene_supports(
         backend: the renderer backend of ``method="render"`` (``auto``, ``torch``, ``gsplat``).
         progress: optional callable ``(done, total)`` after each view.
     """
-    from trackref3d.render import contributions as render_contributions
-
     if scene.gaussians is None:
         raise ValueError(f"scene {scene.scene_id!r} has no Gaussians")
     if support_size is not None and (isinstance(support_size, bool) or not isinstance(support_size, int) or support_size < 1):
@@ -305,16 +332,8 @@ def scene_supports(
                     f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}"
                 )
             masks = _detection_masks(det, (camera.height, camera.width))
-            work = camera if support_size is None else camera.fit(support_size)
-            if work is not camera:
-                masks = area_resample(masks, (work.height, work.width))
-            arr = _masks_array(masks, work.height, work.width)
-            if chosen == "csr":
-                back = render_contributions(gaussians, work).backproject(_channels(arr))
-            else:
-                back = render_backproject(gaussians, work, _channels(arr), backend=backend)
-            out[vid] = _from_backprojection(back.cpu().numpy().astype(np.float64), min_weight=min_weight,
-                                            min_visible=min_visible, view_id=vid)  # fmt: skip
+            out[vid] = camera_supports(gaussians, camera, masks, support_size=support_size, method=chosen, backend=backend,
+                                       min_weight=min_weight, min_visible=min_visible, view_id=vid)  # fmt: skip
             if progress is not None:
                 progress(i + 1, len(ids))
     return out
