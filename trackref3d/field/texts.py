@@ -82,9 +82,11 @@ class ViewTargets:
     text_ids: Tensor
     membership: Tensor
 
-    def targets(self, rows: Tensor) -> Tensor:
-        """(len(rows), H*W) float targets of the view's text rows ``rows``."""
-        return (self.membership[rows].to(torch.float32) @ self.masks.to(torch.float32)).clamp_max(1.0)
+    def targets(self, rows: Tensor, pixels: Tensor | None = None) -> Tensor:
+        """(len(rows), H*W) float targets of the view's text rows ``rows`` (or (len(rows), S) at
+        (S,) flat ``pixels``: only those columns of the masks are read)."""
+        masks = self.masks if pixels is None else self.masks[:, pixels]
+        return (self.membership[rows].to(torch.float32) @ masks.to(torch.float32)).clamp_max(1.0)
 
 
 @dataclass

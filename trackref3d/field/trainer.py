@@ -219,8 +219,7 @@ class Trainer:
             index, dropped = sampled.reach, sampled.dropped
             resp = self.model.responses(texts, index)
             logits = sampled.render(resp.r)
-            masks = targets_of.masks[:, pixels].to(torch.float32)
-            target = (targets_of.membership[rows].to(torch.float32) @ masks).clamp_max(1.0)
+            target = targets_of.targets(rows, pixels)
         seg = segmentation_loss(logits, target, cfg.pos_weight)
         ratio = top_ratio(self.step, cfg.ratio_start, cfg.ratio_decay, cfg.ratio_every, cfg.ratio_floor)
         if cfg.lambda_con > 0 and len(index):
