@@ -40,6 +40,16 @@ RESPONSE_CACHE_BYTES = 2**27
 VIEW_CACHE_BYTES = 2**30
 
 
+def _text_list(texts: Sequence[str]) -> list[str]:
+    """``texts`` as a list; TypeError for one string (a common slip) or anything not a string."""
+    if isinstance(texts, str):
+        raise TypeError("texts must be a sequence of strings, not one string")
+    texts = list(texts)
+    if any(not isinstance(t, str) for t in texts):
+        raise TypeError("texts must be a sequence of strings")
+    return texts
+
+
 def build_field(state: dict, gaussians, device: torch.device, where: str) -> ReferringField:
     """The checkpoint's field over ``gaussians`` (checked against the recorded cloud)."""
     check_scene(state, gaussians, where)
@@ -103,11 +113,7 @@ class FieldPredictor:
         Responses do not depend on the camera: they are computed once per text over every
         Gaussian and kept (up to about RESPONSE_CACHE_BYTES), so many views cost one pass per text.
         """
-        if isinstance(texts, str):
-            raise TypeError("texts must be a sequence of strings, not one string")
-        texts = list(texts)
-        if any(not isinstance(t, str) for t in texts):
-            raise TypeError("texts must be a sequence of strings")
+        texts = _text_list(texts)
         todo = [t for t in dict.fromkeys(texts) if t not in self._responses]
         fresh: dict[str, Tensor] = {}
         for start in range(0, len(todo), TEXT_CHUNK):
@@ -143,11 +149,7 @@ class FieldPredictor:
     @torch.no_grad()
     def predict_logits(self, camera: Camera, texts: Sequence[str]) -> Tensor:
         """(T, H, W) float32 rendered logits of ``texts`` in ``camera``."""
-        if isinstance(texts, str):
-            raise TypeError("texts must be a sequence of strings, not one string")
-        texts = list(texts)
-        if any(not isinstance(t, str) for t in texts):
-            raise TypeError("texts must be a sequence of strings")
+        texts = _text_list(texts)
         view = self.views.get(camera)
         if not texts:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
@@ -168,9 +170,7 @@ class FieldPredictor:
 
     def iter_predict(self, cameras: Sequence[Camera], texts: Sequence[str], *, min_alpha: float = 0.5) -> Iterator[np.ndarray]:
         """:meth:`predict` of every camera in turn: one (T, H, W) array at a time (memory of one view)."""
-        if isinstance(texts, str):
-            raise TypeError("texts must be a sequence of strings, not one string")
-        texts = list(texts)
+        texts = _text_list(texts)
         for camera in cameras:
             yield self.predict(camera, texts, min_alpha=min_alpha)
 
