@@ -1,11 +1,13 @@
 """contributions() benchmark: this tree's compositor against a previous commit's, side by side.
 
     .venv/bin/python benchmarks/contributions_bench.py [--quick] [--repeats 3] [--ref 0bb2560]
+                                                       [--sizes 160x120,320x240,480x360,960x720]
 
 Scenes: SynthRef-like clouds from ``build_scene``: the default ``SceneParams()`` (~31k
 Gaussians) and a dense one (12 objects at 0.7 mm surfel spacing, ~1.08M Gaussians; below the
-CLI's 1 mm floor, so its check is bypassed here), seen through view 0 at 160x120, 480x360 and
-960x720 (``--quick``: 960x720 for the dense cloud, 160x120 for the small one).
+CLI's 1 mm floor, so its check is bypassed here), seen through view 0 at each of ``--sizes``
+(``--quick``: 960x720 for the dense cloud, 160x120 for the small one). 320x240 is the working
+resolution of supports (``--support-size 320``).
 
 Each measurement is one ``contributions()`` call in a fresh subprocess: the old side imports
 ``trackref3d`` extracted from ``--ref`` by ``git archive``, the new side this tree. The two
@@ -93,6 +95,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="960x720 on the dense cloud and 160x120 on the small one only")
     ap.add_argument("--ref", default="0bb2560", help="git ref of the old implementation")
+    ap.add_argument("--sizes", default="160x120,320x240,480x360,960x720", help="image sizes, WxH, comma-separated")
     ap.add_argument("--_child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
@@ -101,7 +104,7 @@ def main() -> None:
         return
 
     sys.path.insert(0, str(ROOT))
-    sizes = [(160, 120), (480, 360), (960, 720)]
+    sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",")]
     cases = [("1M", (960, 720)), ("33k", (160, 120))] if args.quick else [(n, s) for n in ("1M", "33k") for s in sizes]
     with tempfile.TemporaryDirectory(prefix="contributions-bench-") as tmp:
         old_root = Path(tmp) / "old"

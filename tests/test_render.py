@@ -3,6 +3,8 @@ brute-force reference, gradients, and cached contributions vs full renders."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -244,14 +246,19 @@ def test_float32_weights_within_the_stated_bound(dense_view):
     assert e32.weights.dtype == torch.float32 and e64.weights.dtype == torch.float64
     assert float((e32.weights.double() - e64.weights).abs().max()) < WEIGHT_ERROR_BOUND
     assert float((e32.transmittance.double() - e64.transmittance).abs().max()) < WEIGHT_ERROR_BOUND
-    # Small steps (size classes split, many pixel slices) change the entries not at all and the
-    # weights only by the rounding of a float64 prefix sum taken over other slices.
-    small = composite(p32, g.opacities, cam.width, cam.height, step_elements=20_000, band_elements=100_000)
-    assert small.stats["steps"] > e32.stats["steps"] and small.stats["bands"] > 1
-    for name in ("offsets", "ids", "falloffs"):
-        assert torch.equal(getattr(small, name), getattr(e32, name)), name
-    torch.testing.assert_close(small.weights, e32.weights, rtol=0, atol=1e-7)
-    torch.testing.assert_close(small.transmittance, e32.transmittance, rtol=0, atol=1e-7)
+    # Small steps and chunks (size classes split, many pixel slices, transmittance carried over many
+    # depth chunks) and one chunk of every Gaussian (nothing culled) change the entries not at all and
+    # the weights only by the rounding of a float64 prefix sum taken over other slices.
+    small = composite(p32, g.opacities, cam.width, cam.height, step_elements=2_000, chunk_layers=0.5)
+    whole = composite(p32, g.opacities, cam.width, cam.height, chunk_layers=math.inf)
+    assert small.stats["steps"] > e32.stats["steps"] and small.stats["chunks"] > e32.stats["chunks"] > 1
+    assert whole.stats["chunks"] == 1 and whole.stats["culled"] == 0 < e32.stats["culled"]
+    assert e32.stats["candidates"] < whole.stats["candidates"]  # ended pixels' candidates were never sorted
+    for other in (small, whole):
+        for name in ("offsets", "ids", "falloffs"):
+            assert torch.equal(getattr(other, name), getattr(e32, name)), name
+        torch.testing.assert_close(other.weights, e32.weights, rtol=0, atol=1e-7)
+        torch.testing.assert_close(other.transmittance, e32.transmittance, rtol=0, atol=1e-7)
 
 
 # --------------------------------------------------------------------------- backends

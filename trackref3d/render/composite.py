@@ -16,11 +16,15 @@ lists of those rasterizers.
 The work is Gaussian-major rather than tile-major: each Gaussian is evaluated only at the
 pixel centres inside the bounding box of its ellipse ``{sigma <= ln(opacity / alpha_min)}``
 (outside it alpha < alpha_min), vectorised over Gaussians of the same box size (sizes
-rounded up to a geometric ladder, see :func:`_size_ladder`). The surviving
-(pixel, Gaussian) candidates are sorted by (pixel, depth rank), and each pixel's
-transmittance is a segmented product taken as a float64 cumulative sum of ``log(1 - alpha)``.
-Since T only falls along a pixel's list, the stopping rule keeps exactly the candidates
-whose transmittance after them stays above ``1e-4``: a prefix of each list.
+rounded up to a geometric ladder, see :func:`_size_ladder`). The Gaussians are taken front to
+back in depth chunks (:func:`_depth_chunks`); a chunk's surviving (pixel, Gaussian) candidates
+are sorted by (pixel, depth rank), and each pixel's transmittance is a segmented product taken
+as a float64 cumulative sum of ``log(1 - alpha)``, continued from the chunks before. Since T
+only falls along a pixel's list, the stopping rule keeps exactly the candidates whose
+transmittance after them stays above ``1e-4``: a prefix of each list. A pixel the rule has ended
+takes no more candidates, and a Gaussian whose box holds only ended pixels is never evaluated:
+behind the first surfaces that is most of the work (measured on a 1.1M-Gaussian SynthRef room at
+320x240: 11.1M candidates of a single sort become 5.6M, 1.8x less time per view).
 
 Precision: sigma, falloff and alpha are computed in the cloud's dtype with the same float
 operations as a per-pixel loop would, so the set of candidates is that of the 3DGS rule
@@ -53,8 +57,13 @@ TRANSMITTANCE_MIN = 1e-4
 #: Upper bound on the Gaussian-pixel evaluations (and on the sorted candidates) per vectorised step;
 #: bounds the temporaries (~40 B each).
 STEP_ELEMENTS = 1 << 22
-#: Gaussian-pixel evaluations per band of rows; bounds the candidates sorted at once (~30 B each).
+#: Gaussian-pixel evaluations per band of rows (:func:`group_alphas`) or depth chunk (:func:`composite`);
+#: bounds the candidates sorted at once (~30 B each).
 BAND_ELEMENTS = 1 << 24
+#: Gaussian-pixel evaluations per depth chunk of :func:`composite`, per pixel of the image: small enough
+#: that most pixels end (T <= 1e-4) after a few chunks, large enough that a chunk's fixed cost (one
+#: vectorised step per box size class) stays small.
+CHUNK_LAYERS = 4
 #: Max abs difference between the weights of a float32 projection and of the same projection in float64.
 WEIGHT_ERROR_BOUND = 1e-6
 #: Box half-extents are widened by this relative and absolute margin (pixels) so that rounding
@@ -129,12 +138,13 @@ def pixel_boxes(
 
 def _candidates(
     means2d: Tensor, conics: Tensor, opacities: Tensor, ranks: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor],
-    width: int, *, alpha_min: float, alpha_max: float, step_elements: int,
+    width: int, *, alpha_min: float, alpha_max: float, step_elements: int, ended: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, dict]:
     """Every (pixel, Gaussian) pair with ``sigma >= 0`` and ``alpha >= alpha_min``, unsorted.
 
     ``means2d``, ``conics``, ``opacities`` are per Gaussian in depth-rank order (M rows);
-    ``ranks`` (B,) picks the Gaussians to evaluate, with their (B,) non-empty pixel boxes.
+    ``ranks`` (B,) picks the Gaussians to evaluate, with their (B,) non-empty pixel boxes; pixels
+    flagged in ``ended`` ((P,) bool, optional) are left out.
     Returns ``(keys, falloffs, counters)``: (K,) int64 ``pixel * M + rank`` and (K,) ``exp(-sigma)``.
     """
     dtype, device = means2d.dtype, means2d.device
@@ -170,6 +180,9 @@ def _candidates(
             falloff = torch.exp(-sigma)
             alpha = (opac[part, None, None] * falloff).clamp_(max=alpha_max)
             live = (sigma >= 0).logical_and_(alpha >= alpha_min)
+            if ended is not None:  # padding indices are clamped into the image; they are dead already
+                pixel = (gy.clamp(max=len(ended) // width - 1) * width)[:, :, None] + gx.clamp(max=width - 1)[:, None, :]
+                live.logical_and_(~ended[pixel])
             key = ((gy * width) * n + ranks[part, None])[:, :, None] + (gx * n)[:, None, :]
             keys.append(torch.masked_select(key, live))
             falloffs.append(torch.masked_select(falloff, live))
@@ -229,13 +242,22 @@ def composite(
     transmittance_min: float = TRANSMITTANCE_MIN,
     step_elements: int = STEP_ELEMENTS,
     band_elements: int = BAND_ELEMENTS,
+    chunk_layers: float = CHUNK_LAYERS,
 ) -> Entries:
     """Composite one view front to back and return every contribution (see :class:`Entries`).
 
     ``opacities`` is (N,) in [0, 1]; the result is not differentiable (see
-    :func:`differentiable_weights` for gradients w.r.t. opacities). The image is done in bands
-    of rows holding about ``band_elements`` Gaussian-pixel evaluations each (bounding the
-    candidates held and sorted at once), each band in steps of at most ``step_elements``.
+    :func:`differentiable_weights` for gradients w.r.t. opacities).
+
+    The Gaussians are taken in chunks of consecutive depth ranks, each holding about
+    ``chunk_layers`` Gaussian-pixel evaluations per pixel of the image and at most ``band_elements``
+    (bounding the candidates held and sorted at once), each chunk in steps of at most
+    ``step_elements``. Every pixel carries its transmittance from chunk to chunk; once the stopping
+    rule has ended a pixel, later candidates there are dropped before the sort, and a Gaussian whose
+    whole box lies on ended pixels is not evaluated at all (a summed-area table of the live pixels
+    tells). Behind the first surfaces of a scene most Gaussian-pixel pairs are of that kind, so the
+    work follows the visible layers rather than the depth complexity. The entries are those of one
+    sort of every candidate: the chunks only skip pairs the stopping rule would drop.
     """
     device, dtype = proj.means2d.device, proj.means2d.dtype
     opacities = opacities.detach().to(dtype)
@@ -244,43 +266,91 @@ def composite(
     n = len(ids)
     opac = opacities[ids]
     means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
-    reached, evaluations, bands = _banded_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min,
-                                                band_elements=band_elements)  # fmt: skip
-    stats = {"visible": n, "intersections": reached, "evaluations": evaluations, "evaluated": 0, "steps": 0,
-             "candidates": 0, "bands": 0}  # fmt: skip
+    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+    reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)  # ranks with a non-empty box, front to back
+    x0, x1, y0, y1 = x0[reached], x1[reached], y0[reached], y1[reached]
+    area = (x1 - x0) * (y1 - y0)
+    stats = {"visible": n, "intersections": len(reached), "evaluations": int(area.sum()), "evaluated": 0, "steps": 0,
+             "candidates": 0, "culled": 0, "chunks": 0}  # fmt: skip
 
     n_pixels = width * height
     counts = torch.zeros(n_pixels, dtype=torch.int64, device=device)
-    transmittance = torch.ones(n_pixels, dtype=dtype, device=device)
-    found: list[tuple[Tensor, Tensor, Tensor]] = []
-    for ranks, boxes in bands:
-        keys, falloffs, counters = _candidates(means2d, conics, opac, ranks, boxes, width,
-                                               alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
-        for name, value in (*counters.items(), ("candidates", len(keys)), ("bands", 1)):
+    log_t = torch.zeros(n_pixels, dtype=torch.float64, device=device)
+    ended = torch.zeros(n_pixels, dtype=torch.bool, device=device)
+    budget = max(1, int(min(band_elements, chunk_layers * n_pixels)))
+    found: list[tuple[Tensor, ...]] = []
+    for chunk in _depth_chunks((x0, x1, y0, y1), area, ended, width, height, budget, stats):
+        ranks = reached[chunk]
+        boxes = (x0[chunk], x1[chunk], y0[chunk], y1[chunk])
+        keys, falloffs, counters = _candidates(means2d, conics, opac, ranks, boxes, width, alpha_min=alpha_min,
+                                               alpha_max=alpha_max, step_elements=step_elements, ended=ended)  # fmt: skip
+        for name, value in (*counters.items(), ("candidates", len(keys)), ("chunks", 1)):
             stats[name] += value
         keys, order = torch.sort(keys)
         falloffs = falloffs[order]
         del order
-        found += _resolve(keys, falloffs, opac, ids, counts, transmittance,
+        found += _resolve(keys, falloffs, opac, ids, counts, log_t, ended,
                           alpha_max=alpha_max, transmittance_min=transmittance_min, step_elements=step_elements)  # fmt: skip
-    if found:
-        gid, weight, falloff = (torch.cat(column) for column in zip(*found))
-    else:
-        gid = torch.zeros(0, dtype=torch.int64, device=device)
-        weight = falloff = torch.zeros(0, dtype=dtype, device=device)
-    return Entries(width, height, offsets_from_counts(counts), gid, weight, falloff, transmittance, stats)
+    offsets = offsets_from_counts(counts)
+    total = int(offsets[-1])
+    gid = torch.empty(total, dtype=torch.int64, device=device)
+    weight = torch.empty(total, dtype=dtype, device=device)
+    falloff = torch.empty(total, dtype=dtype, device=device)
+    for pixel, slot, g, w, f in found:  # each pixel's entries at its offset, in rank order
+        at = offsets[pixel] + slot
+        gid[at], weight[at], falloff[at] = g, w, f
+    transmittance = torch.exp(log_t).to(dtype)
+    return Entries(width, height, offsets, gid, weight, falloff, transmittance, stats)
+
+
+def _depth_chunks(
+    boxes: tuple[Tensor, Tensor, Tensor, Tensor], area: Tensor, ended: Tensor, width: int, height: int, budget: int,
+    stats: dict,
+) -> Iterator[Tensor]:
+    """Positions (into the front-to-back ``boxes``) of the Gaussians of each depth chunk of :func:`composite`.
+
+    A chunk is the longest run of the next Gaussians, those whose box holds a pixel not yet
+    ``ended`` (read when the chunk is made, i.e. after the chunks before it were resolved), whose
+    box areas add up to at most ``budget`` (at least one Gaussian). The others of the run are
+    counted in ``stats["culled"]`` and never evaluated.
+    """
+    x0, x1, y0, y1 = boxes
+    cumulative = torch.cumsum(area, 0)
+    m, start = len(area), 0
+    while start < m:
+        # A look-ahead window of a few budgets: culling usually leaves much less than that.
+        before = int(cumulative[start - 1]) if start else 0
+        stop = max(start + 1, int(torch.searchsorted(cumulative, before + 4 * budget, right=True)))
+        window = torch.arange(start, min(stop, m), device=area.device)
+        if bool(ended.any()):
+            live = (~ended).view(height, width).to(torch.int32)
+            table = torch.nn.functional.pad(live.cumsum(0).cumsum(1), (1, 0, 1, 0))  # (H + 1, W + 1) live pixels
+            bx0, bx1, by0, by1 = x0[window], x1[window], y0[window], y1[window]
+            open_pixels = table[by1, bx1] - table[by0, bx1] - table[by1, bx0] + table[by0, bx0]
+            survivors = window[open_pixels > 0]
+        else:
+            survivors = window
+        taken = survivors[: max(1, int(torch.searchsorted(torch.cumsum(area[survivors], 0), budget, right=True)))]
+        # The window ends at its last Gaussian when every survivor is taken, else just before the first one left.
+        start = int(window[-1]) + 1 if len(taken) == len(survivors) else int(survivors[len(taken)])
+        stats["culled"] += int(start - int(window[0])) - len(taken)
+        if len(taken):
+            yield taken
 
 
 def _resolve(
-    keys: Tensor, falloffs: Tensor, opac: Tensor, ids: Tensor, counts: Tensor, transmittance: Tensor, *,
+    keys: Tensor, falloffs: Tensor, opac: Tensor, ids: Tensor, counts: Tensor, log_t: Tensor, ended: Tensor, *,
     alpha_max: float, transmittance_min: float, step_elements: int,
-) -> list[tuple[Tensor, Tensor, Tensor]]:
-    """Apply the compositing rule to (K,) sorted candidate keys (``pixel * M + rank``) and their falloffs.
+) -> list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+    """Apply the compositing rule to (K,) sorted candidate keys (``pixel * M + rank``) and their falloffs,
+    continuing each pixel from the state the earlier depth chunks left.
 
-    Writes each touched pixel's entry count into ``counts`` and its final transmittance into
-    ``transmittance``; returns the kept ``(ids, weights, falloffs)`` in (pixel, rank) order, in parts.
+    ``counts`` (P,) entries so far, ``log_t`` (P,) float64 log transmittance after them and ``ended``
+    (P,) whether the stopping rule has ended the pixel are updated in place. Returns the kept
+    ``(pixels, slots, ids, weights, falloffs)`` in parts, ``slot`` being the entry's position in its
+    pixel's list.
     """
-    n, device, dtype = len(opac), keys.device, transmittance.dtype
+    n, device, dtype = len(opac), keys.device, falloffs.dtype
     log_t_min = math.log(transmittance_min)
     found = []
     start = 0
@@ -299,17 +369,20 @@ def _resolve(
         log_after = torch.cumsum(log_through, 0)
         seg_pixels, seg_counts = torch.unique_consecutive(pixel, return_counts=True)
         seg_start = offsets_from_counts(seg_counts)[:-1]
-        # Exclusive prefix at each pixel's first candidate: subtracting it restarts the product per pixel.
-        log_after -= torch.repeat_interleave(log_after[seg_start] - log_through[seg_start], seg_counts)
+        # Restart the running sum at each pixel's first candidate, from the transmittance left there so far.
+        log_after -= torch.repeat_interleave(log_after[seg_start] - log_through[seg_start] - log_t[seg_pixels], seg_counts)
         # T falls along a pixel's list, so the candidates kept by the stopping rule are a prefix.
         taken = log_after > log_t_min
+        segment = torch.repeat_interleave(torch.arange(len(seg_pixels), device=device), seg_counts)
         n_taken = torch.zeros(len(seg_pixels), dtype=torch.int64, device=device)
-        n_taken.index_add_(0, torch.repeat_interleave(torch.arange(len(seg_pixels), device=device), seg_counts), taken.long())
+        n_taken.index_add_(0, segment, taken.long())
         last = (seg_start + n_taken - 1).clamp(min=0)
-        transmittance[seg_pixels] = torch.where(n_taken > 0, torch.exp(log_after[last]), 1.0).to(dtype)
-        counts[seg_pixels] = n_taken
+        slot = torch.arange(len(key), device=device) - seg_start[segment] + counts[seg_pixels][segment]
+        log_t[seg_pixels] = torch.where(n_taken > 0, log_after[last], log_t[seg_pixels])
+        counts[seg_pixels] += n_taken
+        ended[seg_pixels] |= n_taken < seg_counts
         weight = alpha * torch.exp(log_after.sub_(log_through)).to(dtype)
-        found.append((ids[rank[taken]], weight[taken], falloff[taken]))
+        found.append((pixel[taken], slot[taken], ids[rank[taken]], weight[taken], falloff[taken]))
         start = stop
     return found
 
