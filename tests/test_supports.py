@@ -13,10 +13,11 @@ from trackref3d.pipeline.options import LabelJobConfig
 from trackref3d.render import contributions
 from trackref3d.scene import Camera, GaussianCloud
 from trackref3d.scene.camera import fit_size
+from trackref3d.scene.resample import area_resample, overlap_matrix
 from trackref3d.synth import load_synthref
 from trackref3d.synth.generate import SceneParams, make_scene
 from trackref3d.tracking import scene_supports, track_scene, view_supports
-from trackref3d.tracking.supports import area_resample, overlap_matrix, render_backproject, support_method
+from trackref3d.tracking.supports import render_backproject, support_method
 
 # --------------------------------------------------------------------------- camera
 
