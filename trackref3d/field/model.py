@@ -85,7 +85,11 @@ class _WordAttention(torch.autograd.Function):
     def forward(ctx, q: Tensor, keys: Tensor, scores: Tensor, bias: Tensor, scale: float) -> Tensor:  # type: ignore[override]
         t, length, a_dim = keys.shape
         flat = keys.reshape(t * length, a_dim)
-        att = torch.addmm(bias.reshape(1, t * length), q, flat.T, alpha=scale).view(-1, t, length).softmax(dim=-1)
+        att = torch.addmm(bias.reshape(1, t * length), q, flat.T, alpha=scale).view(-1, t, length)
+        # The softmax by hand, in place: torch's CPU softmax over a short last axis (a text's words)
+        # is about 2.5x slower, and this is the step's largest tensor.
+        att.sub_(att.amax(dim=-1, keepdim=True)).exp_()
+        att.div_(att.sum(dim=-1, keepdim=True))
         r = torch.einsum("ntl,tl->nt", att, scores)
         ctx.save_for_backward(q, flat, scores, att, r)
         ctx.scale = scale
