@@ -139,7 +139,7 @@ def test_sampled_step_restricted_to_reaching_gaussians_is_exact(tiny):
     view_index, rows = trainer.chunks(trainer.step // trainer.steps_per_epoch)[trainer.step % trainer.steps_per_epoch]
     targets_of = trainer.data.views[view_index]
     camera = trainer.cameras[targets_of.view_id]
-    pixels = trainer._pixels(camera.width * camera.height)
+    pixels = trainer._pixels(targets_of, rows)
     # The unrestricted sampled step: every visible Gaussian embedded, the sampled rows rendered.
     view = trainer.cache.get(camera)
     ids = targets_of.text_ids[rows]
@@ -171,8 +171,70 @@ def test_large_views_sample_pixels_by_default(tiny):
     capped = _trainer(tiny, pixels_per_step=300, max_contributors=4)  # capped lists report the weight they drop
     record = capped.train_step()
     assert 0 < record["dropped"] < 1 and "dropped" not in trainer.history[-1]
-    small = _trainer(tiny)  # 48x36 views are far below the default budget: whole images
-    assert small._pixels(48 * 36) is None and small.train_step()["pixels"] == 48 * 36
+    small = _trainer(tiny)  # 48x36 views are far below the default budgets: whole images
+    view_index, rows = small.chunks(0)[0]
+    assert small._pixels(small.data.views[view_index], rows) is None and small.train_step()["pixels"] == 48 * 36
+
+
+def test_patch_steps_keep_the_gaussians_they_embed_within_the_budget(tiny):
+    whole = _trainer(tiny)
+    whole.prepare()
+    kept = min(whole._seen_views.values())
+    budget = kept // 3
+    trainer = _trainer(tiny, max_gaussians_per_step=budget, patch_size=6)
+    trainer.prepare()
+    for _ in range(4):
+        view_index, rows = trainer.chunks(trainer.step // trainer.steps_per_epoch)[trainer.step % trainer.steps_per_epoch]
+        targets_of = trainer.data.views[view_index]
+        camera = trainer.cameras[targets_of.view_id]
+        pixels = trainer._pixels(targets_of, rows)
+        assert pixels is not None and torch.equal(pixels, torch.unique(pixels)) and len(pixels) >= 36
+        reach = trainer.cache.sample(camera, pixels).reach
+        record = trainer.train_step()
+        assert record["pixels"] == len(pixels) and record["gaussians"] == len(reach)
+        # within the budget, or a single patch (the first is always taken)
+        assert len(reach) <= budget or len(pixels) == 36, (len(reach), budget, len(pixels))
+        assert len(reach) < kept
+    # patch_pixels: a larger budget takes a superset of patches; none past the first with no budget.
+    from trackref3d.field.views import patch_pixels
+
+    stored = trainer.cache.stored(camera)
+    centres = np.array([0, 5 * 48 + 40, 35 * 48 + 47, 20 * 48 + 20])
+    corner = torch.tensor([y * 48 + x for y in range(6) for x in range(6)])
+    first = patch_pixels(stored, centres, 6, 0)  # the first patch, and only patches that reach no other Gaussian
+    assert set(corner.tolist()) <= set(first.tolist())
+    assert torch.equal(trainer.cache.sample(camera, torch.from_numpy(first)).reach, trainer.cache.sample(camera, corner).reach)
+    everything = patch_pixels(stored, centres, 6, 10**9)
+    assert len(everything) == 4 * 36 and set(first.tolist()) <= set(everything.tolist())
+    assert everything.max() == 35 * 48 + 47  # the corner patch is moved inside the image
+
+
+def test_training_views_at_a_working_resolution(tiny):
+    trainer = _trainer(tiny, train_size=24)
+    full = _trainer(tiny)  # 320 leaves 48x36 views as they are
+    assert all(full.cameras[v] is full.scene.view(v).camera for v in full.view_ids)
+    for v, f in zip(trainer.data.views, full.data.views):
+        cam = trainer.cameras[v.view_id]
+        assert (cam.width, cam.height) == (24, 18) and v.masks.dtype == torch.float32 and f.masks.dtype == torch.bool
+        assert v.masks.shape == (f.masks.shape[0], 24 * 18) and float(v.masks.min()) >= 0 and float(v.masks.max()) <= 1
+        # area-resampled coverages keep each mask's area (in pixels of the smaller view)
+        torch.testing.assert_close(v.masks.sum(dim=1) * 4, f.masks.sum(dim=1).float(), rtol=1e-5, atol=1e-3)
+    trainer.prepare()
+    record = trainer.train_step()
+    assert record["pixels"] == 24 * 18 and np.isfinite(record["loss"])
+
+
+def test_max_views_are_evenly_spaced(tiny):
+    every = _trainer(tiny).view_ids
+    three = _trainer(tiny, max_views=3).view_ids
+    positions = [every.index(v) for v in three]
+    assert len(every) > 3 and positions[0] == 0 and positions[-1] == len(every) - 1
+    gaps = np.diff(positions)
+    assert gaps.min() >= 1 and gaps.max() - gaps.min() <= 1  # evenly spaced along the views' order
+    ds = read_dataset(tiny["dataset"])
+    explicit = Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], max_views=3, **FAST),
+                       views=every, encoder=tiny["encoder"])  # fmt: skip
+    assert explicit.view_ids == every  # views given explicitly are all trained on
 
 
 def test_iter_predict_equals_predict(tiny, tmp_path):

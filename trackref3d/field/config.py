@@ -52,6 +52,28 @@ class TrainConfig:
             whole image embeds the 576k visible Gaussians per step (38-56 s, 5.9 GB peak); 65536
             random pixels reach 298k of them (15-24 s, 2.3-2.6x less): each Gaussian covers about
             27 px, so random pixels still reach many (32768 px: 186k, 16384 px: 112k Gaussians).
+        max_gaussians_per_step: with ``pixels_per_step`` None, a view whose kept Gaussians
+            (``weight_share``) outnumber this trains each step on square patches of pixels instead of
+            the whole image: one patch at a random pixel of each of the step's texts' targets, then one
+            at a random pixel of the image, alternately, as many as keep the Gaussians reaching them
+            within this number (at least one patch). A step's cost follows the Gaussians it embeds
+            (forward and backward through the MLPs and the attention), and random pixels reach many
+            (each Gaussian covers several pixels), a patch few per pixel: on a 1.1M-Gaussian SynthRef
+            room at 320x240 (435k kept per view), 3.9k px in 16 patches of 16x16 reach 29k Gaussians
+            where 4,096 random pixels reach 118k. 65536 leaves SynthRef's views (about 30k kept)
+            whole, so their training is unchanged. None: never.
+        patch_size: side of those patches, in pixels of the training view (16).
+        train_size: the long side (pixels) of the working resolution of training views: each camera
+            is scaled down to it (never up, :meth:`~trackref3d.scene.Camera.fit`) and the masks are
+            area-resampled into coverages in [0, 1] (:func:`~trackref3d.scene.resample.area_resample`),
+            the BCE's targets. None: full resolution. A real view (960x720 over a million Gaussians)
+            takes about 9x less time and space for its lists at 320 (the field's features are per
+            Gaussian, so queries still render at any resolution). 320 leaves SynthRef's 160x120
+            views as they are.
+        max_views: train on at most this many views, evenly spaced along the training views' order
+            (a capture's trajectory), when the training views are not given explicitly. A real capture's
+            150-300 views see the same objects from neighbouring poses: each view costs its lists and
+            its share of every epoch's steps. 64 keeps every SynthRef training view (42). None: all.
         weight_share: each training view keeps only the Gaussians holding this share of its blend
             weight (1: all visible Gaussians). 0.999 drops about a fifth of them (their renders
             change by 0.1 % of the image's weight) and makes every step that much cheaper.
@@ -87,6 +109,10 @@ class TrainConfig:
     ratio_floor: float = RATIO_FLOOR
     pixels_per_step: int | None = None
     max_pixels_per_step: int | None = 65536
+    max_gaussians_per_step: int | None = 65536
+    patch_size: int = 16
+    train_size: int | None = 320
+    max_views: int | None = 64
     weight_share: float = 0.999
     max_contributors: int | None = None
     aliases: bool = True
@@ -101,11 +127,12 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_objective(self.objective, f"{WHERE}.objective")
-        for name in ("epochs", "texts_per_step", "ratio_every", "feature_dim", "width", "hidden"):
+        for name in ("epochs", "texts_per_step", "ratio_every", "feature_dim", "width", "hidden", "patch_size"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step", "max_contributors"):
+        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step", "max_gaussians_per_step", "train_size",
+                     "max_views", "max_contributors"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")

@@ -21,7 +21,7 @@ the union of those masks; a text belongs to every identity that carries it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +31,7 @@ from torch import Tensor
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord
 from trackref3d.dataset.store import mask_array
 from trackref3d.errors import ConfigError
+from trackref3d.scene.resample import area_resample
 
 OBJECTIVES = ("hts", "descriptions-only")
 
@@ -72,7 +73,9 @@ class ViewTargets:
 
     Attributes:
         view_id: the view.
-        masks: (K, H*W) bool, the view's tracked pseudo masks (flattened, row-major).
+        masks: (K, H*W) bool, the view's tracked pseudo masks (flattened, row-major), or float32
+            coverages in [0, 1] where the view trains at a working resolution (``sizes`` of
+            :func:`training_texts`).
         text_ids: (T_v,) int64 indices into :attr:`TrainingTexts.texts` of the texts queried in this view.
         membership: (T_v, K) bool, which masks each text targets (its target is their union).
     """
@@ -114,9 +117,12 @@ class TrainingTexts:
 
 
 def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str = "hts", *,
-                   aliases: bool = True) -> TrainingTexts:  # fmt: skip
+                   aliases: bool = True, sizes: Mapping[str, tuple[int, int]] | None = None) -> TrainingTexts:  # fmt: skip
     """The queries of ``ds`` on the training views ``view_ids`` (see the module docstring).
 
+    ``sizes`` maps a view to the ``(height, width)`` it trains at when that is not its masks' size:
+    its masks are then area-resampled (:func:`~trackref3d.scene.resample.area_resample`) one at a
+    time into float32 coverages, so no view's full-resolution masks are all kept.
     Masks of untracked detections (track -1) and masks without an RLE are not used. Raises
     ConfigError when the views hold no usable query.
     """
@@ -139,7 +145,11 @@ def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str
                 continue
             identity = f"track:{track.track_id}" if objective == "hts" else f"category:{track.canonical_label}"
             k = len(masks)
-            masks.append(mask_array(ds, m).reshape(-1))
+            full = mask_array(ds, m)
+            size = (sizes or {}).get(vid)
+            if size is not None and tuple(size) != full.shape:
+                full = area_resample(full[None], tuple(size))[0]
+            masks.append(full.reshape(-1))
             for t in texts:
                 if t not in index:
                     index[t] = len(index)

@@ -27,9 +27,10 @@ from trackref3d.errors import ConfigError
 from trackref3d.field.config import TrainConfig
 from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
 from trackref3d.field.model import ReferringField
-from trackref3d.field.texts import TrainingTexts, encode_words, training_texts
-from trackref3d.field.views import ViewCache
+from trackref3d.field.texts import TrainingTexts, ViewTargets, encode_words, training_texts
+from trackref3d.field.views import ViewCache, patch_pixels
 from trackref3d.perception.base import select_device
+from trackref3d.scene.camera import Camera
 from trackref3d.scene.scene import Scene
 
 #: Keys of ``View.metadata`` that mark a view as held out (SynthRef writes ``synthref_split``).
@@ -55,6 +56,12 @@ def train_view_ids(scene: Scene, ds: ConsensusDataset, views: Sequence[str] | No
         if not any(str(meta.get(k, "")).lower() == "test" for k in SPLIT_KEYS):
             out.append(v.view_id)
     return out
+
+
+def training_camera(camera: Camera, train_size: int | None) -> Camera:
+    """``camera`` at the working resolution of training: scaled to a long side of ``train_size``
+    pixels (never up; None: as it is)."""
+    return camera if train_size is None else camera.fit(train_size)
 
 
 def encoder_spec(encoder, given: str | None = None) -> str:
@@ -97,7 +104,13 @@ class Trainer:
         self.dataset, self.scene = dataset, scene
         self.dataset_version = dict(dataset_version or {"name": dataset.name, "scene_id": dataset.scene_id})
         self.view_ids = train_view_ids(scene, dataset, views)
-        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases)
+        if views is None and config.max_views is not None and len(self.view_ids) > config.max_views:
+            picks = np.round(np.linspace(0, len(self.view_ids) - 1, config.max_views)).astype(int)
+            self.view_ids = [self.view_ids[i] for i in picks]
+        self.cameras = {vid: training_camera(scene.view(vid).camera, config.train_size) for vid in self.view_ids}
+        sizes = {vid: (c.height, c.width) for vid, c in self.cameras.items()}
+        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases,
+                                                  sizes=sizes)  # fmt: skip
         for v in self.data.views:
             v.masks, v.membership = v.masks.to(self.device), v.membership.to(self.device)
         self.encoder = encoder if encoder is not None else _load_encoder(config.text_encoder, self.device)
@@ -109,19 +122,20 @@ class Trainer:
             model = ReferringField(scene.gaussians.means, int(self.words.features.shape[2]), feature_dim=config.feature_dim,
                                    width=config.width, hidden=config.hidden, attn_dim=config.attn_dim)  # fmt: skip
         self.model = model.to(self.device)
+        # Fused: one kernel per parameter instead of a dozen passes over every Gaussian's feature
+        # (Adam updates all N rows each step; 5x less time at a million Gaussians on CPU).
         self.optimizer = torch.optim.Adam([
             {"params": [self.model.features], "lr": config.feature_lr},
             {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
-        ])  # fmt: skip
+        ], fused=True)  # fmt: skip
         self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri, config.weight_share, k=config.max_contributors)
-        self.cameras = {vid: scene.view(vid).camera for vid in self.view_ids}
         b = config.texts_per_step
         self.steps_per_epoch = sum(math.ceil(len(v.text_ids) / b) for v in self.data.views)
         self.step = 0
         self.history: list[dict] = []
         self._epoch_chunks: tuple[int, list] | None = None
         self._seen = torch.zeros(self.model.num_gaussians, dtype=torch.bool, device=self.device)
-        self._seen_views: set[str] = set()
+        self._seen_views: dict[str, int] = {}  # view -> its kept Gaussians
 
     @property
     def total_steps(self) -> int:
@@ -146,7 +160,7 @@ class Trainer:
     def _note_seen(self, view_id: str, visible: torch.Tensor) -> None:
         if view_id not in self._seen_views:
             self._seen[visible.to(self.device)] = True
-            self._seen_views.add(view_id)
+            self._seen_views[view_id] = len(visible)
 
     def seen(self) -> torch.Tensor:
         """(N,) bool: Gaussians visible in at least one training view (what training reached)."""
@@ -169,15 +183,35 @@ class Trainer:
         self._epoch_chunks = (epoch, out)
         return out
 
-    def _pixels(self, num_pixels: int) -> torch.Tensor | None:
-        """(S,) ascending pixels the step trains on, or None for the whole image."""
-        n = self.config.pixels_per_step
-        if n is None:
-            n = self.config.max_pixels_per_step
+    def _pixels(self, targets_of: ViewTargets, rows: torch.Tensor) -> torch.Tensor | None:
+        """(S,) ascending pixels the step trains on, or None for the whole image (``TrainConfig``:
+        ``pixels_per_step``, ``max_gaussians_per_step``, ``max_pixels_per_step``)."""
+        cfg = self.config
+        camera = self.cameras[targets_of.view_id]
+        num_pixels = camera.width * camera.height
+        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
+        if cfg.pixels_per_step is None and cfg.max_gaussians_per_step is not None:
+            if targets_of.view_id not in self._seen_views:
+                self._note_seen(targets_of.view_id, self.cache.prepare(camera))
+            if self._seen_views[targets_of.view_id] > cfg.max_gaussians_per_step:
+                return self._patches(camera, targets_of, rows, g)
+        n = cfg.pixels_per_step if cfg.pixels_per_step is not None else cfg.max_pixels_per_step
         if n is None or n >= num_pixels:
             return None
-        g = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step)
         return torch.randperm(num_pixels, generator=g)[:n].sort().values.to(self.device)
+
+    def _patches(self, camera, targets_of: ViewTargets, rows: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+        """Patch pixels of a step (``TrainConfig.max_gaussians_per_step``): centres alternate between a
+        random target pixel of each text of the step (any pixel for a text absent from the view) and a
+        random pixel of the image."""
+        num_pixels = camera.width * camera.height
+        weights = (targets_of.targets(rows) >= 0.5).to(torch.float32).cpu()
+        weights[weights.sum(dim=1) == 0] = 1.0
+        on_targets = torch.multinomial(weights, 1, generator=g).squeeze(1)
+        anywhere = torch.randint(0, num_pixels, (len(rows),), generator=g)
+        centres = torch.stack([on_targets, anywhere], dim=1).reshape(-1).numpy()
+        pixels = patch_pixels(self.cache.stored(camera), centres, self.config.patch_size, self.config.max_gaussians_per_step)
+        return torch.from_numpy(pixels).to(self.device)
 
     def _drop_words(self, mask: torch.Tensor) -> torch.Tensor:
         """``mask`` with each word dropped with probability ``word_dropout`` (one kept per text), seeded by the step."""
@@ -204,7 +238,7 @@ class Trainer:
         if cfg.word_dropout > 0:
             mask = self._drop_words(mask)
         texts = self.model.encode_texts(words, mask)
-        pixels = self._pixels(camera.width * camera.height)
+        pixels = self._pixels(targets_of, rows)
         if pixels is None:
             view = self.cache.get(camera)
             index, dropped = view.visible, view.local.dropped

@@ -205,11 +205,7 @@ class StoredView:
         px = pixels.detach().cpu().numpy().astype(np.int64)
         if len(px) and (px.min() < 0 or px.max() >= self.width * self.height):
             raise ValueError(f"pixel indices must lie in [0, {self.width * self.height})")
-        starts, ends = a["offsets"][px], a["offsets"][px + 1]
-        counts = ends - starts
-        sub = np.zeros(len(px) + 1, dtype=np.int64)
-        np.cumsum(counts, out=sub[1:])
-        entries = np.repeat(starts - sub[:-1], counts) + np.arange(sub[-1], dtype=np.int64)
+        entries, counts, sub = _row_entries(a["offsets"], px)
         ids = np.asarray(a["ids"][entries], dtype=np.int64)
         n = len(a["visible"])
         if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= n):
@@ -231,6 +227,43 @@ class StoredView:
         return SampledView(pixels.to(device), t(reach, np.int64), t(sub, np.int64), t(local[ids], np.int64),
                            t(a["weights"][entries], np.float32), t(a["transmittance"][px], np.float32),
                            t(a["dropped"][px], np.float32))  # fmt: skip
+
+
+def _row_entries(offsets: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(entries, counts, sub)``: the (E,) entry indices of rows ``px`` in order, each row's (S,)
+    entry count, and the (S + 1,) offsets of those rows among the entries."""
+    starts, ends = offsets[px], offsets[px + 1]
+    counts = ends - starts
+    sub = np.zeros(len(px) + 1, dtype=np.int64)
+    np.cumsum(counts, out=sub[1:])
+    return np.repeat(starts - sub[:-1], counts) + np.arange(sub[-1], dtype=np.int64), counts, sub
+
+
+def patch_pixels(view: StoredView, centres: np.ndarray, size: int, max_gaussians: int) -> np.ndarray:
+    """(S,) int64 ascending flat pixels: the union of the leading square patches of ``view`` whose
+    pixels' kept Gaussians together number at most ``max_gaussians`` (at least the first patch).
+
+    Patch ``i`` is the ``size`` x ``size`` square around flat pixel ``centres[i]``, moved inside the
+    image. Only the rows of the patches are read (memory-mapped lists).
+    """
+    w, h = view.width, view.height
+    a = view.arrays
+    touched = np.zeros(len(a["visible"]), dtype=bool)
+    reached, chosen = 0, []
+    for centre in np.asarray(centres, dtype=np.int64).tolist():
+        y, x = divmod(centre, w)
+        y0, x0 = min(max(y - size // 2, 0), max(h - size, 0)), min(max(x - size // 2, 0), max(w - size, 0))
+        pix = (np.arange(y0, min(y0 + size, h))[:, None] * w + np.arange(x0, min(x0 + size, w))[None, :]).ravel()
+        ids = np.asarray(a["ids"][_row_entries(a["offsets"], pix)[0]], dtype=np.int64)
+        if view.keep is not None:
+            ids = ids[view.keep[ids]]
+        new = np.unique(ids[~touched[ids]])
+        if chosen and reached + len(new) > max_gaussians:
+            break
+        touched[new] = True
+        reached += len(new)
+        chosen.append(pix)
+    return np.unique(np.concatenate(chosen)) if chosen else np.zeros(0, dtype=np.int64)
 
 
 def camera_key(camera: Camera) -> str:
