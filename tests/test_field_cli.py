@@ -52,6 +52,21 @@ def test_train_writes_a_checkpoint_and_refuses_to_overwrite(setup, field, capsys
     assert code == 2 and "objective" in text
 
 
+def test_train_at_a_working_resolution_on_fewer_views(setup, capsys, tmp_path):
+    out = str(tmp_path / "small.pt")
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", out, "--epochs", "1", "--text-encoder",
+                     setup["bert"], "--texts-per-step", "6", "--train-size", "24", "--max-views", "2")  # fmt: skip
+    assert code == 0, text
+    state = load_checkpoint(out)
+    assert state["config"]["train_size"] == 24 and state["config"]["max_views"] == 2 and "on 2 views" in text
+    out = str(tmp_path / "full.pt")
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", out, "--epochs", "1", "--text-encoder",
+                     setup["bert"], "--texts-per-step", "6", "--train-size", "0", "--max-views", "0")  # fmt: skip
+    assert code == 0, text
+    config = load_checkpoint(out)["config"]
+    assert config["train_size"] is None and config["max_views"] is None
+
+
 def test_resume_continues_to_more_epochs(setup, field, capsys, tmp_path):
     copy = str(tmp_path / "f.pt")
     storage.write_bytes(copy, storage.read_bytes(field))

@@ -31,6 +31,14 @@ def train(
     pixels: Annotated[
         Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
     ] = None,
+    train_size: Annotated[
+        Optional[int], typer.Option("--train-size", min=0, help="Long side (px) of the training views' working "
+                                    "resolution (default 320; 0: full resolution).")
+    ] = None,
+    max_views: Annotated[
+        Optional[int], typer.Option("--max-views", min=0, help="Train on at most this many evenly spaced views "
+                                    "(default 64; 0: every training view).")
+    ] = None,
     word_dropout: Annotated[
         Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0: none).")
     ] = None,
@@ -59,7 +67,11 @@ def train(
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
     options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
                "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
-    config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, aliases=not no_aliases)
+    for name, value in (("train_size", train_size), ("max_views", max_views)):
+        if value is not None:  # 0 lifts the bound
+            options[name] = value or None
+    config = TrainConfig(**{k: v for k, v in options.items() if v is not None or k in ("train_size", "max_views")},
+                         aliases=not no_aliases)  # fmt: skip
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
     with training_progress() as report:
