@@ -4,9 +4,11 @@ One epoch goes over every (training view, text) pair once: each view's texts are
 cut into batches of ``texts_per_step``, and the batches of all views are shuffled. A step
 renders every text's responses through the view's cached contributions and minimises
 ``BCE + lambda * L_con`` (:mod:`trackref3d.field.losses`). A full-image step embeds the
-Gaussians visible in its view; a step that samples pixels (``pixels_per_step``, or images
+Gaussians visible in its view; a step that samples pixels (``pixels_per_step``, square patches
+on views with more than ``max_gaussians_per_step`` kept Gaussians, or random pixels of images
 larger than ``max_pixels_per_step``) reads only those pixels' contribution rows and embeds only
-the Gaussians that reach them, so its cost follows the pixels sampled, not the view.
+the Gaussians that reach them, so its cost follows the pixels sampled, not the view. Views train
+at the working resolution ``train_size``, at most ``max_views`` of them (:class:`TrainConfig`).
 
 Determinism: the initialisation is seeded, the order of an epoch is a function of
 ``(seed, epoch)`` and the pixels sampled at a step of ``(seed, step)``, so a run resumed from a
