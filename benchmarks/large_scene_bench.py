@@ -1,7 +1,7 @@
 """The large SynthRef scene end to end: make, label, train, evaluate, with time and memory per stage.
 
     .venv/bin/python benchmarks/large_scene_bench.py --workdir /tmp/large [--seed 0] [--stages make,label,train,eval]
-                                                     [--scene DIR] [--support-size 320] [--threads 1] [--label-args "..."]
+                                                     [--scene DIR] [--support-size 320] [--threads 1] [--label-args=--in-process]
 
 Each stage is the user's command (``trackref3d synth make --profile large``, ``label`` with the
 simulated ``paper-like`` detector, ``train`` with the default ``TrainConfig``, ``eval`` on the
@@ -106,8 +106,8 @@ def main() -> None:
     ap.add_argument("--stages", default=",".join(STAGES))
     ap.add_argument("--support-size", type=int, default=320)
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of every stage")
-    ap.add_argument("--label-args", default="", help="more options for `trackref3d label` (quoted)")
-    ap.add_argument("--train-args", default="", help="more options for `trackref3d train` (quoted)")
+    ap.add_argument("--label-args", default="", help="more options for `trackref3d label`, quoted (--label-args=--in-process)")
+    ap.add_argument("--train-args", default="", help="more options for `trackref3d train`, quoted (--train-args='--epochs 2')")
     a = ap.parse_args()
     stages = [s for s in a.stages.split(",") if s]
     unknown = sorted(set(stages) - set(STAGES))
