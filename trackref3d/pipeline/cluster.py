@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 
+from trackref3d import storage
 from trackref3d.errors import ConfigError
 
 LOOPBACK = "127.0.0.1"
@@ -92,3 +93,33 @@ def connect(
         yield {"address": ray.get_runtime_context().gcs_address, "started": started, "resources": ray.cluster_resources()}
     finally:
         ray.shutdown()  # stops a local Ray started here; only disconnects from a cluster
+
+
+class UnreachablePathError(ConfigError):
+    """A path only this machine can read, given to a job whose tasks run on other machines."""
+
+
+def spans_nodes() -> bool:
+    """True when the connected cluster may run a job's tasks on another machine than this process's:
+    it has more than one alive node, or its only node offers no CPU (a head that leaves the work to
+    nodes an autoscaler adds, as ``deploy/`` configures it)."""
+    import ray
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return len(nodes) > 1 or (len(nodes) == 1 and not nodes[0].get("Resources", {}).get("CPU"))
+
+
+def check_reachable(uris: Mapping[str, Sequence[str]], *, shared_filesystem: bool) -> None:
+    """UnreachablePathError for the first local (or in-memory) URI of ``uris`` (by the flag that gave
+    it) when the connected cluster spans nodes (:func:`spans_nodes`) and ``shared_filesystem`` is not
+    set: a worker on another node would not find it, or would write where nobody reads."""
+    if shared_filesystem or not spans_nodes():
+        return
+    for flag, values in uris.items():
+        for uri in values:
+            if storage.scheme(uri) in ("file", "memory"):
+                raise UnreachablePathError(
+                    flag,
+                    f"{uri} is not reachable from the cluster's workers: use s3:// or a shared filesystem "
+                    "(--shared-filesystem when every node mounts it at the same path)",
+                )

@@ -8,7 +8,9 @@ flight is tracked by a typed record (:class:`PrepareCall`, :class:`StageCall`, :
 
 Failures: actors restart (``actor_restarts``) and Ray retries the call that was running; an actor
 whose restarts are used up is replaced. A chunk that raises is split into single views, and a view
-is tried ``retries`` more times before it is quarantined.
+is tried ``retries`` more times before it is quarantined. Each of these is listed in
+:attr:`LabelDriver.retries` (an actor's restart is seen when its next answer comes from another
+process than its last).
 """
 
 from __future__ import annotations
@@ -112,8 +114,9 @@ def _pools(config: LabelJobConfig, cache_root: str | None) -> dict[str, _Pool]:
     pools = {}
     for stage in config.pools:
         cls, spec = classes[stage]
+        resources = {config.perception_resource: 1} if config.perception_resource else None
         remote = ray.remote(cls).options(
-            num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker,
+            num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, resources=resources,
             max_restarts=config.actor_restarts, max_task_retries=config.actor_restarts,
         )  # fmt: skip
         kwargs = {"device": config.device, "batch_size": config.batch_size, "cache_root": cache_root,
@@ -148,6 +151,11 @@ class LabelDriver:
         self.scene_ids: dict[str, str] = {}
         self.perception_span: list[float | None] = [None, None]  # first perception call sent, last answered
         self.in_perception = 0  # chunks holding a perception slot
+        #: What failed and was tried again, in order: ``{"kind", "stage", ...}`` with ``kind``
+        #: ``actor restarted`` (``actor``, ``from``/``to`` as ``[node id, pid]``), ``actor replaced``
+        #: (restarts used up), ``chunk split`` or ``view retried`` (``scene``, ``views``, ``error``).
+        self.retries: list[dict] = []
+        self._answered_by: dict[tuple[str, int], tuple[str, int]] = {}  # (stage, actor index) -> worker
         opts = {"num_cpus": config.scene_cpus, "max_retries": config.retries}
         self.prepare_task = ray.remote(prepare_scene).options(num_returns=2, **opts)
         self.finish_task = ray.remote(finish_scene).options(**opts)
@@ -217,20 +225,23 @@ class LabelDriver:
             return self._end(s, SKIPPED)
         views = meta["views"]
         s.meta = meta
-        r.views, r.cached = len(views), len(meta["cached"])
+        r.views = len(views)
         r.timings["prepare"] = meta["seconds"]
         s.results = dict(meta["cached"])
         self.views_total += len(views)
-        self.views_done += len(s.results)
-        self.report("views", self.views_done, self.views_total)
         s.perception_started = time.perf_counter()
         bs = self.config.batch_size
         for i in range(0, len(views), bs):
             chunk = Chunk(r.uri, meta["scene_hash"], i // bs, tuple(views[i : i + bs]))
             if all(v in s.results for v in chunk.view_ids):
+                # Counted here only when the whole chunk is cached: a chunk that runs counts its
+                # cached views itself (StageOutput.cached), so none is counted twice.
+                r.cached += len(chunk.views)
                 continue
             s.pending.add(chunk.index)
             self.queues["detect"].append(_Work("detect", s, chunk))
+        self.views_done += r.cached
+        self.report("views", self.views_done, self.views_total)
         if not s.pending:
             self._perceived(s)
 
@@ -261,7 +272,9 @@ class LabelDriver:
 
     def _failed(self, work: _Work, exc: BaseException) -> None:
         s, chunk = work.scene, work.chunk
+        retry = {"stage": work.stage, "scene": s.report.uri, "views": chunk.view_ids, "error": error_message(exc)}
         if len(chunk.views) > 1:  # find the bad view(s): retry the chunk's views one by one
+            self.retries.append({"kind": "chunk split", **retry})
             self._free_slot(work)
             s.pending.discard(chunk.index)
             for k, v in enumerate(chunk.views):
@@ -270,6 +283,7 @@ class LabelDriver:
                 self.queues["detect"].appendleft(_Work("detect", s, single))
             return
         if work.attempt < self.config.retries:
+            self.retries.append({"kind": "view retried", **retry, "attempt": work.attempt + 1})
             self.queues[work.stage].appendleft(replace(work, attempt=work.attempt + 1))
             return
         self._free_slot(work)
@@ -315,9 +329,13 @@ class LabelDriver:
             out = self.ray.get(ref)
         except self.ray.exceptions.ActorDiedError as exc:  # restarts used up: a fresh actor takes its place
             pool.replace(actor_index)
+            self._answered_by.pop((work.stage, actor_index), None)
+            self.retries.append({"kind": "actor replaced", "stage": work.stage, "actor": actor_index,
+                                 "error": error_message(exc)})  # fmt: skip
             return self._failed(work, exc)
         except (self.ray.exceptions.RayError, Exception) as exc:  # noqa: BLE001 - the view's own failure
             return self._failed(work, exc)
+        self._note_worker(work.stage, actor_index, out.worker)
         s = work.scene
         self.perception_span[1] = time.perf_counter()
         if work.stage == "detect" and "segment" in self.pools:
@@ -331,6 +349,16 @@ class LabelDriver:
         self.views_done += len(out.detections)
         self.report("views", self.views_done, self.views_total)
         self._chunk_done(s, work.chunk)
+
+    def _note_worker(self, stage: str, actor_index: int, worker: tuple[str, int]) -> None:
+        """Record an actor's restart: its answer came from another process than its last one."""
+        worker = tuple(worker)
+        before = self._answered_by.get((stage, actor_index))
+        self._answered_by[(stage, actor_index)] = worker
+        if before is not None and before != worker:
+            self.retries.append({"kind": "actor restarted", "stage": stage, "actor": actor_index,
+                                 "from": list(before), "to": list(worker)})  # fmt: skip
+            self.say(f"{stage} actor {actor_index} was restarted (node {before[0][:8]} -> {worker[0][:8]})")
 
     def _prepare_done(self, s: _Scene, ref) -> None:
         try:

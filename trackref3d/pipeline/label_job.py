@@ -64,7 +64,7 @@ def run_label_job(
     """
     from trackref3d.dataset.store import JOBS_DIR, check_name
     from trackref3d.pipeline.cache import cache_root
-    from trackref3d.pipeline.cluster import connect
+    from trackref3d.pipeline.cluster import check_reachable, connect
     from trackref3d.pipeline.driver import LabelDriver
 
     if not scenes:
@@ -86,7 +86,8 @@ def run_label_job(
         return JobSummary(job_id, config.dataset, config.out, reports, config.workers, backends,
                           time.perf_counter() - t_job, summary_uri, options=as_dict(config),
                           perception_seconds=(last - first) if first is not None and last is not None else 0.0,
-                          ray=live["ray"], state=state)  # fmt: skip
+                          ray=live["ray"], state=state,
+                          retries=list(live["driver"].retries) if live["driver"] else [])  # fmt: skip
 
     def report(stage: str, done: int, total: int) -> None:
         user_report(stage, done, total)
@@ -97,6 +98,7 @@ def run_label_job(
             write_snapshot(summary_uri, summarise(live["driver"].reports(), "running"), say)
 
     with connect(ray_address, num_cpus=local_cpus) as cluster:
+        check_reachable({"--scenes": list(scenes), "--out": [config.out]}, shared_filesystem=config.shared_filesystem)
         live["ray"] = {"address": cluster["address"], "started_here": cluster["started"]}
         driver = LabelDriver(list(scenes), config, cache_root(config.out, config.dataset) if config.cache else None, report, say)
         live["driver"] = driver

@@ -200,6 +200,10 @@ def _trackers() -> tuple[str, ...]:
 
 #: ``cpu``, ``cuda`` or ``cuda:N``.
 DEVICE_PATTERN = r"cpu|cuda(:[0-9]+)?"
+#: A custom Ray resource's name (``perception``, ``accelerator_a10g``).
+RESOURCE_PATTERN = r"[A-Za-z_][A-Za-z0-9_.-]{0,63}"
+#: The resource name the cluster tests and ``deploy/`` give the nodes meant for perception actors.
+PERCEPTION_RESOURCE = "perception"
 #: ``max_failed_views``: a count (``3``) or a share of a scene's views (``10%``).
 FAILED_VIEWS_PATTERN = r"[0-9]{1,6}%?"
 
@@ -252,6 +256,13 @@ class LabelJobConfig:
         max_active_scenes: scenes read and in perception at once (bounds the driver's memory).
         scene_cpus: CPUs of each scene's prepare and finish task.
         ready_timeout: seconds to wait for the pools' actors to be placed and load their models.
+        perception_resource: a custom Ray resource each perception actor requests one unit of, so that
+            actors are placed only on nodes started with it (``ray start --resources='{"perception": 4}'``
+            offers room for four; :data:`PERCEPTION_RESOURCE` is the conventional name). None: CPUs and
+            GPUs alone decide.
+        shared_filesystem: the job's local paths are on a filesystem every node mounts at the same place.
+            Without it a job on a multi-node cluster refuses local paths up front
+            (:func:`~trackref3d.pipeline.cluster.check_reachable`).
     """
 
     out: str = option(help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).", kind="uri")
@@ -286,6 +297,11 @@ class LabelJobConfig:
     scene_cpus: float = option(1.0, "CPUs of each scene's prepare and finish task.", minimum=0, maximum=256)
     ready_timeout: float = option(900.0, "Seconds to wait for the perception actors to be placed and loaded.",
                                   minimum=1, maximum=86400)  # fmt: skip
+    perception_resource: str | None = option(None, "Custom Ray resource each perception actor requests one unit of "
+                                             "(e.g. perception: actors go only to nodes that offer it).",
+                                             pattern=RESOURCE_PATTERN, pattern_help="a Ray resource name")  # fmt: skip
+    shared_filesystem: bool = option(False, "Local paths are on a filesystem every Ray node mounts (else a multi-node "
+                                     "cluster refuses them).")  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)
@@ -321,6 +337,7 @@ class TrainJobConfig:
         device: ``cpu`` or ``cuda`` (default: CUDA if the task has one).
         retries: re-runs of a task whose worker died.
         overwrite: retrain scenes that already have a field for the configured epochs.
+        shared_filesystem: as :attr:`LabelJobConfig.shared_filesystem`.
     """
 
     out: str | None = option(None, "Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).", kind="uri")
@@ -335,6 +352,8 @@ class TrainJobConfig:
                                 pattern_help="cpu, cuda or cuda:N")  # fmt: skip
     retries: int = option(1, "Re-runs of a training task whose worker died.", minimum=0, maximum=10)
     overwrite: bool = option(False, "Retrain scenes that already have a field.")
+    shared_filesystem: bool = option(False, "Local paths are on a filesystem every Ray node mounts (else a multi-node "
+                                     "cluster refuses them).")  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.scenes is not None:

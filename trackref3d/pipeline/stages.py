@@ -14,6 +14,7 @@ whose views are all cached costs no model call; a chunk with some views missing 
 from __future__ import annotations
 
 import os
+import sys
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -55,11 +56,20 @@ class Chunk:
 @dataclass
 class StageOutput:
     """One stage's answer for a chunk: ``detections`` in the chunk's view order, how many views it
-    computed and how many it took from the cache."""
+    computed and how many it took from the cache, and which process answered (:func:`worker_identity`)."""
 
     detections: list[ViewDetections]
     computed: int
     cached: int
+    worker: tuple[str, int] = ("", 0)
+
+
+def worker_identity() -> tuple[str, int]:
+    """(Ray node id, process id) of this process; the node id is ``""`` outside a Ray worker. A
+    perception actor answering from another process than before was restarted (on that node)."""
+    ray = sys.modules.get("ray")  # never imported here: the stages are Ray-free
+    node = ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else ""
+    return node, os.getpid()
 
 
 def limit_threads(num_cpus: float | None) -> int:
@@ -144,7 +154,7 @@ class _BackendStage:
                     if cache is not None:
                         cache.put(d)
                     have[d.view_id] = d
-        return StageOutput([have[v] for v in chunk.view_ids], len(chunk.views) - n_cached, n_cached)
+        return StageOutput([have[v] for v in chunk.view_ids], len(chunk.views) - n_cached, n_cached, worker_identity())
 
 
 def _images(chunk: Chunk) -> list[np.ndarray]:

@@ -101,6 +101,8 @@ class JobSummary:
     state: str = "finished"
     #: The job's options record (:func:`trackref3d.pipeline.options.as_dict`): what ran, as it was asked for.
     options: dict = field(default_factory=dict)
+    #: What went wrong and was recovered, in order (:attr:`~trackref3d.pipeline.driver.LabelDriver.retries`).
+    retries: list[dict] = field(default_factory=list)
 
     def by_status(self, status: str) -> list[SceneReport]:
         return [s for s in self.scenes if s.status == status]
@@ -137,5 +139,6 @@ class JobSummary:
             "ray": self.ray,
             "options": self.options,
             "totals": self.totals(),
+            "retries": self.retries,
             "scenes": [s.to_dict() for s in self.scenes],
         }

@@ -119,7 +119,7 @@ def run_train_job(
     field finishes). Raises ConfigError when there is nothing to train; a scene's own failure is
     reported instead.
     """
-    from trackref3d.pipeline.cluster import connect
+    from trackref3d.pipeline.cluster import check_reachable, connect
 
     options = options or TrainJobConfig()
     out, scenes, overwrite = options.out, options.scenes, options.overwrite
@@ -162,11 +162,13 @@ def run_train_job(
         else:
             write_snapshot(summary.summary_uri, summary, say)
 
-    snapshot("running")
     if todo:
         local_cpus = max(os.cpu_count() or 1, math.ceil(options.cpus_per_task))
         with connect(ray_address, num_cpus=local_cpus):
             import ray
+
+            check_reachable({"--datasets": uris, "--out": [first_out]}, shared_filesystem=options.shared_filesystem)
+            snapshot("running")
 
             task = ray.remote(train_one).options(num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task,
                                                 max_retries=options.retries)  # fmt: skip

@@ -1,0 +1,434 @@
+"""The pipeline on a multi-node Ray cluster (:class:`cluster_fixtures.LocalCluster`: a head and two
+worker nodes on 127.0.0.1, every scene, cache entry, dataset and field on the moto S3 server).
+
+One cluster serves the module; the tests run in order and leave it with two worker nodes (a test
+that kills a node adds one back; the head-restart test restarts it all). Every label job labels
+the same six small scenes with simulated perception slowed by ``latency=`` so that faults land
+mid-job, and its datasets are compared file by file with those of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+
+from trackref3d import storage
+from trackref3d.pipeline.cache import cache_root, count_entries
+from trackref3d.pipeline.options import PERCEPTION_RESOURCE
+from trackref3d.synth.generate import SceneParams, make_scene
+
+from cluster_fixtures import LocalCluster
+
+pytestmark = pytest.mark.s3
+
+CLI = [sys.executable, "-m", "trackref3d.cli"]
+N_SCENES, N_VIEWS = 6, 8
+SLOW = "latency=0.15"
+#: The label job's options in every test (``--perception-resource``: actors only on the worker nodes).
+JOB = ["--detector", f"simulated?{SLOW}", "--segmenter", f"simulated?{SLOW}", "--workers", "1", "--cpus-per-worker", "0.5",
+       "--batch-size", "2", "--max-active-scenes", "2", "--perception-resource", PERCEPTION_RESOURCE]  # fmt: skip
+JOB_TIMEOUT_S = 300
+#: Capacity of the node that joins mid-job: every actor of a job.
+NODE_LATE = 4
+
+
+def driver_env(tmp_path) -> dict:
+    """The driver's environment: its own working directory and HOME, nothing of Ray's address."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1",
+           "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HOME": str(tmp_path)}  # fmt: skip
+    env.pop("RAY_ADDRESS", None)
+    return env
+
+
+def start_cli(cluster: LocalCluster, tmp_path, command: str, *args: str) -> subprocess.Popen:
+    (tmp_path / "driver").mkdir(exist_ok=True)
+    log = open(tmp_path / f"{command}-{uuid.uuid4().hex[:6]}.log", "w+")
+    proc = subprocess.Popen([*CLI, command, *args, "--ray-address", cluster.address], stdout=log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, cwd=tmp_path / "driver", env=driver_env(tmp_path))  # fmt: skip
+    proc.log = log
+    return proc
+
+
+def finish(proc: subprocess.Popen, timeout: float = JOB_TIMEOUT_S) -> tuple[int, str]:
+    try:
+        rc = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+        rc = None
+    proc.log.seek(0)
+    text = proc.log.read()
+    proc.log.close()
+    assert rc is not None, f"the job did not end within {timeout:.0f} s:\n{text[-4000:]}"
+    return rc, text
+
+
+def label(cluster, tmp_path, scenes: str, out: str, *extra: str) -> subprocess.Popen:
+    return start_cli(cluster, tmp_path, "label-bulk", "--scenes", scenes, "--out", out, *JOB, *extra)
+
+
+def job_summary(out: str, dataset: str = "default") -> dict:
+    jobs = storage.join(out, dataset, "_jobs")
+    return storage.read_json(storage.join(jobs, sorted(storage.list_dir(jobs))[-1]))
+
+
+def files(uri: str) -> dict[str, bytes]:
+    """Every file under ``uri`` by relative path; ``manifest.json`` without its timings (``timings``,
+    and the tracker's ``seconds`` / ``*_s``: the only part of a dataset that differs between two runs)."""
+    out: dict[str, bytes] = {}
+
+    def walk(base: str, rel: str) -> None:
+        for name in storage.list_dir(base):
+            path, key = storage.join(base, name), f"{rel}{name}"
+            if storage.is_dir(path):
+                walk(path, key + "/")
+            elif name == "manifest.json":
+                out[key] = json.dumps(_without_seconds(json.loads(storage.read_bytes(path))), sort_keys=True).encode()
+            else:
+                out[key] = storage.read_bytes(path)
+
+    walk(uri, "")
+    return out
+
+
+def _without_seconds(obj):
+    """``obj`` without the entries that time something (``timings``, ``seconds``, ``*_s``), at any depth."""
+    if isinstance(obj, dict):
+        return {k: _without_seconds(v) for k, v in obj.items() if not (k in ("timings", "seconds") or str(k).endswith("_s"))}
+    return obj
+
+
+def differences(got: dict[str, dict[str, bytes]], want: dict[str, dict[str, bytes]]) -> list[str]:
+    """What differs between two :func:`datasets` results: scenes, files, and for a Parquet file its columns."""
+    import io
+
+    import pyarrow.parquet as pq
+
+    out = [f"scenes {sorted(got)} != {sorted(want)}"] if sorted(got) != sorted(want) else []
+    for sid in sorted(set(got) & set(want)):
+        a, b = got[sid], want[sid]
+        if sorted(a) != sorted(b):
+            out.append(f"{sid}: files {sorted(a)} != {sorted(b)}")
+        for name in sorted(set(a) & set(b)):
+            if a[name] == b[name]:
+                continue
+            if name.endswith(".parquet"):
+                ta, tb = pq.read_table(io.BytesIO(a[name])), pq.read_table(io.BytesIO(b[name]))
+                cols = [c for c in ta.column_names if c not in tb.column_names or ta[c] != tb[c]]
+                out.append(f"{sid}/{name}: columns {cols} differ" if cols else f"{sid}/{name}: same values, other bytes")
+            else:
+                out.append(f"{sid}/{name}: {a[name][:300]!r} != {b[name][:300]!r}")
+    return out
+
+
+def datasets(out: str) -> dict[str, dict[str, bytes]]:
+    root = storage.join(out, "default")
+    return {sid: files(storage.join(root, sid)) for sid in storage.list_dir(root) if not sid.startswith(("_", "."))}
+
+
+def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if proc is not None and proc.poll() is not None:
+            _, text = finish(proc)
+            pytest.fail(f"the job ended before {what}:\n{text[-4000:]}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"no {what} within {timeout:.0f} s")
+        time.sleep(0.1)
+
+
+def node_with_actors(cluster: LocalCluster):
+    """The worker node holding the most perception actors now."""
+    held = [a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)]
+    return max(cluster.workers, key=lambda n: held.count(n.node_id))
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def bucket(s3_server) -> str:
+    import boto3
+
+    name = f"trackref3d-cluster-{uuid.uuid4().hex[:8]}"
+    boto3.client("s3", endpoint_url=s3_server, region_name="us-east-1").create_bucket(Bucket=name)
+    return f"s3://{name}"
+
+
+@pytest.fixture(scope="module")
+def cluster(s3_server):
+    """The module's cluster; after the module, no raylet or GCS of it is left."""
+    c = LocalCluster(workers=2).start()
+    try:
+        yield c
+    finally:
+        c.stop()
+        left = c.leftovers()
+        c.close()
+        assert not left, f"processes of the cluster still running: {left}"
+
+
+@pytest.fixture(scope="module")
+def scenes(bucket) -> str:
+    """Six small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
+    prefix = f"{bucket}/scenes"
+    for i in range(N_SCENES):
+        make_scene(f"{prefix}/s{i}", SceneParams(seed=20 + i, objects=3, views=N_VIEWS, width=64, height=48))
+    return prefix
+
+
+@pytest.fixture(scope="module")
+def baseline(cluster, scenes, bucket, tmp_path_factory) -> dict:
+    """An uninterrupted label job of the six scenes; records where its perception actors ran."""
+    out = f"{bucket}/baseline"
+    proc = label(cluster, tmp_path_factory.mktemp("baseline"), scenes, out)
+    nodes: set[str] = set()
+    while proc.poll() is None:
+        nodes |= {a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)}
+        time.sleep(0.3)
+    rc, text = finish(proc)
+    assert rc == 0, text[-4000:]
+    return {"out": out, "datasets": datasets(out), "actor_nodes": nodes, "summary": job_summary(out), "log": text}
+
+
+# --------------------------------------------------------------------------- the cluster itself
+
+
+def test_the_cluster_is_three_nodes_on_loopback_whose_workers_have_their_own_home_and_cwd(cluster):
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    assert len(cluster.alive_nodes()) == 3
+    listening = cluster.listening()
+    assert listening, "found no listening socket of the cluster's processes"
+    assert all(addr.startswith(("127.0.0.1:", "[::ffff:127.0.0.1]:")) for addr, _ in listening), listening
+    ray.init(address=cluster.address, logging_level="WARNING")
+    try:
+        @ray.remote(num_cpus=0.1, resources={PERCEPTION_RESOURCE: 1})
+        def where() -> tuple[str, str, str]:
+            return ray.get_runtime_context().get_node_id(), os.getcwd(), os.environ["HOME"]
+
+        pinned = [where.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n.node_id, soft=False)) for n in cluster.workers]
+        got = ray.get([task.remote() for task in pinned])
+        head = ray.get_runtime_context().get_node_id()
+    finally:
+        ray.shutdown()
+    for node, (node_id, cwd, home) in zip(cluster.workers, got):
+        assert node_id == node.node_id and cwd == home == str(node.home)
+    assert head == cluster.cluster.head_node.node_id
+    assert os.getcwd() not in {cwd for _, cwd, _ in got}
+
+
+def test_perception_actors_run_on_worker_nodes_only(cluster, baseline):
+    workers = {n.node_id for n in cluster.workers}
+    assert baseline["actor_nodes"] and baseline["actor_nodes"] <= workers
+    assert cluster.cluster.head_node.node_id not in baseline["actor_nodes"]
+    summary = baseline["summary"]
+    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["computed"] == N_SCENES * N_VIEWS
+    assert summary["retries"] == [] and summary["options"]["perception_resource"] == PERCEPTION_RESOURCE
+    assert len(baseline["datasets"]) == N_SCENES
+
+
+def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scenes, bucket, baseline, tmp_path):
+    local_out = str(tmp_path / "out")
+    rc, text = finish(label(cluster, tmp_path, scenes, local_out))
+    assert rc != 0 and "--out" in text and "not reachable from the cluster's workers: use s3:// or a shared filesystem" in text
+    assert "Traceback" not in text and not os.path.exists(local_out)
+    local_scene = tmp_path / "scenes" / "local"
+    make_scene(str(local_scene), SceneParams(seed=1, objects=2, views=4, width=48, height=36))
+    rc, text = finish(start_cli(cluster, tmp_path, "label-bulk", "--scenes", str(local_scene), "--out", f"{bucket}/refused",
+                                "--detector", "simulated"))  # fmt: skip
+    assert rc != 0 and "--scenes" in text and "not reachable from the cluster's workers" in text
+    assert not storage.exists(f"{bucket}/refused")
+    rc, text = finish(start_cli(cluster, tmp_path, "train-bulk", "--datasets", f"{baseline['out']}/default", "--out",
+                                str(tmp_path / "fields"), "--epochs", "1"))  # fmt: skip
+    assert rc != 0 and "--out" in text and "not reachable from the cluster's workers" in text
+    assert not (tmp_path / "fields").exists()
+
+
+def test_a_shared_filesystem_is_accepted_when_the_user_says_so(cluster):
+    import ray
+
+    from trackref3d.pipeline.cluster import UnreachablePathError, check_reachable, spans_nodes
+
+    ray.init(address=cluster.address, logging_level="WARNING")
+    try:
+        assert spans_nodes()
+        with pytest.raises(UnreachablePathError, match="not reachable from the cluster's workers"):
+            check_reachable({"--out": ["/data/out"]}, shared_filesystem=False)
+        check_reachable({"--out": ["/data/out"]}, shared_filesystem=True)
+        check_reachable({"--out": ["s3://bucket/out"], "--scenes": ["s3://bucket/scenes/a"]}, shared_filesystem=False)
+    finally:
+        ray.shutdown()
+
+
+# --------------------------------------------------------------------------- faults
+
+
+def test_a_worker_node_killed_mid_job_changes_no_byte(cluster, scenes, bucket, baseline, tmp_path):
+    out = f"{bucket}/node-killed"
+    proc = label(cluster, tmp_path, scenes, out)
+    cache = cache_root(out, "default")
+    wait_for(lambda: count_entries(cache, "segment") >= 8, 120, "8 views in the cache", proc)
+    victim = node_with_actors(cluster)
+    cluster.kill(victim)
+    rc, text = finish(proc)
+    assert rc == 0, text[-4000:]
+    summary = job_summary(out)
+    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
+    restarted = [r for r in summary["retries"] if r["kind"] == "actor restarted"]
+    assert restarted and all(r["from"][0] == victim.node_id and r["to"][0] != victim.node_id for r in restarted)
+    assert not differences(datasets(out), baseline["datasets"])
+    cluster.add_worker()
+
+
+def test_a_node_that_joins_mid_job_takes_its_work(cluster, scenes, bucket, baseline, tmp_path):
+    """The job's actors need a resource no node has yet (as on an autoscaling cluster): they wait,
+    the scene tasks run, then a node that has it joins and does the perception."""
+    out = f"{bucket}/scale-up"
+    proc = label(cluster, tmp_path, scenes, out, "--perception-resource", "late_nodes")
+    wait_for(lambda: cluster.actors("DetectStage", "PENDING_CREATION"), 60, "pending perception actor", proc)
+    assert proc.poll() is None and not cluster.actors("DetectStage")
+    joined = cluster.add_worker(resources={"late_nodes": NODE_LATE})
+    try:
+        nodes: set[str] = set()
+        while proc.poll() is None:
+            nodes |= {a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)}
+            time.sleep(0.3)
+        rc, text = finish(proc)
+        assert rc == 0, text[-4000:]
+        assert nodes == {joined.node_id}
+        assert job_summary(out)["totals"]["computed"] == N_SCENES * N_VIEWS
+        assert not differences(datasets(out), baseline["datasets"])
+    finally:
+        cluster.kill(joined)
+
+
+def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline, bucket, tmp_path):
+    from ray.util.state import list_tasks
+
+    from trackref3d.field.checkpoint import load_checkpoint
+
+    out = f"{bucket}/fields"
+    proc = start_cli(cluster, tmp_path, "train-bulk", "--datasets", f"{baseline['out']}/default", "--out", out,
+                     "--epochs", "2", "--retries", "2")  # fmt: skip
+    workers = {n.node_id: n for n in cluster.workers}
+
+    def running_on_a_worker():
+        tasks = list_tasks(address=cluster.dashboard, filters=[("name", "=", "train_one"), ("state", "=", "RUNNING")])
+        return [t.node_id for t in tasks if t.node_id in workers]
+
+    wait_for(running_on_a_worker, 120, "training task on a worker node", proc)
+    victim = workers[running_on_a_worker()[0]]
+    cluster.kill(victim)
+    rc, text = finish(proc)
+    assert rc == 0, text[-4000:]
+    summary = storage.read_json(storage.join(out, "_jobs", storage.list_dir(storage.join(out, "_jobs"))[-1]))
+    ids = [f["scene_id"] for f in summary["fields"]]
+    assert sorted(ids) == sorted(baseline["datasets"]) and len(set(ids)) == len(ids)
+    assert all(f["status"] == "published" for f in summary["fields"]), summary["fields"]
+    for sid in ids:  # each a complete checkpoint, and nothing else beside it (no staging, no partial file)
+        assert storage.list_dir(storage.join(out, sid)) == ["field.pt"]
+        assert float(load_checkpoint(storage.join(out, sid, "field.pt"))["epoch"]) == 2.0
+    cluster.add_worker()
+
+
+def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_missing_views(
+    cluster, scenes, bucket, baseline, tmp_path
+):
+    out = f"{bucket}/head-restart"
+    cache = cache_root(out, "default")
+    proc = label(cluster, tmp_path, scenes, out)
+    wait_for(lambda: count_entries(cache, "segment") >= 12, 120, "12 views in the cache", proc)
+    cluster.kill_head()
+    rc, text = finish(proc, timeout=120)
+    assert rc != 0, text[-4000:]  # the driver loses its cluster: the job is reported failed
+    cluster.restart()  # kills what is left of the old nodes: nothing writes to the cache any more
+    kept = count_entries(cache, "segment")
+    assert 12 <= kept < N_SCENES * N_VIEWS
+    left = job_summary(out)
+    assert left["state"] == "running"  # the last snapshot: the job never finished
+    published = sum(1 for _ in datasets(out))
+    rc, text = finish(label(cluster, tmp_path, scenes, out))
+    assert rc == 0, text[-4000:]
+    t = job_summary(out)["totals"]
+    done_before = sum(s["views"] for s in job_summary(out)["scenes"] if s["status"] == "skipped")
+    assert t["published"] + t["skipped"] == N_SCENES and t["skipped"] == published
+    assert t["cached"] + done_before == kept and t["computed"] == N_SCENES * N_VIEWS - kept
+    assert count_entries(cache, "segment") == N_SCENES * N_VIEWS
+    assert not differences(datasets(out), baseline["datasets"])
+
+
+def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(cluster, scenes, bucket, baseline,
+                                                                                tmp_path):  # fmt: skip
+    from service_fixtures import Service
+
+    out = f"{bucket}/service"
+    service = Service(tmp_path / "state", cluster.dashboard).start()
+    try:
+        token = service.token(bucket, name="cluster")
+        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 2,
+                  "cpus_per_worker": 0.5, "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
+        r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
+        assert r.status == 201, r.body
+        job_id = r.json()["id"]
+        cache = cache_root(out, "default")
+        wait_for(lambda: count_entries(cache, "segment") >= 8, 120, "8 views in the cache")
+        cluster.kill(node_with_actors(cluster))
+        job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
+        assert job["state"] == "succeeded", job
+        assert not differences(datasets(out), baseline["datasets"])
+        assert any(r["kind"] == "actor restarted" for r in job_summary(out)["retries"])
+    finally:
+        service.stop()
+        cluster.add_worker()
+
+
+# --------------------------------------------------------------------------- soak
+
+
+SOAK_SCENES, SOAK_KILLS = 20, 6
+
+
+@pytest.mark.skipif(os.environ.get("CI") != "true", reason="the soak runs in CI only (CI=true)")
+def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp_path):
+    import signal
+
+    prefix = f"{bucket}/soak-scenes"
+    for i in range(SOAK_SCENES):
+        make_scene(f"{prefix}/s{i:02d}", SceneParams(seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
+    out = f"{bucket}/soak"
+    proc = label(cluster, tmp_path, prefix, out, "--actor-restarts", str(SOAK_KILLS + 2))
+    rng = random.Random(0)
+    kills = 0
+    while proc.poll() is None and kills < SOAK_KILLS:
+        time.sleep(rng.uniform(2.0, 4.0))
+        alive = [a for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)]
+        if alive and proc.poll() is None:
+            victim = rng.choice(alive)
+            try:
+                os.kill(int(victim.pid), signal.SIGKILL)
+                kills += 1
+            except ProcessLookupError:
+                pass
+    rc, text = finish(proc, timeout=600)
+    assert rc == 0, text[-4000:]
+    assert kills >= 3, f"only {kills} actors were killed before the job ended"
+    summary = job_summary(out)
+    assert summary["totals"]["published"] == SOAK_SCENES and summary["totals"]["quarantined"] == 0
+    assert [s["status"] for s in summary["scenes"]] == ["published"] * SOAK_SCENES
+    assert all(s["computed"] + s["cached"] == N_VIEWS for s in summary["scenes"])
+    from trackref3d.dataset import read_dataset
+
+    for s in summary["scenes"]:  # every view once, in every dataset, each published once
+        ds = read_dataset(s["dataset_uri"])
+        assert sorted(v.view_id for v in ds.views) == sorted({v.view_id for v in ds.views}) and len(ds.views) == N_VIEWS
+        assert storage.list_dir(storage.parent(s["dataset_uri"])).count(storage.basename(s["dataset_uri"])) == 1
+    assert count_entries(cache_root(out, "default"), "segment") == SOAK_SCENES * N_VIEWS
