@@ -82,9 +82,11 @@ class LocalCluster:
             raise RuntimeError("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER must be 0: it keeps every Ray listener on 127.0.0.1")
         ray_constants.ENABLE_RAY_CLUSTER = False  # as trackref3d.pipeline.cluster.connect: the constant Ray read at import
         os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+        # Fresh ports each start: a restarted head must not wait for ports its killed processes held
+        # (with Ray's default agent port the new head's Jobs API answers "No available agent").
         dash = free_port()
         head = {"num_cpus": self.head_cpus, "node_ip_address": HOST, "include_dashboard": True, "dashboard_host": HOST,
-                "dashboard_port": dash, "object_store_memory": 300 * 1024 * 1024, "temp_dir": str(self.base / "ray"),
+                "dashboard_port": dash, "dashboard_agent_listen_port": free_port(), "object_store_memory": 300 * 1024 * 1024, "temp_dir": str(self.base / "ray"),
                 "_system_config": SYSTEM_CONFIG}  # fmt: skip
         self.cluster = Cluster(initialize_head=True, head_node_args=head, enable_token_auth=False)
         self._remember(self.cluster.head_node)
@@ -151,12 +153,12 @@ class LocalCluster:
 
     def leftovers(self, timeout: float = 20.0) -> list[str]:
         """Processes of this cluster still running: every Ray process it started (by PID), and any
-        raylet or gcs_server whose command line names its temp dir (workers a raylet forked)."""
+        process whose command line names its folder (raylets, the GCS, agents, workers a raylet forked)."""
         deadline = time.monotonic() + timeout
         while True:
             alive = [pid for pid in self._pids if _running(pid)]
             ps = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout.splitlines()
-            mine = [line.strip() for line in ps if str(self.base) in line and ("raylet" in line or "gcs_server" in line)]
+            mine = [line.strip() for line in ps if str(self.base) in line]
             if (not alive and not mine) or time.monotonic() > deadline:
                 return [f"pid {p}" for p in alive] + mine
             time.sleep(0.5)

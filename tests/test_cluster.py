@@ -30,10 +30,12 @@ pytestmark = pytest.mark.s3
 
 CLI = [sys.executable, "-m", "trackref3d.cli"]
 N_SCENES, N_VIEWS = 6, 8
-SLOW = "latency=0.15"
-#: The label job's options in every test (``--perception-resource``: actors only on the worker nodes).
+SLOW = "latency=0.05"
+BATCH = 4
+#: The label job's options in every test (``--perception-resource``: actors only on the worker nodes;
+#: one actor per pool and two scenes at a time: few Ray worker processes on the tests' two cores).
 JOB = ["--detector", f"simulated?{SLOW}", "--segmenter", f"simulated?{SLOW}", "--workers", "1", "--cpus-per-worker", "0.5",
-       "--batch-size", "2", "--max-active-scenes", "2", "--perception-resource", PERCEPTION_RESOURCE]  # fmt: skip
+       "--batch-size", str(BATCH), "--max-active-scenes", "2", "--perception-resource", PERCEPTION_RESOURCE]  # fmt: skip
 JOB_TIMEOUT_S = 300
 #: Capacity of the node that joins mid-job: every actor of a job.
 NODE_LATE = 4
@@ -374,13 +376,22 @@ def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(c
     service = Service(tmp_path / "state", cluster.dashboard).start()
     try:
         token = service.token(bucket, name="cluster")
-        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 2,
-                  "cpus_per_worker": 0.5, "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
+        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 1,
+                  "cpus_per_worker": 0.5, "batch_size": BATCH, "max_active_scenes": 2,
+                  "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
         r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
         assert r.status == 201, r.body
         job_id = r.json()["id"]
         cache = cache_root(out, "default")
-        wait_for(lambda: count_entries(cache, "segment") >= 8, 120, "8 views in the cache")
+
+        def perceiving() -> bool:
+            job = service.api(f"/v1/jobs/{job_id}", token=token).json()
+            if job["state"] in ("succeeded", "failed", "cancelled"):
+                logs = service.api(f"/v1/jobs/{job_id}/logs?tail=40", token=token).body.decode()
+                pytest.fail(f"the job ended ({job['state']}: {job['error']}) before a node was killed:\n{logs}")
+            return count_entries(cache, "segment") >= 8
+
+        wait_for(perceiving, JOB_TIMEOUT_S, "8 views in the cache")
         cluster.kill(node_with_actors(cluster))
         job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
         assert job["state"] == "succeeded", job
