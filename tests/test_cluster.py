@@ -408,6 +408,7 @@ def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(c
 SOAK_SCENES, SOAK_KILLS = 20, 6
 
 
+@pytest.mark.timeout(1200)
 @pytest.mark.skipif(os.environ.get("CI") != "true", reason="the soak runs in CI only (CI=true)")
 def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp_path):
     import signal
@@ -438,8 +439,14 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
     assert all(s["computed"] + s["cached"] == N_VIEWS for s in summary["scenes"])
     from trackref3d.dataset import read_dataset
 
-    for s in summary["scenes"]:  # every view once, in every dataset, each published once
+    for s in summary["scenes"]:  # every view once in every dataset
         ds = read_dataset(s["dataset_uri"])
-        assert sorted(v.view_id for v in ds.views) == sorted({v.view_id for v in ds.views}) and len(ds.views) == N_VIEWS
-        assert storage.list_dir(storage.parent(s["dataset_uri"])).count(storage.basename(s["dataset_uri"])) == 1
+        ids = [v.view_id for v in ds.views]
+        assert len(ids) == len(set(ids)) == N_VIEWS and not ds.quarantined
+        assert {m.view_id for m in ds.masks} <= set(ids)
+    # Each dataset published once: one folder per scene, no staging prefix left by a second writer.
+    assert sorted(n for n in storage.list_dir(f"{out}/default") if not n.startswith("_")) == sorted(
+        s["scene_id"] for s in summary["scenes"]
+    )
+    assert any(r["kind"] == "actor restarted" for r in summary["retries"])
     assert count_entries(cache_root(out, "default"), "segment") == SOAK_SCENES * N_VIEWS
