@@ -86,8 +86,8 @@ class LocalCluster:
         # (with Ray's default agent port the new head's Jobs API answers "No available agent").
         dash = free_port()
         head = {"num_cpus": self.head_cpus, "node_ip_address": HOST, "include_dashboard": True, "dashboard_host": HOST,
-                "dashboard_port": dash, "dashboard_agent_listen_port": free_port(), "object_store_memory": 300 * 1024 * 1024, "temp_dir": str(self.base / "ray"),
-                "_system_config": SYSTEM_CONFIG}  # fmt: skip
+                "dashboard_port": dash, "dashboard_agent_listen_port": free_port(), "object_store_memory": 300 * 1024 * 1024,
+                "temp_dir": str(self.base / "ray"), "_system_config": SYSTEM_CONFIG}  # fmt: skip
         self.cluster = Cluster(initialize_head=True, head_node_args=head, enable_token_auth=False)
         self._remember(self.cluster.head_node)
         self.address, self.dashboard = self.cluster.address, f"http://{HOST}:{dash}"

@@ -4,7 +4,8 @@ worker nodes on 127.0.0.1, every scene, cache entry, dataset and field on the mo
 One cluster serves the module; the tests run in order and leave it with two worker nodes (a test
 that kills a node adds one back; the head-restart test restarts it all). Every label job labels
 the same six small scenes with simulated perception slowed by ``latency=`` so that faults land
-mid-job, and its datasets are compared file by file with those of an uninterrupted run.
+mid-job, and its datasets are compared file by file with those of the uninterrupted run (the
+``baseline`` fixture, which is also the scale-up case).
 """
 
 from __future__ import annotations
@@ -146,9 +147,14 @@ def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None
         time.sleep(0.1)
 
 
+def perception_nodes(cluster: LocalCluster) -> set[str]:
+    """Nodes of the perception actors alive now."""
+    return {a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)}
+
+
 def node_with_actors(cluster: LocalCluster):
     """The worker node holding the most perception actors now."""
-    held = [a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)]
+    held = [a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)]  # with repeats
     return max(cluster.workers, key=lambda n: held.count(n.node_id))
 
 
@@ -188,16 +194,25 @@ def scenes(bucket) -> str:
 
 @pytest.fixture(scope="module")
 def baseline(cluster, scenes, bucket, tmp_path_factory) -> dict:
-    """An uninterrupted label job of the six scenes; records where its perception actors ran."""
+    """The uninterrupted label job of the six scenes every other run is compared with. It is also the
+    scale-up case: its actors need a resource no node has (as on an autoscaling cluster), so they
+    wait while the scene tasks run, until a node that has it joins and does the perception."""
     out = f"{bucket}/baseline"
-    proc = label(cluster, tmp_path_factory.mktemp("baseline"), scenes, out)
+    proc = label(cluster, tmp_path_factory.mktemp("baseline"), scenes, out, "--perception-resource", "late_nodes")
+    wait_for(lambda: cluster.actors("DetectStage", "PENDING_CREATION"), 60, "pending perception actor", proc)
+    waiting = {"running": proc.poll() is None, "placed": perception_nodes(cluster)}
+    joined = cluster.add_worker(resources={"late_nodes": NODE_LATE})
     nodes: set[str] = set()
-    while proc.poll() is None:
-        nodes |= {a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)}
-        time.sleep(0.3)
-    rc, text = finish(proc)
-    assert rc == 0, text[-4000:]
-    return {"out": out, "datasets": datasets(out), "actor_nodes": nodes, "summary": job_summary(out), "log": text}
+    try:
+        while proc.poll() is None:
+            nodes |= perception_nodes(cluster)
+            time.sleep(0.3)
+        rc, text = finish(proc)
+        assert rc == 0, text[-4000:]
+    finally:
+        cluster.kill(joined)
+    return {"out": out, "datasets": datasets(out), "actor_nodes": nodes, "joined": joined.node_id, "waiting": waiting,
+            "summary": job_summary(out)}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the cluster itself
@@ -217,7 +232,8 @@ def test_the_cluster_is_three_nodes_on_loopback_whose_workers_have_their_own_hom
         def where() -> tuple[str, str, str]:
             return ray.get_runtime_context().get_node_id(), os.getcwd(), os.environ["HOME"]
 
-        pinned = [where.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n.node_id, soft=False)) for n in cluster.workers]
+        pinned = [where.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n.node_id, soft=False))
+                  for n in cluster.workers]  # fmt: skip
         got = ray.get([task.remote() for task in pinned])
         head = ray.get_runtime_context().get_node_id()
     finally:
@@ -228,14 +244,12 @@ def test_the_cluster_is_three_nodes_on_loopback_whose_workers_have_their_own_hom
     assert os.getcwd() not in {cwd for _, cwd, _ in got}
 
 
-def test_perception_actors_run_on_worker_nodes_only(cluster, baseline):
-    workers = {n.node_id for n in cluster.workers}
-    assert baseline["actor_nodes"] and baseline["actor_nodes"] <= workers
-    assert cluster.cluster.head_node.node_id not in baseline["actor_nodes"]
+def test_a_node_that_joins_mid_job_takes_its_work(baseline):
+    assert baseline["waiting"] == {"running": True, "placed": set()}  # the job ran, its actors had nowhere to go
+    assert baseline["actor_nodes"] == {baseline["joined"]}
     summary = baseline["summary"]
     assert summary["totals"]["published"] == N_SCENES and summary["totals"]["computed"] == N_SCENES * N_VIEWS
-    assert summary["retries"] == [] and summary["options"]["perception_resource"] == PERCEPTION_RESOURCE
-    assert len(baseline["datasets"]) == N_SCENES
+    assert summary["retries"] == [] and len(baseline["datasets"]) == N_SCENES
 
 
 def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scenes, bucket, baseline, tmp_path):
@@ -279,38 +293,19 @@ def test_a_worker_node_killed_mid_job_changes_no_byte(cluster, scenes, bucket, b
     proc = label(cluster, tmp_path, scenes, out)
     cache = cache_root(out, "default")
     wait_for(lambda: count_entries(cache, "segment") >= 8, 120, "8 views in the cache", proc)
+    placed = perception_nodes(cluster)  # --perception-resource: on worker nodes, never on the head
+    assert placed and placed <= {n.node_id for n in cluster.workers}
     victim = node_with_actors(cluster)
     cluster.kill(victim)
     rc, text = finish(proc)
     assert rc == 0, text[-4000:]
     summary = job_summary(out)
+    assert summary["options"]["perception_resource"] == PERCEPTION_RESOURCE
     assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
     restarted = [r for r in summary["retries"] if r["kind"] == "actor restarted"]
     assert restarted and all(r["from"][0] == victim.node_id and r["to"][0] != victim.node_id for r in restarted)
     assert not differences(datasets(out), baseline["datasets"])
     cluster.add_worker()
-
-
-def test_a_node_that_joins_mid_job_takes_its_work(cluster, scenes, bucket, baseline, tmp_path):
-    """The job's actors need a resource no node has yet (as on an autoscaling cluster): they wait,
-    the scene tasks run, then a node that has it joins and does the perception."""
-    out = f"{bucket}/scale-up"
-    proc = label(cluster, tmp_path, scenes, out, "--perception-resource", "late_nodes")
-    wait_for(lambda: cluster.actors("DetectStage", "PENDING_CREATION"), 60, "pending perception actor", proc)
-    assert proc.poll() is None and not cluster.actors("DetectStage")
-    joined = cluster.add_worker(resources={"late_nodes": NODE_LATE})
-    try:
-        nodes: set[str] = set()
-        while proc.poll() is None:
-            nodes |= {a.node_id for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)}
-            time.sleep(0.3)
-        rc, text = finish(proc)
-        assert rc == 0, text[-4000:]
-        assert nodes == {joined.node_id}
-        assert job_summary(out)["totals"]["computed"] == N_SCENES * N_VIEWS
-        assert not differences(datasets(out), baseline["datasets"])
-    finally:
-        cluster.kill(joined)
 
 
 def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline, bucket, tmp_path):
