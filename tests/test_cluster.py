@@ -288,24 +288,62 @@ def test_a_shared_filesystem_is_accepted_when_the_user_says_so(cluster):
 # --------------------------------------------------------------------------- faults
 
 
-def test_a_worker_node_killed_mid_job_changes_no_byte(cluster, scenes, bucket, baseline, tmp_path):
+@pytest.fixture(scope="module")
+def node_loss(cluster, scenes, bucket, baseline, tmp_path_factory) -> dict:
+    """A label job submitted through ``trackref3d serve --ray-address`` (the head's Jobs API) whose
+    worker node with the most perception actors is killed mid-job (then a fresh node is added)."""
+    from service_fixtures import Service
+
     out = f"{bucket}/node-killed"
-    proc = label(cluster, tmp_path, scenes, out)
-    cache = cache_root(out, "default")
-    wait_for(lambda: count_entries(cache, "segment") >= 8, 120, "8 views in the cache", proc)
-    placed = perception_nodes(cluster)  # --perception-resource: on worker nodes, never on the head
-    assert placed and placed <= {n.node_id for n in cluster.workers}
-    victim = node_with_actors(cluster)
-    cluster.kill(victim)
-    rc, text = finish(proc)
-    assert rc == 0, text[-4000:]
-    summary = job_summary(out)
+    service = Service(tmp_path_factory.mktemp("service") / "state", cluster.dashboard).start()
+    try:
+        token = service.token(bucket, name="cluster")
+        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 1,
+                  "cpus_per_worker": 0.5, "batch_size": BATCH, "max_active_scenes": 2,
+                  "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
+        r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
+        assert r.status == 201, r.body
+        job_id = r.json()["id"]
+        cache = cache_root(out, "default")
+
+        def perceiving() -> bool:
+            job = service.api(f"/v1/jobs/{job_id}", token=token).json()
+            if job["state"] in ("succeeded", "failed", "cancelled"):
+                logs = service.api(f"/v1/jobs/{job_id}/logs?tail=40", token=token).body.decode()
+                pytest.fail(f"the job ended ({job['state']}: {job['error']}) before a node was killed:\n{logs}")
+            return count_entries(cache, "segment") >= 8
+
+        wait_for(perceiving, JOB_TIMEOUT_S, "8 views in the cache")
+        placed = perception_nodes(cluster)
+        victim = node_with_actors(cluster)
+        cluster.kill(victim)
+        job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
+        logs = service.api(f"/v1/jobs/{job_id}/logs?tail=60", token=token).body.decode()
+    finally:
+        service.stop()
+        cluster.add_worker()
+    return {"out": out, "job": job, "logs": logs, "placed": placed, "victim": victim.node_id,
+            "workers": {n.node_id for n in cluster.workers} | {victim.node_id}}  # fmt: skip
+
+
+def test_a_worker_node_killed_mid_job_changes_no_byte(node_loss, baseline):
+    assert node_loss["job"]["state"] == "succeeded", (node_loss["job"], node_loss["logs"])
+    # --perception-resource: the actors were on worker nodes, never on the head
+    assert node_loss["placed"] and node_loss["placed"] <= node_loss["workers"]
+    summary = job_summary(node_loss["out"])
     assert summary["options"]["perception_resource"] == PERCEPTION_RESOURCE
     assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
+    victim = node_loss["victim"]
     restarted = [r for r in summary["retries"] if r["kind"] == "actor restarted"]
-    assert restarted and all(r["from"][0] == victim.node_id and r["to"][0] != victim.node_id for r in restarted)
-    assert not differences(datasets(out), baseline["datasets"])
-    cluster.add_worker()
+    assert restarted and all(r["from"][0] == victim and r["to"][0] != victim for r in restarted), summary["retries"]
+    assert not differences(datasets(node_loss["out"]), baseline["datasets"])
+
+
+def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(node_loss):
+    job = node_loss["job"]
+    assert job["state"] == "succeeded" and job["error"] is None, (job, node_loss["logs"])
+    assert job["progress"]["scenes_done"] == N_SCENES and job["progress"]["views_done"] == N_SCENES * N_VIEWS
+    assert "restarted" in node_loss["logs"]  # the driver's log says which actor came back where
 
 
 def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline, bucket, tmp_path):
@@ -361,40 +399,6 @@ def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_m
     assert t["cached"] + done_before == kept and t["computed"] == N_SCENES * N_VIEWS - kept
     assert count_entries(cache, "segment") == N_SCENES * N_VIEWS
     assert not differences(datasets(out), baseline["datasets"])
-
-
-def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(cluster, scenes, bucket, baseline,
-                                                                                tmp_path):  # fmt: skip
-    from service_fixtures import Service
-
-    out = f"{bucket}/service"
-    service = Service(tmp_path / "state", cluster.dashboard).start()
-    try:
-        token = service.token(bucket, name="cluster")
-        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 1,
-                  "cpus_per_worker": 0.5, "batch_size": BATCH, "max_active_scenes": 2,
-                  "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
-        r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
-        assert r.status == 201, r.body
-        job_id = r.json()["id"]
-        cache = cache_root(out, "default")
-
-        def perceiving() -> bool:
-            job = service.api(f"/v1/jobs/{job_id}", token=token).json()
-            if job["state"] in ("succeeded", "failed", "cancelled"):
-                logs = service.api(f"/v1/jobs/{job_id}/logs?tail=40", token=token).body.decode()
-                pytest.fail(f"the job ended ({job['state']}: {job['error']}) before a node was killed:\n{logs}")
-            return count_entries(cache, "segment") >= 8
-
-        wait_for(perceiving, JOB_TIMEOUT_S, "8 views in the cache")
-        cluster.kill(node_with_actors(cluster))
-        job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
-        assert job["state"] == "succeeded", job
-        assert not differences(datasets(out), baseline["datasets"])
-        assert any(r["kind"] == "actor restarted" for r in job_summary(out)["retries"])
-    finally:
-        service.stop()
-        cluster.add_worker()
 
 
 # --------------------------------------------------------------------------- soak
