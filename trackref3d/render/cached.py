@@ -184,7 +184,22 @@ class Contributions:
         flat = pixel_values.reshape(self.num_pixels, -1).to(self.device)
         if not flat.is_floating_point():
             flat = flat.float()
-        return (self.transpose(flat.dtype) @ flat).reshape((self.num_gaussians,) + channels)
+        # One weighted bincount per channel over the entries of the channel's non-zero pixels only:
+        # a mask covers a few per cent of a view, so its sums read a few per cent of the entries, and
+        # no transpose of the lists (a sort of every entry) is built.
+        out = torch.zeros(self.num_gaussians, flat.shape[1], dtype=flat.dtype, device=flat.device)
+        rows = None
+        for c in range(flat.shape[1]):
+            column = flat[:, c]
+            pixels = torch.nonzero(column).squeeze(1)
+            if len(pixels) == self.num_pixels:
+                rows = rows_of(self.offsets) if rows is None else rows
+                ids, values = self.ids, self.weights.to(flat.dtype) * column[rows]
+            else:
+                sub, entries = _take_rows(self.offsets, pixels)
+                ids, values = self.ids[entries], self.weights[entries].to(flat.dtype) * column[pixels[rows_of(sub)]]
+            out[:, c] = torch.bincount(ids, weights=values, minlength=self.num_gaussians)
+        return out.reshape((self.num_gaussians,) + channels)
 
     def render(self, values: Tensor, *, pixels: Tensor | None = None, background: Tensor | float | None = None) -> Tensor:
         """Shorthand for :func:`render_cached`."""
