@@ -2,6 +2,7 @@
 #   make demo   create .venv if missing, install, run the main job
 #   make test   create .venv if missing, install .[test,service] (and Debian's chromium when
 #               missing and this is root), run the test suite
+# Both install Debian's WordNet 3.0 (the lexicon's database, /usr/share/wordnet) when missing and root.
 #
 # The install is redone only when pyproject.toml changes (stamp files in .venv).
 
@@ -14,15 +15,15 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER = 0
 export HF_HUB_OFFLINE = 1
 export TRANSFORMERS_OFFLINE = 1
 
-.PHONY: demo test browser
+.PHONY: demo test browser wordnet
 
 # The main job on one generated SynthRef scene: label, train, query, evaluate, report
 # (about 5 minutes on 2 CPU cores). DEMO_ARGS passes options, e.g. DEMO_ARGS="--seed 3".
 DEMO_OUT ?= demo-out
-demo: $(VENV)/.installed
+demo: $(VENV)/.installed wordnet
 	$(BIN)/trackref3d demo --out $(DEMO_OUT) $(DEMO_ARGS)
 
-test: $(VENV)/.installed-test browser
+test: $(VENV)/.installed-test browser wordnet
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # The dashboard test drives Debian's Chromium (headless). Installed here when missing, if this is
@@ -33,6 +34,15 @@ browser:
 	    echo "installing Debian's chromium for the dashboard test ..."; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "note: chromium is not installed; the dashboard test will be skipped"; fi; }
+
+# The lexicon reads WordNet 3.0 (Debian's wordnet-base); without it label runs need --lexicon none and
+# the lexicon tests are skipped (with CI=true they fail instead).
+wordnet:
+	@test -f /usr/share/wordnet/data.noun || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing Debian's WordNet 3.0 for the lexicon ..."; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq wordnet-base wordnet-sense-index >/dev/null; \
+	  else echo "note: WordNet is not installed (apt-get install wordnet-base); label with --lexicon none"; fi; }
 
 $(VENV)/bin/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (trackref3d needs Python 3.11; set PYTHON=...)"; exit 2; }

@@ -18,6 +18,16 @@ of the two when a string is both). A candidate is kept when all of these hold:
 
 Aliases are returned by decreasing support, then similarity, then alphabetically.
 
+**By lexical relation** (``related`` given, :func:`scene_aliases` ``related``): for a track whose
+canonical label has a lexicon sense, rule 2 becomes "the lexicon relates the candidate to the track's
+sense (synonym, hypernym or hyponym)", whatever its cosine, and rule 3 spares a hypernym (a
+"container" track of a false detection does not take the word from the bottle) (MiniLM puts "container" at 0.34 from
+"mug", "food" at 0.46 from "bowl"; a confusion such as "vase" for a bottle is no relation of it and
+drops out). Rule 4 then drops an alias only where the lexicon does not relate it to every track of
+the scene that kept it (a hypernym may name several objects), and a hypernym alias is given to every
+track whose sense it is a hypernym of, so its target is the union of the objects it names. Tracks
+without a sense keep the cosine rule. The cosine rule alone is the ablation (``LexiconConfig.aliases``).
+
 The defaults were chosen on ``benchmarks/consensus_bench.py`` (5 SynthRef ``paper-like`` scenes, oracle
 tracks): 1.2 aliases per object track, 92% of them the category's synonyms or variants in the
 simulated vocabulary (with 0.1 / 0.5: 0.6 per track, 84%).
@@ -25,7 +35,7 @@ simulated vocabulary (with 0.1 / 0.5: 0.6 per track, 84%).
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -56,6 +66,7 @@ def select_aliases(
     min_views: int = MIN_VIEWS,
     min_share: float = MIN_SHARE,
     min_similarity: float = MIN_SIMILARITY,
+    relation: Callable[[str], str | None] | None = None,
 ) -> tuple[str, ...]:
     """The aliases of one track.
 
@@ -67,6 +78,9 @@ def select_aliases(
         embeddings: normalised label -> unit embedding, for every candidate and the canonical label.
         other_canonicals: the canonical labels of the scene's other tracks.
         min_views, min_share, min_similarity: the thresholds of the module docstring.
+        relation: ``relation(candidate)``, how the lexicon relates it to the track's sense (``synonym``,
+            ``hypernym``, ``hyponym`` or None); given, it replaces the cosine rule, and rule 3 does not
+            apply to a hypernym (module docstring).
     """
     check_alias_thresholds(min_views, min_share, min_similarity)
     total = sum(int(v) for v in label_histogram.values())
@@ -89,7 +103,12 @@ def select_aliases(
     for cand, n in support.items():
         if cand == canonical or n < min_views or n < min_share * total:
             continue
-        if cand in taken or cluster_of[cand] in taken:
+        rel = relation(cand) if relation is not None else None
+        if (cand in taken or cluster_of[cand] in taken) and rel != "hypernym":
+            continue
+        if relation is not None:
+            if rel is not None:
+                kept.append((n, cosine(embeddings, cand, canonical) if cand in embeddings and canonical in embeddings else 0.0, cand))
             continue
         if cand not in embeddings or canonical not in embeddings:
             raise ValueError(f"select_aliases: no embedding for {cand!r} or {canonical!r}")
@@ -114,20 +133,40 @@ def scene_aliases(
     min_views: int = MIN_VIEWS,
     min_share: float = MIN_SHARE,
     min_similarity: float = MIN_SIMILARITY,
+    relation: Callable[[int, str], str | None] | None = None,
+    sensed: Collection[int] = (),
 ) -> dict[int, tuple[str, ...]]:
     """The aliases of every track of a scene: :func:`select_aliases` per track (rules 1-3, the other
     tracks' canonical labels taken from ``tracks``), then rule 4: an alias kept by tracks of two or
-    more canonical labels is dropped from all of them."""
+    more canonical labels is dropped from all of them.
+
+    ``relation(track_id, label)``: how the lexicon relates ``label`` to the track's sense (``synonym``,
+    ``hypernym``, ``hyponym``; None when unrelated), called only for the tracks in ``sensed`` (those with a
+    sense); given, aliases follow the lexical rules of the module docstring."""
     canonicals = {tid: t.canonical for tid, t in tracks.items()}
     labels = {normalize_label(c) for c in canonicals.values()}  # select_aliases ignores the track's own label
     found = {}
     for tid, t in tracks.items():
+        rel = None if relation is None or tid not in sensed else (lambda c, tid=tid: relation(tid, c))
         found[tid] = select_aliases(
             t.label_histogram, t.canonical, phi, embeddings, other_canonicals=labels,
-            min_views=min_views, min_share=min_share, min_similarity=min_similarity,
+            min_views=min_views, min_share=min_share, min_similarity=min_similarity, relation=rel,
         )  # fmt: skip
-    owners: dict[str, set[str]] = {}
+    owners: dict[str, set[int]] = {}
     for tid, names in found.items():
         for a in names:
-            owners.setdefault(a, set()).add(canonicals[tid])
-    return {tid: tuple(a for a in names if len(owners[a]) == 1) for tid, names in found.items()}
+            owners.setdefault(a, set()).add(tid)
+
+    def shared_ok(a: str) -> bool:
+        if len({canonicals[t] for t in owners[a]}) == 1:
+            return True
+        return relation is not None and all(t in sensed and relation(t, a) is not None for t in owners[a])
+
+    out = {tid: [a for a in names if shared_ok(a)] for tid, names in found.items()}
+    if relation is not None:  # a hypernym names every object under it
+        for a in sorted({a for names in out.values() for a in names}):
+            for tid in tracks:
+                if a not in out[tid] and a != canonicals[tid] and tid in sensed and relation(tid, a) == "hypernym":
+                    out[tid].append(a)
+    return {tid: tuple(names) for tid, names in out.items()}
+

@@ -11,9 +11,14 @@ Steps (METHOD.md, Stage 2, after tracking), each a function of its own module:
    plurality label), used for aliases and descriptions.
 3. Per track, the keyframe (:func:`~trackref3d.consensus.keyframe.select_keyframe`) over its masks'
    areas in capture order (RLE area; the box area when the detections carry no masks).
-4. Aliases (:func:`~trackref3d.consensus.aliases.select_aliases`), unless switched off.
+4. Senses (with a ``lexicon``, :meth:`~trackref3d.language.lexicon.Lexicon.sense`): per track the
+   sense of its canonical label, picked with its label histogram, the glosses' similarity to the label
+   and the scene's other canonical labels (the text encoder's sentence embeddings).
+   Aliases (:func:`~trackref3d.consensus.aliases.select_aliases`), unless switched off: with a lexicon
+   whose ``aliases`` rule is ``relation``, by lexical relation to the track's sense.
 5. Descriptions by the describer (default :class:`~trackref3d.consensus.describe.GeometryDescriber`),
-   unless switched off; keyframe images come from ``images(view_id)`` when given. Only **confirmed**
+   unless switched off; keyframe images come from ``images(view_id)`` when given; with a lexicon each
+   subject's ``heads`` are its sense's synonyms, hypernyms and generic nouns. Only **confirmed**
    tracks are described and told to the describer: those seen in at least ``describe_min_views``
    views (default 2). A detector's false positive is typically seen once; described, it would become
    "the biggest object" and a landmark of the real tracks' descriptions ("the box behind the bottle"),
@@ -58,6 +63,7 @@ from trackref3d.consensus.keyframe import SIGMA, check_sigma, check_strategy, se
 from trackref3d.consensus.records import Consensus, MaskLabel, TrackConsensus
 from trackref3d.consensus.voting import Vote, vote
 from trackref3d.errors import ConfigError
+from trackref3d.language.lexicon import Lexicon, Sense, encoder_similarity
 from trackref3d.perception.base import TextEncoder, check_image
 from trackref3d.perception.records import ViewDetections
 from trackref3d.rle import decode
@@ -166,6 +172,7 @@ def run_consensus(
     describer: Describer | None = None,
     images: Callable[[str], np.ndarray] | None = None,
     config: ConsensusConfig = ConsensusConfig(),
+    lexicon: Lexicon | None = None,
 ) -> Consensus:
     """The consensus of one scene (see the module docstring).
 
@@ -178,6 +185,8 @@ def run_consensus(
         images: view id -> RGB uint8 ``(H, W, 3)`` image, read for keyframes only; None: describers get no
             image (the geometry describer then names no colours).
         config: parameters and ablation switches.
+        lexicon: senses, lexical aliases and description heads (None: none of them, and the result is
+            the same as without this step).
 
     Returns:
         :class:`~trackref3d.consensus.records.Consensus`: ``tracks`` by id, ``clusters`` (phi over every raw
@@ -192,7 +201,7 @@ def run_consensus(
     for lab in all_labels:
         n = normalize_label(lab)
         counts[n] = counts.get(n, 0) + 1
-    need_embeddings = config.clustering or config.aliases
+    need_embeddings = config.clustering or config.aliases or lexicon is not None
     embeddings = embed_labels(all_labels, encoder) if need_embeddings and all_labels else {}
     if config.clustering:
         phi = synonym_clusters(all_labels, tau_sem=config.tau_sem, counts=counts, embeddings=embeddings)
@@ -206,21 +215,27 @@ def run_consensus(
     for tid, ms in by_track.items():
         rng = track_rng(config.seed, tid) if config.keyframe == "random" else None
         keyframes[tid] = ms[select_keyframe([m.area for m in ms], config.keyframe, sigma=config.sigma, rng=rng)]
+    least = 1 if tracks.tracker == "none" else config.describe_min_views
+    senses: dict[int, Sense] = {}
+    if lexicon is not None:  # confirmed tracks only, as for descriptions: a false detection's words are false texts
+        senses = _senses(lexicon, {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}, encoder)
     aliases: dict[int, tuple[str, ...]] = {tid: () for tid in votes}
     if config.aliases:
+        by_relation = lexicon is not None and lexicon.config.aliases == "relation"
         aliases = scene_aliases(
             {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()}, phi, embeddings,
             min_views=config.alias_min_views, min_share=config.alias_min_share,
             min_similarity=config.alias_min_similarity,
+            relation=(lambda tid, label: lexicon.relation(label, senses[tid].offset)) if by_relation else None,
+            sensed=set(senses),
         )  # fmt: skip
     descriptions: Mapping[int, tuple[str, ...]] = {tid: () for tid in votes}
     describer_name = None
     if config.descriptions and votes:
         describer = describer if describer is not None else GeometryDescriber()
         describer_name = getattr(describer, "name", type(describer).__name__)
-        least = 1 if tracks.tracker == "none" else config.describe_min_views
         confirmed = {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}
-        subjects = _subjects(tracks, dets, confirmed, keyframes, aliases, images)
+        subjects = _subjects(tracks, dets, confirmed, keyframes, aliases, images, senses)
         descriptions = describe_tracks(describer, subjects) if subjects else {}
     out_tracks = {
         tid: TrackConsensus(
@@ -234,6 +249,7 @@ def run_consensus(
             descriptions=tuple(descriptions.get(tid, ())),
             n_views=len(by_track[tid]),
             score=v.score,
+            sense=senses.get(tid),
         )
         for tid, v in votes.items()
     }
@@ -248,6 +264,8 @@ def run_consensus(
         "encoder": getattr(encoder, "name", type(encoder).__name__) if need_embeddings else None,
         "describer": describer_name,
     }
+    if lexicon is not None:  # absent without a lexicon, so such a consensus records what it did before
+        meta["lexicon"] = {"source": lexicon.source, **lexicon.config.to_dict()}
     return Consensus(tracks=out_tracks, clusters=dict(sorted(phi.items())), masks=mask_labels, config=meta)
 
 
@@ -258,6 +276,7 @@ def _subjects(
     keyframes: Mapping[int, _Mask],
     aliases: Mapping[int, tuple[str, ...]],
     images: Callable[[str], np.ndarray] | None,
+    senses: Mapping[int, Sense],
 ) -> list[Subject]:
     cache: dict[str, np.ndarray] = {}
     out = []
@@ -277,5 +296,29 @@ def _subjects(
                 cache[key.view_id] = img
             image = cache[key.view_id]
         t = tracks.tracks[tid]
-        out.append(Subject(tid, v.winner, key.view_id, mask, image, t.centroid, t.extent, aliases[tid]))
+        heads = senses[tid].heads if tid in senses else ()
+        out.append(Subject(tid, v.winner, key.view_id, mask, image, t.centroid, t.extent, aliases[tid], heads))
+    return out
+
+
+def _senses(lexicon: Lexicon, votes: Mapping[int, Vote], encoder: TextEncoder) -> dict[int, Sense]:
+    """The sense of every track with a canonical label that has a physical sense (one pick per distinct
+    canonical label and label histogram; the scene's other canonical labels are the context)."""
+    similarity = encoder_similarity(encoder)
+    cached: dict[str, list[float]] = {}
+
+    def cosines(text: str, texts):  # the glosses of a label are compared with the same texts again and again
+        key = "\x00".join([text, *texts])
+        if key not in cached:
+            cached[key] = [float(x) for x in similarity(text, texts)]
+        return cached[key]
+
+    labels = sorted({v.winner for v in votes.values() if v.winner})
+    out = {}
+    for tid, v in votes.items():
+        if not v.winner:
+            continue
+        sense = lexicon.sense(v.winner, v.label_histogram, cosines, context=[c for c in labels if c != v.winner])
+        if sense is not None:
+            out[tid] = sense
     return out

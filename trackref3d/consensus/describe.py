@@ -31,12 +31,22 @@ might be any colour: a description that says a colour (or names a reference by c
 wherever a track of unknown colour (too small a keyframe mask, no image) could match it. When every
 track has geometry and colour the engine runs as it is.
 
+**Other heads** (a subject's ``heads``: the lexicon's synonyms, hypernyms and generic nouns of its sense,
+:mod:`trackref3d.language.lexicon`): per head noun ``h`` the engine runs once more with every subject
+that has ``h`` among its heads named ``h`` (the others keep their label), so "the container left of the
+plate" is said only when it is the one container there, and "the tallest object" only of the tallest of
+all. Each such subject gets up to ``per_head`` (default 2) of that run's descriptions that say ``h``,
+category forms left out (the head itself is a training text), round-robin over the engine's kinds.
+Subjects without heads (no lexicon) are described exactly as without this step.
+
 Tracks with an empty canonical label (every mask abstained) are neither described nor used as facts.
 The canonical label itself is never among the descriptions (it is the track's ``canonical_label``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -66,6 +76,8 @@ class Subject:
         centroid: (3,) world units, or None when the tracker has no geometry.
         extent: (3,) sizes along x, y, z, world units, or None.
         aliases: the track's aliases (other names it collected).
+        heads: other nouns it may be named by in descriptions (the lexicon's synonyms, hypernyms,
+            generic nouns; empty without a lexicon).
     """
 
     track_id: int
@@ -76,6 +88,7 @@ class Subject:
     centroid: tuple[float, float, float] | None = None
     extent: tuple[float, float, float] | None = None
     aliases: tuple[str, ...] = ()
+    heads: tuple[str, ...] = ()
 
 
 @runtime_checkable
@@ -117,6 +130,7 @@ class GeometryDescriber:
             default, the basic term is said ("the yellow banana"): measured with ``field_bench`` (seeds
             0-1, HTS), training texts with modifiers scored held-out paraphrases 0.755 / 0.476 against
             0.769 / 0.555 without, as people name objects by the basic term.
+        per_head: descriptions per subject and other head noun (module docstring; 0: none).
     """
 
     name = "geometry"
@@ -130,6 +144,7 @@ class GeometryDescriber:
         thresholds: Thresholds | None = None,
         max_references: int = 3,
         color_modifiers: bool = False,
+        per_head: int = 2,
     ):
         if isinstance(max_per_track, bool) or not isinstance(max_per_track, int) or max_per_track < 0:
             raise ConfigError("geometry describer", f"max_per_track must be a whole number >= 0, got {max_per_track!r}")
@@ -139,6 +154,9 @@ class GeometryDescriber:
         self.thresholds = thresholds
         self.max_references = max_references
         self.color_modifiers = color_modifiers
+        if isinstance(per_head, bool) or not isinstance(per_head, int) or per_head < 0:
+            raise ConfigError("geometry describer", f"per_head must be a whole number >= 0, got {per_head!r}")
+        self.per_head = per_head
 
     def color(self, subject: Subject) -> str | None:
         """The colour name of the subject's keyframe mask, None without image or mask (or too few pixels)."""
@@ -163,6 +181,24 @@ class GeometryDescriber:
         if not labelled or self.max_per_track == 0:
             return out
         colors = {s.track_id: self.color(s) for s in labelled}
+        labels = {s.track_id: s.label for s in labelled}
+        for tid, pool in self._pools(labelled, colors).items():
+            out[tid] = order_texts(_round_robin(pool, self.max_per_track + 1), exclude=[labels[tid]])[: self.max_per_track]
+        heads_of = {s.track_id: s.heads for s in labelled}
+        heads = sorted({h for s in labelled for h in s.heads if h and h != s.label})
+        for head in heads if self.per_head else ():
+            named = [dataclasses.replace(s, label=head) if head in s.heads else s for s in labelled]
+            says = re.compile(rf"\b{re.escape(head)}\b")
+            for tid, pool in self._pools(named, colors).items():
+                if head not in heads_of[tid]:
+                    continue
+                said = [r for r in pool if r.kind != "category" and says.search(r.text)]
+                extra = order_texts(_round_robin(said, self.per_head), exclude=[labels[tid], head, *out[tid]])
+                out[tid] = [*out[tid], *extra]
+        return out
+
+    def _pools(self, labelled: Sequence[Subject], colors: Mapping[int, str | None]) -> dict[int, list[ReferringExpression]]:
+        """The engine's expressions per subject (every subject labelled), filtered as the module docstring says."""
         geo = [s for s in labelled if s.centroid is not None and s.extent is not None]
         flat = self._facts([s for s in labelled if s.centroid is None or s.extent is None], colors, False)
         th = self.thresholds or Thresholds()
@@ -171,27 +207,23 @@ class GeometryDescriber:
             facts = self._facts(geo, colors, True)
             lay = Layout(facts, self.table_extent, th)
             records = run(facts, max_per_object=self.max_per_track + 1, table_extent=self.table_extent)
-            pools = {tid: [r for r in recs if _colour_safe(r, lay)] for tid, recs in records.items()}
-        else:
-            every = _representatives(self._facts(geo, colors, False) + flat, 2)
-            flat = _representatives(flat, 1)
-            lay = Layout(every, None, th)
-            attributes = run(every, max_per_object=_POOL, table_extent=None, max_references=0)  # no relations: cheap
-            pools = {
-                tid: [r for r in recs if r.kind in ATTRIBUTE_KINDS and _colour_safe(r, lay)] for tid, recs in attributes.items()
-            }
-            if geo:
-                facts = self._facts(geo, colors, True)
-                lay = Layout(facts, self.table_extent, th)
-                spatial = run(facts, max_per_object=_POOL, table_extent=self.table_extent)
-                for tid, recs in spatial.items():
-                    pools.setdefault(tid, []).extend(
-                        r for r in recs if r.kind not in ATTRIBUTE_KINDS and not _blocked(r, flat) and _colour_safe(r, lay)
-                    )
-        labels = {s.track_id: s.label for s in labelled}
-        for tid, pool in pools.items():
-            out[tid] = order_texts(_round_robin(pool, self.max_per_track + 1), exclude=[labels[tid]])[: self.max_per_track]
-        return out
+            return {tid: [r for r in recs if _colour_safe(r, lay)] for tid, recs in records.items()}
+        every = _representatives(self._facts(geo, colors, False) + flat, 2)
+        flat = _representatives(flat, 1)
+        lay = Layout(every, None, th)
+        attributes = run(every, max_per_object=_POOL, table_extent=None, max_references=0)  # no relations: cheap
+        pools = {
+            tid: [r for r in recs if r.kind in ATTRIBUTE_KINDS and _colour_safe(r, lay)] for tid, recs in attributes.items()
+        }
+        if geo:
+            facts = self._facts(geo, colors, True)
+            lay = Layout(facts, self.table_extent, th)
+            spatial = run(facts, max_per_object=_POOL, table_extent=self.table_extent)
+            for tid, recs in spatial.items():
+                pools.setdefault(tid, []).extend(
+                    r for r in recs if r.kind not in ATTRIBUTE_KINDS and not _blocked(r, flat) and _colour_safe(r, lay)
+                )
+        return pools
 
 
 _POOL = 64  # expressions asked of the engine per track before filtering (mixed scenes)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from trackref3d.language.lexicon import Sense
+
 
 @dataclass(frozen=True)
 class TrackConsensus:
@@ -26,6 +28,8 @@ class TrackConsensus:
         descriptions: referring texts, short to long (the canonical label is not repeated here).
         n_views: number of views the track has a mask in.
         score: summed detection score of the masks voting for the canonical label.
+        sense: the lexicon's sense of the canonical label and its words (None without a lexicon or a
+            physical sense; :mod:`trackref3d.language.lexicon`).
     """
 
     track_id: int
@@ -38,6 +42,7 @@ class TrackConsensus:
     descriptions: tuple[str, ...]
     n_views: int
     score: float = 0.0
+    sense: Sense | None = None
 
 
 @dataclass(frozen=True)

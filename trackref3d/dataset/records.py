@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from trackref3d.language.lexicon import Sense
 from trackref3d.rle import RLE
 
 DEFAULT_DATASET = "default"
@@ -124,6 +125,8 @@ class TrackRecord:
         centroid: (3,) centre of the track's Gaussians, world units (None when the tracker had no geometry).
         extent: (3,) robust size along x, y, z, world units (None likewise).
         support_size: number of Gaussians the track renders through (None likewise).
+        sense: the lexicon's sense of the canonical label and its words (None when labelled without a
+            lexicon or the label has no physical sense).
     """
 
     track_id: int
@@ -139,6 +142,7 @@ class TrackRecord:
     centroid: tuple[float, float, float] | None = None
     extent: tuple[float, float, float] | None = None
     support_size: int | None = None
+    sense: Sense | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "track_id", int(self.track_id))
@@ -337,7 +341,7 @@ def build_dataset(
             TrackRecord(
                 tid, tc.canonical_label, tc.agreement, dict(tc.label_histogram), tc.keyframe_view,
                 tuple(tc.descriptions), tuple(tc.aliases), tc.n_views, dict(tc.cluster_histogram), tc.score,
-                t.centroid, t.extent, len(t.support) if t.support is not None else None,
+                t.centroid, t.extent, len(t.support) if t.support is not None else None, tc.sense,
             )
         )  # fmt: skip
     return ConsensusDataset(

@@ -24,7 +24,10 @@ written last::
                        size = the view's height x width; null without a mask)
       tracks.parquet   track_id, canonical_label, agreement, label_histogram (map), cluster_histogram (map),
                        keyframe_view, descriptions (list), aliases (list), n_views, score,
-                       centroid (3 float64 | null), extent (3 | null), support_size (int | null)
+                       centroid (3 float64 | null), extent (3 | null), support_size (int | null);
+                       labelled with a lexicon also sense (JSON of :class:`~trackref3d.language.lexicon.Sense`
+                       | null: name, offset, lexname, gloss, synonyms, hypernyms, generic, plurals). The
+                       column is absent without one, so such a dataset is what it was before lexicons.
       _SUCCESS         {"schema_version", "content_hash"}
 
 Reproducible: rows are sorted (capture order, ``mask_id``; ``track_id``), histograms by count
@@ -45,6 +48,7 @@ import numpy as np
 from trackref3d import __version__, storage
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord, ViewRecord
 from trackref3d.errors import ConfigError, FormatError, StorageError
+from trackref3d.language.lexicon import Sense
 from trackref3d.rle import RLE, compress_counts, decompress_counts
 
 FORMAT = "trackref3d.consensus-dataset"
@@ -63,7 +67,7 @@ class NotPublishedError(StorageError):
     """A dataset folder exists (or is being written) but has no ``_SUCCESS`` marker."""
 
 
-def _schemas():
+def _schemas(sense: bool = False):
     import pyarrow as pa
 
     f32, f64, i32, i64, s = pa.float32(), pa.float64(), pa.int32(), pa.int64(), pa.string()
@@ -81,6 +85,7 @@ def _schemas():
             [("track_id", i64), ("canonical_label", s), ("agreement", f64), ("label_histogram", hist),
              ("cluster_histogram", hist), ("keyframe_view", s), ("descriptions", pa.list_(s)), ("aliases", pa.list_(s)),
              ("n_views", i32), ("score", f64), ("centroid", pa.list_(f64)), ("extent", pa.list_(f64)), ("support_size", i64)]
+            + ([("sense", s)] if sense else [])
         ),
     }  # fmt: skip
 
@@ -101,6 +106,7 @@ def dataset_tables(ds: ConsensusDataset) -> dict:
     """The three ``pyarrow.Table`` s of a dataset, by file name, in their stored form."""
     import pyarrow as pa
 
+    lexical = any(t.sense is not None for t in ds.tracks)
     rows = {
         "views.parquet": [
             {"view_id": v.view_id, "image_uri": v.image_uri, "width": v.width, "height": v.height,
@@ -118,16 +124,30 @@ def dataset_tables(ds: ConsensusDataset) -> dict:
              "label_histogram": _hist(t.label_histogram), "cluster_histogram": _hist(t.cluster_histogram),
              "keyframe_view": t.keyframe_view, "descriptions": list(t.descriptions), "aliases": list(t.aliases),
              "n_views": t.n_views, "score": t.score, "centroid": _opt(t.centroid), "extent": _opt(t.extent),
-             "support_size": t.support_size}
+             "support_size": t.support_size, **({"sense": _sense_json(t.sense)} if lexical else {})}
             for t in ds.tracks
         ],
     }  # fmt: skip
     out = {}
-    for name, schema in _schemas().items():
+    for name, schema in _schemas(lexical).items():
         meta = json.dumps({"format": FORMAT, "schema_version": SCHEMA_VERSION, "table": name.split(".")[0]}).encode()
         schema = schema.with_metadata({_META_KEY: meta})
         out[name] = pa.Table.from_pylist(rows[name], schema=schema)
     return out
+
+
+def _sense_json(sense: Sense | None) -> str | None:
+    return None if sense is None else json.dumps(sense.to_dict(), sort_keys=True)
+
+
+def _sense_of(text: str | None, where: str) -> Sense | None:
+    if text is None:
+        return None
+    try:
+        d = json.loads(text)
+        return Sense(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except (ValueError, TypeError) as exc:
+        raise FormatError(where, f"malformed sense {text[:80]!r} ({exc})") from exc
 
 
 def _parquet_bytes(table) -> bytes:
@@ -243,7 +263,9 @@ def read_manifest(uri: str) -> dict:
     return m
 
 
-def _table(uri: str, name: str, manifest: dict):
+def _table(uri: str, name: str, manifest: dict, optional: tuple[str, ...] = ()):
+    """``(where, columns, rows)`` of a file; the ``optional`` columns of :func:`_schemas`' lexical schema
+    are read when present (checked for type) and absent from ``columns`` otherwise."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -257,7 +279,7 @@ def _table(uri: str, name: str, manifest: dict):
         table = pq.read_table(pa.BufferReader(data))
     except (pa.ArrowInvalid, OSError) as exc:
         raise FormatError(where, f"not a readable Parquet file ({exc})") from exc
-    expected = _schemas()[name]
+    expected = [f for f in _schemas(sense=True)[name] if f.name not in optional or f.name in table.column_names]
     missing = [f.name for f in expected if f.name not in table.column_names]
     if missing:
         raise FormatError(where, f"missing column(s) {', '.join(missing)}")
@@ -297,7 +319,7 @@ def read_dataset(uri: str) -> ConsensusDataset:
     sizes = {v.view_id: (v.height, v.width) for v in views}
     if len(sizes) != len(views):
         raise FormatError(where, "a view_id appears twice")
-    where, cols, n = _table(uri, "tracks.parquet", m)
+    where, cols, n = _table(uri, "tracks.parquet", m, optional=("sense",))
     tracks = []
     for i, r in enumerate(_rows(cols, n)):
         _need(where, i, r, ("track_id", "canonical_label", "agreement", "keyframe_view", "n_views"))
@@ -309,6 +331,7 @@ def read_dataset(uri: str) -> ConsensusDataset:
                     r["track_id"], r["canonical_label"], r["agreement"], dict(r["label_histogram"] or []),
                     r["keyframe_view"], tuple(r["descriptions"] or ()), tuple(r["aliases"] or ()), r["n_views"],
                     dict(r["cluster_histogram"] or []), r["score"] or 0.0, r["centroid"], r["extent"], r["support_size"],
+                    _sense_of(r.get("sense"), f"{where} row {i}"),
                 )
             )  # fmt: skip
         except ValueError as exc:

@@ -5,18 +5,20 @@ query for that track's mask").
 Objectives:
 
 - ``hts`` (Hybrid Training Strategy): the texts of a mask are its canonical label (the mask's
-  own label when the consensus ran without voting), the track's aliases and all its
-  descriptions; the identity of a text is the track (texts of one track are positives of each
-  other).
+  own label when the consensus ran without voting), the track's aliases, the words of its lexicon
+  sense when it has one (synonyms, hypernyms, plurals: :attr:`~trackref3d.language.lexicon.Sense.texts`)
+  and all its descriptions; the identity of a text is the track (texts of one track are positives of
+  each other).
 - ``descriptions-only`` (the ReferSplat-style baseline): descriptions only; the identity is
   the track's category (texts of tracks with the same canonical label are positives). A
-  description that only names the track ("the bowl", "a mug": an article and the canonical label
-  or an alias) is left out: ReferSplat trains on referring sentences, and such a text is the
+  description that only names the track ("the bowl", "a mug": an article and the canonical label,
+  an alias or a word of its sense) is left out: ReferSplat trains on referring sentences, and such a text is the
   short category query that HTS adds (the geometry describer writes it for a category's only
   instance, so keeping it would hand the baseline HTS's category texts).
 
-A text that several masks of a view carry (the canonical label ``mug`` of two mugs) targets
-the union of those masks; a text belongs to every identity that carries it.
+A text that several masks of a view carry (the canonical label ``mug`` of two mugs, the hypernym
+``container`` of a bottle and a box, the plural ``mugs``) targets the union of those masks; a text
+belongs to every identity that carries it.
 """
 
 from __future__ import annotations
@@ -59,11 +61,12 @@ def names_only(text: str, names: Sequence[str]) -> bool:
 
 def mask_texts(mask: MaskRecord, track: TrackRecord, objective: str, *, aliases: bool = True) -> list[str]:
     """The training texts of one mask of ``track`` under ``objective`` (stripped, no repeats, in order)."""
+    lexical = track.sense.texts if track.sense is not None else ()
     if objective == "descriptions-only":
-        names = [track.canonical_label, *track.aliases]
+        names = [track.canonical_label, *track.aliases, *lexical]
         return [t for t in _clean(track.descriptions) if not names_only(t, names)]
     label = mask.canonical_label if mask.canonical_label is not None else track.canonical_label
-    return _clean([label, *(track.aliases if aliases else ()), *track.descriptions])
+    return _clean([label, *(track.aliases if aliases else ()), *lexical, *track.descriptions])
 
 
 @dataclass

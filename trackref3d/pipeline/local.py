@@ -27,6 +27,7 @@ from typing import Any
 from trackref3d.consensus import CaptionerDescriber, ConsensusConfig, GeometryDescriber, run_consensus
 from trackref3d.dataset import DEFAULT_DATASET, ConsensusDataset, build_dataset
 from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.language.lexicon import Lexicon, load_lexicon
 from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.perception.registry import Spec, load_captioner, load_detector, load_segmenter, load_text_encoder, spec_for_scene
@@ -135,6 +136,7 @@ def label_scene(
     batch_size: int | None = None,
     device: str | None = None,
     progress: Progress | None = None,
+    lexicon: str | Lexicon | None = "wordnet",
 ) -> LabelResult:
     """Discovery, tracking, consensus and descriptions for one scene (see the module docstring).
 
@@ -150,6 +152,8 @@ def label_scene(
         batch_size: views per detector call (default: the detector's ``batch_size``, else 4).
         device: for backends built here from specs (``cpu``, ``cuda``; default: CUDA if available).
         progress: ``progress(stage, done, total)`` after each step of each stage.
+        lexicon: ``wordnet`` (senses, lexical aliases and texts: :mod:`trackref3d.language.lexicon`),
+            ``none``, or a built :class:`~trackref3d.language.lexicon.Lexicon`.
 
     Raises:
         NothingToLabelError: no view has an image, or the detector found nothing in any view.
@@ -157,6 +161,7 @@ def label_scene(
     """
     report: Progress = progress or (lambda stage, done, total: None)
     check_tracker(tracker, scene)
+    lex = load_lexicon(lexicon)  # before the models load: a missing WordNet fails at once
     views = [v for v in scene.views if v.image_uri is not None]
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
@@ -181,6 +186,7 @@ def label_scene(
     return label_detections(
         scene, dets, tracker=tracker, text_encoder=text_encoder, describer=describer, config=config,
         tracker_options=tracker_options, device=device, progress=report, backends=names, timings=timings, start=start,
+        lexicon=lex,
     )  # fmt: skip
 
 
@@ -199,6 +205,7 @@ def label_detections(
     timings: Mapping[str, float] | None = None,
     quarantined: Mapping[str, str] | None = None,
     start: float | None = None,
+    lexicon: str | Lexicon | None = "wordnet",
 ) -> LabelResult:
     """Stages 2 and 3 (tracking, consensus and descriptions) on detections already made.
 
@@ -206,11 +213,12 @@ def label_detections(
     view is detected. ``describer`` None describes from the scene's geometry; ``backends`` names
     the perception backends for the manifest; ``timings`` are earlier stages' seconds, extended
     here; ``quarantined`` lists views left out (by id, with the error); ``start`` is when the
-    whole labelling began (for ``timings["total"]``).
+    whole labelling began (for ``timings["total"]``); ``lexicon`` as for :func:`label_scene`.
     """
     report: Progress = progress or (lambda stage, done, total: None)
     start = time.perf_counter() if start is None else start
     check_tracker(tracker, scene)
+    lex = load_lexicon(lexicon)
     dets = dict(detections)
     timings = dict(timings or {})
     describer = describer or GeometryDescriber()
@@ -241,7 +249,8 @@ def label_detections(
     report("consensus", 0, 1)
     encoder = text_encoder if not isinstance(text_encoder, (str, Spec)) else load_text_encoder(text_encoder, device=device)
     consensus = run_consensus(
-        tracks, dets, encoder=encoder, describer=describer, images=scene.load_image, config=config or ConsensusConfig()
+        tracks, dets, encoder=encoder, describer=describer, images=scene.load_image, config=config or ConsensusConfig(),
+        lexicon=lex,
     )
     report("consensus", 1, 1)
     timings["consensus"] = time.perf_counter() - t0
