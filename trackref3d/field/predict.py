@@ -6,6 +6,9 @@
   ``iter_predict(cameras, texts)`` one camera at a time, per-Gaussian ``responses(texts)`` and
   ``select(text)``. A view's query runs the field only on the Gaussians visible in it.
 - :func:`load_predictor` is the entry point for evaluation.
+- **Lexical back-off** (``lexicon``, on by default): a query word no training text contains is answered
+  through the trained words the lexicon relates it to (:mod:`trackref3d.field.backoff`): the logits of a
+  query are the maximum over its variants' logits, its responses likewise.
 
 Rendering has no background term, so a pixel no Gaussian covers has logit 0 (probability 0.5):
 :meth:`FieldPredictor.predict` gives probability 0 where the scene's accumulated opacity is below
@@ -21,10 +24,12 @@ import torch
 from torch import Tensor
 
 from trackref3d.errors import ConfigError
+from trackref3d.field.backoff import LexicalBackoff
 from trackref3d.field.checkpoint import check_scene, load_checkpoint
 from trackref3d.field.model import ReferringField
 from trackref3d.field.texts import encode_words
 from trackref3d.field.views import ViewCache
+from trackref3d.language.lexicon import Lexicon, load_lexicon
 from trackref3d.perception.base import select_device
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.scene import Scene
@@ -71,12 +76,14 @@ class FieldPredictor:
         device: where the field runs.
         cache_uri: optional folder for contribution lists of the cameras queried.
         local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
+        backoff: the lexical back-off of the field's training texts (None: texts are queried as they are).
     """
 
     def __init__(self, model: ReferringField, encoder, scene: Scene, *, state: dict | None = None,
                  device: torch.device | str = "cpu", cache_uri: str | None = None,
-                 local_dir: str | None = None) -> None:  # fmt: skip
+                 local_dir: str | None = None, backoff: LexicalBackoff | None = None) -> None:  # fmt: skip
         self.model, self.encoder, self.scene = model, encoder, scene
+        self.backoff = backoff
         self.state = state or {}
         self.device = torch.device(device)
         self.views = ViewCache(scene.gaussians.to(self.device), cache_uri, local_dir=local_dir, max_bytes=VIEW_CACHE_BYTES)
@@ -106,14 +113,39 @@ class FieldPredictor:
             words[i, : len(m)], mask[i, : len(m)] = f * m[:, None], m
         return self.model.encode_texts(words, mask)
 
+    def _expand(self, texts: list[str]) -> tuple[list[str], list[list[int]]]:
+        """The distinct texts to run for ``texts`` (their back-off variants) and, per text, the rows of its variants."""
+        if self.backoff is None:
+            return texts, [[i] for i in range(len(texts))]
+        flat: dict[str, int] = {}
+        rows = []
+        for t in texts:
+            rows.append([flat.setdefault(v, len(flat)) for v in self.backoff.variants(t)])
+        return list(flat), rows
+
+    @staticmethod
+    def _union(values: Tensor, rows: list[list[int]], dim: int) -> Tensor:
+        """Per text the maximum of its variants' ``values`` along ``dim``."""
+        if all(len(r) == 1 for r in rows) and [r[0] for r in rows] == list(range(values.shape[dim])):
+            return values
+        return torch.stack([values.index_select(dim, torch.tensor(r, device=values.device)).amax(dim) for r in rows], dim)
+
     @torch.no_grad()
     def responses(self, texts: Sequence[str], index: Tensor | None = None) -> Tensor:
-        """(n, T) per-Gaussian responses ``r`` (logits) of the Gaussians ``index`` (default all).
+        """(n, T) per-Gaussian responses ``r`` (logits) of the Gaussians ``index`` (default all); with
+        back-off, per text the maximum over its variants.
 
         Responses do not depend on the camera: they are computed once per text over every
         Gaussian and kept (up to about RESPONSE_CACHE_BYTES), so many views cost one pass per text.
         """
         texts = _text_list(texts)
+        if self.backoff is not None and texts:
+            flat, rows = self._expand(texts)
+            return self._union(self._raw_responses(flat, index), rows, 1)
+        return self._raw_responses(texts, index)
+
+    def _raw_responses(self, texts: list[str], index: Tensor | None) -> Tensor:
+        """(n, T) responses of ``texts`` as they are (no back-off), cached per text."""
         todo = [t for t in dict.fromkeys(texts) if t not in self._responses]
         fresh: dict[str, Tensor] = {}
         for start in range(0, len(todo), TEXT_CHUNK):
@@ -148,13 +180,15 @@ class FieldPredictor:
 
     @torch.no_grad()
     def predict_logits(self, camera: Camera, texts: Sequence[str]) -> Tensor:
-        """(T, H, W) float32 rendered logits of ``texts`` in ``camera``."""
+        """(T, H, W) float32 rendered logits of ``texts`` in ``camera`` (with back-off, per text the
+        maximum over its variants' logits)."""
         texts = _text_list(texts)
         view = self.views.get(camera)
         if not texts:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
-        r = self._view_responses(texts, view.visible)
-        return view.render(r).reshape(len(texts), camera.height, camera.width)
+        flat, rows = self._expand(texts)
+        r = self._view_responses(flat, view.visible)
+        return self._union(view.render(r).reshape(len(flat), camera.height, camera.width), rows, 0)
 
     def predict(self, camera: Camera, texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
         """(T, H, W) float32 probabilities in [0, 1]; the mask is ``>= 0.5``.
@@ -213,7 +247,8 @@ def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None
 
 
 def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, *,
-                   encoder=None, cache_uri: str | None = None, local_dir: str | None = None) -> FieldPredictor:  # fmt: skip
+                   encoder=None, cache_uri: str | None = None, local_dir: str | None = None,
+                   lexicon: str | Lexicon | None = "wordnet") -> FieldPredictor:  # fmt: skip
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
     Args:
@@ -223,6 +258,8 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
         encoder: an already built text encoder (default: rebuilt from the checkpoint's spec).
         cache_uri: optional folder for the queried cameras' contribution lists.
         local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
+        lexicon: the lexical back-off's lexicon: ``wordnet`` (default), ``none`` (queries as they are) or a
+            :class:`~trackref3d.language.lexicon.Lexicon`; a checkpoint that lists no training texts has none.
     """
     from trackref3d.perception.registry import load_text_encoder
 
@@ -233,4 +270,7 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
     dim = int(getattr(encoder, "dim", model.text_dim))
     if dim != model.text_dim:
         raise ConfigError(field_uri, f"the text encoder gives {dim}-d words, the field was trained on {model.text_dim}-d")
-    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir)
+    lex = load_lexicon(lexicon)
+    backoff = LexicalBackoff(lex, state["texts"]) if lex is not None and state.get("texts") else None
+    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir,
+                          backoff=backoff)  # fmt: skip
