@@ -109,7 +109,7 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
         result = label_scene(
             s, detector=config.detector, segmenter=config.segmenter, captioner=config.captioner, tracker=config.tracker,
             text_encoder=config.text_encoder, tracker_options=config.tracker_options(), batch_size=config.batch_size,
-            device=config.device, progress=report,
+            device=config.device, progress=report, lexicon=config.lexicon,
         )  # fmt: skip
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
@@ -172,7 +172,7 @@ def _commands():
     label = options_command(
         LabelJobConfig, _label, name="label", extra=[scene, keyword("ray_address", RayAddressOption, None), in_process],
         only=("out", "detector", "dataset", "segmenter", "captioner", "tracker", "support_size", "text_encoder", "batch_size",
-              "device", "workers", "overwrite"),
+              "device", "workers", "overwrite", "lexicon"),
         doc="""Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
 
     Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)

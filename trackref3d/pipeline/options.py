@@ -252,6 +252,8 @@ class LabelJobConfig:
         max_active_scenes: scenes read and in perception at once (bounds the driver's memory).
         scene_cpus: CPUs of each scene's prepare and finish task.
         ready_timeout: seconds to wait for the pools' actors to be placed and load their models.
+        lexicon: ``wordnet`` (senses, lexical aliases and texts from WordNet 3.0:
+            :mod:`trackref3d.language.lexicon`) or ``none`` (the dataset is what it was without one).
     """
 
     out: str = option(help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).", kind="uri")
@@ -286,6 +288,8 @@ class LabelJobConfig:
     scene_cpus: float = option(1.0, "CPUs of each scene's prepare and finish task.", minimum=0, maximum=256)
     ready_timeout: float = option(900.0, "Seconds to wait for the perception actors to be placed and loaded.",
                                   minimum=1, maximum=86400)  # fmt: skip
+    lexicon: str = option("wordnet", "Lexical knowledge: wordnet (senses, synonyms, hypernyms, plurals) or none.",
+                          choices=("wordnet", "none"))  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)

@@ -105,7 +105,7 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     result = label_detections(
         scene, ordered, tracker=config.tracker, text_encoder=config.text_encoder, describer=describer,
         tracker_options=config.tracker_options(), device=config.device, backends=names, timings=timings,
-        quarantined=quarantined,
+        quarantined=quarantined, lexicon=config.lexicon,
     )  # fmt: skip
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
