@@ -1,18 +1,25 @@
 """Referring-field quality on SynthRef and the paper's ablations, against the targets below.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
-        [--variants hts,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
+        [--variants hts,hts-no-lexicon,hts-cosine-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
 
 Per seed: a SynthRef scene (6 objects, 48 views, 160x120; generated into ``--workdir`` and reused),
-labelled twice with simulated ``paper-like`` perception (detector seed = scene seed):
+labelled with simulated ``paper-like`` perception (detector seed = scene seed):
 
-- **full consensus**: the Gaussian-ID tracker, synonym clustering, voting, aliases, geometry descriptions;
+- **full consensus**: the Gaussian-ID tracker, synonym clustering, voting, aliases, geometry descriptions,
+  and the WordNet lexicon (senses, aliases by lexical relation, synonym / hypernym / plural texts,
+  descriptions with other head nouns) restricted to its **train half** (``LexiconConfig(split="train-half")``:
+  the lexical words whose SHA-256 is even); the other half is the ``lexical`` query group;
+- **without lexicon**: the same with ``lexicon="none"`` (the dataset of the code before the lexicon);
+- **cosine aliases**: the lexicon's train half, aliases by the cosine rule alone;
 - **raw per-view labels**: no tracking, no clustering, no voting (every mask is its own track and keeps
   the detector's label; descriptions from attributes only): the paper's "per-view Florence-2 + SAM-2 labels".
 
 Then one field per variant, trained on the training views and evaluated on the test views:
 
-- ``hts``: Hybrid Training Strategy on full consensus (canonical label + aliases + descriptions);
+- ``hts``: Hybrid Training Strategy on full consensus (canonical label + aliases + lexical words + descriptions);
+- ``hts-no-lexicon``: HTS on the consensus without lexicon;
+- ``hts-cosine-aliases``: HTS on the consensus whose aliases follow the cosine rule;
 - ``hts-no-aliases``: the same without aliases (the effect of aliases on held-out phrasings);
 - ``descriptions-only``: the ReferSplat-style baseline on full consensus (descriptions only);
 - ``hts-raw``: HTS on the raw per-view labels (the paper's Table 6 effect);
@@ -21,7 +28,11 @@ Then one field per variant, trained on the training views and evaluated on the t
 
 Query groups: ``paraphrase`` (held-out phrasings no training text uses: the referring score),
 ``description`` (the scene's ground-truth descriptions), ``category`` (short category names against
-the union of the category's instances). Each (seed, variant) runs in its own process (``--jobs`` at a
+the union of the category's instances), ``lexical`` ("the <word>" for every synonym, hypernym and
+plural of an object's ground-truth category in the lexicon's **test half** that no training text of
+any of the seed's datasets contains; its target is every object whose category the lexicon relates the
+word to as a synonym or hypernym). Every field is evaluated with the query-time lexical back-off on
+and off (``load_predictor(lexicon=...)``): the rows ``(no back-off)``. Each (seed, variant) runs in its own process (``--jobs`` at a
 time, one thread each), so timings are per-core; train + eval time is printed per run.
 
 Exits 1 when a target fails: paraphrase mIoU >= 0.60 and category mIoU >= 0.75 for
@@ -44,6 +55,8 @@ from synthref_scenes import published_scene
 
 VARIANTS = {
     "hts": ("full", {"objective": "hts"}),
+    "hts-no-lexicon": ("nolex", {"objective": "hts"}),
+    "hts-cosine-aliases": ("cosine", {"objective": "hts"}),
     "hts-no-aliases": ("full", {"objective": "hts", "aliases": False}),
     "descriptions-only": ("full", {"objective": "descriptions-only"}),
     "hts-raw": ("raw", {"objective": "hts"}),
@@ -51,11 +64,13 @@ VARIANTS = {
     "hts-word-dropout": ("full", {"objective": "hts", "word_dropout": 0.2}),
     "descriptions-only-word-dropout": ("full", {"objective": "descriptions-only", "word_dropout": 0.2}),
 }
-DEFAULT_VARIANTS = ("hts", "hts-no-aliases", "descriptions-only", "hts-raw")
-GROUPS = ("paraphrase", "description", "category")
+DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-cosine-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
+GROUPS = ("paraphrase", "description", "category", "lexical")
+SYNTH_GROUPS = ("paraphrase", "description", "category")
 #: The targets are stated on scenes of this shape.
 SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
-TARGETS = {"paraphrase": 0.60, "category": 0.75, "hts_vs_descriptions_only": 0.15, "seconds": 300.0}
+TARGETS = {"paraphrase": 0.80, "category": 0.95, "description": 0.85, "lexical": 0.70, "hts_vs_descriptions_only": 0.15,
+           "seconds": 300.0}
 
 
 def _threads() -> None:
@@ -67,11 +82,13 @@ def _threads() -> None:
 
 
 def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
-    """The consensus dataset of one labelling (``full`` or ``raw``), published under ``workdir`` once."""
+    """The consensus dataset of one labelling (``full``, ``nolex``, ``cosine`` or ``raw``), published under
+    ``workdir`` once."""
     from trackref3d import storage
     from trackref3d.consensus import ConsensusConfig
     from trackref3d.dataset import scene_uri as dataset_scene_uri
     from trackref3d.dataset import write_dataset
+    from trackref3d.language.lexicon import Lexicon, LexiconConfig
     from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
 
@@ -81,18 +98,56 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
     if storage.is_published(dest):
         return dest
     det = f"simulated:{scene_uri}?profile=paper-like&seed={seed}"
-    if labels == "full":
-        result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}")
+    lexicon = {"full": Lexicon(LexiconConfig(split="train-half")), "nolex": "none",
+               "cosine": Lexicon(LexiconConfig(split="train-half", aliases="cosine")), "raw": "none"}[labels]  # fmt: skip
+    if labels != "raw":
+        result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", lexicon=lexicon)
     else:
         result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", tracker="none",
-                             config=ConsensusConfig(clustering=False, voting=False))  # fmt: skip
+                             config=ConsensusConfig(clustering=False, voting=False), lexicon=lexicon)  # fmt: skip
     return write_dataset(result.to_dataset(f"bench-{labels}"), root, overwrite=True)
 
 
-def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: str, epochs: int | None) -> dict:
-    """Train one field and evaluate it; returns mIoU per group and the times (seconds, one thread)."""
+def _contains(text: str, phrase: str) -> bool:
+    return f" {phrase} " in f" {' '.join(text.lower().split())} "
+
+
+def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, tuple[int, ...]]]:
+    """The ``lexical`` group of one scene: ``(text, object ids)`` per word of the lexicon's test half (the
+    module docstring) that no training text of ``dataset_uris`` contains."""
+    from trackref3d.dataset import read_dataset
+    from trackref3d.field.texts import training_texts
+    from trackref3d.language.lexicon import Lexicon, LexiconConfig, encoder_similarity
+    from trackref3d.perception.registry import load_text_encoder
+    from trackref3d.synth import load_synthref
+
+    synth = load_synthref(scene_uri)
+    trained = set()
+    for uri in dataset_uris:
+        ds = read_dataset(uri)
+        trained |= set(training_texts(ds, [v.view_id for v in ds.views]).texts)
+    test = Lexicon(LexiconConfig(split="test-half"))
+    similarity = encoder_similarity(load_text_encoder("minilm"))
+    cats = sorted({o.category for o in synth.objects})
+    senses = {c: test.sense(c, None, similarity, context=[d for d in cats if d != c]) for c in cats}
+    words = sorted({w for s in senses.values() if s is not None for w in (*s.synonyms, *s.hypernyms, *s.plurals)})
+    out = []
+    for w in words:
+        if any(_contains(t, w) for t in trained):
+            continue
+        ids = tuple(o.id for o in synth.objects
+                    if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in ("synonym", "hypernym"))  # fmt: skip
+        if ids:
+            out.append((f"the {w}", ids))
+    return out
+
+
+def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: str, epochs: int | None,
+            lexical: list[tuple[str, tuple[int, ...]]] = ()) -> list[dict]:  # fmt: skip
+    """Train one field and evaluate it with the lexical back-off on and off; returns per evaluation the
+    mIoU per group and the times (seconds, one thread)."""
     _threads()
-    from trackref3d.eval import evaluate, synthref_queries
+    from trackref3d.eval import Query, evaluate, synthref_queries
     from trackref3d.field import TrainConfig, load_predictor, train_field
     from trackref3d.synth import load_synthref
 
@@ -104,13 +159,19 @@ def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: 
     t0, c0 = time.perf_counter(), time.process_time()
     train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
-    t1, c1 = time.perf_counter(), time.process_time()
     synth = load_synthref(scene_uri)
-    predictor = load_predictor(field_uri, scene_uri=scene_uri)
-    ev = evaluate(predictor, synthref_queries(synth, GROUPS), views=list(synth.split["test"]), instances=synth.instance_map)
-    eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
-    return {"seed": seed, "variant": variant, **{g: ev.miou(g) for g in GROUPS},
-            "train_s": train_s, "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu}  # fmt: skip
+    queries = synthref_queries(synth, SYNTH_GROUPS)
+    queries += [Query(text, "lexical", ids, target=text, id=f"lexical:{i}") for i, (text, ids) in enumerate(lexical)]
+    rows = []
+    for backoff in ("wordnet", "none"):
+        t1, c1 = time.perf_counter(), time.process_time()
+        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff)
+        ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
+        eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
+        name = variant if backoff == "wordnet" else f"{variant} (no back-off)"
+        rows.append({"seed": seed, "variant": name, **{g: ev.miou(g) for g in GROUPS}, "train_s": train_s,
+                     "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu, "lexical_queries": len(lexical)})  # fmt: skip
+    return rows
 
 
 def _mean(rows: list[dict], key: str) -> float:
@@ -140,41 +201,47 @@ def main() -> int:
     for seed in seeds:
         t = time.perf_counter()
         scene_uri, _ = published_scene(workdir, seed, SCENE)
-        datasets = {labels: dataset_for(seed, scene_uri, labels, workdir) for labels in {VARIANTS[v][0] for v in variants}}
-        print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s", flush=True)
-        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), args.epochs) for v in variants]
+        labellings = sorted({VARIANTS[v][0] for v in variants})
+        datasets = {labels: dataset_for(seed, scene_uri, labels, workdir) for labels in labellings}
+        lexical = lexical_queries(scene_uri, [datasets[k] for k in labellings if k != "raw"])
+        print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s; {len(lexical)} lexical queries: "
+              f"{', '.join(q for q, _ in lexical)}", flush=True)  # fmt: skip
+        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), args.epochs, lexical) for v in variants]
 
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        for r in pool.map(run_one, *zip(*jobs)):
-            rows.append(r)
-            cells = "  ".join(f"{g} {r[g]:.3f}" for g in GROUPS if r[g] is not None)
-            print(
-                f"seed {r['seed']} {r['variant']:<18} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s", flush=True
-            )
+        for rs in pool.map(run_one, *zip(*jobs)):
+            for r in rs:
+                rows.append(r)
+                cells = "  ".join(f"{g} {r[g]:.3f}" for g in GROUPS if r[g] is not None)
+                print(f"seed {r['seed']} {r['variant']:<32} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s",
+                      flush=True)  # fmt: skip
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
-    by = {v: [r for r in rows if r["variant"] == v] for v in variants}
+    evaluated = [name for v in variants for name in (v, f"{v} (no back-off)")]
+    by = {v: [r for r in rows if r["variant"] == v] for v in evaluated}
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
-    print(
-        "| method | training labels | referring (held-out paraphrases) | referring (GT descriptions) | semantic (categories) | train + eval s |"
-    )
-    print("|---|---|---:|---:|---:|---:|")
-    names = {"hts": "TrackRef3D (HTS)", "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
+    print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon", "hts-cosine-aliases": "HTS, aliases by cosine",
+             "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
              "hts-raw": "HTS on per-view labels", "hts-word-dropout": "HTS, word dropout 0.2",
              "descriptions-only-word-dropout": "descriptions only, word dropout 0.2"}  # fmt: skip
-    for v in variants:
-        rs = by[v]
-        labels = "full consensus" if VARIANTS[v][0] == "full" else "raw per-view"
+    kinds = {"full": "full consensus + lexicon (train half)", "nolex": "full consensus, no lexicon",
+             "cosine": "full consensus + lexicon, cosine aliases", "raw": "raw per-view"}  # fmt: skip
+    for name in evaluated:
+        rs = by[name]
+        v = name.split(" (")[0]
+        label = names[v] + (" (no back-off)" if name != v else "")
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
-        print(f"| {names[v]} | {labels} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
-              f"{_mean(rs, 'category'):.3f} | {secs:.0f} |")  # fmt: skip
+        print(f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
+              f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |")  # fmt: skip
 
     failed = []
     if "hts" in by:
         hts = by["hts"]
-        for g in ("paraphrase", "category"):
+        for g in ("paraphrase", "category", "description", "lexical"):
             if not _mean(hts, g) >= TARGETS[g]:
                 failed.append(f"hts {g} mIoU {_mean(hts, g):.3f} < {TARGETS[g]}")
         worst = max(r["train_s"] + r["eval_s"] for r in hts)
