@@ -236,6 +236,10 @@ class QueryRequest(Strict):
     text: str = Field(min_length=1, max_length=1000, pattern=r"\S")
     view: str = Field(min_length=1, max_length=200)
     threshold: float = Field(0.5, gt=0, lt=1)
+    lexicon: Literal["wordnet", "none"] | None = Field(
+        None, description="Query-time lexical back-off: a word no training text contains is answered through the "
+        "trained words WordNet relates it to (default: the field's default, none)."
+    )
 
 
 class QueryStats(BaseModel):

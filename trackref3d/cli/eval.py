@@ -19,11 +19,12 @@ from trackref3d.cli._ui import comma_list, err, out, progress
 from trackref3d.errors import ConfigError
 
 
-def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None):
-    """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``)."""
+def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None):
+    """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``;
+    ``lexicon``: its query-time back-off, None for the default)."""
     from trackref3d.field import load_predictor
 
-    return load_predictor(field_uri, scene_uri=scene_uri, device=device)
+    return load_predictor(field_uri, scene_uri=scene_uri, device=device, **({"lexicon": lexicon} if lexicon else {}))
 
 
 def _overlays(text: str) -> int | None:
@@ -86,6 +87,9 @@ def evaluate(
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON instead of tables.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
+    lexicon: Annotated[
+        Optional[str], typer.Option("--lexicon", help="The field's query-time lexical back-off: wordnet or none (default: none).")
+    ] = None,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
     from trackref3d.eval import GaussianLabelPredictor, summary
@@ -107,7 +111,7 @@ def evaluate(
         predictor = GaussianLabelPredictor.from_synthref(synth, extra=plan.object_targets(), device=device)
         title = "mIoU: rendering ceiling (true object per Gaussian), not a method"
     else:
-        predictor = load_field_predictor(field, scene, device)
+        predictor = load_field_predictor(field, scene, device, **({"lexicon": lexicon} if lexicon else {}))
         uri = scene or predictor.scene.uri
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
         plan = plan_eval(opts, predictor.scene, synth)

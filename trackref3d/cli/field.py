@@ -107,6 +107,9 @@ def query(
         Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    lexicon: Annotated[
+        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet or none (default: none).")
+    ] = None,
 ) -> None:
     """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
     import numpy as np
@@ -121,7 +124,7 @@ def query(
         raise ConfigError("query", "pass --view ID or --camera camera.json (repeatable)")
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
-    predictor = load_predictor(field, scene_uri=scene, device=device)
+    predictor = load_predictor(field, scene_uri=scene, device=device, **({"lexicon": lexicon} if lexicon else {}))
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
     for vid in view or []:
@@ -156,6 +159,9 @@ def select(
         Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
+    lexicon: Annotated[
+        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet or none (default: none).")
+    ] = None,
 ) -> None:
     """Export the Gaussians a query selects (sigmoid of their response >= --threshold, among those
     the training views reached) as a standard 3DGS .ply."""
@@ -166,7 +172,7 @@ def select(
         raise ConfigError("--text", "the query is empty")
     if not out_uri.lower().endswith(".ply"):
         raise ConfigError(out_uri, "--out must name a .ply file")
-    predictor = load_predictor(field, scene_uri=scene, device=device)
+    predictor = load_predictor(field, scene_uri=scene, device=device, **({"lexicon": lexicon} if lexicon else {}))
     chosen = predictor.select(text, threshold=threshold)
     n = int(chosen.sum())
     if n == 0:
