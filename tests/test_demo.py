@@ -64,6 +64,8 @@ def test_report_holds_tracks_queries_and_miou(demo):
         assert (out / "report" / name).is_file(), name
     # the overall mIoU printed in the report is the evaluation's
     assert f"{result.miou['all']:.3f}" in md
+    # the lexicon is on in the demo: every described track's WordNet sense is in the tracks table
+    assert "sense (WordNet)" in md and re.search(r"\b[a-z_]+\.n\.\d\d; synonyms ", md)
 
 
 def test_cli_reruns_into_the_same_folder(demo, tmp_path, capsys):

@@ -110,12 +110,13 @@ def write_demo_report(
         descriptions = list(t.descriptions)
         shown = descriptions[:3] + ([f"(+{len(descriptions) - 3} more)"] if len(descriptions) > 3 else [])
         common = [str(t.track_id), t.canonical_label, f"{t.agreement:.2f}", str(t.n_views), _histogram(t.label_histogram),
-                  ", ".join(t.aliases) or "-", t.keyframe_view]  # fmt: skip
+                  ", ".join(t.aliases) or "-", t.sense.line() if t.sense is not None else "-", t.keyframe_view]  # fmt: skip
         track_rows_md.append([*common, "; ".join(shown)])
         img = f'<img src="{name}" width="{THUMB_PX}">' if thumb is not None else ""
         desc_html = "<br>".join(html.escape(d) for d in shown)
         track_rows_html.append([img, *map(html.escape, common), desc_html])
-    track_header = ["track", "canonical label", "agreement", "views", "label histogram", "aliases", "keyframe", "descriptions"]
+    track_header = ["track", "canonical label", "agreement", "views", "label histogram", "aliases", "sense (WordNet)", "keyframe",
+                    "descriptions"]  # fmt: skip
 
     figures = []
     for i, q in enumerate(examples):
@@ -163,7 +164,7 @@ def write_demo_report(
 <p><small>category = short category names (ground truth: every instance); description = the scene's ground-truth
 descriptions; paraphrase = held-out phrasings no training text uses.</small></p>
 <h2>Example queries</h2><p><small>{legend}</small></p><div class="grid">{fig_html}</div>
-<h2>Tracks (least certain first)</h2>{_html_table(["", *track_header], track_rows_html, raw_cols=(0, 8))}
+<h2>Tracks (least certain first)</h2>{_html_table(["", *track_header], track_rows_html, raw_cols=(0, 9))}
 <h2>Scene objects (ground truth)</h2>{_html_table(["id", "name", "category"], objects)}
 <h2>Timings</h2>{_html_table(["stage", "time"], run_rows)}
 <h2>Where things are</h2><ul>{"".join(f"<li>{html.escape(k)}: <code>{html.escape(v)}</code></li>" for k, v in links.items())}</ul>

@@ -107,17 +107,25 @@ def _print(s: dict, n_desc: int) -> None:
     out.print(head)
     t = Table(title="tracks, least certain first", title_justify="left")
     for col, just in (("track", "right"), ("label", "left"), ("agreement", "right"), ("views", "right"),
-                      ("keyframe", "left"), ("aliases", "left"), ("descriptions", "left")):  # fmt: skip
+                      ("keyframe", "left"), ("aliases", "left"), ("sense", "left"), ("descriptions", "left")):  # fmt: skip
         t.add_column(col, justify=just)
     for r in s["tracks"]:
         desc = " | ".join(_clip(d, 48) for d in r["descriptions"][:n_desc])
         more = len(r["descriptions"]) - n_desc
         t.add_row(
             str(r["track_id"]), escape(r["canonical_label"]), f"{r['agreement']:.2f}", str(r["n_views"]),
-            escape(r["keyframe_view"]), escape(", ".join(r["aliases"]) or "-"),
+            escape(r["keyframe_view"]), escape(", ".join(r["aliases"]) or "-"), escape(_sense(r["sense"])),
             escape(desc + (f" (+{more})" if more > 0 else "")),
         )  # fmt: skip
     out.print(t)
+
+
+def _sense(sense: dict | None) -> str:
+    """A track's sense, its synonyms and hypernyms, for the table."""
+    if sense is None:
+        return "-"
+    words = [*sense["synonyms"], *sense["hypernyms"]]
+    return sense["name"] + (f" ({', '.join(words)})" if words else "")
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,8 @@ from trackref3d.dataset.records import ConsensusDataset
 
 def summarize(ds: ConsensusDataset, manifest: dict, uri: str) -> dict:
     """The scene's identity, counts, backends, consensus settings and timings, and its tracks
-    sorted least certain first (ascending agreement, then fewer views, then track id)."""
+    sorted least certain first (ascending agreement, then fewer views, then track id), each with its
+    lexicon sense (None when labelled without a lexicon or the label has no physical sense)."""
     tracks = sorted(ds.tracks, key=lambda t: (t.agreement, t.n_views, t.track_id))
     return {
         "uri": uri,
@@ -30,6 +31,7 @@ def summarize(ds: ConsensusDataset, manifest: dict, uri: str) -> dict:
                 "n_views": t.n_views,
                 "keyframe_view": t.keyframe_view,
                 "aliases": list(t.aliases),
+                "sense": t.sense.to_dict() if t.sense is not None else None,
                 "descriptions": list(t.descriptions),
                 "label_histogram": dict(sorted(t.label_histogram.items(), key=lambda kv: (-kv[1], kv[0]))),
             }

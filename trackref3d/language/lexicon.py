@@ -129,6 +129,10 @@ class Sense:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def line(self) -> str:
+        """One line for reports: ``mug.n.04; synonyms -; hypernyms drinking vessel, vessel, container``."""
+        return f"{self.name}; synonyms {', '.join(self.synonyms) or '-'}; hypernyms {', '.join(self.hypernyms) or '-'}"
+
 
 def _half(word: str) -> int:
     return hashlib.sha256(word.encode("utf-8")).digest()[0] & 1
@@ -271,23 +275,31 @@ class Lexicon:
     # back-off --------------------------------------------------------------------------------------
 
     def closest_trained(self, word: str, trained: Iterable[str]) -> list[str]:
-        """The trained words (single nouns or terms) that ``word`` names, nearest first: the word's
-        synonyms among them, else its hyponyms among them (a hypernym names every object under it),
-        else the singular of a plural; [] when the lexicon relates none."""
+        """The trained terms that ``word`` names, in ``trained``'s order: those sharing a physical sense
+        with it (synonyms, its base form), else those under one of its senses (a hypernym names every
+        object under it), else the nearest of those above it (the deepest hypernym trained); [] when the
+        lexicon relates none."""
         word = _normal(word)
         pool = [t for t in dict.fromkeys(_normal(t) for t in trained) if t and t != word]
         senses = [s for s in self.db.synsets(word) if s.lexname in PHYSICAL_LEXNAMES]
         if not senses or not pool:
             return []
         mine = {s.offset for s in senses}
-        same, below = [], []
+        mine_up = set().union(*(self.ancestors(s.offset) for s in senses))
+        same, below, above = [], [], []
         for t in pool:
             theirs = self.physical_senses(t)
             if any(s.offset in mine for s in theirs):
                 same.append(t)
             elif any(mine & self.ancestors(s.offset) for s in theirs):
                 below.append(t)
-        return same or below
+            else:
+                ups = [self.db.depth(s.offset) for s in theirs if s.offset in mine_up]
+                if ups:
+                    above.append((-max(ups), t))
+        if same or below:
+            return same or below
+        return [min(above)[1]] if above else []
 
 
 def encoder_similarity(encoder) -> Callable[[str, Sequence[str]], np.ndarray]:
