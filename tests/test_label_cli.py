@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from wordnet_db import require_wordnet
 
 from trackref3d import storage
 from trackref3d.dataset import read_dataset, read_manifest
@@ -36,6 +37,7 @@ def scene(tmp_path_factory) -> str:
 
 @pytest.fixture(scope="module")
 def labelled(scene, tmp_path_factory) -> tuple[str, subprocess.CompletedProcess]:
+    require_wordnet()  # the lexicon is on by default
     root = str(tmp_path_factory.mktemp("datasets"))
     r = run(
         "label",
@@ -90,6 +92,61 @@ def test_label_end_to_end(scene, labelled):
         assert len(views) == t.n_views == len(set(views)) and t.keyframe_view in views
         assert t.descriptions and t.centroid is not None and t.support_size
         assert sum(t.label_histogram.values()) == t.n_views
+    # The lexicon is on by default: every confirmed track of a tabletop category has its WordNet sense,
+    # whose words are training texts and whose heads name it in some descriptions.
+    assert m["consensus"]["lexicon"] == {"source": "wordnet-3.0", "aliases": "relation", "hypernym_levels": 3, "split": "all"}
+    sensed = [t for t in ds.tracks if t.n_views >= 2]
+    assert sensed and all(t.sense is not None and t.sense.label == t.canonical_label for t in sensed)
+    assert any(t.sense.hypernyms for t in sensed) and all(t.sense.plurals for t in sensed)
+    assert any(h in d for t in sensed for h in t.sense.heads for d in t.descriptions)
+
+
+def test_no_paraphrase_is_a_training_text(scene, labelled):
+    """The held-out paraphrases are never read by the lexicon, the describer or training."""
+    from trackref3d.field.texts import training_texts
+
+    root, r = labelled
+    assert r.returncode == 0, r.stderr
+    ds = read_dataset(storage.join(root, "t6", "s0"))
+    texts = {" ".join(t.lower().split()) for t in training_texts(ds, [v.view_id for v in ds.views]).texts}
+    paraphrases = {" ".join(p.lower().split()) for o in load_synthref(scene).objects for p in o.paraphrases}
+    assert paraphrases and len(texts) > 50
+    assert not texts & paraphrases, sorted(texts & paraphrases)
+
+
+def test_lexicon_none_is_the_dataset_without_a_lexicon(scene, labelled, tmp_path):
+    """``--lexicon none`` writes byte for byte what the consensus without a lexicon gives (nothing new is
+    computed or written); the lexicon only adds to it."""
+    import dataclasses
+
+    from trackref3d.consensus import run_consensus
+    from trackref3d.dataset import write_dataset
+    from trackref3d.perception.registry import load_text_encoder
+    from trackref3d.pipeline.local import label_scene
+    from trackref3d.scene import load_scene
+
+    root, r = labelled
+    assert r.returncode == 0, r.stderr
+    s = load_scene(scene)
+    result = label_scene(s, detector="simulated?profile=paper-like&seed=1", lexicon="none")  # what `label --lexicon none` runs
+    write_dataset(result.to_dataset("none"), str(tmp_path))
+    plain = run_consensus(result.tracks, result.detections, encoder=load_text_encoder("minilm"), images=s.load_image)
+    write_dataset(dataclasses.replace(result, consensus=plain).to_dataset("plain"), str(tmp_path))
+    a, b, lexical = (Path(tmp_path) / "none" / "s0", Path(tmp_path) / "plain" / "s0", Path(root) / "t6" / "s0")
+    for name in ("views.parquet", "masks.parquet", "tracks.parquet"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    ma, mb = read_manifest(str(a)), read_manifest(str(b))
+    assert "lexicon" not in ma["consensus"] and ma["content_hash"] == mb["content_hash"]
+    for key in ("consensus", "backends", "counts", "files", "scene", "schema_version"):
+        assert ma[key] == mb[key], key
+    import pyarrow.parquet as pq
+
+    assert "sense" not in pq.read_schema(a / "tracks.parquet").names and "sense" in pq.read_schema(lexical / "tracks.parquet").names
+    assert (a / "masks.parquet").read_bytes() == (lexical / "masks.parquet").read_bytes()  # perception and tracking alike
+    off, on = read_dataset(str(a)), read_dataset(str(lexical))
+    for t0, t1 in zip(off.tracks, on.tracks):
+        assert t0.canonical_label == t1.canonical_label and t0.sense is None
+        assert set(t0.descriptions) <= set(t1.descriptions)
 
 
 def test_dataset_show(labelled):
@@ -108,6 +165,10 @@ def test_dataset_show(labelled):
     agreements = [t["agreement"] for t in s["tracks"]]
     assert agreements == sorted(agreements) and len(agreements) == len(ds.tracks)
     assert s["counts"]["tracks"] == len(ds.tracks) and s["backends"]["tracker"] == "gaussian"
+    senses = {t.track_id: t.sense for t in ds.tracks if t.sense is not None}
+    shown_senses = {r["track_id"]: r["sense"] for r in s["tracks"] if r["sense"]}
+    assert senses and shown_senses == {k: json.loads(json.dumps(v.to_dict())) for k, v in senses.items()}
+    assert "sense" in shown.stdout  # the table's column (its cells are cut to an 80-column terminal)
     # Labelling again into a published scene is refused before any work.
     again = run("label", "--scene", s["scene"]["uri"], "--out", root, "--dataset", "t6", "--detector", "simulated")
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--overwrite" in again.stderr
@@ -198,6 +259,7 @@ def test_bad_input_is_one_line(scene, tmp_path, capsys):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "does not exist" in r.stderr and "Traceback" not in r.stderr
     cases = [
         (["--detector", "simulated", "--tracker", "bogus"], "unknown tracker 'bogus'"),
+        (["--detector", "simulated", "--lexicon", "verbnet"], "verbnet"),
         (["--detector", "yolo:/x"], "unknown detector 'yolo'"),
         (["--detector", "simulated", "--dataset", "../up"], "not a usable name"),
         (["--detector", "simulated?profile=nope"], "nope"),
@@ -212,3 +274,12 @@ def test_bad_input_is_one_line(scene, tmp_path, capsys):
     assert code == 2 and "not a published dataset" in stderr and stderr.count("\n") == 1
     code, stderr = main_exit(capsys, "dataset", "show", str(tmp_path / "half"))
     assert code == 2 and "holds no published scene" in stderr
+
+
+def test_missing_wordnet_is_one_line_naming_the_fix(scene, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TRACKREF3D_WORDNET", str(tmp_path / "no-wordnet"))
+    out = str(tmp_path / "out")
+    code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", out, "--detector", "simulated", "--in-process")
+    assert code == 2 and stderr.count("\n") == 1, stderr
+    assert "no-wordnet" in stderr and "wordnet-base" in stderr and "--lexicon none" in stderr
+    assert not (tmp_path / "out").exists()
