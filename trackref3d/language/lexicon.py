@@ -4,8 +4,8 @@ sense, and the words that name it at other granularities.
 **Sense selection** (:meth:`Lexicon.sense`). WordNet's first sense is often not the object on a table
 (``plate``: home plate; ``banana``: the banana tree; ``glass``: the material). The candidates are the
 label's noun senses in the physical lexicographer files (:data:`PHYSICAL_LEXNAMES`: artifacts, foods,
-plants, natural objects, animals, people; a multi-word label WordNet lacks takes its last word's:
-``wine glass`` -> ``glass``); each scores
+plants, natural objects, animals, people; and the top synsets under ``physical entity``: ``person``); a
+multi-word label without one takes its last word's (``wine glass`` -> ``glass``); each scores
 
     score(s) = VOTE_WEIGHT x (share of the track's masks whose label the lexicon relates to s and
                               not to every candidate: "plates" says nothing of which plate)
@@ -159,6 +159,7 @@ class Lexicon:
         self.config = config
         self.db = db if db is not None else wordnet()
         self._up: dict[int, frozenset[int]] = {}
+        self._physical_entity: frozenset[int] | None = None
 
     @property
     def source(self) -> str:
@@ -183,14 +184,26 @@ class Lexicon:
             got = self._up[offset] = frozenset(out)
         return got
 
+    def is_physical(self, synset: Synset) -> bool:
+        """In a lexicographer file of :data:`PHYSICAL_LEXNAMES`, or a top synset (``noun.Tops``: ``person``,
+        ``plant`` the organism) under ``physical entity``."""
+        if synset.lexname in PHYSICAL_LEXNAMES:
+            return True
+        if synset.lexname != "noun.Tops":
+            return False
+        if self._physical_entity is None:
+            self._physical_entity = frozenset(self.db.index.get("physical entity", ()))
+        return bool(self._physical_entity & self.ancestors(synset.offset))
+
     def physical_senses(self, label: str) -> list[Synset]:
-        """The label's noun senses in :data:`PHYSICAL_LEXNAMES`, in WordNet's order (a multi-word label
-        WordNet lacks: its last word's)."""
+        """The label's physical noun senses (:meth:`is_physical`), in WordNet's order; a multi-word label
+        with none (WordNet lacks it, or knows only a non-physical sense: ``traffic light`` the signal)
+        takes its last word's."""
         label = _normal(label)
-        senses = self.db.synsets(label)
-        if not senses and " " in label:
-            senses = self.db.synsets(label.rsplit(" ", 1)[1])
-        return [s for s in senses if s.lexname in PHYSICAL_LEXNAMES]
+        found = [s for s in self.db.synsets(label) if self.is_physical(s)]
+        if not found and " " in label:
+            found = [s for s in self.db.synsets(label.rsplit(" ", 1)[1]) if self.is_physical(s)]
+        return found
 
     def relation(self, label: str, sense: int) -> str | None:
         """How ``label`` relates to the synset at offset ``sense``: ``synonym``, ``hypernym``, ``hyponym`` or None."""
@@ -281,7 +294,7 @@ class Lexicon:
         lexicon relates none."""
         word = _normal(word)
         pool = [t for t in dict.fromkeys(_normal(t) for t in trained) if t and t != word]
-        senses = [s for s in self.db.synsets(word) if s.lexname in PHYSICAL_LEXNAMES]
+        senses = [s for s in self.db.synsets(word) if self.is_physical(s)]
         if not senses or not pool:
             return []
         mine = {s.offset for s in senses}
