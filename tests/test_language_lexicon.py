@@ -83,6 +83,8 @@ def test_sense_selection_prefers_the_tabletop_object(lexicon, similarity):
     assert mug.name == "mug.n.04" and mug.hypernyms[:2] == ("drinking vessel", "vessel")
     assert lexicon.sense("wine glass", None, similarity).lexname == "noun.artifact"  # its head noun's senses
     assert lexicon.sense("quickly", None, similarity) is None  # no physical noun sense
+    assert lexicon.sense("person", None, similarity).name == "person.n.01"  # a top synset under physical entity
+    assert lexicon.sense("traffic light", None, similarity).name == "light.n.02"  # WordNet's is a signal: its head noun's
 
 
 def test_sense_words(lexicon):
