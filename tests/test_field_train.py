@@ -82,6 +82,35 @@ def test_descriptions_only_leaves_out_bare_names():
     assert not names_only("the", ["bowl"])
 
 
+def test_the_words_of_a_sense_are_training_texts_shared_by_the_tracks_under_them():
+    import dataclasses
+
+    from trackref3d.dataset.records import ConsensusDataset, ViewRecord
+    from trackref3d.language.lexicon import Sense
+    from trackref3d.rle import encode
+
+    def sense(label: str, hypernyms: tuple[str, ...]) -> Sense:
+        return Sense(label, f"{label}.n.01", 1, "noun.artifact", "", (), hypernyms, ("object",), (f"{label}s",))
+
+    bowl = TrackRecord(1, "bowl", 1.0, {"bowl": 3}, "0000", ("the bowl", "the vessel on the left"), (), 3,
+                       sense=sense("bowl", ("dish", "container")))  # fmt: skip
+    bottle = TrackRecord(2, "bottle", 1.0, {"bottle": 3}, "0000", ("the bottle",), (), 3, sense=sense("bottle", ("container",)))
+    masks = []
+    for tid, col in ((1, 0), (2, 2)):
+        m = np.zeros((2, 4), bool)
+        m[:, col : col + 2] = True
+        masks.append(MaskRecord("0000", tid - 1, tid, "x", None, None, 0.9, (0.0, 0.0, 1.0, 1.0), None, encode(m)))
+    view = ViewRecord("0000", None, 4, 2, ((1, 0, 0), (0, 1, 0), (0, 0, 1)), np.eye(4))
+    ds = ConsensusDataset("d", "s", "h", (view,), tuple(masks), (bowl, bottle))
+    assert mask_texts(masks[0], bowl, "hts") == ["bowl", "dish", "container", "bowls", "the bowl", "the vessel on the left"]
+    assert mask_texts(masks[0], dataclasses.replace(bowl, sense=None), "hts") == ["bowl", "the bowl", "the vessel on the left"]
+    assert mask_texts(masks[0], bowl, "descriptions-only") == ["the vessel on the left"]
+    tg = _targets(training_texts(ds, ["0000"]), "0000")
+    assert tg["container"].tolist() == [True] * 8  # the hypernym of both: the union of their masks
+    assert tg["dish"].reshape(2, 4)[:, :2].all() and not tg["dish"].reshape(2, 4)[:, 2:].any()
+    assert "object" not in tg  # generic nouns are description heads, not texts of their own
+
+
 def test_train_views_skip_test_views(tiny):
     ds = read_dataset(tiny["dataset"])
     trainer = Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], **FAST), encoder=tiny["encoder"])
@@ -163,3 +192,22 @@ def test_trained_field_segments_the_named_object(tiny, trained):
     for call in (predictor.responses, lambda t: predictor.predict(camera, t)):
         with pytest.raises(TypeError, match="not one string"):
             call("mug")  # not ["m", "u", "g"]
+
+
+def test_backoff_answers_an_untrained_word_through_the_trained_ones(tiny, trained):
+    from wordnet_db import require_wordnet
+
+    from trackref3d.language.lexicon import Lexicon
+
+    _, out = trained
+    plain = load_predictor(out, encoder=tiny["encoder"])  # the default: queries as they are
+    backed = load_predictor(out, encoder=tiny["encoder"], lexicon=Lexicon(db=require_wordnet()))
+    assert plain.backoff is None and backed.backoff is not None
+    assert backed.backoff.variants("the red vessel") == ["the red vessel", "the red mug"]  # a mug is a vessel
+    assert backed.backoff.variants("the red mug") == ["the red mug"]
+    camera = plain.scene.view("0007").camera
+    got = backed.predict_logits(camera, ["the red vessel", "the red mug"])
+    each = plain.predict_logits(camera, ["the red vessel", "the red mug"])
+    assert torch.allclose(got[0], each.max(dim=0).values) and torch.allclose(got[1], each[1])
+    r = backed.responses(["the red vessel"])[:, 0]
+    assert torch.allclose(r, plain.responses(["the red vessel", "the red mug"]).max(dim=1).values)
