@@ -104,6 +104,8 @@ def test_relations(lexicon):
     assert lexicon.relation("bottles", bottle) == "synonym"
     assert lexicon.relation("container", bottle) == "hypernym"
     assert lexicon.relation("wine bottle", bottle) == "hyponym"
+    assert lexicon.relation("plastic bottle", bottle) == "hyponym"  # a compound WordNet lacks: its head noun
+    assert lexicon.relation("plastic vase", bottle) is None
     assert lexicon.relation("vase", bottle) is None  # a confusion, not a relation
     assert lexicon.relation("entity", bottle) is None  # too generic to name anything
     assert lexicon.relation("", bottle) is None

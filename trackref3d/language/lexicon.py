@@ -35,7 +35,8 @@ sense has no sense: it gets no lexical texts and its aliases fall back to the co
 
 **Relations** (:meth:`Lexicon.relation`): a label is a ``synonym`` of a sense when one of its senses is
 the sense, a ``hypernym`` when one of its senses is an ancestor of the sense (below WordNet depth 2:
-not ``entity`` / ``physical entity``), a ``hyponym`` when the sense is an ancestor of one of its senses.
+not ``entity`` / ``physical entity``), a ``hyponym`` when the sense is an ancestor of one of its senses;
+a compound WordNet lacks (``ceramic mug``) is a hyponym of what its head noun names.
 
 **Held-out halves** (``LexiconConfig.split``): ``train-half`` keeps only the lexical words whose
 SHA-256 is even and ``test-half`` only the odd ones, so a benchmark can train on one half of the
@@ -206,8 +207,13 @@ class Lexicon:
         return found
 
     def relation(self, label: str, sense: int) -> str | None:
-        """How ``label`` relates to the synset at offset ``sense``: ``synonym``, ``hypernym``, ``hyponym`` or None."""
-        senses = self.db.synsets(_normal(label))
+        """How ``label`` relates to the synset at offset ``sense``: ``synonym``, ``hypernym``, ``hyponym`` or None.
+        A multi-word label WordNet lacks is a hyponym of what its head noun (last word) is a synonym or
+        hyponym of (``ceramic mug``, ``cardboard box``)."""
+        label = _normal(label)
+        senses = self.db.synsets(label)
+        if not senses and " " in label:
+            return "hyponym" if self.relation(label.rsplit(" ", 1)[1], sense) in ("synonym", "hyponym") else None
         if any(s.offset == sense for s in senses):
             return "synonym"
         up = self.ancestors(sense)
