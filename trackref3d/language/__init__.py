@@ -11,6 +11,9 @@ survey's colour terms (``data/``).
   (:mod:`trackref3d.language.referring`): true, unambiguous descriptions; the predicates they are made of
   (:class:`Layout`, :class:`Clause`, :class:`Thresholds`) are in :mod:`trackref3d.language.predicates`,
   the templates that word them in :mod:`trackref3d.language.phrasing`.
+- :class:`~trackref3d.language.lexicon.Lexicon` (:mod:`trackref3d.language.lexicon`): WordNet 3.0 senses of
+  object names and their synonyms, hypernyms, generic nouns and plurals, over the database files that
+  :mod:`trackref3d.language.wordnet` reads (Debian's ``wordnet-base``).
 """
 
 from trackref3d.language.colors import BASIC_PALETTE, ColorNamer, PaletteColorNamer, basic_term, color_name, erode
