@@ -238,7 +238,7 @@ class QueryRequest(Strict):
     threshold: float = Field(0.5, gt=0, lt=1)
     lexicon: Literal["wordnet", "none"] | None = Field(
         None, description="Query-time lexical back-off: a word no training text contains is answered through the "
-        "trained words WordNet relates it to (default: the field's default, none)."
+        "trained words WordNet relates it to (default: wordnet)."
     )
 
 

@@ -200,8 +200,9 @@ def test_backoff_answers_an_untrained_word_through_the_trained_ones(tiny, traine
     from trackref3d.language.lexicon import Lexicon
 
     _, out = trained
-    plain = load_predictor(out, encoder=tiny["encoder"])  # the default: queries as they are
+    plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none")  # queries as they are
     backed = load_predictor(out, encoder=tiny["encoder"], lexicon=Lexicon(db=require_wordnet()))
+    assert load_predictor(out, encoder=tiny["encoder"]).backoff is not None  # on by default
     assert plain.backoff is None and backed.backoff is not None
     assert backed.backoff.variants("the red vessel") == ["the red vessel", "the red mug"]  # a mug is a vessel
     assert backed.backoff.variants("the red mug") == ["the red mug"]

@@ -88,7 +88,7 @@ def evaluate(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON instead of tables.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
     lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="The field's query-time lexical back-off: wordnet or none (default: none).")
+        Optional[str], typer.Option("--lexicon", help="The field's query-time lexical back-off: wordnet (default) or none.")
     ] = None,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""

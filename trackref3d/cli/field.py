@@ -108,7 +108,7 @@ def query(
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet or none (default: none).")
+        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
     ] = None,
 ) -> None:
     """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
@@ -160,7 +160,7 @@ def select(
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet or none (default: none).")
+        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
     ] = None,
 ) -> None:
     """Export the Gaussians a query selects (sigmoid of their response >= --threshold, among those

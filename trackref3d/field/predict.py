@@ -6,7 +6,7 @@
   ``iter_predict(cameras, texts)`` one camera at a time, per-Gaussian ``responses(texts)`` and
   ``select(text)``. A view's query runs the field only on the Gaussians visible in it.
 - :func:`load_predictor` is the entry point for evaluation.
-- **Lexical back-off** (``lexicon``; off by default, :data:`DEFAULT_BACKOFF`): a query word no training text contains is answered
+- **Lexical back-off** (``lexicon``; on by default, :data:`DEFAULT_BACKOFF`): a query word no training text contains is answered
   through the trained words the lexicon relates it to (:mod:`trackref3d.field.backoff`): the logits of a
   query are the maximum over its variants' logits, its responses likewise.
 
@@ -35,9 +35,10 @@ from trackref3d.scene.camera import Camera
 from trackref3d.scene.scene import Scene
 
 #: The query-time back-off's default lexicon (``load_predictor``, ``query``, ``eval``, the service's query):
-#: ``none``, as measured with ``benchmarks/field_bench.py`` (SynthRef seeds 0-4, README "Lexicon"), the
-#: field answers untrained words better by itself than through the replacements.
-DEFAULT_BACKOFF = "none"
+#: ``wordnet``, as measured with ``benchmarks/field_bench.py`` (SynthRef ``paper-like``, README "Lexical
+#: knowledge"): on every labelling it raised held-out paraphrases and, on a field trained without the
+#: lexicon, the lexical queries from 0.30 to 0.74 mIoU.
+DEFAULT_BACKOFF = "wordnet"
 #: Texts per forward pass (bounds memory: Gaussians x texts x words).
 TEXT_CHUNK = 16
 #: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
@@ -262,8 +263,8 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
         encoder: an already built text encoder (default: rebuilt from the checkpoint's spec).
         cache_uri: optional folder for the queried cameras' contribution lists.
         local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
-        lexicon: the lexical back-off's lexicon: ``wordnet``, ``none`` (queries as they are; the default,
-            :data:`DEFAULT_BACKOFF`) or a
+        lexicon: the lexical back-off's lexicon: ``wordnet`` (the default, :data:`DEFAULT_BACKOFF`),
+            ``none`` (queries as they are) or a
             :class:`~trackref3d.language.lexicon.Lexicon`; a checkpoint that lists no training texts has none.
     """
     from trackref3d.perception.registry import load_text_encoder
