@@ -1,17 +1,18 @@
 """Referring-field quality on SynthRef and the paper's ablations, against the targets below.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
-        [--variants hts,hts-no-lexicon,hts-cosine-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
+        [--variants hts,hts-no-lexicon,hts-relation-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
 
 Per seed: a SynthRef scene (6 objects, 48 views, 160x120; generated into ``--workdir`` and reused),
 labelled with simulated ``paper-like`` perception (detector seed = scene seed):
 
 - **full consensus**: the Gaussian-ID tracker, synonym clustering, voting, aliases, geometry descriptions,
-  and the WordNet lexicon (senses, aliases by lexical relation, synonym / hypernym / plural texts,
-  descriptions with other head nouns) restricted to its **train half** (``LexiconConfig(split="train-half")``:
-  the lexical words whose SHA-256 is even); the other half is the ``lexical`` query group;
+  and the WordNet lexicon at its defaults (senses, synonym / hypernym / plural texts, descriptions with
+  other head nouns, aliases by the cosine rule) restricted to its **train half**
+  (``LexiconConfig(split="train-half")``: the lexical words whose SHA-256 is even); the other half is the
+  ``lexical`` query group;
 - **without lexicon**: the same with ``lexicon="none"`` (the dataset of the code before the lexicon);
-- **cosine aliases**: the lexicon's train half, aliases by the cosine rule alone;
+- **relation aliases**: the lexicon's train half, aliases by lexical relation;
 - **raw per-view labels**: no tracking, no clustering, no voting (every mask is its own track and keeps
   the detector's label; descriptions from attributes only): the paper's "per-view Florence-2 + SAM-2 labels".
 
@@ -19,7 +20,7 @@ Then one field per variant, trained on the training views and evaluated on the t
 
 - ``hts``: Hybrid Training Strategy on full consensus (canonical label + aliases + lexical words + descriptions);
 - ``hts-no-lexicon``: HTS on the consensus without lexicon;
-- ``hts-cosine-aliases``: HTS on the consensus whose aliases follow the cosine rule;
+- ``hts-relation-aliases``: HTS on the consensus whose aliases follow the lexical relation;
 - ``hts-no-aliases``: the same without aliases (the effect of aliases on held-out phrasings);
 - ``descriptions-only``: the ReferSplat-style baseline on full consensus (descriptions only);
 - ``hts-raw``: HTS on the raw per-view labels (the paper's Table 6 effect);
@@ -35,9 +36,9 @@ word to as a synonym or hypernym). Every field is evaluated with the query-time 
 and off (``load_predictor(lexicon=...)``): the rows ``(no back-off)``. Each (seed, variant) runs in its own process (``--jobs`` at a
 time, one thread each), so timings are per-core; train + eval time is printed per run.
 
-Exits 1 when a target fails: paraphrase mIoU >= 0.60 and category mIoU >= 0.75 for
-``hts``; ``hts`` beats ``descriptions-only`` on category queries by >= 0.15; ``hts`` beats ``hts-raw``
-(mean over the three groups); train + eval under 300 s per scene.
+Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
+>= 0.95, description >= 0.85, lexical >= 0.70; ``hts`` beats ``descriptions-only`` on category queries by
+>= 0.15; ``hts`` beats ``hts-raw`` (mean over the groups); train + eval under 300 s per scene.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ from synthref_scenes import published_scene
 VARIANTS = {
     "hts": ("full", {"objective": "hts"}),
     "hts-no-lexicon": ("nolex", {"objective": "hts"}),
-    "hts-cosine-aliases": ("cosine", {"objective": "hts"}),
+    "hts-relation-aliases": ("relation", {"objective": "hts"}),
     "hts-no-aliases": ("full", {"objective": "hts", "aliases": False}),
     "descriptions-only": ("full", {"objective": "descriptions-only"}),
     "hts-raw": ("raw", {"objective": "hts"}),
@@ -64,7 +65,7 @@ VARIANTS = {
     "hts-word-dropout": ("full", {"objective": "hts", "word_dropout": 0.2}),
     "descriptions-only-word-dropout": ("full", {"objective": "descriptions-only", "word_dropout": 0.2}),
 }
-DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-cosine-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
+DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-relation-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
 GROUPS = ("paraphrase", "description", "category", "lexical")
 SYNTH_GROUPS = ("paraphrase", "description", "category")
 #: The targets are stated on scenes of this shape.
@@ -82,7 +83,7 @@ def _threads() -> None:
 
 
 def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
-    """The consensus dataset of one labelling (``full``, ``nolex``, ``cosine`` or ``raw``), published under
+    """The consensus dataset of one labelling (``full``, ``nolex``, ``relation`` or ``raw``), published under
     ``workdir`` once."""
     from trackref3d import storage
     from trackref3d.consensus import ConsensusConfig
@@ -99,7 +100,7 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
         return dest
     det = f"simulated:{scene_uri}?profile=paper-like&seed={seed}"
     lexicon = {"full": Lexicon(LexiconConfig(split="train-half")), "nolex": "none",
-               "cosine": Lexicon(LexiconConfig(split="train-half", aliases="cosine")), "raw": "none"}[labels]  # fmt: skip
+               "relation": Lexicon(LexiconConfig(split="train-half", aliases="relation")), "raw": "none"}[labels]  # fmt: skip
     if labels != "raw":
         result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", lexicon=lexicon)
     else:
@@ -224,12 +225,12 @@ def main() -> int:
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
     print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
     print("|---|---|---:|---:|---:|---:|---:|")
-    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon", "hts-cosine-aliases": "HTS, aliases by cosine",
+    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon", "hts-relation-aliases": "HTS, aliases by relation",
              "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
              "hts-raw": "HTS on per-view labels", "hts-word-dropout": "HTS, word dropout 0.2",
              "descriptions-only-word-dropout": "descriptions only, word dropout 0.2"}  # fmt: skip
     kinds = {"full": "full consensus + lexicon (train half)", "nolex": "full consensus, no lexicon",
-             "cosine": "full consensus + lexicon, cosine aliases", "raw": "raw per-view"}  # fmt: skip
+             "relation": "full consensus + lexicon, relation aliases", "raw": "raw per-view"}  # fmt: skip
     for name in evaluated:
         rs = by[name]
         v = name.split(" (")[0]

@@ -78,7 +78,7 @@ def test_descriptions_with_other_heads_are_unique_among_their_kind():
 
 def test_run_consensus_with_the_wordnet_lexicon():
     from trackref3d.consensus import run_consensus
-    from trackref3d.language.lexicon import Lexicon
+    from trackref3d.language.lexicon import Lexicon, LexiconConfig
     from trackref3d.perception.registry import load_text_encoder
     from trackref3d.perception.records import ViewDetections
     from trackref3d.tracking.records import TrackSet
@@ -91,8 +91,9 @@ def test_run_consensus_with_the_wordnet_lexicon():
     tracks = TrackSet.from_assignment(views, {v: np.array([0, 1]) for v in views}, "test")
     enc = load_text_encoder("minilm", device="cpu")
     off = run_consensus(tracks, dets, encoder=enc)
-    on = run_consensus(tracks, dets, encoder=enc, lexicon=Lexicon(db=db))
+    on = run_consensus(tracks, dets, encoder=enc, lexicon=Lexicon(LexiconConfig(aliases="relation"), db=db))
     assert "lexicon" not in off.config and on.config["lexicon"]["aliases"] == "relation"
+    assert run_consensus(tracks, dets, encoder=enc, lexicon=Lexicon(db=db)).tracks[0].aliases == ()  # the default: cosine
     assert off.tracks[0].aliases == () and off.tracks[0].sense is None
     bottle, mug = on.tracks[0], on.tracks[1]
     assert bottle.canonical_label == "bottle" and bottle.sense.name == "bottle.n.01"

@@ -94,7 +94,7 @@ def test_label_end_to_end(scene, labelled):
         assert sum(t.label_histogram.values()) == t.n_views
     # The lexicon is on by default: every confirmed track of a tabletop category has its WordNet sense,
     # whose words are training texts and whose heads name it in some descriptions.
-    assert m["consensus"]["lexicon"] == {"source": "wordnet-3.0", "aliases": "relation", "hypernym_levels": 3, "split": "all"}
+    assert m["consensus"]["lexicon"] == {"source": "wordnet-3.0", "aliases": "cosine", "hypernym_levels": 3, "split": "all"}
     sensed = [t for t in ds.tracks if t.n_views >= 2]
     assert sensed and all(t.sense is not None and t.sense.label == t.canonical_label for t in sensed)
     assert any(t.sense.hypernyms for t in sensed) and all(t.sense.plurals for t in sensed)

@@ -26,7 +26,8 @@ sense (synonym, hypernym or hyponym)", whatever its cosine, and rule 3 spares a 
 drops out). Rule 4 then drops an alias only where the lexicon does not relate it to every track of
 the scene that kept it (a hypernym may name several objects), and a hypernym alias is given to every
 track whose sense it is a hypernym of, so its target is the union of the objects it names. Tracks
-without a sense keep the cosine rule. The cosine rule alone is the ablation (``LexiconConfig.aliases``).
+without a sense keep the cosine rule. ``LexiconConfig(aliases="relation")`` selects it; the default stays the
+cosine rule, which measured better on ``benchmarks/field_bench.py`` (README, "Lexical knowledge").
 
 The defaults were chosen on ``benchmarks/consensus_bench.py`` (5 SynthRef ``paper-like`` scenes, oracle
 tracks): 1.2 aliases per object track, 92% of them the category's synonyms or variants in the

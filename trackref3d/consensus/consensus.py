@@ -15,7 +15,7 @@ Steps (METHOD.md, Stage 2, after tracking), each a function of its own module:
    sense of its canonical label, picked with its label histogram, the glosses' similarity to the label
    and the scene's other canonical labels (the text encoder's sentence embeddings).
    Aliases (:func:`~trackref3d.consensus.aliases.select_aliases`), unless switched off: with a lexicon
-   whose ``aliases`` rule is ``relation``, by lexical relation to the track's sense.
+   whose ``aliases`` rule is ``relation`` (not the default), by lexical relation to the track's sense.
 5. Descriptions by the describer (default :class:`~trackref3d.consensus.describe.GeometryDescriber`),
    unless switched off; keyframe images come from ``images(view_id)`` when given; with a lexicon each
    subject's ``heads`` are its sense's synonyms, hypernyms and generic nouns. Only **confirmed**

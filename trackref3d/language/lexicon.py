@@ -61,7 +61,7 @@ GENERIC_DEPTH = 2
 VOTE_WEIGHT = 3.0
 RANK_PENALTY = 0.05
 CONTEXT_WEIGHT = 0.5
-ALIAS_RULES = ("relation", "cosine")
+ALIAS_RULES = ("cosine", "relation")
 SPLITS = ("all", "train-half", "test-half")
 LEXICONS = ("wordnet", "none")
 
@@ -71,13 +71,15 @@ class LexiconConfig:
     """Options of the lexicon.
 
     Attributes:
-        aliases: ``relation`` (a detector label joins a track's aliases when the lexicon relates it to the
-            track's sense, whatever its cosine) or ``cosine`` (the cosine rule alone, the ablation).
+        aliases: ``cosine`` (the consensus's cosine rule; the default: measured with
+            ``benchmarks/field_bench.py``, SynthRef seeds 0-4, it beat ``relation`` on every query group) or
+            ``relation`` (a detector label joins a track's aliases when the lexicon relates it to the track's
+            sense, whatever its cosine; :mod:`trackref3d.consensus.aliases`).
         hypernym_levels: hypernym levels given per sense (0: none).
         split: ``all``, ``train-half`` or ``test-half`` (the module docstring).
     """
 
-    aliases: str = "relation"
+    aliases: str = "cosine"
     hypernym_levels: int = 3
     split: str = "all"
 
