@@ -33,7 +33,8 @@ the union of the category's instances), ``lexical`` ("the <word>" for every syno
 plural of an object's ground-truth category in the lexicon's **test half** that no training text of
 any of the seed's datasets contains; its target is every object whose category the lexicon relates the
 word to as a synonym or hypernym). Every field is evaluated with the query-time lexical back-off on
-and off (``load_predictor(lexicon=...)``): the rows ``(no back-off)``. Each (seed, variant) runs in its own process (``--jobs`` at a
+and off (``load_predictor(lexicon=...)``): the rows ``(no back-off)``. Each (seed, variant) runs in its own
+process (``--jobs`` at a
 time, one thread each), so timings are per-core; train + eval time is printed per run.
 
 Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
@@ -136,8 +137,9 @@ def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
     for w in words:
         if any(_contains(t, w) for t in trained):
             continue
+        names = {"synonym", "hypernym"}
         ids = tuple(o.id for o in synth.objects
-                    if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in ("synonym", "hypernym"))  # fmt: skip
+                    if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in names)  # fmt: skip
         if ids:
             out.append((f"the {w}", ids))
     return out
@@ -171,7 +173,8 @@ def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: 
         eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
         name = variant if backoff == "wordnet" else f"{variant} (no back-off)"
         rows.append({"seed": seed, "variant": name, **{g: ev.miou(g) for g in GROUPS}, "train_s": train_s,
-                     "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu, "lexical_queries": len(lexical)})  # fmt: skip
+                     "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu,
+                     "lexical_queries": len(lexical)})  # fmt: skip
     return rows
 
 
@@ -225,7 +228,8 @@ def main() -> int:
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
     print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
     print("|---|---|---:|---:|---:|---:|---:|")
-    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon", "hts-relation-aliases": "HTS, aliases by relation",
+    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon",
+             "hts-relation-aliases": "HTS, aliases by relation",
              "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
              "hts-raw": "HTS on per-view labels", "hts-word-dropout": "HTS, word dropout 0.2",
              "descriptions-only-word-dropout": "descriptions only, word dropout 0.2"}  # fmt: skip

@@ -141,7 +141,8 @@ def test_lexicon_none_is_the_dataset_without_a_lexicon(scene, labelled, tmp_path
         assert ma[key] == mb[key], key
     import pyarrow.parquet as pq
 
-    assert "sense" not in pq.read_schema(a / "tracks.parquet").names and "sense" in pq.read_schema(lexical / "tracks.parquet").names
+    assert "sense" not in pq.read_schema(a / "tracks.parquet").names
+    assert "sense" in pq.read_schema(lexical / "tracks.parquet").names
     assert (a / "masks.parquet").read_bytes() == (lexical / "masks.parquet").read_bytes()  # perception and tracking alike
     off, on = read_dataset(str(a)), read_dataset(str(lexical))
     for t0, t1 in zip(off.tracks, on.tracks):

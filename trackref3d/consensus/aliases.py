@@ -109,7 +109,8 @@ def select_aliases(
             continue
         if relation is not None:
             if rel is not None:
-                kept.append((n, cosine(embeddings, cand, canonical) if cand in embeddings and canonical in embeddings else 0.0, cand))
+                known = cand in embeddings and canonical in embeddings
+                kept.append((n, cosine(embeddings, cand, canonical) if known else 0.0, cand))
             continue
         if cand not in embeddings or canonical not in embeddings:
             raise ValueError(f"select_aliases: no embedding for {cand!r} or {canonical!r}")

@@ -36,7 +36,9 @@ INSTALL_HINT = (
     f"do it when root), set {ENV_ROOT} to its database folder, or pass --lexicon none"
 )
 #: morphy(7WN)'s detachment rules for nouns: (inflected suffix, base suffix), tried in this order.
-NOUN_DETACHMENT = (("s", ""), ("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"), ("men", "man"), ("ies", "y"))
+NOUN_DETACHMENT = (
+    ("s", ""), ("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"), ("men", "man"), ("ies", "y"),
+)  # fmt: skip
 _LEXNAME_ROW = re.compile(r"^(\d\d)\s+([a-z]+\.[A-Za-z]+)\b")
 
 
