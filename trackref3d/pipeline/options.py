@@ -263,6 +263,8 @@ class LabelJobConfig:
         shared_filesystem: the job's local paths are on a filesystem every node mounts at the same place.
             Without it a job on a multi-node cluster refuses local paths up front
             (:func:`~trackref3d.pipeline.cluster.check_reachable`).
+        lexicon: ``wordnet`` (senses, lexical aliases and texts from WordNet 3.0:
+            :mod:`trackref3d.language.lexicon`) or ``none`` (the dataset is what it was without one).
     """
 
     out: str = option(help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).", kind="uri")
@@ -302,6 +304,8 @@ class LabelJobConfig:
                                              pattern=RESOURCE_PATTERN, pattern_help="a Ray resource name")  # fmt: skip
     shared_filesystem: bool = option(False, "Local paths are on a filesystem every Ray node mounts (else a multi-node "
                                      "cluster refuses them).")  # fmt: skip
+    lexicon: str = option("wordnet", "Lexical knowledge: wordnet (senses, synonyms, hypernyms, plurals) or none.",
+                          choices=("wordnet", "none"))  # fmt: skip
 
     def __post_init__(self) -> None:
         check(self)
