@@ -110,7 +110,7 @@ def s3_bucket(s3_server: str) -> Iterator[str]:
 
 @pytest.fixture(scope="session")
 def synthref_scene(tmp_path_factory) -> str:
-    """One SynthRef scene at the issue's benchmark size (seed 0, 6 objects, 48 views, 160x120),
+    """One SynthRef scene at the benchmark size (seed 0, 6 objects, 48 views, 160x120),
     generated once per test session (~30 s on 2 cores) and shared, read-only, by the tests."""
     from trackref3d.synth.generate import SceneParams, make_scene
 

@@ -344,7 +344,7 @@ def test_clean_on_a_generated_scene(generated):
 
 
 def test_paper_like_meets_the_calibration_targets(generated):
-    """The issue's Done-when bands (the benchmark checks them over 5 scenes; here 6 detector seeds on one)."""
+    """The calibration bands (the benchmark checks them over 5 scenes; here 6 detector seeds on one)."""
     rows = _stats(generated, "paper-like")
     means = {k: _mean(rows, k) for k in PAPER_LIKE_TARGETS}
     assert not target_misses(means), means

@@ -146,7 +146,7 @@ def noise_statistics(
     }
 
 
-#: The issue's calibration targets for ``paper-like`` (means over >= 5 seeds of 6-object,
+#: Our calibration targets for ``paper-like`` (means over >= 5 seeds of 6-object,
 #: 48-view, 160x120 scenes): statistic -> (lowest, highest) accepted value.
 PAPER_LIKE_TARGETS: dict[str, tuple[float, float]] = {
     "label_accuracy": (0.50, 0.75),
