@@ -85,8 +85,9 @@ class Entries:
         stats: work counters: ``visible`` Gaussians (not culled, opacity >= alpha_min),
             ``intersections`` (those whose box holds at least one pixel centre), Gaussian-pixel
             ``evaluations`` (pixel centres inside the boxes), ``evaluated`` (what was computed,
-            size-class padding included), ``candidates`` (pairs with alpha >= alpha_min, before
-            the stopping rule), ``steps`` (vectorised evaluation steps), ``bands`` (row bands).
+            size-class padding included), ``candidates`` (pairs with alpha >= alpha_min at pixels
+            not yet ended, before the stopping rule), ``culled`` (Gaussians not evaluated: their
+            box held only ended pixels), ``steps`` (vectorised evaluation steps), ``chunks`` (depth chunks).
     """
 
     width: int
