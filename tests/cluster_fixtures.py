@@ -171,9 +171,9 @@ class LocalCluster:
             try:
                 urllib.request.urlopen(f"{self.dashboard}/api/version", timeout=1)
                 return
-            except Exception:  # noqa: BLE001 - not up yet
+            except Exception as exc:  # noqa: BLE001 - not up yet
                 if time.monotonic() > deadline:
-                    raise RuntimeError(f"the head's dashboard did not answer on {self.dashboard} within {timeout:.0f} s")
+                    raise RuntimeError(f"the head's dashboard did not answer on {self.dashboard} within {timeout:.0f} s") from exc
                 time.sleep(0.3)
 
     def actors(self, class_name: str, state: str = "ALIVE") -> list:

@@ -19,13 +19,12 @@ import time
 import uuid
 
 import pytest
+from cluster_fixtures import LocalCluster
 
 from trackref3d import storage
 from trackref3d.pipeline.cache import cache_root, count_entries
 from trackref3d.pipeline.options import PERCEPTION_RESOURCE
 from trackref3d.synth.generate import SceneParams, make_scene
-
-from cluster_fixtures import LocalCluster
 
 pytestmark = pytest.mark.s3
 

@@ -79,8 +79,8 @@ def test_descriptions_with_other_heads_are_unique_among_their_kind():
 def test_run_consensus_with_the_wordnet_lexicon():
     from trackref3d.consensus import run_consensus
     from trackref3d.language.lexicon import Lexicon, LexiconConfig
-    from trackref3d.perception.registry import load_text_encoder
     from trackref3d.perception.records import ViewDetections
+    from trackref3d.perception.registry import load_text_encoder
     from trackref3d.tracking.records import TrackSet
 
     db = require_wordnet()
