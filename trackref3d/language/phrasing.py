@@ -40,15 +40,17 @@ def plural(noun: str) -> str:
     """English plural of a noun phrase's last word: ``"coffee mug" -> "coffee mugs"``, ``"box" -> "boxes"``,
     ``"cherry" -> "cherries"``, ``"knife" -> "knives"``."""
     head, _, last = noun.rpartition(" ")
-    if last in _IRREGULAR:
-        p = _IRREGULAR[last]
-    elif last.endswith(("s", "x", "z", "ch", "sh")):
-        p = last + "es"
-    elif len(last) > 1 and last.endswith("y") and last[-2] not in "aeiou":
-        p = last[:-1] + "ies"
-    else:
-        p = last + "s"
+    p = _IRREGULAR[last] if last in _IRREGULAR else regular_plural(last)
     return f"{head} {p}" if head else p
+
+
+def regular_plural(word: str) -> str:
+    """The regular English plural of one word: ``-s``; ``-es`` after s, x, z, ch, sh; consonant + ``y`` -> ``-ies``."""
+    if word.endswith(("s", "x", "z", "ch", "sh")):
+        return word + "es"
+    if len(word) > 1 and word.endswith("y") and word[-2] not in "aeiou":
+        return word[:-1] + "ies"
+    return word + "s"
 
 
 def indefinite(phrase: str) -> str:

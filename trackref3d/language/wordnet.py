@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from trackref3d.errors import TrackRef3DError
+from trackref3d.language.phrasing import regular_plural
 
 DEFAULT_ROOT = "/usr/share/wordnet"
 ENV_ROOT = "TRACKREF3D_WORDNET"
@@ -205,13 +206,7 @@ class WordNet:
         if irregular:
             return sorted(irregular)
         stem, _, last = w.rpartition(" ")
-        if last.endswith(("s", "x", "z", "ch", "sh")):
-            plural = last + "es"
-        elif len(last) > 1 and last.endswith("y") and last[-2] not in "aeiou":
-            plural = last[:-1] + "ies"
-        else:
-            plural = last + "s"
-        form = f"{stem} {plural}" if stem else plural
+        form = f"{stem} {regular_plural(last)}" if stem else regular_plural(last)
         return [form] if w in self.base_forms(form) else []
 
     def depth(self, offset: int) -> int:
