@@ -209,26 +209,26 @@ def _row_bands(boxes: tuple[Tensor, Tensor, Tensor, Tensor], height: int, band_e
     return list(zip(edges[:-1], edges[1:]))
 
 
-def _banded_boxes(
-    proj: Projection, opacities: Tensor, ids: Tensor, width: int, height: int, *, alpha_min: float, band_elements: int
-) -> tuple[int, int, Iterator[tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]]]:
-    """The non-empty pixel boxes of Gaussians ``ids``, cut into bands of rows for :func:`_candidates`.
-
-    Returns ``(reached, evaluations, bands)``: how many of ``ids`` have a non-empty box, the pixels
-    of those boxes together, and an iterator of
-    ``(ranks, boxes)`` per band of about ``band_elements`` evaluations: the (B,) positions in
-    ``ids`` of the Gaussians whose boxes meet the band, and those boxes clipped to it.
-    """
+def _reached_boxes(
+    proj: Projection, opacities: Tensor, ids: Tensor, width: int, height: int, *, alpha_min: float
+) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]:
+    """``(reached, boxes)``: the (B,) positions in ``ids`` of the Gaussians whose pixel box
+    (:func:`pixel_boxes`) is not empty, in ``ids``' order, and those (B,) boxes."""
     x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
     reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)
-    bx0, bx1, by0, by1 = boxes = (x0[reached], x1[reached], y0[reached], y1[reached])
+    return reached, (x0[reached], x1[reached], y0[reached], y1[reached])
 
-    def bands():
-        for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
-            in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
-            yield reached[in_band], (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
 
-    return len(reached), int(((bx1 - bx0) * (by1 - by0)).sum()), bands()
+def _banded(
+    reached: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor], height: int, band_elements: int
+) -> Iterator[tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]]:
+    """The boxes of :func:`_reached_boxes` cut into bands of rows for :func:`_candidates`: per band of
+    about ``band_elements`` evaluations, ``(ranks, boxes)``, the (B,) positions of the Gaussians whose
+    boxes meet the band and those boxes clipped to it."""
+    bx0, bx1, by0, by1 = boxes
+    for r0, r1 in _row_bands(boxes, height, band_elements) if len(reached) else []:
+        in_band = torch.nonzero((by0 < r1) & (by1 > r0)).squeeze(1)
+        yield reached[in_band], (bx0[in_band], bx1[in_band], by0[in_band].clamp(min=r0), by1[in_band].clamp(max=r1))
 
 
 @torch.no_grad()
@@ -267,9 +267,7 @@ def composite(
     n = len(ids)
     opac = opacities[ids]
     means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
-    x0, x1, y0, y1 = pixel_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
-    reached = torch.nonzero((x1 > x0) & (y1 > y0)).squeeze(1)  # ranks with a non-empty box, front to back
-    x0, x1, y0, y1 = x0[reached], x1[reached], y0[reached], y1[reached]
+    reached, (x0, x1, y0, y1) = _reached_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)  # front to back
     area = (x1 - x0) * (y1 - y0)
     stats = {"visible": n, "intersections": len(reached), "evaluations": int(area.sum()), "evaluated": 0, "steps": 0,
              "candidates": 0, "culled": 0, "chunks": 0}  # fmt: skip
@@ -439,9 +437,9 @@ def group_alphas(
         opac = opacities[ids]
         means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
         base = groups[ids].long() * n_pixels
-        _, _, bands = _banded_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min, band_elements=band_elements)
-        for ranks, boxes in bands:
-            keys, falloffs, _ = _candidates(means2d, conics, opac, ranks, boxes, width,
+        reached, boxes = _reached_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
+        for ranks, band in _banded(reached, boxes, height, band_elements):
+            keys, falloffs, _ = _candidates(means2d, conics, opac, ranks, band, width,
                                             alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
             pixel = keys // n
             rank = keys - pixel * n
