@@ -67,11 +67,9 @@ def train(
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
     options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
                "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
-    for name, value in (("train_size", train_size), ("max_views", max_views)):
-        if value is not None:  # 0 lifts the bound
-            options[name] = value or None
-    config = TrainConfig(**{k: v for k, v in options.items() if v is not None or k in ("train_size", "max_views")},
-                         aliases=not no_aliases)  # fmt: skip
+    bounds = {name: value or None for name, value in (("train_size", train_size), ("max_views", max_views))
+              if value is not None}  # 0 lifts the bound  # fmt: skip
+    config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, **bounds, aliases=not no_aliases)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
     with training_progress() as report:

@@ -139,6 +139,7 @@ def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str
         by_view.setdefault(m.view_id, []).append(m)
     for vid in view_ids:
         masks, text_rows = [], {}
+        size = (sizes or {}).get(vid)
         for m in by_view.get(vid, []):
             if m.track_id < 0 or m.rle is None or m.track_id not in tracks:
                 continue
@@ -149,7 +150,6 @@ def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str
             identity = f"track:{track.track_id}" if objective == "hts" else f"category:{track.canonical_label}"
             k = len(masks)
             full = mask_array(ds, m)
-            size = (sizes or {}).get(vid)
             if size is not None and tuple(size) != full.shape:
                 full = area_resample(full[None], tuple(size))[0]
             masks.append(full.reshape(-1))
