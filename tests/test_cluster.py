@@ -407,8 +407,8 @@ SOAK_SCENES, SOAK_KILLS = 20, 6
 
 
 @pytest.mark.timeout(1200)
-@pytest.mark.skipif(os.environ.get("TRACKREF3D_SOAK") != "1",
-                    reason="the soak takes minutes on two cores; run it with TRACKREF3D_SOAK=1")  # fmt: skip
+@pytest.mark.skipif(os.environ.get("CI") != "true" and os.environ.get("TRACKREF3D_SOAK") != "1",
+                    reason="the soak takes minutes on two cores: it runs in CI (CI=true) or with TRACKREF3D_SOAK=1")  # fmt: skip
 def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp_path):
     import signal
 
