@@ -32,10 +32,11 @@ Query groups: ``paraphrase`` (held-out phrasings no training text uses: the refe
 the union of the category's instances), ``lexical`` ("the <word>" for every synonym, hypernym and
 plural of an object's ground-truth category in the lexicon's **test half** that no training text of
 any of the seed's datasets contains; its target is every object whose category the lexicon relates the
-word to as a synonym or hypernym). Every field is evaluated with the query-time lexical back-off on
-and off (``load_predictor(lexicon=...)``): the rows ``(no back-off)``. Each (seed, variant) runs in its own
-process (``--jobs`` at a
-time, one thread each), so timings are per-core; train + eval time is printed per run.
+word to as a synonym or hypernym). Every field is evaluated with both query-time back-offs on (the
+default: lexical and nearest training text), with the lexical one only
+(``load_predictor(nearest_text=False)``, the rows ``(lexical back-off only)``) and with neither
+(``lexicon="none"``, the rows ``(no back-off)``). Each (seed, variant) runs in its own process
+(``--jobs`` at a time, one thread each), so timings are per-core; train + eval time is printed per run.
 
 Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
 >= 0.95, description >= 0.85, lexical >= 0.70; ``hts`` beats ``descriptions-only`` on category queries by
@@ -145,9 +146,9 @@ def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
     return out
 
 
-def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: str, epochs: int | None,
+def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: str, options: dict,
             lexical: list[tuple[str, tuple[int, ...]]] = ()) -> list[dict]:  # fmt: skip
-    """Train one field and evaluate it with the lexical back-off on and off; returns per evaluation the
+    """Train one field and evaluate it with both back-offs, the lexical one only and neither; returns per evaluation the
     mIoU per group and the times (seconds, one thread)."""
     _threads()
     from trackref3d.eval import Query, evaluate, synthref_queries
@@ -155,7 +156,7 @@ def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: 
     from trackref3d.synth import load_synthref
 
     _, overrides = VARIANTS[variant]
-    config = TrainConfig(seed=seed, **overrides, **({} if epochs is None else {"epochs": epochs}))
+    config = TrainConfig(seed=seed, **{**overrides, **options})
     field_uri = str(Path(workdir) / "fields" / f"s{seed}-{variant}.pt")
     if os.path.exists(field_uri):
         os.remove(field_uri)
@@ -166,12 +167,12 @@ def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: 
     queries = synthref_queries(synth, SYNTH_GROUPS)
     queries += [Query(text, "lexical", ids, target=text, id=f"lexical:{i}") for i, (text, ids) in enumerate(lexical)]
     rows = []
-    for backoff in ("wordnet", "none"):
+    for name, backoff, nearest in ((variant, "wordnet", True), (f"{variant} (lexical back-off only)", "wordnet", False),
+                                   (f"{variant} (no back-off)", "none", False)):  # fmt: skip
         t1, c1 = time.perf_counter(), time.process_time()
-        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff)
+        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest)
         ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
         eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
-        name = variant if backoff == "wordnet" else f"{variant} (no back-off)"
         rows.append({"seed": seed, "variant": name, **{g: ev.miou(g) for g in GROUPS}, "train_s": train_s,
                      "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu,
                      "lexical_queries": len(lexical)})  # fmt: skip
@@ -190,6 +191,8 @@ def main() -> int:
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"any of {', '.join(VARIANTS)}")
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
+                    help="a TrainConfig option for every run (JSON value), e.g. --set max_steps=400; repeatable")
     ap.add_argument("--json", default=None, help="also write every run's numbers here")
     args = ap.parse_args()
     _threads()
@@ -198,6 +201,12 @@ def main() -> int:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    options = {} if args.epochs is None else {"epochs": args.epochs}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set takes OPTION=VALUE, got {item!r}")
+        options[key] = json.loads(value)
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="field-bench-"))
     workdir.mkdir(parents=True, exist_ok=True)
 
@@ -210,7 +219,7 @@ def main() -> int:
         lexical = lexical_queries(scene_uri, [datasets[k] for k in labellings if k != "raw"])
         print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s; {len(lexical)} lexical queries: "
               f"{', '.join(q for q, _ in lexical)}", flush=True)  # fmt: skip
-        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), args.epochs, lexical) for v in variants]
+        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, lexical) for v in variants]
 
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -223,7 +232,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
-    evaluated = [name for v in variants for name in (v, f"{v} (no back-off)")]
+    evaluated = [name for v in variants for name in (v, f"{v} (lexical back-off only)", f"{v} (no back-off)")]
     by = {v: [r for r in rows if r["variant"] == v] for v in evaluated}
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
     print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
@@ -238,7 +247,7 @@ def main() -> int:
     for name in evaluated:
         rs = by[name]
         v = name.split(" (")[0]
-        label = names[v] + (" (no back-off)" if name != v else "")
+        label = names[v] + name[len(v):]
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
         print(f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
               f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |")  # fmt: skip

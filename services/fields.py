@@ -44,18 +44,18 @@ class FieldQueries:
         self._loaded: OrderedDict[tuple, object] = OrderedDict()
         self._lock = threading.Lock()  # one load or query at a time: each takes every core
 
-    def _predictor(self, uri: str, lexicon: str | None = None):
+    def _predictor(self, uri: str, lexicon: str | None = None, nearest_text: bool = True):
         from trackref3d.field import load_predictor
 
         try:
-            key = (uri, lexicon, *storage.version(uri))
+            key = (uri, lexicon, nearest_text, *storage.version(uri))
         except TrackRef3DError:
             raise ApiError(404, "not_found", f"no trained field at {uri}") from None
         if key in self._loaded:
             self._loaded.move_to_end(key)
             return self._loaded[key]
         try:
-            predictor = load_predictor(uri, device="cpu", **({"lexicon": lexicon} if lexicon else {}))
+            predictor = load_predictor(uri, device="cpu", nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {}))
         except TrackRef3DError as exc:
             raise ApiError(422, "unusable_field", str(exc)) from None
         self._loaded[key] = predictor
@@ -64,12 +64,12 @@ class FieldQueries:
         return predictor
 
     def query(self, fid: str, dataset_uri: str, scene_id: str, text: str, view: str, threshold: float,
-              lexicon: str | None = None) -> dict:  # fmt: skip
+              lexicon: str | None = None, nearest_text: bool = True) -> dict:  # fmt: skip
         """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay) and probability stats (``lexicon``: the
-        query-time back-off, None for the default)."""
+        query-time lexical back-off, None for the default; ``nearest_text``: the nearest-text back-off)."""
         ds = load_scene_dataset(dataset_uri, scene_id)
         with self._lock:
-            predictor = self._predictor(field_uri(dataset_uri, scene_id), lexicon)
+            predictor = self._predictor(field_uri(dataset_uri, scene_id), lexicon, nearest_text)
             cameras = {v.view_id: v.camera for v in predictor.scene.views}
             if view not in cameras:
                 ids = sorted(cameras)

@@ -240,6 +240,10 @@ class QueryRequest(Strict):
         None, description="Query-time lexical back-off: a word no training text contains is answered through the "
         "trained words WordNet relates it to (default: wordnet)."
     )
+    nearest_text: bool = Field(
+        True, description="Nearest-text back-off: a query that is not a training text is answered by the training "
+        "text nearest to it in the text encoder's sentence space (default: on)."
+    )
 
 
 class QueryStats(BaseModel):

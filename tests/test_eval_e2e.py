@@ -152,8 +152,8 @@ def test_cli_oracle(scene_uri, evaluation, tmp_path, capsys):
 def test_cli_field_goes_through_the_loader(scene_uri, synth, tmp_path, capsys, monkeypatch):
     seen = []
 
-    def fake_loader(field_uri, scene_uri=None, device=None):
-        seen.append((field_uri, scene_uri, device))
+    def fake_loader(field_uri, scene_uri=None, device=None, **options):
+        seen.append((field_uri, scene_uri, device, options))
         return GaussianLabelPredictor.from_synthref(synth)  # stands in for a trained field
 
     monkeypatch.setattr(cli_eval, "load_field_predictor", fake_loader)
@@ -162,7 +162,7 @@ def test_cli_field_goes_through_the_loader(scene_uri, synth, tmp_path, capsys, m
     code, out, err = cli(capsys, "eval", "--field", "f.ckpt", "--scene", scene_uri, "--queries", str(qfile), "--json")
     # the stand-in does not know the user's first text: a clear error, not a wrong score
     assert code == 2 and "no ground-truth target for 'the leftmost thing'" in err
-    assert seen == [("f.ckpt", scene_uri, None)]
+    assert seen == [("f.ckpt", scene_uri, None, {"nearest_text": True})]
     qfile.write_text(json.dumps([{"text": o.descriptions[0], "objects": [o.id]} for o in synth.objects]))
     code, out, err = cli(capsys, "eval", "--field", "f.ckpt", "--scene", scene_uri, "--queries", str(qfile), "--json")
     assert code == 0, err

@@ -3,6 +3,8 @@ resume from a checkpoint, and a trained field that segments the object a query n
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 import torch
@@ -200,10 +202,11 @@ def test_backoff_answers_an_untrained_word_through_the_trained_ones(tiny, traine
     from trackref3d.language.lexicon import Lexicon
 
     _, out = trained
-    plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none")  # queries as they are
-    backed = load_predictor(out, encoder=tiny["encoder"], lexicon=Lexicon(db=require_wordnet()))
-    assert load_predictor(out, encoder=tiny["encoder"]).backoff is not None  # on by default
-    assert plain.backoff is None and backed.backoff is not None
+    plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none", nearest_text=False)  # queries as they are
+    backed = load_predictor(out, encoder=tiny["encoder"], lexicon=Lexicon(db=require_wordnet()), nearest_text=False)
+    default = load_predictor(out, encoder=tiny["encoder"])
+    assert default.backoff is not None and default.nearest is not None  # both on by default
+    assert plain.backoff is None and plain.nearest is None and backed.backoff is not None
     assert backed.backoff.variants("the red vessel") == ["the red vessel", "the red mug"]  # a mug is a vessel
     assert backed.backoff.variants("the red mug") == ["the red mug"]
     camera = plain.scene.view("0007").camera
@@ -212,3 +215,84 @@ def test_backoff_answers_an_untrained_word_through_the_trained_ones(tiny, traine
     assert torch.allclose(got[0], each.max(dim=0).values) and torch.allclose(got[1], each[1])
     r = backed.responses(["the red vessel"])[:, 0]
     assert torch.allclose(r, plain.responses(["the red vessel", "the red mug"]).max(dim=1).values)
+
+
+class _BagOfWords:
+    """A sentence encoder whose cosine is word overlap: ``cos("a red mug", "the red mug") = 2/3``."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def encode_sentences(self, texts):
+        self.calls += 1
+        rows = [[zlib.crc32(w.encode()) % 4096 for w in t.lower().split()] for t in texts]
+        out = torch.zeros(len(texts), 4096)
+        for i, ids in enumerate(rows):
+            out[i, ids] = 1.0
+        return torch.nn.functional.normalize(out, dim=-1)
+
+
+def test_nearest_texts_picks_the_closest_training_text_above_the_threshold():
+    from trackref3d.field.backoff import NearestTexts
+
+    encoder = _BagOfWords()
+    near = NearestTexts(encoder, ["the red mug", "the green ball", "the mug left of the ball"], min_similarity=0.6)
+    assert near.nearest(["a red mug"]) == "the red mug"  # 2/3 of its words
+    assert near.nearest(["The  Red mug"]) is None  # a training text is answered as it is
+    assert near.nearest(["a blue cube"]) is None  # nothing trained is close enough
+    # the lexical variants count as well: the closest of any candidate wins
+    assert near.nearest(["a sphere", "a green ball"]) == "the green ball"
+    calls = encoder.calls
+    assert near.nearest(["a red mug"]) == "the red mug" and encoder.calls == calls  # remembered
+    with pytest.raises(ValueError, match="min_similarity"):
+        NearestTexts(encoder, ["mug"], min_similarity=1.5)
+
+
+def test_nearest_text_backoff_answers_a_rephrasing_with_the_training_text(tiny, trained):
+    from trackref3d.field.backoff import NearestTexts
+
+    _, out = trained
+    plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none", nearest_text=False)
+    texts = plain.state["texts"]
+    assert "the red mug" in texts and "a red mug" not in texts
+    near = FieldPredictor(plain.model, tiny["encoder"], plain.scene, state=plain.state,
+                          nearest=NearestTexts(_BagOfWords(), texts))  # fmt: skip
+    assert near.answers("a red mug") == ["the red mug"]
+    camera = plain.scene.view("0007").camera
+    got = near.predict_logits(camera, ["a red mug", "a blue cube"])
+    want = plain.predict_logits(camera, ["the red mug", "a blue cube"])
+    assert torch.allclose(got, want)
+    assert torch.allclose(near.responses(["a red mug"]), plain.responses(["the red mug"]))
+
+
+def test_max_steps_bounds_training_and_a_resume_may_extend_it(tiny, tmp_path):
+    out = str(tmp_path / "capped.pt")
+    cfg = TrainConfig(epochs=30, max_steps=4, text_encoder=tiny["bert"], **FAST)
+    trainer = train_field(tiny["dataset"], out, cfg, encoder=tiny["encoder"])
+    assert trainer.steps_per_epoch * 30 > 4 and trainer.total_steps == 4 and trainer.step == 4
+    assert load_checkpoint(out)["step"] == 4
+    longer = train_field(tiny["dataset"], out, TrainConfig(**{**cfg.to_dict(), "max_steps": 6}), encoder=tiny["encoder"],
+                         resume=True)  # fmt: skip
+    assert longer.step == 6
+    with pytest.raises(ConfigError, match="max_steps"):
+        TrainConfig(max_steps=0)
+
+
+def test_responses_are_the_median_over_each_gaussians_neighbours(tiny, trained):
+    from trackref3d.field.smoothing import nearest_neighbours
+
+    _, out = trained
+    raw = load_predictor(out, encoder=tiny["encoder"], lexicon="none", nearest_text=False)
+    smooth = FieldPredictor(raw.model, tiny["encoder"], raw.scene, state=raw.state, neighbours=9)
+    plain = FieldPredictor(raw.model, tiny["encoder"], raw.scene, state=raw.state, neighbours=1)
+    texts = ["the green ball", "mug"]
+    nn = nearest_neighbours(raw.model.means, 9)
+    want = plain.responses(texts)[nn].median(dim=1).values
+    assert torch.allclose(smooth.responses(texts), want) and torch.allclose(raw.responses(texts), want)
+    assert not torch.allclose(plain.responses(texts), want)  # the median changed something
+    # a view renders the median of its visible Gaussians (computed from them and their neighbours only)
+    camera = raw.scene.view("0007").camera
+    view = smooth.views.get(camera)
+    logits = smooth.predict_logits(camera, texts)
+    rendered = view.render(want[view.visible]).reshape(logits.shape) + smooth.logit_offset
+    torch.testing.assert_close(logits, rendered, rtol=1e-5, atol=1e-5)

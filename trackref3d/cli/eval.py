@@ -19,12 +19,14 @@ from trackref3d.cli._ui import comma_list, err, out, progress
 from trackref3d.errors import ConfigError
 
 
-def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None):
+def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None,
+                         nearest_text: bool = True):  # fmt: skip
     """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``;
-    ``lexicon``: its query-time back-off, None for the default)."""
+    ``lexicon``: its query-time lexical back-off, None for the default; ``nearest_text``: its nearest-text back-off)."""
     from trackref3d.field import load_predictor
 
-    return load_predictor(field_uri, scene_uri=scene_uri, device=device, **({"lexicon": lexicon} if lexicon else {}))
+    return load_predictor(field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text,
+                          **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
 
 
 def _overlays(text: str) -> int | None:
@@ -90,6 +92,10 @@ def evaluate(
     lexicon: Annotated[
         Optional[str], typer.Option("--lexicon", help="The field's query-time lexical back-off: wordnet (default) or none.")
     ] = None,
+    nearest_text: Annotated[
+        bool, typer.Option("--nearest-text/--no-nearest-text",
+                           help="Answer a query that is not a training text by its nearest training text (default on).")
+    ] = True,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
     from trackref3d.eval import GaussianLabelPredictor, summary
@@ -111,7 +117,8 @@ def evaluate(
         predictor = GaussianLabelPredictor.from_synthref(synth, extra=plan.object_targets(), device=device)
         title = "mIoU: rendering ceiling (true object per Gaussian), not a method"
     else:
-        predictor = load_field_predictor(field, scene, device, **({"lexicon": lexicon} if lexicon else {}))
+        predictor = load_field_predictor(field, scene, device, nearest_text=nearest_text,
+                                         **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
         uri = scene or predictor.scene.uri
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
         plan = plan_eval(opts, predictor.scene, synth)

@@ -39,6 +39,10 @@ def train(
         Optional[int], typer.Option("--max-views", min=0, help="Train on at most this many evenly spaced views "
                                     "(default 64; 0: every training view).")
     ] = None,
+    max_steps: Annotated[
+        Optional[int], typer.Option("--max-steps", min=0, help="At most this many optimiser steps in all "
+                                    "(default 720; 0: every step of --epochs).")
+    ] = None,
     word_dropout: Annotated[
         Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0: none).")
     ] = None,
@@ -67,8 +71,8 @@ def train(
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
     options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
                "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
-    bounds = {name: value or None for name, value in (("train_size", train_size), ("max_views", max_views))
-              if value is not None}  # 0 lifts the bound  # fmt: skip
+    given = (("train_size", train_size), ("max_views", max_views), ("max_steps", max_steps))
+    bounds = {name: value or None for name, value in given if value is not None}  # 0 lifts the bound
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, **bounds, aliases=not no_aliases)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
@@ -120,6 +124,10 @@ def query(
     lexicon: Annotated[
         Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
     ] = None,
+    nearest_text: Annotated[
+        bool, typer.Option("--nearest-text/--no-nearest-text",
+                           help="Answer a query that is not a training text by its nearest training text (default on).")
+    ] = True,
 ) -> None:
     """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
     import numpy as np
@@ -134,7 +142,8 @@ def query(
         raise ConfigError("query", "pass --view ID or --camera camera.json (repeatable)")
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
-    predictor = load_predictor(field, scene_uri=scene, device=device, **({"lexicon": lexicon} if lexicon else {}))
+    predictor = load_predictor(field, scene_uri=scene, device=device, nearest_text=nearest_text,
+                               **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
     for vid in view or []:
@@ -172,6 +181,10 @@ def select(
     lexicon: Annotated[
         Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
     ] = None,
+    nearest_text: Annotated[
+        bool, typer.Option("--nearest-text/--no-nearest-text",
+                           help="Answer a query that is not a training text by its nearest training text (default on).")
+    ] = True,
 ) -> None:
     """Export the Gaussians a query selects (sigmoid of their response >= --threshold, among those
     the training views reached) as a standard 3DGS .ply."""
@@ -182,7 +195,8 @@ def select(
         raise ConfigError("--text", "the query is empty")
     if not out_uri.lower().endswith(".ply"):
         raise ConfigError(out_uri, "--out must name a .ply file")
-    predictor = load_predictor(field, scene_uri=scene, device=device, **({"lexicon": lexicon} if lexicon else {}))
+    predictor = load_predictor(field, scene_uri=scene, device=device, nearest_text=nearest_text,
+                               **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
     chosen = predictor.select(text, threshold=threshold)
     n = int(chosen.sum())
     if n == 0:

@@ -1,5 +1,14 @@
-"""Query-time lexical back-off: a query word no training text contains is replaced by the trained words
-the lexicon relates it to, and the field answers the union of those queries.
+"""Query-time back-off: a query the field was not trained on is answered through what it was trained on.
+
+Two kinds, applied in this order by :class:`~trackref3d.field.predict.FieldPredictor`:
+
+- **lexical** (:class:`LexicalBackoff`): a query word no training text contains is replaced by the
+  trained words the lexicon relates it to, and the field answers the union of those queries;
+- **nearest text** (:class:`NearestTexts`): a query that is not itself a training text is answered by
+  the training text nearest to it (or to one of its lexical variants) in the text encoder's sentence
+  space, when their cosine similarity reaches :data:`MIN_SIMILARITY`.
+
+Lexical back-off.
 
 A field answers the words it was trained on; "vessel" finds nothing when only "bottle" and "mug" were
 trained. :class:`LexicalBackoff` knows the training texts of a field (its checkpoint's ``texts``):
@@ -22,15 +31,27 @@ import itertools
 import re
 from collections.abc import Sequence
 
+import torch
+
 from trackref3d.language.lexicon import Lexicon
 
 #: At most this many texts answer one query.
 MAX_VARIANTS = 8
+#: Least cosine similarity of sentence embeddings at which a query is answered by its nearest training
+#: text. Measured with ``benchmarks/field_bench.py`` (SynthRef ``paper-like``, seeds 0-4; README "Lexical
+#: knowledge"): 0.5-0.7 gave the same held-out paraphrase mIoU, 0.8 less (fewer rephrasings reach it).
+MIN_SIMILARITY = 0.6
+#: Queries whose nearest training text a :class:`NearestTexts` remembers (a service answers many).
+NEAREST_CACHE = 4096
 _WORD = re.compile(r"[a-z]+(?:-[a-z]+)*")
 
 
 def _words(text: str) -> list[str]:
     return _WORD.findall(text.lower())
+
+
+def _normal(text: str) -> str:
+    return " ".join(text.lower().split())
 
 
 class LexicalBackoff:
@@ -71,3 +92,55 @@ class LexicalBackoff:
                 last = end
             out.append("".join(pieces) + text[last:])
         return out
+
+
+class NearestTexts:
+    """The training text nearest to a query, for a field trained on ``texts``.
+
+    A field answers its own training texts best (they are what its masks were fitted to), and a user
+    rephrases them: "of the two cups, the one on the left" for "the left cup", "the box bigger in size
+    than the white cup" for "the box larger than the white cup". The text encoder's sentence embeddings
+    (mean-pooled, L2-normalised; all-MiniLM-L6-v2 by default, trained on paraphrase pairs) place such
+    rephrasings next to each other. :meth:`nearest` gives the training text most similar to any of a
+    query's candidates (the query and its lexical variants) when the cosine reaches ``min_similarity``,
+    and None for a query that is itself a training text (case and spacing ignored) or that nothing
+    trained resembles (it is answered as it is).
+
+    Args:
+        encoder: the field's frozen text encoder (``encode_sentences(texts) -> (B, D)``).
+        texts: the field's training texts (its checkpoint's ``texts``).
+        min_similarity: the least cosine similarity (default :data:`MIN_SIMILARITY`).
+    """
+
+    def __init__(self, encoder, texts: Sequence[str], min_similarity: float = MIN_SIMILARITY):
+        if not -1.0 <= min_similarity <= 1.0:
+            raise ValueError(f"min_similarity must be in [-1, 1], got {min_similarity}")
+        self.encoder, self.min_similarity = encoder, float(min_similarity)
+        self.texts = list(dict.fromkeys(t for t in texts if t.strip()))
+        self._trained = {_normal(t) for t in self.texts}
+        self._embeddings: torch.Tensor | None = None  # (T, D), computed on first use
+        self._nearest: dict[tuple[str, ...], str | None] = {}
+
+    def is_trained(self, text: str) -> bool:
+        """Whether ``text`` is a training text (case and spacing ignored)."""
+        return _normal(text) in self._trained
+
+    def _encode(self, texts: Sequence[str]) -> torch.Tensor:
+        emb = torch.as_tensor(self.encoder.encode_sentences(list(texts))).float().cpu()
+        return torch.nn.functional.normalize(emb, dim=-1)
+
+    def nearest(self, candidates: Sequence[str]) -> str | None:
+        """The training text nearest to any of ``candidates`` (the query first), or None (see the class)."""
+        key = tuple(candidates)
+        if not key or not self.texts or self.is_trained(key[0]):
+            return None
+        if key not in self._nearest:
+            if self._embeddings is None:
+                self._embeddings = self._encode(self.texts)
+            sims = self._encode(key) @ self._embeddings.T
+            best = sims.max(dim=0).values
+            j = int(best.argmax())
+            if len(self._nearest) >= NEAREST_CACHE:
+                self._nearest.pop(next(iter(self._nearest)))
+            self._nearest[key] = self.texts[j] if float(best[j]) >= self.min_similarity else None
+        return self._nearest[key]

@@ -105,7 +105,7 @@ def restore_trainer(trainer, state: dict, where: str) -> None:
     check_scene(state, trainer.scene.gaussians, where)
     saved = TrainConfig.from_dict(state["config"], where=where).to_dict()
     ours = trainer.config.to_dict()
-    differ = [k for k in ours if k != "epochs" and ours[k] != saved[k]]
+    differ = [k for k in ours if k not in ("epochs", "max_steps") and ours[k] != saved[k]]  # how long may change
     if differ:
         raise ConfigError(where, f"was trained with other settings ({', '.join(differ)}); resume with the same configuration")
     if list(state.get("texts", [])) != list(trainer.data.texts) or list(state.get("views", [])) != list(trainer.view_ids):

@@ -21,9 +21,14 @@ class TrainConfig:
         objective: ``hts`` (canonical labels, aliases and descriptions; positives = the track's
             texts) or ``descriptions-only`` (the ReferSplat-style baseline; positives = texts of
             the same category).
-        epochs: passes over the (view, text) pairs. Paper: 5; default 3: on SynthRef scenes
-            (6 objects, 42 training views, about 4,000 pairs per epoch) short queries reach
-            their plateau after 2-3 epochs, and 5 cost two thirds more time for no gain.
+        epochs: passes over the (view, text) pairs. Paper: 5; default 6: on SynthRef scenes (6 objects,
+            42 training views, about 85 steps per epoch) 3 epochs left the relational texts of some
+            scenes unfitted (seeds 1 and 3: their own training descriptions at 0.70-0.78 mIoU on the test
+            views); 6 brought them to 0.85-0.92, and held-out paraphrases from 0.69 to 0.84 on seeds 0-4
+            (``benchmarks/field_bench.py``, README "Referring-field quality").
+        max_steps: at most this many optimiser steps in all (None: ``epochs`` full passes). 720 leaves
+            SynthRef's 6 epochs (about 500 steps) whole and bounds a real capture's training (64 views at
+            320 px, about 220 steps per epoch at about 2 s each on one CPU core) to about 24 minutes.
         texts_per_step: texts of one view per optimiser step (the contrastive pool D); 64 makes
             about 2 steps per view, so the Gaussians' MLPs run once per 64 texts.
         feature_lr: Adam learning rate of the per-Gaussian features (paper 2.5e-3; default 1e-2).
@@ -96,7 +101,8 @@ class TrainConfig:
     """
 
     objective: str = "hts"
-    epochs: int = 3
+    epochs: int = 6
+    max_steps: int | None = 720
     texts_per_step: int = 64
     feature_lr: float = 1e-2
     mlp_lr: float = 3e-3
@@ -131,7 +137,7 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "pixels_per_step", "max_pixels_per_step", "max_gaussians_per_step", "train_size",
+        for name in ("attn_dim", "max_steps", "pixels_per_step", "max_pixels_per_step", "max_gaussians_per_step", "train_size",
                      "max_views", "max_contributors"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):

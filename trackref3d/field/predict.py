@@ -9,14 +9,28 @@
 - **Lexical back-off** (``lexicon``; on by default, :data:`DEFAULT_BACKOFF`): a query word no training text contains is answered
   through the trained words the lexicon relates it to (:mod:`trackref3d.field.backoff`): the logits of a
   query are the maximum over its variants' logits, its responses likewise.
+- **Nearest-text back-off** (``nearest_text``; on by default): a query that is not a training text is
+  answered by the training text nearest to it or to one of its lexical variants, in the text encoder's
+  sentence space, when their cosine similarity reaches
+  :data:`~trackref3d.field.backoff.MIN_SIMILARITY` (:class:`~trackref3d.field.backoff.NearestTexts`).
 
-Rendering has no background term, so a pixel no Gaussian covers has logit 0 (probability 0.5):
+Logits are calibrated: training weighs a mask's pixels ``pos_weight`` times in the BCE
+(:class:`~trackref3d.field.TrainConfig`), whose optimum is then the log-odds of the object plus
+``log(pos_weight)``, so the predictor subtracts that from rendered logits (:attr:`FieldPredictor.logit_offset`). Without it a
+field trained with ``pos_weight=4`` marks every pixel that is a fifth object (object borders, and
+pixels its noisy training masks only sometimes covered); with it, probability 0.5 means an even chance.
+
+Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
+Gaussians' (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
+
+Rendering has no background term, so a pixel no Gaussian covers has the same logit for every text:
 :meth:`FieldPredictor.predict` gives probability 0 where the scene's accumulated opacity is below
 ``min_alpha`` (0.5: the pixel shows mostly background, which is no object).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -24,9 +38,10 @@ import torch
 from torch import Tensor
 
 from trackref3d.errors import ConfigError
-from trackref3d.field.backoff import LexicalBackoff
+from trackref3d.field.backoff import LexicalBackoff, NearestTexts
 from trackref3d.field.checkpoint import check_scene, load_checkpoint
 from trackref3d.field.model import ReferringField
+from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours, nearest_neighbours, neighbour_median
 from trackref3d.field.texts import encode_words
 from trackref3d.field.views import ViewCache
 from trackref3d.language.lexicon import Lexicon, load_lexicon
@@ -81,15 +96,29 @@ class FieldPredictor:
         device: where the field runs.
         cache_uri: optional folder for contribution lists of the cameras queried.
         local_dir: local mirror of a remote ``cache_uri`` (default: a temporary folder).
-        backoff: the lexical back-off of the field's training texts (None: texts are queried as they are).
+        backoff: the lexical back-off of the field's training texts (None: none).
+        nearest: the nearest-text back-off of the field's training texts (None: none). With neither,
+            texts are queried as they are.
+        logit_offset: added to every rendered logit (default ``-log(pos_weight)`` of the checkpoint's
+            training configuration: the module docstring). Per-Gaussian responses are left as they are:
+            the BCE supervises rendered pixels, not Gaussians.
+        neighbours: each Gaussian's response is the median over this many nearest Gaussians, itself
+            included (odd; default :data:`~trackref3d.field.smoothing.NEIGHBOURS`; 1: as computed).
     """
 
     def __init__(self, model: ReferringField, encoder, scene: Scene, *, state: dict | None = None,
                  device: torch.device | str = "cpu", cache_uri: str | None = None,
-                 local_dir: str | None = None, backoff: LexicalBackoff | None = None) -> None:  # fmt: skip
+                 local_dir: str | None = None, backoff: LexicalBackoff | None = None,
+                 nearest: NearestTexts | None = None, logit_offset: float | None = None,
+                 neighbours: int = NEIGHBOURS) -> None:  # fmt: skip
         self.model, self.encoder, self.scene = model, encoder, scene
-        self.backoff = backoff
+        self.backoff, self.nearest = backoff, nearest
         self.state = state or {}
+        if logit_offset is None:
+            logit_offset = -math.log(float(self.state.get("config", {}).get("pos_weight", 1.0)))
+        self.logit_offset = float(logit_offset)
+        self.neighbours = check_neighbours(neighbours)
+        self._neighbour_index: Tensor | None = None  # (N, k), computed on the first query
         self.device = torch.device(device)
         self.views = ViewCache(scene.gaussians.to(self.device), cache_uri, local_dir=local_dir, max_bytes=VIEW_CACHE_BYTES)
         self._words: dict[str, tuple[Tensor, Tensor]] = {}
@@ -118,14 +147,21 @@ class FieldPredictor:
             words[i, : len(m)], mask[i, : len(m)] = f * m[:, None], m
         return self.model.encode_texts(words, mask)
 
+    def answers(self, text: str) -> list[str]:
+        """The texts the field runs for the query ``text``: its nearest training text when the nearest-text
+        back-off finds one, else its lexical variants (the query first), else the query itself."""
+        variants = self.backoff.variants(text) if self.backoff is not None else [text]
+        near = self.nearest.nearest(variants) if self.nearest is not None else None
+        return [near] if near is not None else variants
+
     def _expand(self, texts: list[str]) -> tuple[list[str], list[list[int]]]:
-        """The distinct texts to run for ``texts`` (their back-off variants) and, per text, the rows of its variants."""
-        if self.backoff is None:
+        """The distinct texts to run for ``texts`` (:meth:`answers`) and, per text, the rows of its answers."""
+        if self.backoff is None and self.nearest is None:
             return texts, [[i] for i in range(len(texts))]
         flat: dict[str, int] = {}
         rows = []
         for t in texts:
-            rows.append([flat.setdefault(v, len(flat)) for v in self.backoff.variants(t)])
+            rows.append([flat.setdefault(v, len(flat)) for v in self.answers(t)])
         return list(flat), rows
 
     @staticmethod
@@ -144,10 +180,29 @@ class FieldPredictor:
         Gaussian and kept (up to about RESPONSE_CACHE_BYTES), so many views cost one pass per text.
         """
         texts = _text_list(texts)
-        if self.backoff is not None and texts:
+        if (self.backoff is not None or self.nearest is not None) and texts:
             flat, rows = self._expand(texts)
-            return self._union(self._raw_responses(flat, index), rows, 1)
-        return self._raw_responses(texts, index)
+            return self._union(self._smoothed(flat, index), rows, 1)
+        return self._smoothed(texts, index)
+
+    def _neighbourhoods(self, index: Tensor | None) -> Tensor:
+        """(n, k) the nearest Gaussians of ``index`` (all when None), each itself first."""
+        if self._neighbour_index is None:
+            self._neighbour_index = nearest_neighbours(self.model.means, self.neighbours).to(self.device)
+        return self._neighbour_index if index is None else self._neighbour_index[index.to(self.device)]
+
+    def _smoothed(self, texts: list[str], index: Tensor | None) -> Tensor:
+        """(n, T) the responses of the Gaussians ``index`` (all when None), each the median over its neighbours'."""
+        if self.neighbours == 1 or not texts:
+            return self._raw_responses(texts, index)
+        return neighbour_median(self._raw_responses(texts, None), self._neighbourhoods(index))
+
+    def _smoothed_view(self, texts: list[str], index: Tensor) -> Tensor:
+        """:meth:`_smoothed` computing only the Gaussians ``index`` and their neighbours (a view's visible ones)."""
+        if self.neighbours == 1 or not texts:
+            return self._view_responses(texts, index)
+        need, rows = torch.unique(self._neighbourhoods(index), return_inverse=True)
+        return neighbour_median(self._view_responses(texts, need), rows)
 
     def _raw_responses(self, texts: list[str], index: Tensor | None) -> Tensor:
         """(n, T) responses of ``texts`` as they are (no back-off), cached per text."""
@@ -186,20 +241,21 @@ class FieldPredictor:
     @torch.no_grad()
     def predict_logits(self, camera: Camera, texts: Sequence[str]) -> Tensor:
         """(T, H, W) float32 rendered logits of ``texts`` in ``camera`` (with back-off, per text the
-        maximum over its variants' logits)."""
+        maximum over its answers' logits, :meth:`answers`)."""
         texts = _text_list(texts)
         view = self.views.get(camera)
         if not texts:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
         flat, rows = self._expand(texts)
-        r = self._view_responses(flat, view.visible)
-        return self._union(view.render(r).reshape(len(flat), camera.height, camera.width), rows, 0)
+        r = self._smoothed_view(flat, view.visible)
+        logits = self._union(view.render(r).reshape(len(flat), camera.height, camera.width), rows, 0)
+        return logits + self.logit_offset
 
     def predict(self, camera: Camera, texts: Sequence[str], *, min_alpha: float = 0.5) -> np.ndarray:
         """(T, H, W) float32 probabilities in [0, 1]; the mask is ``>= 0.5``.
 
         ``sigmoid`` of the rendered logits, and 0 where the scene's accumulated opacity is below
-        ``min_alpha`` (pixels that show mostly background; their logit would be 0 for any text).
+        ``min_alpha`` (pixels that show mostly background; their logit would be the same for any text).
         """
         prob = torch.sigmoid(self.predict_logits(camera, texts))
         if min_alpha > 0:
@@ -253,7 +309,7 @@ def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None
 
 def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, *,
                    encoder=None, cache_uri: str | None = None, local_dir: str | None = None,
-                   lexicon: str | Lexicon | None = DEFAULT_BACKOFF) -> FieldPredictor:  # fmt: skip
+                   lexicon: str | Lexicon | None = DEFAULT_BACKOFF, nearest_text: bool = True) -> FieldPredictor:  # fmt: skip
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
     Args:
@@ -266,6 +322,8 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
         lexicon: the lexical back-off's lexicon: ``wordnet`` (the default, :data:`DEFAULT_BACKOFF`),
             ``none`` (queries as they are) or a
             :class:`~trackref3d.language.lexicon.Lexicon`; a checkpoint that lists no training texts has none.
+        nearest_text: the nearest-text back-off (on by default; :class:`~trackref3d.field.backoff.NearestTexts`);
+            a checkpoint that lists no training texts has none.
     """
     from trackref3d.perception.registry import load_text_encoder
 
@@ -278,5 +336,6 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
         raise ConfigError(field_uri, f"the text encoder gives {dim}-d words, the field was trained on {model.text_dim}-d")
     lex = load_lexicon(lexicon)
     backoff = LexicalBackoff(lex, state["texts"]) if lex is not None and state.get("texts") else None
+    nearest = NearestTexts(encoder, state["texts"]) if nearest_text and state.get("texts") else None
     return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir,
-                          backoff=backoff)  # fmt: skip
+                          backoff=backoff, nearest=nearest)  # fmt: skip

@@ -141,7 +141,9 @@ class Trainer:
 
     @property
     def total_steps(self) -> int:
-        return self.config.epochs * self.steps_per_epoch
+        """``epochs`` passes, at most ``max_steps``."""
+        steps = self.config.epochs * self.steps_per_epoch
+        return steps if self.config.max_steps is None else min(steps, self.config.max_steps)
 
     @property
     def epoch(self) -> float:
@@ -320,8 +322,8 @@ def train_field(dataset_uri: str, out_uri: str | None = None, config: TrainConfi
     """Read a consensus dataset and its scene from any storage URIs, train, and save to ``out_uri``.
 
     ``scene_uri`` defaults to the scene the dataset records. With ``resume`` and a checkpoint at
-    ``out_uri``, training continues from it (its configuration wins, except ``epochs`` from
-    ``config`` when given). Saves after every epoch and at the end. Returns the trainer.
+    ``out_uri``, training continues from it (its configuration wins, except ``epochs`` and ``max_steps``
+    from ``config`` when given). Saves after every epoch and at the end. Returns the trainer.
     """
     from trackref3d import storage
     from trackref3d.dataset.store import read_dataset, read_manifest
@@ -332,7 +334,8 @@ def train_field(dataset_uri: str, out_uri: str | None = None, config: TrainConfi
     if resume and out_uri is not None and storage.exists(out_uri):
         state = load_checkpoint(out_uri)
         saved = TrainConfig.from_dict(state["config"], where=out_uri)
-        config = TrainConfig.from_dict({**saved.to_dict(), "epochs": config.epochs if config else saved.epochs})
+        length = config if config else saved
+        config = TrainConfig.from_dict({**saved.to_dict(), "epochs": length.epochs, "max_steps": length.max_steps})
     dataset_uri = storage.normalize(dataset_uri)
     ds = read_dataset(dataset_uri)
     manifest = read_manifest(dataset_uri)

@@ -5,8 +5,8 @@ published scene ``<datasets>/<scene id>`` becomes a Ray task (``cpus_per_task`` 
 limited to as many threads, ``gpus_per_task`` GPUs when configured) running
 :func:`~trackref3d.field.train_field`; its checkpoint goes to ``<out>/<scene id>/field.pt``
 (``out`` defaults to ``<datasets>/_fields``, beside the scenes, which readers of the dataset
-ignore). A field already trained for ``config.epochs`` is kept unless ``overwrite``; an interrupted
-one (fewer epochs) is resumed from its last epoch; a scene whose training fails is
+ignore). A field already trained for ``config.epochs`` (or ``config.max_steps``) is kept unless
+``overwrite``; an interrupted one (fewer) is resumed from its last epoch; a scene whose training fails is
 reported and the others go on. Tasks whose worker dies are retried ``retries`` times.
 """
 
@@ -89,15 +89,16 @@ def train_one(dataset_uri: str, field_uri: str, config, device: str | None, thre
     return {"steps": trainer.step, "final_loss": last.get("loss"), "seconds": time.perf_counter() - t0}
 
 
-def _epochs_done(field_uri: str) -> float | None:
-    """Epochs a checkpoint has trained; None when it cannot be read (it is then trained afresh)."""
+def _trained(field_uri: str) -> tuple[float, int] | None:
+    """``(epochs, steps)`` a checkpoint has trained; None when it cannot be read (it is then trained afresh)."""
     from trackref3d.errors import TrackRef3DError
     from trackref3d.field.checkpoint import load_checkpoint
 
     try:
-        return float(load_checkpoint(field_uri).get("epoch", 0.0))
+        state = load_checkpoint(field_uri)
     except TrackRef3DError:
         return None
+    return float(state.get("epoch", 0.0)), int(state.get("step", 0))
 
 
 def run_train_job(
@@ -145,8 +146,9 @@ def run_train_job(
         rep = FieldReport(storage.join(dataset_uri, sid), sid, storage.join(fields_root, sid, FIELD_FILE))
         summary.fields.append(rep)
         if storage.exists(rep.field_uri) and not overwrite:
-            done = _epochs_done(rep.field_uri)
-            if done is not None and done >= config.epochs:
+            done = _trained(rep.field_uri)
+            capped = config.max_steps is not None and done is not None and done[1] >= config.max_steps
+            if done is not None and (done[0] >= config.epochs or capped):
                 rep.status = SKIPPED
                 say(f"skipped {sid}: a trained field is already at {rep.field_uri}")
                 continue
