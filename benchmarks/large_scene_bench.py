@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/large_scene_bench.py --workdir /tmp/large [--seed 0] [--stages make,label,train,eval]
                                                      [--scene DIR] [--support-size 320] [--threads 1] [--label-args=--in-process]
+                                                     [--train-args=...] [--eval-args='--views 0007,0047']
 
 Each stage is the user's command (``trackref3d synth make --profile large``, ``label`` with the
 simulated ``paper-like`` detector, ``train`` with the default ``TrainConfig``, ``eval`` on the
@@ -108,6 +109,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of every stage")
     ap.add_argument("--label-args", default="", help="more options for `trackref3d label`, quoted (--label-args=--in-process)")
     ap.add_argument("--train-args", default="", help="more options for `trackref3d train`, quoted (--train-args='--epochs 2')")
+    ap.add_argument("--eval-args", default="", help="more options for `trackref3d eval`, quoted (--eval-args='--views 0007,0047')")
     a = ap.parse_args()
     stages = [s for s in a.stages.split(",") if s]
     unknown = sorted(set(stages) - set(STAGES))
@@ -125,7 +127,8 @@ def main() -> None:
                                          *shlex.split(a.label_args)]),
         "train": (field, [*CLI, "train", "--dataset", str(dataset), "--out", str(field), "--cache", str(work / "views"),
                           *shlex.split(a.train_args)]),
-        "eval": (report / "_SUCCESS", [*CLI, "eval", "--field", str(field), "--out", str(report), "--overlays", "4"]),
+        "eval": (report / "_SUCCESS", [*CLI, "eval", "--field", str(field), "--out", str(report), "--overlays", "4",
+                                          *shlex.split(a.eval_args)]),
     }  # fmt: skip
     results: dict = {}
     path = work / "large_scene_bench.json"
