@@ -27,8 +27,9 @@ class TrainConfig:
             views); 6 brought them to 0.85-0.92, and held-out paraphrases from 0.69 to 0.84 on seeds 0-4
             (``benchmarks/field_bench.py``, README "Referring-field quality").
         max_steps: at most this many optimiser steps in all (None: ``epochs`` full passes). 720 leaves
-            SynthRef's 6 epochs (about 500 steps) whole and bounds a real capture's training (64 views at
-            320 px, about 220 steps per epoch at about 2 s each on one CPU core) to about 24 minutes.
+            SynthRef's 6 epochs (about 500 steps) whole and bounds a real capture's training: on the
+            1.12M-Gaussian SynthRef room (64 views at 320 px, 317 texts, 274 steps per epoch, about 1.9 s
+            a step on one CPU core) 720 steps took 22.9 min of CPU.
         texts_per_step: texts of one view per optimiser step (the contrastive pool D); 64 makes
             about 2 steps per view, so the Gaussians' MLPs run once per 64 texts.
         feature_lr: Adam learning rate of the per-Gaussian features (paper 2.5e-3; default 1e-2).
