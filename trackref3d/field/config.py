@@ -24,8 +24,9 @@ class TrainConfig:
         epochs: passes over the (view, text) pairs. Paper: 5; default 6: on SynthRef scenes (6 objects,
             42 training views, about 85 steps per epoch) 3 epochs left the relational texts of some
             scenes unfitted (seeds 1 and 3: their own training descriptions at 0.70-0.78 mIoU on the test
-            views); 6 brought them to 0.85-0.92, and held-out paraphrases from 0.69 to 0.84 on seeds 0-4
-            (``benchmarks/field_bench.py``, README "Referring-field quality").
+            views); 6 brought them to 0.85-0.92, and held-out paraphrases (both query-time back-offs)
+            from 0.78 to 0.84 mean over seeds 0-4, the second with calibrated logits
+            (``benchmarks/field_bench.py``, README "Lexical knowledge").
         max_steps: at most this many optimiser steps in all (None: ``epochs`` full passes). 720 leaves
             SynthRef's 6 epochs (about 500 steps) whole and bounds a real capture's training: on the
             1.12M-Gaussian SynthRef room (64 views at 320 px, 317 texts, 274 steps per epoch, about 1.9 s

@@ -4,12 +4,12 @@ Gaussians (itself included), so an isolated Gaussian that responds unlike its ne
 A field trained at a working resolution fits a few hundred pixels per object and view; at a query's full
 resolution single small Gaussians whose features were fitted badly show as speckles on other objects.
 Measured on a 1.12M-Gaussian SynthRef room queried at 960x720 (5 test views), the 9-neighbour median
-raised category mIoU from 0.883 to 0.928; on SynthRef's 30k-Gaussian scenes (seeds 0-4) it moved every
-query group by -0.002 to +0.006 (README "Referring-field quality"). An odd count makes the median one
+raised category mIoU from 0.883 to 0.928; on SynthRef's 30k-Gaussian scenes (seeds 0-4, 6-epoch fields) it
+raised the mean of each query group by 0.002-0.004 (per seed -0.005 to +0.006; README "Lexical knowledge"). An odd count makes the median one
 of the values (torch's median of an even count is the lower middle one, a bias towards "no").
 
 Neighbours are by distance between centres (scipy's k-d tree), computed once per cloud:
-about 2 s and ``N x k`` int32 for a million Gaussians.
+about 2 s and ``N x k`` int64 indices (72 MB for a million Gaussians, k = 9).
 """
 
 from __future__ import annotations
