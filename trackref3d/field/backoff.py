@@ -8,7 +8,7 @@ Two kinds, applied in this order by :class:`~trackref3d.field.predict.FieldPredi
   the training text nearest to it (or to one of its lexical variants) in the text encoder's sentence
   space, when their cosine similarity reaches :data:`MIN_SIMILARITY`.
 
-Lexical back-off.
+The lexical back-off in detail.
 
 A field answers the words it was trained on; "vessel" finds nothing when only "bottle" and "mug" were
 trained. :class:`LexicalBackoff` knows the training texts of a field (its checkpoint's ``texts``):
@@ -38,8 +38,9 @@ from trackref3d.language.lexicon import Lexicon
 #: At most this many texts answer one query.
 MAX_VARIANTS = 8
 #: Least cosine similarity of sentence embeddings at which a query is answered by its nearest training
-#: text. Measured with ``benchmarks/field_bench.py`` (SynthRef ``paper-like``, seeds 0-4; README "Lexical
-#: knowledge"): 0.5-0.7 gave the same held-out paraphrase mIoU, 0.8 less (fewer rephrasings reach it).
+#: text. Measured on the 3-epoch fields of SynthRef seeds 0 and 1 (``paper-like``, their held-out
+#: paraphrases): 0.5, 0.6 and 0.7 gave the same mIoU (0.86 / 0.73), 0.8 less (0.84 / 0.68: fewer
+#: rephrasings reach it).
 MIN_SIMILARITY = 0.6
 #: Queries whose nearest training text a :class:`NearestTexts` remembers (a service answers many).
 NEAREST_CACHE = 4096
