@@ -39,7 +39,7 @@ from trackref3d.language.lexicon import Lexicon
 MAX_VARIANTS = 8
 #: Least cosine similarity of sentence embeddings at which a query is answered by its nearest training
 #: text. Measured on the 3-epoch fields of SynthRef seeds 0 and 1 (``paper-like``, their held-out
-#: paraphrases): 0.5, 0.6 and 0.7 gave the same mIoU (0.86 / 0.73), 0.8 less (0.84 / 0.68: fewer
+#: paraphrases): 0.5 and 0.6 gave 0.860 / 0.729 mIoU, 0.7 0.854 / 0.729, 0.8 0.837 / 0.677 (fewer
 #: rephrasings reach it).
 MIN_SIMILARITY = 0.6
 #: Queries whose nearest training text a :class:`NearestTexts` remembers (a service answers many).
