@@ -192,7 +192,7 @@ def labelled_service(ray_head, tmp_path_factory):
         label_job = service.wait(token, r.json()["id"], seen=polls)
         assert label_job["state"] == "succeeded", label_job
         r = service.api("/v1/jobs", "POST", token=token, body={
-            "kind": "train", "inputs": [str(root / "datasets" / "kitchen-ds")], "config": {"epochs": 3},
+            "kind": "train", "inputs": [str(root / "datasets" / "kitchen-ds")], "config": {"epochs": 6},
         })  # fmt: skip
         assert r.status == 201, r.body
         train_job = service.wait(token, r.json()["id"])
