@@ -24,7 +24,7 @@ optimum, and a field that fits its scene loosely (few steps, a tiny scene) has c
 the whole correction empties. Measured: a 12-view 96x72 scene's largest track on its keyframe, IoU
 0.57 as read, 0.72 with half, 0 with the whole; SynthRef seeds 0-4 (6 epochs) paraphrases / descriptions
 / categories / lexical 0.841 / 0.895 / 0.966 / 0.785 with half, 0.843 / 0.898 / 0.962 / 0.774 with the
-whole; the 1.12M-Gaussian room's categories on its 25 test views LARGEHALF with half, 0.917 with the whole.
+whole; the 1.12M-Gaussian room's categories on its 25 test views 0.904 with half, 0.917 with the whole.
 
 Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
 Gaussians' (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
