@@ -31,6 +31,15 @@ RayAddressOption = Annotated[
         "when run by 'ray job submit', else a local Ray started on 127.0.0.1 for this command.",
     ),
 ]
+#: A field query's lexical back-off (``load_predictor(lexicon=...)``; None: the default).
+LexiconOption = Annotated[
+    Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
+]
+#: A field query's nearest-text back-off (``load_predictor(nearest_text=...)``).
+NearestTextOption = Annotated[
+    bool, typer.Option("--nearest-text/--no-nearest-text",
+                       help="Answer a query that is not a training text by its nearest training text (default on).")
+]
 
 
 def say(line: str) -> None:

@@ -15,7 +15,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from trackref3d.cli._ui import comma_list, err, out, progress
+from trackref3d.cli._ui import LexiconOption, NearestTextOption, comma_list, err, out, progress
 from trackref3d.errors import ConfigError
 
 
@@ -89,13 +89,8 @@ def evaluate(
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON instead of tables.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
-    lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="The field's query-time lexical back-off: wordnet (default) or none.")
-    ] = None,
-    nearest_text: Annotated[
-        bool, typer.Option("--nearest-text/--no-nearest-text",
-                           help="Answer a query that is not a training text by its nearest training text (default on).")
-    ] = True,
+    lexicon: LexiconOption = None,
+    nearest_text: NearestTextOption = True,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
     from trackref3d.eval import GaussianLabelPredictor, summary

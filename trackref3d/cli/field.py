@@ -13,7 +13,7 @@ import typer
 from rich.markup import escape
 
 from trackref3d.cli._options import keyword, options_command
-from trackref3d.cli._ui import RayAddressOption, comma_list, err, say, training_progress
+from trackref3d.cli._ui import LexiconOption, NearestTextOption, RayAddressOption, comma_list, err, say, training_progress
 from trackref3d.errors import ConfigError, FormatError, StorageError
 
 
@@ -121,19 +121,14 @@ def query(
         Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
-    lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
-    ] = None,
-    nearest_text: Annotated[
-        bool, typer.Option("--nearest-text/--no-nearest-text",
-                           help="Answer a query that is not a training text by its nearest training text (default on).")
-    ] = True,
+    lexicon: LexiconOption = None,
+    nearest_text: NearestTextOption = True,
 ) -> None:
     """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
     import numpy as np
 
     from trackref3d import storage
-    from trackref3d.field import load_predictor
+    from trackref3d.cli.eval import load_field_predictor
 
     texts = [t for t in text]
     if not texts or any(not t.strip() for t in texts):
@@ -142,8 +137,7 @@ def query(
         raise ConfigError("query", "pass --view ID or --camera camera.json (repeatable)")
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
-    predictor = load_predictor(field, scene_uri=scene, device=device, nearest_text=nearest_text,
-                               **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
+    predictor = load_field_predictor(field, scene, device, lexicon, nearest_text)
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
     for vid in view or []:
@@ -178,25 +172,19 @@ def select(
         Optional[str], typer.Option("--scene", help="The scene (default: the one the field was trained on).")
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
-    lexicon: Annotated[
-        Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
-    ] = None,
-    nearest_text: Annotated[
-        bool, typer.Option("--nearest-text/--no-nearest-text",
-                           help="Answer a query that is not a training text by its nearest training text (default on).")
-    ] = True,
+    lexicon: LexiconOption = None,
+    nearest_text: NearestTextOption = True,
 ) -> None:
     """Export the Gaussians a query selects (sigmoid of their response >= --threshold, among those
     the training views reached) as a standard 3DGS .ply."""
-    from trackref3d.field import load_predictor
+    from trackref3d.cli.eval import load_field_predictor
     from trackref3d.scene.ply import write_ply
 
     if not text.strip():
         raise ConfigError("--text", "the query is empty")
     if not out_uri.lower().endswith(".ply"):
         raise ConfigError(out_uri, "--out must name a .ply file")
-    predictor = load_predictor(field, scene_uri=scene, device=device, nearest_text=nearest_text,
-                               **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
+    predictor = load_field_predictor(field, scene, device, lexicon, nearest_text)
     chosen = predictor.select(text, threshold=threshold)
     n = int(chosen.sum())
     if n == 0:
