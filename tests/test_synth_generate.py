@@ -48,8 +48,9 @@ def test_grammar_has_at_least_12_categories_and_every_one_builds():
 
 
 def test_same_seed_same_bytes_and_other_seed_other_scene(tmp_path):
+    """Equal parameters give equal bytes, also when the views render in worker processes."""
     make_scene(str(tmp_path / "a"), TINY)
-    make_scene(str(tmp_path / "b"), TINY)
+    make_scene(str(tmp_path / "b"), TINY, jobs=2)
     a, b = _tree_digest(tmp_path / "a"), _tree_digest(tmp_path / "b")
     assert a == b and len(a) == 1 + 4 + 4 + 2 + 1 + 1  # transforms, images, instances, scene + visibility, ply, _SUCCESS
     other = build_scene(SceneParams(seed=6, objects=3, views=4, width=64, height=48))
@@ -229,6 +230,8 @@ def test_bad_parameters_and_existing_output(tmp_path):
         make_scene(str(tmp_path / "x"), SceneParams(objects=0))
     with pytest.raises(ConfigError, match="--size"):
         make_scene(str(tmp_path / "x"), SceneParams(width=4))
+    with pytest.raises(ConfigError, match="--jobs"):
+        make_scene(str(tmp_path / "x"), TINY, jobs=0)
     make_scene(str(tmp_path / "x"), TINY)
     with pytest.raises(StorageError, match="already holds"):
         make_scene(str(tmp_path / "x"), TINY)

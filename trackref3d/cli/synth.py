@@ -34,10 +34,14 @@ def synth_make(
     ] = None,
     test_every: Annotated[int, typer.Option("--test-every", help="Every n-th view is a test view (0: none).")] = 8,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a scene already published there.")] = False,
+    jobs: Annotated[
+        int, typer.Option("--jobs", min=1, help="Render views in this many processes (same output; memory per process).")
+    ] = 1,
 ) -> None:
     """Generate a SynthRef tabletop scene: images, cameras, Gaussians and ground truth.
 
-    Views are rendered and written one at a time, so memory follows one view and the cloud.
+    Views are rendered and written one at a time in each process, so memory follows one view
+    and the cloud per process.
     """
     from trackref3d.synth.generate import SceneParams, make_scene
 
@@ -46,7 +50,7 @@ def synth_make(
                                  spacing=spacing, background_spacing_scale=background_spacing_scale,
                                  test_every=test_every)  # fmt: skip
     with progress("rendering views") as advance:
-        summary = make_scene(out_uri, params, overwrite=overwrite, progress=advance)
+        summary = make_scene(out_uri, params, overwrite=overwrite, jobs=jobs, progress=advance)
     err.print(
         f"wrote {summary['objects']} objects, {summary['views']} views, {summary['gaussians']:,} Gaussians "
         f"to {escape(summary['uri'])} in {summary['seconds']:.1f} s",

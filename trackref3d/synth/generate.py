@@ -10,8 +10,11 @@ Everything is a function of the seed and the parameters: equal inputs give equal
 from __future__ import annotations
 
 import math
+import multiprocessing
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from functools import cached_property
 
@@ -19,7 +22,7 @@ import numpy as np
 import torch
 
 from trackref3d import __version__, storage
-from trackref3d.errors import ConfigError, StorageError
+from trackref3d.errors import ConfigError, StorageError, TrackRef3DError
 from trackref3d.language.referring import ObjectFacts, referring_expressions
 from trackref3d.perception.base import mask_box
 from trackref3d.render import project_gaussians, rasterize
@@ -215,14 +218,71 @@ def _descriptions(objects: list[SynthObject], table_size: tuple[float, float]) -
     return [replace(o, descriptions=tuple(found[o.id]), paraphrases=tuple(held_out[o.id])) for o in objects]
 
 
+def _write_view(built: BuiltScene, stage: storage.Staging, view_id: str, camera: Camera) -> dict:
+    """Render one view, write its image and instance map, and return its visibility record."""
+    r = render_view(built, camera)
+    storage.write_image(stage.path("images", f"{view_id}.png"), r.rgb)
+    storage.write_image(stage.path(GT_DIR, INSTANCES_DIR, f"{view_id}.png"), r.instances)
+    return {str(k): v.to_dict() for k, v in r.visibility.items()}
+
+
+#: A render worker's scene, built once per process by :func:`_start_worker`.
+_WORKER_SCENE: BuiltScene | None = None
+
+
+def _start_worker(params: SceneParams, threads: int) -> None:
+    global _WORKER_SCENE
+    torch.set_num_threads(threads)
+    # The scene is a function of its parameters, so each worker rebuilds it (seconds even at
+    # a million Gaussians) rather than receiving it pickled.
+    _WORKER_SCENE = build_scene(params)
+
+
+def _worker_view(stage: storage.Staging, index: int, view_id: str) -> dict:
+    assert _WORKER_SCENE is not None, "render worker used before _start_worker"
+    return _write_view(_WORKER_SCENE, stage, view_id, _WORKER_SCENE.cameras[index])
+
+
+def _rendered(built: BuiltScene, params: SceneParams, stage: storage.Staging, view_ids: list[str],
+              jobs: int) -> Iterator[tuple[str, dict]]:  # fmt: skip
+    """Each view's id and visibility record, in view order, once its files are written."""
+    if jobs == 1:
+        for view_id, cam in zip(view_ids, built.cameras):
+            yield view_id, _write_view(built, stage, view_id, cam)
+        return
+    # spawn, not fork: a forked copy of a process whose torch thread pool is running can deadlock.
+    threads = max(1, torch.get_num_threads() // jobs)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_start_worker, initargs=(params, threads)) as pool:  # fmt: skip
+        futures = [pool.submit(_worker_view, stage, i, v) for i, v in enumerate(view_ids)]
+        try:
+            for view_id, future in zip(view_ids, futures):
+                try:
+                    record = future.result()
+                except BrokenProcessPool as e:
+                    raise TrackRef3DError(
+                        "synth make", f"a render worker ended abruptly at view {view_id} (out of memory? try fewer --jobs)"
+                    ) from e
+                yield view_id, record
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
 def make_scene(
     out_uri: str,
     params: SceneParams = SceneParams(),
     *,
     overwrite: bool = False,
+    jobs: int = 1,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Build, render and publish a SynthRef scene at ``out_uri`` (local path, ``file://`` or ``s3://``).
+
+    ``jobs`` > 1 renders views in that many worker processes (each builds the scene itself and
+    uses an equal share of torch's threads); the output is the same for every ``jobs``.
+    Memory is one view's render per process plus the cloud in each.
 
     Returns a summary (``objects``, ``views``, ``gaussians``, ``seconds``, ``uri``).
 
@@ -232,25 +292,22 @@ def make_scene(
     """
     t0 = time.perf_counter()
     params.check()
+    if jobs < 1:
+        raise ConfigError("synth make", f"--jobs must be at least 1, got {jobs}")
     out_uri = storage.normalize(out_uri)
     if storage.is_published(out_uri) and not overwrite:
         raise StorageError(out_uri, "already holds a published scene (pass --overwrite to replace it)")
     built = build_scene(params)
     objects = _descriptions(built.objects, built.table_size)
     view_ids = [f"{i:04d}" for i in range(len(built.cameras))]
-    done = 0
     if progress:
         progress(0, len(view_ids))
     with storage.publish(out_uri, overwrite=overwrite, marker={"format": FORMAT, "version": FORMAT_VERSION}) as stage:
         visibility: dict[str, dict] = {}
-        for view_id, cam in zip(view_ids, built.cameras):
-            r = render_view(built, cam)
-            storage.write_image(stage.path("images", f"{view_id}.png"), r.rgb)
-            storage.write_image(stage.path(GT_DIR, INSTANCES_DIR, f"{view_id}.png"), r.instances)
-            visibility[view_id] = {str(k): v.to_dict() for k, v in r.visibility.items()}
-            done += 1
+        for view_id, record in _rendered(built, params, stage, view_ids, min(jobs, len(view_ids))):
+            visibility[view_id] = record
             if progress:
-                progress(done, len(view_ids))
+                progress(len(visibility), len(view_ids))
         tf = transforms_dict([(f"images/{v}.png", c) for v, c in zip(view_ids, built.cameras)])
         for frame, split in zip(tf["frames"], built.splits):
             frame[SPLIT_KEY] = split
