@@ -173,21 +173,42 @@ def test_supports_at_a_working_resolution_stay_close_to_full_resolution(scene):
         scene_supports(scene.scene, {vid: det}, view_ids=[vid], support_size=0)
 
 
-def test_track_scene_takes_the_support_size(scene, monkeypatch):
-    import trackref3d.tracking.gaussian as gaussian
+def test_track_scene_streams_the_supports_and_tracks_as_from_all_of_them(scene, monkeypatch):
+    """track_scene computes each view's supports when the tracker reaches it and drops them after,
+    and gives the tracks that GaussianIdTracker.track gives from every view's supports at once."""
+    import gc
+    import weakref
 
-    seen = []
+    import trackref3d.tracking.gaussian as gaussian
+    from trackref3d.tracking import GaussianIdTracker, iter_scene_supports
+
+    seen, refs, alive = [], [], []
 
     def spy(*args, **kwargs):
         seen.append((kwargs["support_size"], kwargs["method"]))
-        return scene_supports(*args, **kwargs)
+        for sup in iter_scene_supports(*args, **kwargs):
+            gc.collect()
+            alive.append(sum(r() is not None for r in refs))  # earlier views' supports still held
+            refs.append(weakref.ref(sup))
+            yield sup
 
-    monkeypatch.setattr(gaussian, "scene_supports", spy)
-    vids = scene.view_ids[:3]
+    monkeypatch.setattr(gaussian, "iter_scene_supports", spy)
+    vids = scene.view_ids[:4]
     dets = {v: _gt_masks(scene, v)[1] for v in vids}
     ts = track_scene(scene.scene, dets, tracker="gaussian", support_size=48, support_method="csr")
     assert seen == [(48, "csr")] and ts.stats["supports_s"] > 0
+    assert alive == [0, 0, 0, 0]
     assert sum(len(t.members) for t in ts.tracks.values()) == sum(len(d) for d in dets.values())  # every mask is tracked
+    whole = scene_supports(scene.scene, dets, view_ids=vids, support_size=48, method="csr")
+    ref = GaussianIdTracker().track([v.view_id for v in scene.scene.views], dets, whole,
+                                    means=scene.scene.gaussians.means.numpy())  # fmt: skip
+    assert ts.assignment.keys() == ref.assignment.keys()
+    assert all(np.array_equal(ts.assignment[v], ref.assignment[v]) for v in ts.assignment)
+    assert ts.tracks.keys() == ref.tracks.keys()
+    for k, t in ts.tracks.items():
+        r = ref.tracks[k]
+        assert np.array_equal(t.support.ids, r.support.ids) and np.array_equal(t.support.weights, r.support.weights)
+        assert t.centroid == r.centroid and t.extent == r.extent
     with pytest.raises(ConfigError, match="unknown option"):
         track_scene(scene.scene, dets, tracker="flow", support_size=48)
 

@@ -16,6 +16,7 @@ from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, Track
 from trackref3d.tracking.supports import (
     ViewSupports,
     camera_supports,
+    iter_scene_supports,
     mask_supports,
     scene_supports,
     view_supports,
@@ -38,6 +39,7 @@ __all__ = [
     "mask_supports",
     "purity",
     "register_tracker",
+    "iter_scene_supports",
     "scene_supports",
     "track_scene",
     "trackers",

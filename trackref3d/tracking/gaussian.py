@@ -42,7 +42,7 @@ the number of masks and the size of their supports, not with tracks x Gaussians.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 from scipy import sparse
@@ -51,7 +51,7 @@ from scipy.optimize import linear_sum_assignment
 from trackref3d.perception.records import ViewDetections
 from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet
 from trackref3d.tracking.store import SupportStore, locate, sorted_unique
-from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, scene_supports
+from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, iter_scene_supports
 
 _INFEASIBLE = 1e6
 
@@ -151,15 +151,29 @@ class GaussianIdTracker:
         the long side in pixels, None: full; ``support_method``: its ``method``) and track."""
         view_ids = [v.view_id for v in scene.views]
         _check_views(view_ids, detections)
-        t0 = time.perf_counter()
         needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
-        supports = scene_supports(
+        computed = iter_scene_supports(
             scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=needed,
             support_size=support_size, method=support_method, progress=progress,
         )  # fmt: skip
-        seconds = time.perf_counter() - t0
-        out = self.track(view_ids, detections, supports, means=scene.gaussians.means.detach().cpu().numpy())
-        out.stats["supports_s"] = seconds
+        timer = {"supports_s": 0.0}
+
+        def streamed() -> Iterator[tuple[str, list, np.ndarray]]:
+            # Each view's supports are computed when the tracker reaches it and dropped after it, so
+            # memory holds the tracker's state and one view, not every view's supports.
+            for vid in view_ids:
+                sup = None
+                if vid in needed:
+                    t = time.perf_counter()
+                    sup = next(computed)
+                    timer["supports_s"] += time.perf_counter() - t
+                yield _view_input(vid, detections.get(vid), sup)
+
+        # Compact ids over every Gaussian: the union of the views' visible ones is known only at the end.
+        compact = np.arange(len(scene.gaussians), dtype=np.int64)
+        out = self._track_views(view_ids, detections, streamed(), compact, scene.gaussians.means.detach().cpu().numpy())
+        out.stats["supports_s"] = round(timer["supports_s"], 6)
+        out.stats["seconds"] = round(out.stats["seconds"] - timer["supports_s"], 6)
         return out
 
     def track(
@@ -179,11 +193,18 @@ class GaussianIdTracker:
                 visible Gaussians; needed for every view with detections.
             means: optional (N, 3) Gaussian means (world units) for each track's centroid and extent.
         """
-        t0 = time.perf_counter()
         view_ids = [str(v) for v in view_ids]
         _check_views(view_ids, detections)
-        views = _view_inputs(view_ids, detections, supports)
+        views = [_view_input(vid, detections.get(vid), supports.get(vid)) for vid in view_ids]
         compact = np.unique(np.concatenate([ids for _, masks, _ in views for ids, _ in masks] + [np.zeros(0, np.int64)]))
+        return self._track_views(view_ids, detections, iter(views), compact, means)
+
+    def _track_views(self, view_ids: list[str], detections: Mapping[str, ViewDetections],
+                     views: Iterator[tuple[str, list, np.ndarray]], compact: np.ndarray,
+                     means: np.ndarray | None) -> TrackSet:  # fmt: skip
+        """Rules 1-4 over ``views`` (``(view_id, [(ids, shares) per detection], visible ids)`` in
+        capture order, one per view id); ``compact``: sorted Gaussian ids holding every masked one."""
+        t0 = time.perf_counter()
         store = SupportStore(len(compact), len(view_ids), prune_below=self.prune_below)
         assignment = {vid: np.full(len(detections[vid]) if vid in detections else 0, UNTRACKED, np.int64) for vid in view_ids}
         empty = duplicates = 0
@@ -372,22 +393,17 @@ def _without_duplicates(masks, live: list[int], scores, threshold: float) -> lis
     return sorted(live[r] for r in kept)
 
 
-def _view_inputs(view_ids, detections, supports):
-    """Per view in capture order: ``(view_id, [(ids, shares) per detection], visible ids)``."""
-    out = []
-    for vid in view_ids:
-        det = detections.get(vid)
-        n = len(det) if det is not None else 0
-        sup = supports.get(vid)
-        if n and sup is None:
-            raise ValueError(f"view {vid!r}: {n} detections but no supports")
-        if sup is not None and len(sup) != n:
-            raise ValueError(f"view {vid!r}: {n} detections but {len(sup)} supports")
-        masks = [(s.ids, s.weights) for s in sup.supports] if sup is not None else []
-        visible = sup.visible.ids if sup is not None else np.zeros(0, np.int64)
-        if masks:
-            every = np.concatenate([ids for ids, _ in masks])
-            if len(every) and not np.isin(every, visible).all():
-                raise ValueError(f"view {vid!r}: a mask's support holds Gaussians that are not visible in the view")
-        out.append((vid, masks, visible))
-    return out
+def _view_input(vid: str, det: ViewDetections | None, sup: ViewSupports | None) -> tuple[str, list, np.ndarray]:
+    """One view's ``(view_id, [(ids, shares) per detection], visible ids)``, checked against its detections."""
+    n = len(det) if det is not None else 0
+    if n and sup is None:
+        raise ValueError(f"view {vid!r}: {n} detections but no supports")
+    if sup is not None and len(sup) != n:
+        raise ValueError(f"view {vid!r}: {n} detections but {len(sup)} supports")
+    masks = [(s.ids, s.weights) for s in sup.supports] if sup is not None else []
+    visible = sup.visible.ids if sup is not None else np.zeros(0, np.int64)
+    if masks:
+        every = np.concatenate([ids for ids, _ in masks])
+        if len(every) and not np.isin(every, visible).all():
+            raise ValueError(f"view {vid!r}: a mask's support holds Gaussians that are not visible in the view")
+    return vid, masks, visible

@@ -50,7 +50,7 @@ fainter Gaussians visible, and cut SynthRef seed 0's IDF1 at 160x120 -> 80x60 fr
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -247,6 +247,7 @@ def scene_supports(
     """Supports of every view's masks, computed from the scene's Gaussians and cameras one view at
     a time (``method="csr"``: :func:`trackref3d.render.contributions`, about 0.3 s per 160x120 view on
     one core, the lists dropped after the view; ``"render"``: :func:`render_backproject`).
+    All of them at once: :func:`iter_scene_supports` gives them a view at a time.
 
     Args:
         scene: a :class:`~trackref3d.scene.Scene` with Gaussians.
@@ -259,6 +260,28 @@ def scene_supports(
         backend: the renderer backend of ``method="render"`` (``auto``, ``torch``, ``gsplat``).
         progress: optional callable ``(done, total)`` after each view.
     """
+    return {
+        s.view_id: s
+        for s in iter_scene_supports(scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=view_ids,
+                                     support_size=support_size, method=method, backend=backend, progress=progress)
+    }  # fmt: skip
+
+
+def iter_scene_supports(
+    scene,
+    detections: Mapping[str, ViewDetections],
+    *,
+    min_weight: float = MIN_WEIGHT,
+    min_visible: float = MIN_VISIBLE,
+    view_ids: Sequence[str] | None = None,
+    support_size: int | None = None,
+    method: str = "auto",
+    backend: str = "auto",
+    progress=None,
+) -> Iterator[ViewSupports]:
+    """:func:`scene_supports` as a stream: each view's :class:`ViewSupports` in the order of
+    ``view_ids``, computed when the consumer asks for it, so a consumer that keeps none holds one
+    view's supports at a time (a 960x720 view of a 1.1M-Gaussian scene at 320 px: about 5 MB)."""
     if scene.gaussians is None:
         raise ValueError(f"scene {scene.scene_id!r} has no Gaussians")
     if support_size is not None and (isinstance(support_size, bool) or not isinstance(support_size, int) or support_size < 1):
@@ -269,21 +292,18 @@ def scene_supports(
     if method == "auto" and chosen == "render" and gaussians.device.type != "cuda":
         gaussians = gaussians.to("cuda")  # once per scene: gsplat renders CUDA tensors only
     ids = list(view_ids) if view_ids is not None else [v.view_id for v in scene.views]
-    out: dict[str, ViewSupports] = {}
-    with torch.no_grad():
-        for i, vid in enumerate(ids):
-            camera = scene.view(vid).camera
-            det = detections.get(vid)
-            if det is not None and det.image_size != (camera.height, camera.width):
-                raise ValueError(
-                    f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}"
-                )
-            masks = _detection_masks(det, (camera.height, camera.width))
-            out[vid] = camera_supports(gaussians, camera, masks, support_size=support_size, method=chosen, backend=backend,
-                                       min_weight=min_weight, min_visible=min_visible, view_id=vid)  # fmt: skip
-            if progress is not None:
-                progress(i + 1, len(ids))
-    return out
+    for i, vid in enumerate(ids):
+        camera = scene.view(vid).camera
+        det = detections.get(vid)
+        if det is not None and det.image_size != (camera.height, camera.width):
+            raise ValueError(f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}")
+        masks = _detection_masks(det, (camera.height, camera.width))
+        with torch.no_grad():
+            out = camera_supports(gaussians, camera, masks, support_size=support_size, method=chosen, backend=backend,
+                                  min_weight=min_weight, min_visible=min_visible, view_id=vid)  # fmt: skip
+        if progress is not None:
+            progress(i + 1, len(ids))
+        yield out
 
 
 def _detection_masks(det: ViewDetections | None, size: tuple[int, int]) -> np.ndarray:
