@@ -338,3 +338,22 @@ def test_cli_synth_sheet(synthref_scene, tmp_path):
         bad = subprocess.run([str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args],
                              capture_output=True, text=True, timeout=300)  # fmt: skip
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+
+
+def test_instance_maps_are_cached_for_the_most_recent_views_only(synthref_scene, monkeypatch):
+    import trackref3d.synth.groundtruth as groundtruth
+
+    monkeypatch.setattr(groundtruth, "INSTANCE_CACHE", 2)
+    reads = []
+    real = groundtruth.storage.read_image
+    monkeypatch.setattr(groundtruth.storage, "read_image", lambda uri: reads.append(uri) or real(uri))
+    s = load_synthref(synthref_scene, load_gaussians=False)
+    a, b, c = s.view_ids[:3]
+    first = s.instance_map(a).copy()
+    s.instance_map(b)
+    s.instance_map(a)  # cached; a is now the most recent
+    s.instance_map(c)  # evicts b, the least recent
+    assert len(reads) == 3 and list(s._instances) == [a, c]
+    s.instance_map(b)
+    assert len(reads) == 4 and list(s._instances) == [c, b]
+    assert np.array_equal(s.instance_map(a), first) and len(reads) == 5

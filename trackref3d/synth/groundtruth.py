@@ -34,6 +34,7 @@ a canvas extended beyond the image borders, so truncation by the frame counts as
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +50,8 @@ SCENE_JSON = "scene.json"
 VISIBILITY_JSON = "visibility.json"
 INSTANCES_DIR = "instances"
 SPLIT_KEY = "synthref_split"  # per-frame field in transforms.json
+#: How many views' instance maps a loaded scene keeps (:meth:`SynthRef.instance_map`).
+INSTANCE_CACHE = 32
 
 
 @dataclass(frozen=True)
@@ -183,7 +186,7 @@ class SynthRef:
     params: dict
     instance_threshold: float
     visibility: dict[str, dict[int, Visibility]] = field(default_factory=dict)
-    _instances: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    _instances: OrderedDict[str, np.ndarray] = field(default_factory=OrderedDict, repr=False)
 
     @property
     def view_ids(self) -> list[str]:
@@ -199,8 +202,15 @@ class SynthRef:
         return storage.join(self.uri, GT_DIR, INSTANCES_DIR, f"{view_id}.png")
 
     def instance_map(self, view_id: str) -> np.ndarray:
-        """uint16 ``(H, W)`` object ids of a view, 0 = background (cached after the first read)."""
-        if view_id not in self._instances:
+        """uint16 ``(H, W)`` object ids of a view, 0 = background.
+
+        The :data:`INSTANCE_CACHE` most recently read views are kept: readers take a view's map
+        a few times in a row, and keeping every view's would grow with the capture (1.4 MB per
+        960x720 view, 1.4 GB at 1000 views, per reader).
+        """
+        if view_id in self._instances:
+            self._instances.move_to_end(view_id)
+        else:
             view = self.scene.view(view_id)
             uri = self.instance_uri(view_id)
             try:
@@ -216,6 +226,8 @@ class SynthRef:
             if int(m.max(initial=0)) > max((o.id for o in self.objects), default=0):
                 raise SceneFormatError(uri, f"holds object id {int(m.max())}, but the scene has {len(self.objects)} objects")
             self._instances[view_id] = m
+            while len(self._instances) > INSTANCE_CACHE:
+                self._instances.popitem(last=False)
         return self._instances[view_id]
 
     def gaussian_object_ids(self) -> np.ndarray:
