@@ -147,8 +147,9 @@ class GaussianIdTracker:
         progress=None,
     ) -> TrackSet:
         """Compute the supports of every view with detections from ``scene`` (a Scene with Gaussians;
-        :func:`~trackref3d.tracking.supports.scene_supports`, at the working resolution ``support_size``,
-        the long side in pixels, None: full; ``support_method``: its ``method``) and track."""
+        :func:`~trackref3d.tracking.supports.iter_scene_supports`, at the working resolution ``support_size``,
+        the long side in pixels, None: full; ``support_method``: its ``method``) and track them, each
+        view's supports as the tracker reaches the view: memory holds one view's, not the scene's."""
         view_ids = [v.view_id for v in scene.views]
         _check_views(view_ids, detections)
         needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
