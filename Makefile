@@ -1,7 +1,8 @@
 # The two commands a new user needs. Each sets itself up from a fresh clone:
 #   make demo   create .venv if missing, install, run the main job
 #   make test   create .venv if missing, install .[test,service] (and Debian's chromium when
-#               missing and this is root), run the test suite
+#               missing and this is root), run `make lint`, then the test suite
+#   make lint   ruff (lint and format check) and mypy over the tree; `make format` applies ruff's format
 # Both install Debian's WordNet 3.0 (the lexicon's database, /usr/share/wordnet) when missing and root.
 #
 # The install is redone only when pyproject.toml changes (stamp files in .venv).
@@ -15,7 +16,7 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER = 0
 export HF_HUB_OFFLINE = 1
 export TRANSFORMERS_OFFLINE = 1
 
-.PHONY: demo test browser wordnet
+.PHONY: demo test lint format browser wordnet
 
 # The main job on one generated SynthRef scene: label, train, query, evaluate, report
 # (about 5 minutes on 2 CPU cores). DEMO_ARGS passes options, e.g. DEMO_ARGS="--seed 3".
@@ -23,8 +24,16 @@ DEMO_OUT ?= demo-out
 demo: $(VENV)/.installed wordnet
 	$(BIN)/trackref3d demo --out $(DEMO_OUT) $(DEMO_ARGS)
 
-test: $(VENV)/.installed-test browser wordnet
+test: lint browser wordnet
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+lint: $(VENV)/.installed-test
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(VENV)/.installed-test
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
 
 # The dashboard test drives Debian's Chromium (headless). Installed here when missing, if this is
 # root with apt-get; otherwise that test is skipped (with CI=true it fails instead).
