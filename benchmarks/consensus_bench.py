@@ -65,9 +65,13 @@ ABLATION = {
 }
 # (row name, strategy, sigma): the paper's strategies, and the weighting with sigma scaled to these small images.
 KEYFRAMES = (
-    ("weighted", "weighted", 100.0), ("median", "median", 100.0), ("random", "random", 100.0),
-    ("max", "max", 100.0), ("min", "min", 100.0), ("weighted s=15", "weighted", 15.0),
-)  # fmt: skip
+    ("weighted", "weighted", 100.0),
+    ("median", "median", 100.0),
+    ("random", "random", 100.0),
+    ("max", "max", 100.0),
+    ("min", "min", 100.0),
+    ("weighted s=15", "weighted", 15.0),
+)
 
 
 def oracle_tracks(sr, dets: dict) -> tuple[TrackSet, dict[tuple[str, int], int]]:
@@ -236,8 +240,10 @@ def timing(encoder, per_view: int = 20) -> None:
         t = time.perf_counter()
         single = run_consensus(TrackSet.singletons(tracks.view_ids, dets), dets, encoder=encoder, images=lambda v: image)
         t_single = time.perf_counter() - t
-        print(f"  {n:>5} views: {times[n]:6.2f} s ({len(cons.masks)} masks, {len(cons.clusters)} labels); "
-              f"no-tracking ablation ({len(single.tracks)} tracks): {t_single:6.2f} s")  # fmt: skip
+        print(
+            f"  {n:>5} views: {times[n]:6.2f} s ({len(cons.masks)} masks, {len(cons.clusters)} labels); "
+            f"no-tracking ablation ({len(single.tracks)} tracks): {t_single:6.2f} s"
+        )
     print(f"  ratio 500/250 = {times[500] / times[250]:.2f}, 1000/500 = {times[1000] / times[500]:.2f} (linear: 2.0)")
 
 
@@ -294,11 +300,16 @@ def main() -> int:
             categories = {o.id: o.category for o in sr.objects}
             owner = track_objects(full, obj_of)
             row.update(
-                masks=len(full.masks), tracks=len(full.tracks), aliases_per_track=per_track, alias_kinds=kinds,
-                alias_examples=[f"{categories[owner[t]]}: {', '.join(c.aliases)}" for t, c in full.tracks.items()
-                                if owner[t] and c.aliases],
-                descriptions=description_stats(full, sr, obj_of), gt_colour=gt_colour_accuracy(sr, namer),
-            )  # fmt: skip
+                masks=len(full.masks),
+                tracks=len(full.tracks),
+                aliases_per_track=per_track,
+                alias_kinds=kinds,
+                alias_examples=[
+                    f"{categories[owner[t]]}: {', '.join(c.aliases)}" for t, c in full.tracks.items() if owner[t] and c.aliases
+                ],
+                descriptions=description_stats(full, sr, obj_of),
+                gt_colour=gt_colour_accuracy(sr, namer),
+            )
             del row["full_consensus"]
             rows.append(row)
             print(f"seed {seed}: " + "  ".join(f"{k} {row[k]:.3f}" for k in ABLATION) + f"  ({row['seconds']:.1f} s)", flush=True)
@@ -310,8 +321,10 @@ def main() -> int:
 
 def report(rows, args) -> int:
     names = [*ABLATION, "untracked"]
-    print(f"\nsupervision label accuracy ({args.tracker} tracks, {args.profile}; {len(rows)} scenes of {args.objects} objects, "
-          f"{args.views} views, {args.size})")  # fmt: skip
+    print(
+        f"\nsupervision label accuracy ({args.tracker} tracks, {args.profile}; {len(rows)} scenes of {args.objects} objects, "
+        f"{args.views} views, {args.size})"
+    )
     print(f"{'seed':>6}  " + "  ".join(f"{n:>10}" for n in names) + f"  {'masks':>6}  {'tracks':>6}")
     for r in rows:
         print(f"{r['seed']:>6}  " + "  ".join(f"{r[n]:>10.3f}" for n in names) + f"  {r['masks']:>6}  {r['tracks']:>6}")
@@ -329,15 +342,21 @@ def report(rows, args) -> int:
     per_track = [n for r in rows for n in r["aliases_per_track"]]
     kinds = sum((r["alias_kinds"] for r in rows), Counter())
     total = sum(kinds.values())
-    print(f"\naliases (full consensus): {np.mean(per_track):.2f} per object track (max {max(per_track, default=0)}); "
-          f"{total} aliases: " + ", ".join(f"{k} {kinds[k]} ({kinds[k] / max(1, total):.0%})"
-                                           for k in ("synonym", "hypernyms", "confusable", "rare", "other")))  # fmt: skip
+    print(
+        f"\naliases (full consensus): {np.mean(per_track):.2f} per object track (max {max(per_track, default=0)}); "
+        f"{total} aliases: "
+        + ", ".join(
+            f"{k} {kinds[k]} ({kinds[k] / max(1, total):.0%})" for k in ("synonym", "hypernyms", "confusable", "rare", "other")
+        )
+    )
     examples = sorted({a for r in rows for a in r["alias_examples"]})
     print("  examples (category: aliases): " + "; ".join(examples[:12]))
 
     desc = [n for r in rows for n in r["descriptions"]]
-    print(f"\ndescriptions (geometry describer): {np.mean(desc):.1f} per object track (min {min(desc)}, "
-          f"share with >= 8: {np.mean([n >= 8 for n in desc]):.2f})")  # fmt: skip
+    print(
+        f"\ndescriptions (geometry describer): {np.mean(desc):.1f} per object track (min {min(desc)}, "
+        f"share with >= 8: {np.mean([n >= 8 for n in desc]):.2f})"
+    )
     ok, n = (sum(r["gt_colour"][i] for r in rows) for i in (0, 1))
     print(f"colour naming on ground-truth masks (>= 20 px, every view): {ok}/{n} = {ok / max(1, n):.3f}")
     print(f"consensus with descriptions: {np.mean([r['seconds'] for r in rows]):.2f} s per scene (mean)")

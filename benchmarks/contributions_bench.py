@@ -52,7 +52,9 @@ def child(package_root: str, scene_file: str, out_file: str, save: bool) -> None
     if save:
         torch.save({"offsets": c.offsets, "ids": c.ids, "weights": c.weights, "transmittance": c.transmittance}, out_file)
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"seconds": seconds, "peak_kib": peak_kib, "entries": int(c.num_entries), "threads": torch.get_num_threads()}))
+    print(
+        json.dumps({"seconds": seconds, "peak_kib": peak_kib, "entries": int(c.num_entries), "threads": torch.get_num_threads()})
+    )
 
 
 def build(name: str, width: int, height: int, scene_file: str) -> int:
@@ -112,8 +114,10 @@ def main() -> None:
         archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.ref, "trackref3d"], capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", str(old_root)], input=archive.stdout, check=True)
         print(f"old: {args.ref} ({old_root}), new: {ROOT}; best of {args.repeats}, fresh subprocess per call\n")
-        header = (f"{'scene':>5} {'gaussians':>9} {'size':>8} {'old s':>7} {'new s':>7} {'ratio':>6} {'old GB':>7} {'new GB':>7} "
-                  f"{'entries':>9} {'identical':>9} {'max|dw|':>8} {'max|dT|':>8}")  # fmt: skip
+        header = (
+            f"{'scene':>5} {'gaussians':>9} {'size':>8} {'old s':>7} {'new s':>7} {'ratio':>6} {'old GB':>7} {'new GB':>7} "
+            f"{'entries':>9} {'identical':>9} {'max|dw|':>8} {'max|dT|':>8}"
+        )
         print(header, flush=True)
         for name, (w, h) in cases:
             scene_file = str(Path(tmp) / "scene.pkl")
@@ -127,9 +131,12 @@ def main() -> None:
             same, w_diff, t_diff = compare(files["old"], files["new"])
             best = {side: min(x["seconds"] for x in runs[side]) for side in runs}
             peak = {side: max(x["peak_kib"] for x in runs[side]) / 2**20 for side in runs}
-            print(f"{name:>5} {n:>9} {f'{w}x{h}':>8} {best['old']:>7.2f} {best['new']:>7.2f} {best['old'] / best['new']:>5.1f}x "
-                  f"{peak['old']:>7.2f} {peak['new']:>7.2f} {runs['new'][0]['entries']:>9} {str(same):>9} "
-                  f"{w_diff:>8.1e} {t_diff:>8.1e}", flush=True)  # fmt: skip
+            print(
+                f"{name:>5} {n:>9} {f'{w}x{h}':>8} {best['old']:>7.2f} {best['new']:>7.2f} {best['old'] / best['new']:>5.1f}x "
+                f"{peak['old']:>7.2f} {peak['new']:>7.2f} {runs['new'][0]['entries']:>9} {str(same):>9} "
+                f"{w_diff:>8.1e} {t_diff:>8.1e}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

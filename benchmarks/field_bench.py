@@ -72,8 +72,14 @@ GROUPS = ("paraphrase", "description", "category", "lexical")
 SYNTH_GROUPS = ("paraphrase", "description", "category")
 #: The targets are stated on scenes of this shape.
 SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
-TARGETS = {"paraphrase": 0.80, "category": 0.95, "description": 0.85, "lexical": 0.70, "hts_vs_descriptions_only": 0.15,
-           "seconds": 300.0}
+TARGETS = {
+    "paraphrase": 0.80,
+    "category": 0.95,
+    "description": 0.85,
+    "lexical": 0.70,
+    "hts_vs_descriptions_only": 0.15,
+    "seconds": 300.0,
+}
 
 
 def _threads() -> None:
@@ -101,13 +107,23 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
     if storage.is_published(dest):
         return dest
     det = f"simulated:{scene_uri}?profile=paper-like&seed={seed}"
-    lexicon = {"full": Lexicon(LexiconConfig(split="train-half")), "nolex": "none",
-               "relation": Lexicon(LexiconConfig(split="train-half", aliases="relation")), "raw": "none"}[labels]  # fmt: skip
+    lexicon = {
+        "full": Lexicon(LexiconConfig(split="train-half")),
+        "nolex": "none",
+        "relation": Lexicon(LexiconConfig(split="train-half", aliases="relation")),
+        "raw": "none",
+    }[labels]
     if labels != "raw":
         result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", lexicon=lexicon)
     else:
-        result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", tracker="none",
-                             config=ConsensusConfig(clustering=False, voting=False), lexicon=lexicon)  # fmt: skip
+        result = label_scene(
+            scene,
+            detector=det,
+            segmenter=f"simulated:{scene_uri}",
+            tracker="none",
+            config=ConsensusConfig(clustering=False, voting=False),
+            lexicon=lexicon,
+        )
     return write_dataset(result.to_dataset(f"bench-{labels}"), root, overwrite=True)
 
 
@@ -139,15 +155,23 @@ def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
         if any(_contains(t, w) for t in trained):
             continue
         names = {"synonym", "hypernym"}
-        ids = tuple(o.id for o in synth.objects
-                    if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in names)  # fmt: skip
+        ids = tuple(
+            o.id for o in synth.objects if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in names
+        )
         if ids:
             out.append((f"the {w}", ids))
     return out
 
 
-def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: str, options: dict,
-            lexical: list[tuple[str, tuple[int, ...]]] = ()) -> list[dict]:  # fmt: skip
+def run_one(
+    seed: int,
+    variant: str,
+    scene_uri: str,
+    dataset_uri: str,
+    workdir: str,
+    options: dict,
+    lexical: list[tuple[str, tuple[int, ...]]] = (),
+) -> list[dict]:
     """Train one field and evaluate it with both back-offs, the lexical one only and neither; returns per evaluation the
     mIoU per group and the times (seconds, one thread)."""
     _threads()
@@ -167,15 +191,27 @@ def run_one(seed: int, variant: str, scene_uri: str, dataset_uri: str, workdir: 
     queries = synthref_queries(synth, SYNTH_GROUPS)
     queries += [Query(text, "lexical", ids, target=text, id=f"lexical:{i}") for i, (text, ids) in enumerate(lexical)]
     rows = []
-    for name, backoff, nearest in ((variant, "wordnet", True), (f"{variant} (lexical back-off only)", "wordnet", False),
-                                   (f"{variant} (no back-off)", "none", False)):  # fmt: skip
+    for name, backoff, nearest in (
+        (variant, "wordnet", True),
+        (f"{variant} (lexical back-off only)", "wordnet", False),
+        (f"{variant} (no back-off)", "none", False),
+    ):
         t1, c1 = time.perf_counter(), time.process_time()
         predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest)
         ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
         eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
-        rows.append({"seed": seed, "variant": name, **{g: ev.miou(g) for g in GROUPS}, "train_s": train_s,
-                     "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu,
-                     "lexical_queries": len(lexical)})  # fmt: skip
+        rows.append(
+            {
+                "seed": seed,
+                "variant": name,
+                **{g: ev.miou(g) for g in GROUPS},
+                "train_s": train_s,
+                "train_cpu_s": train_cpu,
+                "eval_s": eval_s,
+                "eval_cpu_s": eval_cpu,
+                "lexical_queries": len(lexical),
+            }
+        )
     return rows
 
 
@@ -191,8 +227,13 @@ def main() -> int:
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"any of {', '.join(VARIANTS)}")
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
-                    help="a TrainConfig option for every run (JSON value), e.g. --set max_steps=400; repeatable")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="OPTION=VALUE",
+        help="a TrainConfig option for every run (JSON value), e.g. --set max_steps=400; repeatable",
+    )
     ap.add_argument("--json", default=None, help="also write every run's numbers here")
     args = ap.parse_args()
     _threads()
@@ -217,8 +258,11 @@ def main() -> int:
         labellings = sorted({VARIANTS[v][0] for v in variants})
         datasets = {labels: dataset_for(seed, scene_uri, labels, workdir) for labels in labellings}
         lexical = lexical_queries(scene_uri, [datasets[k] for k in labellings if k != "raw"])
-        print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s; {len(lexical)} lexical queries: "
-              f"{', '.join(q for q, _ in lexical)}", flush=True)  # fmt: skip
+        print(
+            f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s; {len(lexical)} lexical queries: "
+            f"{', '.join(q for q, _ in lexical)}",
+            flush=True,
+        )
         jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, lexical) for v in variants]
 
     rows = []
@@ -227,8 +271,10 @@ def main() -> int:
             for r in rs:
                 rows.append(r)
                 cells = "  ".join(f"{g} {r[g]:.3f}" for g in GROUPS if r[g] is not None)
-                print(f"seed {r['seed']} {r['variant']:<32} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s",
-                      flush=True)  # fmt: skip
+                print(
+                    f"seed {r['seed']} {r['variant']:<32} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s",
+                    flush=True,
+                )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
@@ -237,20 +283,31 @@ def main() -> int:
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
     print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
     print("|---|---|---:|---:|---:|---:|---:|")
-    names = {"hts": "TrackRef3D (HTS)", "hts-no-lexicon": "HTS without lexicon",
-             "hts-relation-aliases": "HTS, aliases by relation",
-             "hts-no-aliases": "HTS without aliases", "descriptions-only": "ReferSplat-style (descriptions only)",
-             "hts-raw": "HTS on per-view labels", "hts-word-dropout": "HTS, word dropout 0.2",
-             "descriptions-only-word-dropout": "descriptions only, word dropout 0.2"}  # fmt: skip
-    kinds = {"full": "full consensus + lexicon (train half)", "nolex": "full consensus, no lexicon",
-             "relation": "full consensus + lexicon, relation aliases", "raw": "raw per-view"}  # fmt: skip
+    names = {
+        "hts": "TrackRef3D (HTS)",
+        "hts-no-lexicon": "HTS without lexicon",
+        "hts-relation-aliases": "HTS, aliases by relation",
+        "hts-no-aliases": "HTS without aliases",
+        "descriptions-only": "ReferSplat-style (descriptions only)",
+        "hts-raw": "HTS on per-view labels",
+        "hts-word-dropout": "HTS, word dropout 0.2",
+        "descriptions-only-word-dropout": "descriptions only, word dropout 0.2",
+    }
+    kinds = {
+        "full": "full consensus + lexicon (train half)",
+        "nolex": "full consensus, no lexicon",
+        "relation": "full consensus + lexicon, relation aliases",
+        "raw": "raw per-view",
+    }
     for name in evaluated:
         rs = by[name]
         v = name.split(" (")[0]
-        label = names[v] + name[len(v):]
+        label = names[v] + name[len(v) :]
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
-        print(f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
-              f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |")  # fmt: skip
+        print(
+            f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
+            f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |"
+        )
 
     failed = []
     if "hts" in by:

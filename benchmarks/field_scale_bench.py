@@ -32,8 +32,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SCALES = {"small": {"objects": 6, "spacing": 0.005, "width": 160, "height": 120},
-          "large": {"objects": 22, "spacing": 0.001, "width": 960, "height": 720}}
+SCALES = {
+    "small": {"objects": 6, "spacing": 0.005, "width": 160, "height": 120},
+    "large": {"objects": 22, "spacing": 0.001, "width": 960, "height": 720},
+}
 #: Training configurations: the defaults, and pixels sampled at a fixed count (4096 px at 160x120).
 MODES = {"default": lambda scale: {}, "sampled": lambda scale: {"pixels_per_step": 4096 if scale == "small" else 65536}}
 
@@ -49,8 +51,10 @@ def _scene(scale: str):
 
     p = SCALES[scale]
     built = build_scene(SceneParams(views=8, **p))
-    views = [View(f"{i:04d}", cam, None, metadata={"synthref_split": "train" if i == 0 else "test"})
-             for i, cam in enumerate(built.cameras[:2])]  # fmt: skip
+    views = [
+        View(f"{i:04d}", cam, None, metadata={"synthref_split": "train" if i == 0 else "test"})
+        for i, cam in enumerate(built.cameras[:2])
+    ]
     scene = Scene("bench", "memory://bench", "synthetic", views=views, gaussians=built.gaussians)
     cam = views[0].camera
     means = built.gaussians.means.numpy().astype(np.float64)
@@ -67,12 +71,14 @@ def _scene(scale: str):
         m = np.zeros((cam.height, cam.width), bool)
         m[y0:y1, x0:x1] = True
         label = o.category
-        masks.append(MaskRecord("0000", k, o.id, label, label, label, 0.9, (float(x0), float(y0), float(x1), float(y1)),
-                                None, encode(m)))  # fmt: skip
+        masks.append(
+            MaskRecord("0000", k, o.id, label, label, label, 0.9, (float(x0), float(y0), float(x1), float(y1)), None, encode(m))
+        )
         descriptions = (f"the {o.color} {o.category}", f"a {o.category} that is {o.color}")
         tracks.append(TrackRecord(o.id, label, 1.0, {label: 1}, "0000", descriptions, (), 1))
-    records = tuple(ViewRecord(v.view_id, None, v.camera.width, v.camera.height, v.camera.K, v.camera.world_to_camera)
-                    for v in views)
+    records = tuple(
+        ViewRecord(v.view_id, None, v.camera.width, v.camera.height, v.camera.K, v.camera.world_to_camera) for v in views
+    )
     ds = ConsensusDataset("bench", "bench", "unchecked", records, tuple(masks), tuple(tracks), scene_uri=scene.uri)
     return scene, ds
 

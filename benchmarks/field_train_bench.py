@@ -56,11 +56,15 @@ def main() -> None:
     for _ in range(config.epochs):
         trainer.run(trainer.steps_per_epoch)
         report["epochs"].append(clock.lap())
-    report["train_total_s"] = round(sum(v["wall_s"] for k, v in report.items() if k in ("load", "contributions"))
-                                    + sum(e["wall_s"] for e in report["epochs"]), 1)  # fmt: skip
+    report["train_total_s"] = round(
+        sum(v["wall_s"] for k, v in report.items() if k in ("load", "contributions"))
+        + sum(e["wall_s"] for e in report["epochs"]),
+        1,
+    )
     test = [v for v in scene.views if str(v.metadata.get("synthref_split", "")) == "test"] or scene.views[-6:]
-    predictor = FieldPredictor(trainer.model.eval(), trainer.encoder, scene, state={"config": config.to_dict()},
-                               device=trainer.device)  # fmt: skip
+    predictor = FieldPredictor(
+        trainer.model.eval(), trainer.encoder, scene, state={"config": config.to_dict()}, device=trainer.device
+    )
     for v in test:
         predictor.views.get(v.camera)
     report["test_contributions"] = {**clock.lap(), "views": len(test)}

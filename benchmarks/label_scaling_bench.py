@@ -84,7 +84,7 @@ def main() -> int:
         labelled(warm),
         encoder=encoder,
         images=lambda v: image,
-    )  # fmt: skip  (imports, the encoder's first call)
+    )  # (imports, the encoder's first call)
     rows = {}
     print(f"{'views':>6} {'masks':>7} {'tracks':>7} {'track s':>8} {'consensus s':>12} {'total s':>8} {'CPU s':>7}")
     for n in sizes:
@@ -96,8 +96,10 @@ def main() -> int:
         cons = run_consensus(tracks, dets, encoder=encoder, images=lambda v: image)
         total, total_cpu = time.perf_counter() - wall, time.process_time() - cpu
         rows[n] = total
-        print(f"{n:>6} {sum(len(d) for d in dets.values()):>7} {len(tracks):>7} {t_track:>8.2f} {total - t_track:>12.2f} "
-              f"{total:>8.2f} {total_cpu:>7.2f}")  # fmt: skip
+        print(
+            f"{n:>6} {sum(len(d) for d in dets.values()):>7} {len(tracks):>7} {t_track:>8.2f} {total - t_track:>12.2f} "
+            f"{total:>8.2f} {total_cpu:>7.2f}"
+        )
         del cons
     for a, b in zip(sizes, sizes[1:]):
         print(f"ratio {b}/{a} views: time x{rows[b] / rows[a]:.2f} (linear: x{b / a:.2f})")

@@ -65,8 +65,14 @@ def _tree(root: int, table: dict[int, tuple[int, float, int]]) -> list[int]:
 
 def run_stage(cmd: list[str], threads: int, log: Path) -> dict:
     """Run ``cmd``; returns wall and CPU seconds, peak RSS (GB) of the largest process and of the tree."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(ROOT),
-           "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}  # fmt: skip
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "PYTHONPATH": str(ROOT),
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+    }
     start = time.perf_counter()
     with open(log, "w") as out:
         child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
@@ -95,8 +101,12 @@ def run_stage(cmd: list[str], threads: int, log: Path) -> dict:
     if code != 0:
         tail = log.read_text()[-3000:]
         raise SystemExit(f"{shlex.join(cmd)} exited with {code}; the end of {log}:\n{tail}")
-    return {"seconds": time.perf_counter() - start, "cpu_seconds": sum(cpu.values()),
-            "largest_gb": peak["largest"] / 2**30, "sum_gb": peak["sum"] / 2**30}  # fmt: skip
+    return {
+        "seconds": time.perf_counter() - start,
+        "cpu_seconds": sum(cpu.values()),
+        "largest_gb": peak["largest"] / 2**30,
+        "sum_gb": peak["sum"] / 2**30,
+    }
 
 
 def main() -> None:
@@ -109,7 +119,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of every stage")
     ap.add_argument("--label-args", default="", help="more options for `trackref3d label`, quoted (--label-args=--in-process)")
     ap.add_argument("--train-args", default="", help="more options for `trackref3d train`, quoted (--train-args='--epochs 2')")
-    ap.add_argument("--eval-args", default="", help="more options for `trackref3d eval`, quoted (--eval-args='--views 0007,0047')")
+    ap.add_argument(
+        "--eval-args", default="", help="more options for `trackref3d eval`, quoted (--eval-args='--views 0007,0047')"
+    )
     a = ap.parse_args()
     stages = [s for s in a.stages.split(",") if s]
     unknown = sorted(set(stages) - set(STAGES))
@@ -121,15 +133,43 @@ def main() -> None:
     dataset, field, report = datasets / "default" / scene.name, work / "field.pt", work / "eval"
     commands = {
         "make": (scene / "_SUCCESS", [*CLI, "synth", "make", "--profile", "large", "--seed", str(a.seed), "--out", str(scene)]),
-        "label": (dataset / "_SUCCESS", [*CLI, "label", "--scene", str(scene), "--detector",
-                                         f"simulated:{scene}?profile=paper-like&seed={a.seed}", "--segmenter", f"simulated:{scene}",
-                                         "--support-size", str(a.support_size), "--out", str(datasets),
-                                         *shlex.split(a.label_args)]),
-        "train": (field, [*CLI, "train", "--dataset", str(dataset), "--out", str(field), "--cache", str(work / "views"),
-                          *shlex.split(a.train_args)]),
-        "eval": (report / "_SUCCESS", [*CLI, "eval", "--field", str(field), "--out", str(report), "--overlays", "4",
-                                          *shlex.split(a.eval_args)]),
-    }  # fmt: skip
+        "label": (
+            dataset / "_SUCCESS",
+            [
+                *CLI,
+                "label",
+                "--scene",
+                str(scene),
+                "--detector",
+                f"simulated:{scene}?profile=paper-like&seed={a.seed}",
+                "--segmenter",
+                f"simulated:{scene}",
+                "--support-size",
+                str(a.support_size),
+                "--out",
+                str(datasets),
+                *shlex.split(a.label_args),
+            ],
+        ),
+        "train": (
+            field,
+            [
+                *CLI,
+                "train",
+                "--dataset",
+                str(dataset),
+                "--out",
+                str(field),
+                "--cache",
+                str(work / "views"),
+                *shlex.split(a.train_args),
+            ],
+        ),
+        "eval": (
+            report / "_SUCCESS",
+            [*CLI, "eval", "--field", str(field), "--out", str(report), "--overlays", "4", *shlex.split(a.eval_args)],
+        ),
+    }
     results: dict = {}
     path = work / "large_scene_bench.json"
     if path.exists():

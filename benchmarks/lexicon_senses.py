@@ -18,32 +18,125 @@ import sys
 
 #: The 80 COCO detection category names.
 COCO = (
-    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat", "traffic light",
-    "fire hydrant", "stop sign", "parking meter", "bench", "bird", "cat", "dog", "horse", "sheep", "cow",
-    "elephant", "bear", "zebra", "giraffe", "backpack", "umbrella", "handbag", "tie", "suitcase", "frisbee",
-    "skis", "snowboard", "sports ball", "kite", "baseball bat", "baseball glove", "skateboard", "surfboard",
-    "tennis racket", "bottle", "wine glass", "cup", "fork", "knife", "spoon", "bowl", "banana", "apple",
-    "sandwich", "orange", "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch",
-    "potted plant", "bed", "dining table", "toilet", "tv", "laptop", "mouse", "remote", "keyboard", "cell phone",
-    "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors", "teddy bear",
-    "hair drier", "toothbrush",
-)  # fmt: skip
+    "person",
+    "bicycle",
+    "car",
+    "motorcycle",
+    "airplane",
+    "bus",
+    "train",
+    "truck",
+    "boat",
+    "traffic light",
+    "fire hydrant",
+    "stop sign",
+    "parking meter",
+    "bench",
+    "bird",
+    "cat",
+    "dog",
+    "horse",
+    "sheep",
+    "cow",
+    "elephant",
+    "bear",
+    "zebra",
+    "giraffe",
+    "backpack",
+    "umbrella",
+    "handbag",
+    "tie",
+    "suitcase",
+    "frisbee",
+    "skis",
+    "snowboard",
+    "sports ball",
+    "kite",
+    "baseball bat",
+    "baseball glove",
+    "skateboard",
+    "surfboard",
+    "tennis racket",
+    "bottle",
+    "wine glass",
+    "cup",
+    "fork",
+    "knife",
+    "spoon",
+    "bowl",
+    "banana",
+    "apple",
+    "sandwich",
+    "orange",
+    "broccoli",
+    "carrot",
+    "hot dog",
+    "pizza",
+    "donut",
+    "cake",
+    "chair",
+    "couch",
+    "potted plant",
+    "bed",
+    "dining table",
+    "toilet",
+    "tv",
+    "laptop",
+    "mouse",
+    "remote",
+    "keyboard",
+    "cell phone",
+    "microwave",
+    "oven",
+    "toaster",
+    "sink",
+    "refrigerator",
+    "book",
+    "clock",
+    "vase",
+    "scissors",
+    "teddy bear",
+    "hair drier",
+    "toothbrush",
+)
 
 #: Acceptable senses per label (WordNet names); a label missing here accepts the synset named after it
 #: with sense number 01 (``bottle.n.01``).
 EXPECTED = {
-    "mug": {"mug.n.04"}, "bowl": {"bowl.n.03", "bowl.n.01"}, "plate": {"plate.n.04"}, "book": {"book.n.02"},
-    "ball": {"ball.n.01", "ball.n.03"}, "banana": {"banana.n.02"}, "orange": {"orange.n.01"},
-    "traffic light": {"light.n.02"}, "fire hydrant": {"fireplug.n.01"},
+    "mug": {"mug.n.04"},
+    "bowl": {"bowl.n.03", "bowl.n.01"},
+    "plate": {"plate.n.04"},
+    "book": {"book.n.02"},
+    "ball": {"ball.n.01", "ball.n.03"},
+    "banana": {"banana.n.02"},
+    "orange": {"orange.n.01"},
+    "traffic light": {"light.n.02"},
+    "fire hydrant": {"fireplug.n.01"},
     "stop sign": {"signboard.n.01"},  # the only physical sense of "sign"
-    "handbag": {"bag.n.04"}, "tie": {"necktie.n.01"}, "suitcase": {"bag.n.06"}, "skis": {"ski.n.01"},
-    "sports ball": {"ball.n.01"}, "kite": {"kite.n.03"}, "wine glass": {"glass.n.02"}, "knife": {"knife.n.01"},
-    "broccoli": {"broccoli.n.02"}, "hot dog": {"hotdog.n.02"}, "donut": {"doughnut.n.02"}, "cake": {"cake.n.03"},
-    "couch": {"sofa.n.01"}, "potted plant": {"plant.n.02"}, "toilet": {"toilet.n.02"},
-    "tv": {"television_receiver.n.01"}, "mouse": {"mouse.n.04"}, "remote": {"remote_control.n.01"},
-    "cell phone": {"telephone.n.01"}, "microwave": {"microwave.n.02"}, "toaster": {"toaster.n.02"},
-    "teddy bear": {"teddy.n.01"}, "hair drier": {"hand_blower.n.01"},
-}  # fmt: skip
+    "handbag": {"bag.n.04"},
+    "tie": {"necktie.n.01"},
+    "suitcase": {"bag.n.06"},
+    "skis": {"ski.n.01"},
+    "sports ball": {"ball.n.01"},
+    "kite": {"kite.n.03"},
+    "wine glass": {"glass.n.02"},
+    "knife": {"knife.n.01"},
+    "broccoli": {"broccoli.n.02"},
+    "hot dog": {"hotdog.n.02"},
+    "donut": {"doughnut.n.02"},
+    "cake": {"cake.n.03"},
+    "couch": {"sofa.n.01"},
+    "potted plant": {"plant.n.02"},
+    "toilet": {"toilet.n.02"},
+    "tv": {"television_receiver.n.01"},
+    "mouse": {"mouse.n.04"},
+    "remote": {"remote_control.n.01"},
+    "cell phone": {"telephone.n.01"},
+    "microwave": {"microwave.n.02"},
+    "toaster": {"toaster.n.02"},
+    "teddy bear": {"teddy.n.01"},
+    "hair drier": {"hand_blower.n.01"},
+}
 MAX_WRONG = 6
 
 
@@ -69,8 +162,14 @@ def main() -> int:
             alone = lexicon.sense(label, None, similarity)
             ok = alone is not None and alone.name in expected(label)
             wrong[source] += not ok
-            cells = [source, label, alone.name if alone else "-", alone.gloss.split(";")[0] if alone else "-",
-                     ", ".join(alone.hypernyms) if alone else "-", "ok" if ok else "WRONG"]  # fmt: skip
+            cells = [
+                source,
+                label,
+                alone.name if alone else "-",
+                alone.gloss.split(";")[0] if alone else "-",
+                ", ".join(alone.hypernyms) if alone else "-",
+                "ok" if ok else "WRONG",
+            ]
             if source == "synthref":
                 ctx = lexicon.sense(label, None, similarity, context=[c for c in synthref if c != label])
                 ok_ctx = ctx is not None and ctx.name in expected(label)
@@ -89,8 +188,10 @@ def main() -> int:
         for r in rows:
             print("  ".join(r))
     n_syn, n_coco = len(synthref), len(COCO)
-    print(f"\nwrong picks: SynthRef {wrong['synthref']}/{n_syn} alone, {wrong['synthref-context']}/{n_syn} with context; "
-          f"COCO {wrong['coco']}/{n_coco} alone")  # fmt: skip
+    print(
+        f"\nwrong picks: SynthRef {wrong['synthref']}/{n_syn} alone, {wrong['synthref-context']}/{n_syn} with context; "
+        f"COCO {wrong['coco']}/{n_coco} alone"
+    )
     return 1 if wrong["synthref"] + wrong["coco"] > MAX_WRONG else 0
 
 

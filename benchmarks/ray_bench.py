@@ -128,8 +128,17 @@ def repeated_fox(dst: Path, copies: int) -> Path:
 
 
 def ray_run(scene_uris: list[str], det_spec: str, seg_spec: str, workers: int, out: str, depth: int = 1) -> tuple[float, str]:
-    config = LabelJobConfig(out=out, detector=det_spec, segmenter=seg_spec, tracker="none", workers=workers,
-                            pipeline_depth=depth, batch_size=BATCH, cache=False, overwrite=True)  # fmt: skip
+    config = LabelJobConfig(
+        out=out,
+        detector=det_spec,
+        segmenter=seg_spec,
+        tracker="none",
+        workers=workers,
+        pipeline_depth=depth,
+        batch_size=BATCH,
+        cache=False,
+        overwrite=True,
+    )
     summary = run_label_job(scene_uris, config)
     t = summary.totals()
     return t["perception_views_per_second"], f"{t['published']} of {t['scenes']} scenes published"
@@ -149,15 +158,20 @@ def main() -> None:
     seg_spec = f"sam2:{sam}"
     scenes = [load_scene(str(d)) for d in scene_dirs]
     n = sum(len([v for v in s.views if v.image_uri]) for s in scenes)
-    print(f"{args.copies} x 50 fox views (270x480) = {n} views, tiny random Florence-2 "
-          f"(max_new_tokens={args.max_new_tokens}) + SAM-2, batch {BATCH}, {os.cpu_count()} CPU cores, torch {torch.__version__}")  # fmt: skip
+    print(
+        f"{args.copies} x 50 fox views (270x480) = {n} views, tiny random Florence-2 "
+        f"(max_new_tokens={args.max_new_tokens}) + SAM-2, batch {BATCH}, {os.cpu_count()} CPU cores, torch {torch.__version__}"
+    )
 
     best = {"plain": 0.0, "ray1": 0.0, "ray2": 0.0, "ray1d2": 0.0, "plain2": 0.0}
     for r in range(args.repeats):
         vps, spent = plain_loop(scenes, det_spec, seg_spec)
         best["plain"] = max(best["plain"], vps)
-        print(f"  run {r + 1}: plain loop {vps:.2f} views/s (detect {spent['detect'] / n * 1e3:.0f} ms/view, segment "
-              f"{spent['segment'] / n * 1e3:.0f} ms/view, {spent['boxes_per_view']:.1f} boxes/view)", flush=True)  # fmt: skip
+        print(
+            f"  run {r + 1}: plain loop {vps:.2f} views/s (detect {spent['detect'] / n * 1e3:.0f} ms/view, segment "
+            f"{spent['segment'] / n * 1e3:.0f} ms/view, {spent['boxes_per_view']:.1f} boxes/view)",
+            flush=True,
+        )
         for w in (1, 2):
             vps, status = ray_run([str(d) for d in scene_dirs], det_spec, seg_spec, w, str(tmp / f"out-{w}"))
             best[f"ray{w}"] = max(best[f"ray{w}"], vps)
@@ -171,14 +185,21 @@ def main() -> None:
 
     print()
     print(f"{'configuration':24} {'views/s':>8}")
-    rows = (("plain", "plain loop (1 thread)"), ("ray1", "Ray, 1 worker"), ("ray2", "Ray, 2 workers"),
-            ("ray1d2", "Ray, 1 worker, depth 2"), ("plain2", "2 plain loops, 2 procs"))  # fmt: skip
+    rows = (
+        ("plain", "plain loop (1 thread)"),
+        ("ray1", "Ray, 1 worker"),
+        ("ray2", "Ray, 2 workers"),
+        ("ray1d2", "Ray, 1 worker, depth 2"),
+        ("plain2", "2 plain loops, 2 procs"),
+    )
     for name, label in rows:
         print(f"{label:24} {best[name]:8.2f}")
     print(f"Ray 2 workers / 1 worker: {best['ray2'] / best['ray1']:.2f}x (target >= 1.7)")
     print(f"Ray 1 worker / plain loop: {best['ray1'] / best['plain']:.2f}x (target >= 0.85: at most 15% slower)")
-    print(f"two plain loops side by side / one: {best['plain2'] / best['plain']:.2f}x (what the 2 cores give without Ray: "
-          f"the ceiling of the scaling ratio here); Ray 2 workers / two plain loops: {best['ray2'] / best['plain2']:.2f}x")  # fmt: skip
+    print(
+        f"two plain loops side by side / one: {best['plain2'] / best['plain']:.2f}x (what the 2 cores give without Ray: "
+        f"the ceiling of the scaling ratio here); Ray 2 workers / two plain loops: {best['ray2'] / best['plain2']:.2f}x"
+    )
     print(
         f"Ray 1 worker at pipeline depth 2 / depth 1: {best['ray1d2'] / best['ray1']:.2f}x (its stages overlap on the two cores)"
     )

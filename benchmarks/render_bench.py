@@ -162,8 +162,10 @@ def main() -> None:
     for k in (16, 32, 64, 128, None):
         c = contributions(cloud, cam, k=k)
         err = (render_cached(c, f) - full).abs().reshape(-1)
-        print(f"{str(k):>6} {c.num_entries / c.num_pixels:>10.1f} {float((c.residual >= 1e-3).float().mean()):>15.1%} "
-              f"{float((err > 1e-4).float().mean()):>9.1%} {float((err > 1e-3).float().mean()):>9.1%} {float(err.max()):>8.1e}")  # fmt: skip
+        print(
+            f"{str(k):>6} {c.num_entries / c.num_pixels:>10.1f} {float((c.residual >= 1e-3).float().mean()):>15.1%} "
+            f"{float((err > 1e-4).float().mean()):>9.1%} {float((err > 1e-3).float().mean()):>9.1%} {float(err.max()):>8.1e}"
+        )
 
     print("\n(b) rasterize vs naive dense compositor (all pixels x all visible Gaussians)")
     print(f"{'size':>9} {'gaussians':>9} {'rasterize':>10} {'naive':>9} {'ratio':>7}  max |diff|")
@@ -177,14 +179,18 @@ def main() -> None:
             [partial(rasterize, cloud, cam, features=f), partial(naive_dense, cloud, cam, f)], max(1, args.repeats - 1)
         )
         diff = float((ours - naive).abs().max())
-        print(f"{w}x{h:<5} {n:>9} {t_full * 1e3:>8.0f}ms {t_naive * 1e3:>7.0f}ms {t_naive / t_full:>6.1f}x  {diff:.1e}  "
-              f"{'ok' if t_naive / t_full >= 10 else 'BELOW TARGET 10x'}")  # fmt: skip
+        print(
+            f"{w}x{h:<5} {n:>9} {t_full * 1e3:>8.0f}ms {t_naive * 1e3:>7.0f}ms {t_naive / t_full:>6.1f}x  {diff:.1e}  "
+            f"{'ok' if t_naive / t_full >= 10 else 'BELOW TARGET 10x'}"
+        )
     print("    150k Gaussians: not run naive (P x N = 2.9e9-1.2e10 evaluations, minutes per view)")
 
     print("\n(c) Gaussian-pixel evaluations per second of rasterize")
     for (n, w, h), (t, st) in full_times.items():
-        print(f"{w}x{h:<5} {n:>7}: {st['evaluations'] / t / 1e6:7.1f} M/s listed (tile intersections x 256 px), "
-              f"{st['evaluated'] / t / 1e6:7.1f} M/s computed incl. padding, {st['steps']} steps")  # fmt: skip
+        print(
+            f"{w}x{h:<5} {n:>7}: {st['evaluations'] / t / 1e6:7.1f} M/s listed (tile intersections x 256 px), "
+            f"{st['evaluated'] / t / 1e6:7.1f} M/s computed incl. padding, {st['steps']} steps"
+        )
 
     if not args.quick:
         out = subprocess.run(
@@ -192,8 +198,10 @@ def main() -> None:
         )
         mem = json.loads(out.stdout.strip().splitlines()[-1])
         peak_gib, delta_gib = mem["peak_kib"] / 2**20, (mem["peak_kib"] - mem["baseline_kib"]) / 2**20
-        print(f"\npeak memory, rasterize 320x240, 150k Gaussians: process peak {peak_gib:.2f} GiB, "
-              f"{delta_gib:.2f} GiB above the loaded scene and torch  {'ok' if peak_gib < 4 else 'ABOVE TARGET 4 GiB'}")  # fmt: skip
+        print(
+            f"\npeak memory, rasterize 320x240, 150k Gaussians: process peak {peak_gib:.2f} GiB, "
+            f"{delta_gib:.2f} GiB above the loaded scene and torch  {'ok' if peak_gib < 4 else 'ABOVE TARGET 4 GiB'}"
+        )
 
 
 if __name__ == "__main__":

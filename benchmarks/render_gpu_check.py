@@ -48,10 +48,13 @@ def scenes(data: Path):
         m = torch.from_numpy(z["means3d"]).float()
         n = len(m)
         g = torch.Generator().manual_seed(0)
-        cloud = GaussianCloud(m, torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
-                              torch.log(0.01 * torch.exp(0.3 * torch.randn(n, 3, generator=g))),
-                              1.0 + torch.randn(n, generator=g),
-                              ((torch.from_numpy(z["colors"]).float() / 255 - 0.5) / 0.28209479177387814)[:, None])  # fmt: skip
+        cloud = GaussianCloud(
+            m,
+            torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+            torch.log(0.01 * torch.exp(0.3 * torch.randn(n, 3, generator=g))),
+            1.0 + torch.randn(n, generator=g),
+            ((torch.from_numpy(z["colors"]).float() / 255 - 0.5) / 0.28209479177387814)[:, None],
+        )
         K = z["Ks"][0]
         yield (
             "garden",
@@ -100,9 +103,11 @@ def main() -> None:
             "gsplat_first_call_s": first,
         }
         ok = row["rgb_max_abs"] < 1e-3 and row["features_max_abs"] < 1e-3
-        print(f"{name:11s} {row['size']:>8} N={row['gaussians']:>7}  |rgb| {row['rgb_max_abs']:.1e}  |feat| {row['features_max_abs']:.1e}"
-              f"  torch {row['torch_ms']:7.1f} ms  gsplat {row['gsplat_ms']:6.2f} ms  ({row['torch_ms'] / row['gsplat_ms']:.0f}x)"
-              f"  {'ok' if ok else 'ABOVE 1e-3'}")  # fmt: skip
+        print(
+            f"{name:11s} {row['size']:>8} N={row['gaussians']:>7}  |rgb| {row['rgb_max_abs']:.1e}  |feat| {row['features_max_abs']:.1e}"
+            f"  torch {row['torch_ms']:7.1f} ms  gsplat {row['gsplat_ms']:6.2f} ms  ({row['torch_ms'] / row['gsplat_ms']:.0f}x)"
+            f"  {'ok' if ok else 'ABOVE 1e-3'}"
+        )
         results.append(row)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -45,8 +45,9 @@ def _cloud_and_camera(tier: str, width: int, height: int):
     from trackref3d.synth.generate import SceneParams, build_scene
 
     spacing, background = TIERS[tier]
-    built = build_scene(SceneParams(objects=12, views=8, width=width, height=height, spacing=spacing,
-                                    background_spacing_scale=background))  # fmt: skip
+    built = build_scene(
+        SceneParams(objects=12, views=8, width=width, height=height, spacing=spacing, background_spacing_scale=background)
+    )
     return built, built.cameras[1]
 
 
@@ -56,8 +57,14 @@ def _object_masks(built, camera):
 
     masks = np.zeros((len(built.objects), camera.height, camera.width), bool)
     for i, o in enumerate(built.objects):
-        corners = np.array([[x, y, z] for x in (o.bbox_min[0], o.bbox_max[0]) for y in (o.bbox_min[1], o.bbox_max[1])
-                            for z in (o.bbox_min[2], o.bbox_max[2])])  # fmt: skip
+        corners = np.array(
+            [
+                [x, y, z]
+                for x in (o.bbox_min[0], o.bbox_max[0])
+                for y in (o.bbox_min[1], o.bbox_max[1])
+                for z in (o.bbox_min[2], o.bbox_max[2])
+            ]
+        )
         uv, depth = camera.project(corners)
         if (depth <= 0).any():
             continue
@@ -153,6 +160,7 @@ def main() -> None:
     view_counts = [200] if a.quick else [int(v) for v in a.views.split(",")]
     rows = []
     print(f"{'tier':>5} {'gaussians':>9} {'size':>8} " + " ".join(f"{s.replace('@S', f'@{a.support_size}'):>16}" for s in STAGES))
+
     def best(stage: str, tier: str, size: str) -> dict:
         return min((_run([stage, tier, size, str(a.support_size)]) for _ in range(a.repeats)), key=lambda r: r["seconds"])
 
@@ -173,8 +181,10 @@ def main() -> None:
         eg = _slope([r["gaussians"] for r in by_g], [r[stage]["seconds"] for r in by_g]) if len(by_g) > 1 else float("nan")
         pixels = [r[stage].get("pixels", math.prod(int(v) for v in r["size"].split("x"))) for r in by_p]
         ep = _slope(pixels, [r[stage]["seconds"] for r in by_p]) if len(set(pixels)) > 1 else float("nan")
-        print(f"  {stage.replace('@S', f'@{a.support_size}'):>16}: in Gaussians (at {big_size}) {eg:5.2f}   "
-              f"in pixels (at {big_tier}) {ep:5.2f}")
+        print(
+            f"  {stage.replace('@S', f'@{a.support_size}'):>16}: in Gaussians (at {big_size}) {eg:5.2f}   "
+            f"in pixels (at {big_tier}) {ep:5.2f}"
+        )
 
     print("\nper scene: Gaussian-ID tracking of 20 objects x 20 masks per view (synthetic supports)")
     print(f"{'views':>6} {'seconds':>8} {'peak GB':>8} {'inputs GB':>9} {'tracks':>6}")

@@ -82,8 +82,10 @@ def main() -> int:
             print(_row("mean", mean))
         if generation:
             # Target: a 6-object, 48-view, 160x120 scene in under 60 s on the 2-core machine.
-            print(f"\nsynth make: {min(generation):.1f}-{max(generation):.1f} s per scene "
-                  f"(mean {np.mean(generation):.1f} s; the bound for 6 objects, 48 views, 160x120 is 60 s)")  # fmt: skip
+            print(
+                f"\nsynth make: {min(generation):.1f}-{max(generation):.1f} s per scene "
+                f"(mean {np.mean(generation):.1f} s; the bound for 6 objects, 48 views, 160x120 is 60 s)"
+            )
         if "paper-like" not in means:
             return 0
         if args.seeds < 5:

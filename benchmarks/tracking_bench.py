@@ -50,8 +50,13 @@ from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 IDF1_TARGET = 0.9
 SUPPORT_SIZE_TOLERANCE = 0.01
 SCALE_AIM_S = 20.0
-COLUMNS = (("idf1", "IDF1", ".3f"), ("id_switches", "IDsw", "d"), ("purity", "purity", ".3f"),
-           ("fragmentation", "frag", ".2f"), ("tracks", "tracks", "d"))  # fmt: skip
+COLUMNS = (
+    ("idf1", "IDF1", ".3f"),
+    ("id_switches", "IDsw", "d"),
+    ("purity", "purity", ".3f"),
+    ("fragmentation", "frag", ".2f"),
+    ("tracks", "tracks", "d"),
+)
 
 
 def _cells(m: dict) -> str:
@@ -78,8 +83,10 @@ def _seed_inputs(root: Path, seed: int, args):
 
 def quality(args, root: Path) -> bool:
     width, height = image_size(args)
-    print(f"quality: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
-          f"paper-like detections\n{_header()}")  # fmt: skip
+    print(
+        f"quality: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
+        f"paper-like detections\n{_header()}"
+    )
     gauss_rows, flow_rows, oracle, wins = [], [], [], 0
     for seed in range(args.seeds):
         sr, dets, gt = _seed_inputs(root, seed, args)
@@ -91,14 +98,19 @@ def quality(args, root: Path) -> bool:
         flow_rows.append(mf)
         oracle.append(tracking_metrics(o, gt)["idf1"])
         wins += mg["idf1"] > mf["idf1"]
-        print(f"{seed:>6}  {'':>10}{_cells(mg)}   |  {'':>6}{_cells(mf)}  |  {oracle[-1]:>6.3f}  "
-              f"{g.stats['supports_s']:>9.1f}  {g.stats['seconds']:>7.2f}", flush=True)  # fmt: skip
+        print(
+            f"{seed:>6}  {'':>10}{_cells(mg)}   |  {'':>6}{_cells(mf)}  |  {oracle[-1]:>6.3f}  "
+            f"{g.stats['supports_s']:>9.1f}  {g.stats['seconds']:>7.2f}",
+            flush=True,
+        )
     mg, mf = _mean(gauss_rows), _mean(flow_rows)
     print(f"{'mean':>6}  {'':>10}{_cells(mg)}   |  {'':>6}{_cells(mf)}  |  {np.mean(oracle):>6.3f}")
     ok = mg["idf1"] >= IDF1_TARGET and mg["idf1"] > mf["idf1"]
     verdict = "met" if ok else "NOT met"
-    print(f"\nGaussianIdTracker mean IDF1 {mg['idf1']:.3f} (target >= {IDF1_TARGET}), FlowTracker {mf['idf1']:.3f}; "
-          f"Gaussian better on {wins}/{args.seeds} seeds: target {verdict}")  # fmt: skip
+    print(
+        f"\nGaussianIdTracker mean IDF1 {mg['idf1']:.3f} (target >= {IDF1_TARGET}), FlowTracker {mf['idf1']:.3f}; "
+        f"Gaussian better on {wins}/{args.seeds} seeds: target {verdict}"
+    )
     if args.seeds < 5:
         print(f"note: the target is stated over at least 5 seeds; this run has {args.seeds}")
     return ok
@@ -117,11 +129,18 @@ def compare_support_sizes(args, root: Path) -> bool:
     encoder = load_text_encoder("minilm")
     width, height = image_size(args)
     names = ["full", *(f"S={n}" for n in sizes)]
-    print(f"support sizes: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
-          f"paper-like detections; Gaussian tracker at full resolution and at long side S (pixels)")  # fmt: skip
-    print(f"{'seed':>6}  " + "  ".join(f"{'IDF1 ' + n:>11}" for n in names) + "  |  "
-          + "  ".join(f"{'acc ' + n:>10}" for n in names) + "  |  "
-          + "  ".join(f"{'sup s ' + n:>11}" for n in names))  # fmt: skip
+    print(
+        f"support sizes: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
+        f"paper-like detections; Gaussian tracker at full resolution and at long side S (pixels)"
+    )
+    print(
+        f"{'seed':>6}  "
+        + "  ".join(f"{'IDF1 ' + n:>11}" for n in names)
+        + "  |  "
+        + "  ".join(f"{'acc ' + n:>10}" for n in names)
+        + "  |  "
+        + "  ".join(f"{'sup s ' + n:>11}" for n in names)
+    )
     idf1, acc = {n: [] for n in names}, {n: [] for n in names}
     secs: dict[str, list[float]] = {n: [] for n in names}
     for seed in range(args.seeds):
@@ -134,29 +153,44 @@ def compare_support_sizes(args, root: Path) -> bool:
             idf1[name].append(tracking_metrics(ts, gt)["idf1"])
             acc[name].append(accuracy(run_consensus(ts, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels))
             secs[name].append(ts.stats["supports_s"])
-        print(f"{seed:>6}  " + "  ".join(f"{idf1[n][-1]:>11.3f}" for n in names) + "  |  "
-              + "  ".join(f"{acc[n][-1]:>10.3f}" for n in names) + "  |  "
-              + "  ".join(f"{secs[n][-1]:>11.1f}" for n in names), flush=True)  # fmt: skip
+        print(
+            f"{seed:>6}  "
+            + "  ".join(f"{idf1[n][-1]:>11.3f}" for n in names)
+            + "  |  "
+            + "  ".join(f"{acc[n][-1]:>10.3f}" for n in names)
+            + "  |  "
+            + "  ".join(f"{secs[n][-1]:>11.1f}" for n in names),
+            flush=True,
+        )
     mean = {k: {n: float(np.mean(v[n])) for n in names} for k, v in (("idf1", idf1), ("acc", acc), ("secs", secs))}
-    print(f"{'mean':>6}  " + "  ".join(f"{mean['idf1'][n]:>11.3f}" for n in names) + "  |  "
-          + "  ".join(f"{mean['acc'][n]:>10.3f}" for n in names) + "  |  "
-          + "  ".join(f"{mean['secs'][n]:>11.1f}" for n in names))  # fmt: skip
+    print(
+        f"{'mean':>6}  "
+        + "  ".join(f"{mean['idf1'][n]:>11.3f}" for n in names)
+        + "  |  "
+        + "  ".join(f"{mean['acc'][n]:>10.3f}" for n in names)
+        + "  |  "
+        + "  ".join(f"{mean['secs'][n]:>11.1f}" for n in names)
+    )
     ok = True
     for n in names[1:]:
         d_idf1, d_acc = mean["idf1"][n] - mean["idf1"]["full"], mean["acc"][n] - mean["acc"]["full"]
         met = abs(d_idf1) <= SUPPORT_SIZE_TOLERANCE and abs(d_acc) <= SUPPORT_SIZE_TOLERANCE
         ok &= met
-        print(f"{n}: IDF1 {d_idf1:+.3f}, supervision label accuracy {d_acc:+.3f} vs full resolution; supports "
-              f"{mean['secs']['full'] / max(mean['secs'][n], 1e-9):.2f}x faster (target within {SUPPORT_SIZE_TOLERANCE}: "
-              f"{'met' if met else 'NOT met'})")  # fmt: skip
+        print(
+            f"{n}: IDF1 {d_idf1:+.3f}, supervision label accuracy {d_acc:+.3f} vs full resolution; supports "
+            f"{mean['secs']['full'] / max(mean['secs'][n], 1e-9):.2f}x faster (target within {SUPPORT_SIZE_TOLERANCE}: "
+            f"{'met' if met else 'NOT met'})"
+        )
     return ok
 
 
 def scale(args) -> None:
     torch.set_num_threads(1)
     sizes = [int(v) for v in args.scale.split(",") if v.strip()]
-    print(f"\nscale: GaussianIdTracker.track on synthetic supports (20 objects, 20 masks per view), one core "
-          f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')})")  # fmt: skip
+    print(
+        f"\nscale: GaussianIdTracker.track on synthetic supports (20 objects, 20 masks per view), one core "
+        f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')})"
+    )
     print(f"{'views':>6}  {'masks':>6}  {'tracks':>6}  {'seconds':>8}  {'ratio':>6}  {'cpu s':>6}  {'IDF1':>6}  {'purity':>6}")
     times, cpu = [], []
     for n in sizes:
@@ -190,8 +224,11 @@ def main() -> int:
     ap.add_argument("--scale", default="250,500,1000", help="view counts of the scale part")
     ap.add_argument("--skip-scenes", action="store_true", help="only the scale part")
     ap.add_argument("--skip-scale", action="store_true", help="only the quality part")
-    ap.add_argument("--support-size", help="comma-separated long sides (px): compare the Gaussian tracker at these "
-                    "working resolutions with full resolution instead of the quality part")  # fmt: skip
+    ap.add_argument(
+        "--support-size",
+        help="comma-separated long sides (px): compare the Gaussian tracker at these "
+        "working resolutions with full resolution instead of the quality part",
+    )
     args = ap.parse_args()
     root = scene_root(args, "tracking-bench-")
     try:

@@ -40,11 +40,13 @@ def create_app(settings: ServiceSettings, *, store: Store | None = None, runner:
     store = store or Store(settings.database_url)
     runner = runner or Runner(store, settings)
     app = FastAPI(
-        title="trackref3d job service", version=__version__, lifespan=_lifespan,
+        title="trackref3d job service",
+        version=__version__,
+        lifespan=_lifespan,
         description="Submit scene-labeling and field-training jobs to Ray, follow them, browse the referring "
         "datasets they write and query trained fields. Authenticate with `Authorization: Bearer <token>` "
         "(`trackref3d token create --prefix URI`). The dashboard is at `/dashboard/`.",
-    )  # fmt: skip
+    )
     app.state.store, app.state.runner, app.state.settings = store, runner, settings
     app.state.queries = FieldQueries(settings.field_cache)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

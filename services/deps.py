@@ -45,8 +45,11 @@ _bearer = HTTPBearer(auto_error=False, description="A token from `trackref3d tok
 def caller(records: StoreDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Caller:
     """The token's caller (401 without a token, or with one the store does not accept)."""
     if credentials is None:
-        raise ApiError(401, "unauthenticated", "no bearer token: send 'Authorization: Bearer <token>' "
-                                               "(make one with 'trackref3d token create --prefix URI')")  # fmt: skip
+        raise ApiError(
+            401,
+            "unauthenticated",
+            "no bearer token: send 'Authorization: Bearer <token>' (make one with 'trackref3d token create --prefix URI')",
+        )
     token = records.token_for_secret(credentials.credentials)
     if token is None:
         raise ApiError(401, "unauthenticated", "the token is not accepted (unknown or revoked)")

@@ -67,8 +67,12 @@ async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     headers = dict(exc.headers or {})
     if exc.status_code == 405:  # Starlette lists only the first route's methods; a path may have several routes
         # app.routes holds each included router as one node: iter_route_contexts expands them into their routes.
-        methods = {m for r in iter_route_contexts(request.app.routes)
-                   if r.methods and r.path_regex.match(request.url.path) for m in r.methods}  # fmt: skip
+        methods = {
+            m
+            for r in iter_route_contexts(request.app.routes)
+            if r.methods and r.path_regex.match(request.url.path)
+            for m in r.methods
+        }
         headers["Allow"] = ", ".join(sorted(methods))
     return error_response(exc.status_code, code, message, headers)
 

@@ -63,8 +63,17 @@ class FieldQueries:
             self._loaded.popitem(last=False)
         return predictor
 
-    def query(self, fid: str, dataset_uri: str, scene_id: str, text: str, view: str, threshold: float,
-              lexicon: str | None = None, nearest_text: bool = True) -> dict:  # fmt: skip
+    def query(
+        self,
+        fid: str,
+        dataset_uri: str,
+        scene_id: str,
+        text: str,
+        view: str,
+        threshold: float,
+        lexicon: str | None = None,
+        nearest_text: bool = True,
+    ) -> dict:
         """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay) and probability stats (``lexicon``: the
         query-time lexical back-off, None for the default; ``nearest_text``: the nearest-text back-off)."""
         ds = load_scene_dataset(dataset_uri, scene_id)
@@ -73,8 +82,11 @@ class FieldQueries:
             cameras = {v.view_id: v.camera for v in predictor.scene.views}
             if view not in cameras:
                 ids = sorted(cameras)
-                raise ApiError(404, "not_found", f"scene {scene_id!r} has no view {view!r} ({len(ids)} views: "
-                                                 f"{', '.join(ids[:3])} ... {ids[-1]})")  # fmt: skip
+                raise ApiError(
+                    404,
+                    "not_found",
+                    f"scene {scene_id!r} has no view {view!r} ({len(ids)} views: {', '.join(ids[:3])} ... {ids[-1]})",
+                )
             prob = predictor.predict(cameras[view], [text])[0]
         mask = prob >= threshold
         try:
@@ -86,10 +98,18 @@ class FieldQueries:
         shown = base.astype(np.float32) * 0.45
         shown[mask] = 0.35 * base[mask] + 0.65 * np.array([255, 60, 40], np.float32)
         return {
-            "field": fid, "text": text, "view": view, "threshold": threshold, "width": int(mask.shape[1]),
+            "field": fid,
+            "text": text,
+            "view": view,
+            "threshold": threshold,
+            "width": int(mask.shape[1]),
             "height": int(mask.shape[0]),
-            "stats": {"max": float(prob.max()), "mean": float(prob.mean()), "pixels": int(mask.sum()),
-                      "fraction": float(mask.mean())},
+            "stats": {
+                "max": float(prob.max()),
+                "mean": float(prob.mean()),
+                "pixels": int(mask.sum()),
+                "fraction": float(mask.mean()),
+            },
             "mask_png": base64.b64encode(png(mask.astype(np.uint8) * 255)).decode(),
             "overlay_png": base64.b64encode(png(np.clip(shown, 0, 255).astype(np.uint8))).decode(),
-        }  # fmt: skip
+        }

@@ -73,16 +73,22 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
         _exist(inputs, "a scene, a scene-list file or a prefix of scenes")
         c = request.config
         out = caller.require(c.out, "config.out", write=True)
-        for kind, spec, where in (("detector", c.detector, "config.detector"), ("segmenter", c.segmenter, "config.segmenter"),
-                                  ("captioner", c.captioner, "config.captioner"),
-                                  ("text_encoder", c.text_encoder, "config.text_encoder")):  # fmt: skip
+        for kind, spec, where in (
+            ("detector", c.detector, "config.detector"),
+            ("segmenter", c.segmenter, "config.segmenter"),
+            ("captioner", c.captioner, "config.captioner"),
+            ("text_encoder", c.text_encoder, "config.text_encoder"),
+        ):
             _check_spec(spec, kind, where, caller)
         dataset_uri = storage.join(out, c.dataset)
         name = by_uri.get(dataset_uri, c.dataset)
         _name_free(name, dataset_uri, registered)
         config = c.model_dump(mode="json") | {"out": out}
-        outputs = {"dataset": {"name": name, "uri": dataset_uri},
-                   "summary_uri": storage.join(dataset_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": None}  # fmt: skip
+        outputs = {
+            "dataset": {"name": name, "uri": dataset_uri},
+            "summary_uri": storage.join(dataset_uri, JOBS_DIR, f"{job_id}.json"),
+            "fields_uri": None,
+        }
         datasets = {name: dataset_uri}
     else:
         inputs, datasets = [], {}
@@ -98,16 +104,28 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
         config = request.config.model_dump(mode="json")
         if request.config.out is not None:
             if len(inputs) > 1:
-                raise ApiError(400, "bad_request", "config.out is for one dataset; with several, each dataset's fields go to "
-                                                   "<dataset>/_fields")  # fmt: skip
+                raise ApiError(
+                    400,
+                    "bad_request",
+                    "config.out is for one dataset; with several, each dataset's fields go to <dataset>/_fields",
+                )
             config["out"] = caller.require(request.config.out, "config.out", write=True)
         fields_uri = config["out"] or storage.join(inputs[0], FIELDS_DIR)
         outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": fields_uri}
     job = JobRecord(
-        id=job_id, token_id=caller.token.id, kind=request.kind, state=QUEUED, inputs=inputs, config=config,
-        outputs=outputs, created_at=stamp, updated_at=stamp, idempotency_key=key, request_sha256=request_hash(request),
+        id=job_id,
+        token_id=caller.token.id,
+        kind=request.kind,
+        state=QUEUED,
+        inputs=inputs,
+        config=config,
+        outputs=outputs,
+        created_at=stamp,
+        updated_at=stamp,
+        idempotency_key=key,
+        request_sha256=request_hash(request),
         progress={"views_done": 0, "views_total": 0, "scenes_done": 0, "scenes_total": 0, "scenes": []},
-    )  # fmt: skip
+    )
     return Plan(job, datasets)
 
 
@@ -129,8 +147,12 @@ def _name_free(name: str, uri: str, registered: dict[str, str]) -> None:
     except ConfigError as exc:
         raise ApiError(400, "bad_request", f"{uri}: {exc.problem}") from None
     if registered.get(name, uri) != uri:
-        raise ApiError(409, "dataset_name_taken", f"dataset name {name!r} is already the dataset at {registered[name]}; "
-                       f"choose another name (config.dataset), or register {uri} under one (POST /v1/datasets)")  # fmt: skip
+        raise ApiError(
+            409,
+            "dataset_name_taken",
+            f"dataset name {name!r} is already the dataset at {registered[name]}; "
+            f"choose another name (config.dataset), or register {uri} under one (POST /v1/datasets)",
+        )
 
 
 def entrypoint(job: JobRecord, python: str = "python") -> str:
@@ -138,8 +160,10 @@ def entrypoint(job: JobRecord, python: str = "python") -> str:
     record as the command line writes it (:func:`trackref3d.pipeline.options.to_argv`)."""
     from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, from_dict, to_argv
 
-    command, record, repeat = {"label": ("label-bulk", LabelJobConfig, "--scenes"),
-                               "train": ("train-bulk", TrainJobConfig, "--datasets")}[job.kind]  # fmt: skip
+    command, record, repeat = {
+        "label": ("label-bulk", LabelJobConfig, "--scenes"),
+        "train": ("train-bulk", TrainJobConfig, "--datasets"),
+    }[job.kind]
     args = [command]
     for uri in job.inputs:
         args += [repeat, uri]
@@ -153,8 +177,16 @@ def progress_of(summary: dict) -> dict:
     if "fields" in summary:  # a train job
         for f in summary["fields"]:
             status = {"published": "trained"}.get(f["status"], f["status"])
-            scenes.append({"uri": f["dataset_uri"], "scene_id": f["scene_id"], "status": status, "views": 0, "done": 0,
-                           "error": f.get("error")})  # fmt: skip
+            scenes.append(
+                {
+                    "uri": f["dataset_uri"],
+                    "scene_id": f["scene_id"],
+                    "status": status,
+                    "views": 0,
+                    "done": 0,
+                    "error": f.get("error"),
+                }
+            )
     else:
         for s in summary.get("scenes", []):
             views = int(s.get("views") or 0)
@@ -162,8 +194,16 @@ def progress_of(summary: dict) -> dict:
             status = s["status"]
             if status == "pending" and views:
                 status = "running"
-            scenes.append({"uri": s["uri"], "scene_id": s.get("scene_id"), "status": status, "views": views, "done": done,
-                           "error": s.get("error")})  # fmt: skip
+            scenes.append(
+                {
+                    "uri": s["uri"],
+                    "scene_id": s.get("scene_id"),
+                    "status": status,
+                    "views": views,
+                    "done": done,
+                    "error": s.get("error"),
+                }
+            )
     final = ("published", "skipped", "failed", "trained")
     return {
         "views_done": sum(s["done"] for s in scenes),

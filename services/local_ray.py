@@ -33,8 +33,9 @@ def _tail(path: Path, limit: int = 4000) -> str:
 
 
 @contextlib.contextmanager
-def local_ray(num_cpus: int | None = None, *, object_store_memory: int | None = None, env: dict | None = None,
-              timeout: float = 120.0) -> Iterator[dict]:  # fmt: skip
+def local_ray(
+    num_cpus: int | None = None, *, object_store_memory: int | None = None, env: dict | None = None, timeout: float = 120.0
+) -> Iterator[dict]:
     """Start a Ray head on loopback; yields ``{"address": GCS, "dashboard": Jobs API URL, "temp_dir",
     "log": path}``. ``env`` is added to its environment (its workers inherit it)."""
     exe = Path(sys.executable).parent / "ray"
@@ -45,9 +46,20 @@ def local_ray(num_cpus: int | None = None, *, object_store_memory: int | None = 
     env = {**os.environ, **(env or {}), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     log_path = Path(temp_dir) / "head.log"
-    cmd = [str(exe), "start", "--head", "--block", f"--port={port}", f"--dashboard-port={dash}", f"--dashboard-host={HOST}",
-           "--include-dashboard=true", f"--ray-client-server-port={client_port}", f"--dashboard-agent-listen-port={agent_port}",
-           f"--temp-dir={temp_dir}", "--disable-usage-stats"]  # fmt: skip
+    cmd = [
+        str(exe),
+        "start",
+        "--head",
+        "--block",
+        f"--port={port}",
+        f"--dashboard-port={dash}",
+        f"--dashboard-host={HOST}",
+        "--include-dashboard=true",
+        f"--ray-client-server-port={client_port}",
+        f"--dashboard-agent-listen-port={agent_port}",
+        f"--temp-dir={temp_dir}",
+        "--disable-usage-stats",
+    ]
     if num_cpus:
         cmd.append(f"--num-cpus={num_cpus}")
     if object_store_memory:

@@ -12,9 +12,13 @@ from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, option_f
 URI_PATTERN = r"^(/|file:///|s3://)[^\x00-\x1f\x7f]+$"
 Uri = Annotated[
     str,
-    Field(min_length=2, max_length=2048, pattern=URI_PATTERN,
-          description="An absolute path, file:///path or s3://bucket/key (no '..' or '.' segments)."),
-]  # fmt: skip
+    Field(
+        min_length=2,
+        max_length=2048,
+        pattern=URI_PATTERN,
+        description="An absolute path, file:///path or s3://bucket/key (no '..' or '.' segments).",
+    ),
+]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$", description="A dataset or scene name.")]
 Spec = Annotated[str, Field(min_length=1, max_length=2048, description="A backend spec NAME[:PATH][?KEY=VALUE&...].")]
 JobState = Literal["queued", "submitted", "running", "succeeded", "failed", "cancelled"]
@@ -237,12 +241,14 @@ class QueryRequest(Strict):
     view: str = Field(min_length=1, max_length=200)
     threshold: float = Field(0.5, gt=0, lt=1)
     lexicon: Literal["wordnet", "none"] | None = Field(
-        None, description="Query-time lexical back-off: a word no training text contains is answered through the "
-        "trained words WordNet relates it to (default: wordnet)."
+        None,
+        description="Query-time lexical back-off: a word no training text contains is answered through the "
+        "trained words WordNet relates it to (default: wordnet).",
     )
     nearest_text: bool = Field(
-        True, description="Nearest-text back-off: a query that is not a training text is answered by the training "
-        "text nearest to it in the text encoder's sentence space (default: on)."
+        True,
+        description="Nearest-text back-off: a query that is not a training text is answered by the training "
+        "text nearest to it in the text encoder's sentence space (default: on).",
     )
 
 

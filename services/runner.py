@@ -99,8 +99,12 @@ class Runner:
             client = self.client()
             env = {"OMP_NUM_THREADS": "1", **dict(self.settings.job_env)}
             try:
-                client.submit_job(entrypoint=entrypoint(job, self.python), submission_id=job.id,
-                                  runtime_env={"env_vars": env}, metadata={"trackref3d_job": job.id, "kind": job.kind})  # fmt: skip
+                client.submit_job(
+                    entrypoint=entrypoint(job, self.python),
+                    submission_id=job.id,
+                    runtime_env={"env_vars": env},
+                    metadata={"trackref3d_job": job.id, "kind": job.kind},
+                )
             except RuntimeError as exc:
                 if "already exists" not in str(exc):
                     raise
@@ -126,9 +130,14 @@ class Runner:
             return
         except Exception as exc:  # noqa: BLE001
             if "does not exist" in str(exc) or "404" in str(exc):
-                self.store.update_job(job.id, only_if=[SUBMITTED, RUNNING], state=FAILED, finished_at=now(),
-                                      error="Ray no longer knows this job (was the Ray cluster restarted?); "
-                                            "submit it again: finished views are taken from the cache")  # fmt: skip
+                self.store.update_job(
+                    job.id,
+                    only_if=[SUBMITTED, RUNNING],
+                    state=FAILED,
+                    finished_at=now(),
+                    error="Ray no longer knows this job (was the Ray cluster restarted?); "
+                    "submit it again: finished views are taken from the cache",
+                )
             else:
                 self._drop_client(exc)
             return
@@ -170,8 +179,14 @@ class Runner:
             return
         if job.state in (SUBMITTED, RUNNING):
             self._stop_ray_job(job.id)
-            self.store.update_job(job.id, only_if=[SUBMITTED, RUNNING], state=CANCELLED, finished_at=now(),
-                                  error="cancelled by request", progress=_settled(job.progress, CANCELLED))  # fmt: skip
+            self.store.update_job(
+                job.id,
+                only_if=[SUBMITTED, RUNNING],
+                state=CANCELLED,
+                finished_at=now(),
+                error="cancelled by request",
+                progress=_settled(job.progress, CANCELLED),
+            )
 
     def _stop_ray_job(self, job_id: str) -> None:
         try:

@@ -74,19 +74,41 @@ def scene_detail(name: str, dataset_uri: str, scene_id: str) -> dict:
     per_view: dict[str, int] = {}
     for m in ds.masks:
         per_view[m.view_id] = per_view.get(m.view_id, 0) + 1
-    views = [{"view_id": v.view_id, "width": v.width, "height": v.height, "masks": per_view.get(v.view_id, 0),
-              "image_url": f"{base}/views/{v.view_id}/image.png", "overlay_url": f"{base}/views/{v.view_id}/overlay.png"}
-             for v in ds.views]  # fmt: skip
-    tracks = [{"track_id": t.track_id, "color": hex_color(t.track_id), "canonical_label": t.canonical_label,
-               "agreement": float(t.agreement), "label_histogram": {k: int(n) for k, n in t.label_histogram.items()},
-               "keyframe_view": t.keyframe_view, "n_views": int(t.n_views), "descriptions": list(t.descriptions),
-               "thumbnail_url": f"{base}/tracks/{t.track_id}/thumbnail.png" if t.keyframe_view else None}
-              for t in ds.tracks]  # fmt: skip
+    views = [
+        {
+            "view_id": v.view_id,
+            "width": v.width,
+            "height": v.height,
+            "masks": per_view.get(v.view_id, 0),
+            "image_url": f"{base}/views/{v.view_id}/image.png",
+            "overlay_url": f"{base}/views/{v.view_id}/overlay.png",
+        }
+        for v in ds.views
+    ]
+    tracks = [
+        {
+            "track_id": t.track_id,
+            "color": hex_color(t.track_id),
+            "canonical_label": t.canonical_label,
+            "agreement": float(t.agreement),
+            "label_histogram": {k: int(n) for k, n in t.label_histogram.items()},
+            "keyframe_view": t.keyframe_view,
+            "n_views": int(t.n_views),
+            "descriptions": list(t.descriptions),
+            "thumbnail_url": f"{base}/tracks/{t.track_id}/thumbnail.png" if t.keyframe_view else None,
+        }
+        for t in ds.tracks
+    ]
     return {
-        "dataset": name, "scene_id": scene_id, "uri": storage.join(dataset_uri, scene_id), "counts": ds.counts(),
-        "backends": ds.backends, "views": views, "tracks": tracks,
+        "dataset": name,
+        "scene_id": scene_id,
+        "uri": storage.join(dataset_uri, scene_id),
+        "counts": ds.counts(),
+        "backends": ds.backends,
+        "views": views,
+        "tracks": tracks,
         "field": None,
-    }  # fmt: skip
+    }
 
 
 def _view(ds, view_id: str):

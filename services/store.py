@@ -25,17 +25,19 @@ from trackref3d.errors import ConfigError
 metadata = sa.MetaData()
 
 tokens = sa.Table(
-    "tokens", metadata,
+    "tokens",
+    metadata,
     sa.Column("id", sa.String(32), primary_key=True),
     sa.Column("name", sa.String(200), nullable=False),
     sa.Column("secret_sha256", sa.String(64), nullable=False, unique=True),
     sa.Column("grants", sa.Text, nullable=False),  # JSON: [{"prefix": str, "write": bool}]
     sa.Column("created_at", sa.String(32), nullable=False),
     sa.Column("revoked_at", sa.String(32)),
-)  # fmt: skip
+)
 
 jobs = sa.Table(
-    "jobs", metadata,
+    "jobs",
+    metadata,
     sa.Column("id", sa.String(64), primary_key=True),
     sa.Column("token_id", sa.String(32), nullable=False),
     sa.Column("idempotency_key", sa.String(200)),
@@ -53,15 +55,16 @@ jobs = sa.Table(
     sa.Column("started_at", sa.String(32)),
     sa.Column("finished_at", sa.String(32)),
     sa.UniqueConstraint("token_id", "idempotency_key", name="uq_jobs_token_key"),
-)  # fmt: skip
+)
 
 datasets = sa.Table(
-    "datasets", metadata,
+    "datasets",
+    metadata,
     sa.Column("name", sa.String(200), primary_key=True),
     sa.Column("uri", sa.Text, nullable=False, unique=True),
     sa.Column("token_id", sa.String(32), nullable=False),
     sa.Column("created_at", sa.String(32), nullable=False),
-)  # fmt: skip
+)
 
 #: A job's states; the last three are final.
 QUEUED, SUBMITTED, RUNNING, SUCCEEDED, FAILED, CANCELLED = "queued", "submitted", "running", "succeeded", "failed", "cancelled"
@@ -186,10 +189,15 @@ class Store:
             raise ConfigError("--prefix", "a token needs at least one storage prefix")
         secret = f"tr3d_{secrets.token_urlsafe(32)}"
         token = Token(f"tok_{secrets.token_hex(6)}", name, grants, now())
-        self._exec(tokens.insert().values(
-            id=token.id, name=name, secret_sha256=secret_hash(secret), created_at=token.created_at,
-            grants=json.dumps([{"prefix": g.prefix, "write": g.write} for g in grants]),
-        ))  # fmt: skip
+        self._exec(
+            tokens.insert().values(
+                id=token.id,
+                name=name,
+                secret_sha256=secret_hash(secret),
+                created_at=token.created_at,
+                grants=json.dumps([{"prefix": g.prefix, "write": g.write} for g in grants]),
+            )
+        )
         return token, secret
 
     def token_for_secret(self, secret: str) -> Token | None:
@@ -239,8 +247,9 @@ class Store:
             row = conn.execute(jobs.select().where(jobs.c.id == job_id)).first()
         return _job(row) if row is not None else None
 
-    def list_jobs(self, states: Iterable[str] | None = None, *, oldest_first: bool = False,
-                  limit: int | None = None) -> list[JobRecord]:  # fmt: skip
+    def list_jobs(
+        self, states: Iterable[str] | None = None, *, oldest_first: bool = False, limit: int | None = None
+    ) -> list[JobRecord]:
         """Jobs in ``states`` (all when None), newest first (or oldest), at most ``limit``."""
         order = (jobs.c.created_at, jobs.c.id) if oldest_first else (jobs.c.created_at.desc(), jobs.c.id.desc())
         query = jobs.select().order_by(*order).limit(limit)

@@ -38,8 +38,11 @@ NODE_OBJECT_STORE = 150 * 1024 * 1024
 #: Seconds a raylet or driver keeps trying to reach a GCS that is gone before it exits.
 GCS_RECONNECT_TIMEOUT_S = 5
 #: No idle workers started ahead of tasks (each costs an interpreter start on the tests' two cores).
-SYSTEM_CONFIG = {"gcs_rpc_server_reconnect_timeout_s": GCS_RECONNECT_TIMEOUT_S, "enable_worker_prestart": False,
-                 "prestart_worker_first_driver": False}  # fmt: skip
+SYSTEM_CONFIG = {
+    "gcs_rpc_server_reconnect_timeout_s": GCS_RECONNECT_TIMEOUT_S,
+    "enable_worker_prestart": False,
+    "prestart_worker_first_driver": False,
+}
 
 
 @contextlib.contextmanager
@@ -85,9 +88,17 @@ class LocalCluster:
         # Fresh ports each start: a restarted head must not wait for ports its killed processes held
         # (with Ray's default agent port the new head's Jobs API answers "No available agent").
         dash = free_port()
-        head = {"num_cpus": self.head_cpus, "node_ip_address": HOST, "include_dashboard": True, "dashboard_host": HOST,
-                "dashboard_port": dash, "dashboard_agent_listen_port": free_port(), "object_store_memory": 300 * 1024 * 1024,
-                "temp_dir": str(self.base / "ray"), "_system_config": SYSTEM_CONFIG}  # fmt: skip
+        head = {
+            "num_cpus": self.head_cpus,
+            "node_ip_address": HOST,
+            "include_dashboard": True,
+            "dashboard_host": HOST,
+            "dashboard_port": dash,
+            "dashboard_agent_listen_port": free_port(),
+            "object_store_memory": 300 * 1024 * 1024,
+            "temp_dir": str(self.base / "ray"),
+            "_system_config": SYSTEM_CONFIG,
+        }
         self.cluster = Cluster(initialize_head=True, head_node_args=head, enable_token_auth=False)
         self._remember(self.cluster.head_node)
         self.address, self.dashboard = self.cluster.address, f"http://{HOST}:{dash}"
@@ -103,8 +114,13 @@ class LocalCluster:
         home.mkdir()
         env = {"HOME": str(home), "OMP_NUM_THREADS": "1"}
         with _working_directory(home):
-            node = self.cluster.add_node(num_cpus=cpus, resources=resources or {PERCEPTION_RESOURCE: NODE_PERCEPTION},
-                                         node_ip_address=HOST, object_store_memory=NODE_OBJECT_STORE, env_vars=env)  # fmt: skip
+            node = self.cluster.add_node(
+                num_cpus=cpus,
+                resources=resources or {PERCEPTION_RESOURCE: NODE_PERCEPTION},
+                node_ip_address=HOST,
+                object_store_memory=NODE_OBJECT_STORE,
+                env_vars=env,
+            )
         node.home = home
         self._remember(node)
         self.workers.append(node)

@@ -119,8 +119,9 @@ def make_tiny_dataset(scene_uri: str, out_root: Path, *, name: str = "default") 
     for oid, (_c, _r, _col, label, aliases, descriptions) in OBJECTS.items():
         n = sum(1 for m in masks if m.track_id == oid)
         tracks.append(TrackRecord(oid, label, 1.0, {label: n}, scene.views[0].view_id, descriptions, aliases, n))
-    ds = ConsensusDataset(name, scene.scene_id, scene.content_hash(), tuple(views), tuple(masks), tuple(tracks),
-                          scene_uri=scene.uri)  # fmt: skip
+    ds = ConsensusDataset(
+        name, scene.scene_id, scene.content_hash(), tuple(views), tuple(masks), tuple(tracks), scene_uri=scene.uri
+    )
     return write_dataset(ds, str(out_root)), maps
 
 

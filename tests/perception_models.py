@@ -10,14 +10,41 @@ from __future__ import annotations
 from pathlib import Path
 
 FLORENCE_TASK_TOKENS = [
-    "<od>", "</od>", "<ocr>", "</ocr>", "<poly>", "</poly>", "<sep>", "<cap>", "</cap>", "<dcap>", "</dcap>",
-    "<ncap>", "</ncap>", "<grounding>", "</grounding>", "<seg>", "</seg>", "<region_cap>", "</region_cap>",
-    "<region_to_desciption>", "</region_to_desciption>", "<proposal>", "</proposal>", "<and>",
-]  # fmt: skip
+    "<od>",
+    "</od>",
+    "<ocr>",
+    "</ocr>",
+    "<poly>",
+    "</poly>",
+    "<sep>",
+    "<cap>",
+    "</cap>",
+    "<dcap>",
+    "</dcap>",
+    "<ncap>",
+    "</ncap>",
+    "<grounding>",
+    "</grounding>",
+    "<seg>",
+    "</seg>",
+    "<region_cap>",
+    "</region_cap>",
+    "<region_to_desciption>",
+    "</region_to_desciption>",
+    "<proposal>",
+    "</proposal>",
+    "<and>",
+]
 POST_PROCESSOR_TASKS = [
-    "ocr", "phrase_grounding", "pure_text", "description_with_bboxes", "description_with_polygons",
-    "polygons", "bboxes", "description_with_bboxes_or_polygons",
-]  # fmt: skip
+    "ocr",
+    "phrase_grounding",
+    "pure_text",
+    "description_with_bboxes",
+    "description_with_polygons",
+    "polygons",
+    "bboxes",
+    "description_with_bboxes_or_polygons",
+]
 _built: dict[str, Path] = {}
 
 
@@ -51,22 +78,42 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         return _built[key]
     tok = florence2_tokenizer()
     image_processor = CLIPImageProcessor(
-        size={"height": 128, "width": 128}, crop_size={"height": 128, "width": 128}, do_center_crop=False,
-        image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225], resample=3,
-    )  # fmt: skip
+        size={"height": 128, "width": 128},
+        crop_size={"height": 128, "width": 128},
+        do_center_crop=False,
+        image_mean=[0.485, 0.456, 0.406],
+        image_std=[0.229, 0.224, 0.225],
+        resample=3,
+    )
     image_processor.image_seq_length = (128 // 32) ** 2 + 1
     processor = Florence2Processor(
         image_processor=image_processor, tokenizer=tok, post_processor_config={t: {} for t in POST_PROCESSOR_TASKS}
     )
     vision = Florence2VisionConfig(
-        depths=[1, 1, 1, 1], embed_dim=[16, 32, 32, 64], num_heads=[1, 2, 2, 4], num_groups=[1, 2, 2, 4],
-        window_size=4, projection_dim=32,
-    )  # fmt: skip
+        depths=[1, 1, 1, 1],
+        embed_dim=[16, 32, 32, 64],
+        num_heads=[1, 2, 2, 4],
+        num_groups=[1, 2, 2, 4],
+        window_size=4,
+        projection_dim=32,
+    )
     text = BartConfig(
-        vocab_size=len(tok), d_model=32, encoder_layers=1, decoder_layers=1, encoder_attention_heads=2,
-        decoder_attention_heads=2, encoder_ffn_dim=64, decoder_ffn_dim=64, max_position_embeddings=1100,
-        pad_token_id=0, bos_token_id=2, eos_token_id=3, decoder_start_token_id=2, forced_bos_token_id=2, forced_eos_token_id=3,
-    )  # fmt: skip
+        vocab_size=len(tok),
+        d_model=32,
+        encoder_layers=1,
+        decoder_layers=1,
+        encoder_attention_heads=2,
+        decoder_attention_heads=2,
+        encoder_ffn_dim=64,
+        decoder_ffn_dim=64,
+        max_position_embeddings=1100,
+        pad_token_id=0,
+        bos_token_id=2,
+        eos_token_id=3,
+        decoder_start_token_id=2,
+        forced_bos_token_id=2,
+        forced_eos_token_id=3,
+    )
     torch.manual_seed(seed)
     model = Florence2ForConditionalGeneration(
         Florence2Config(vision_config=vision, text_config=text, image_token_id=tok.image_token_id)
@@ -93,14 +140,22 @@ def build_sam2(directory: Path, seed: int = 0, image_size: int = 256) -> Path:
         return _built[key]
     s = image_size
     backbone = Sam2HieraDetConfig(
-        hidden_size=16, num_attention_heads=1, image_size=[s, s], blocks_per_stage=[1, 1, 2, 1],
-        embed_dim_per_stage=[16, 32, 64, 128], num_attention_heads_per_stage=[1, 1, 2, 2],
-        window_size_per_stage=[4, 4, 4, 4], global_attention_blocks=[3], window_positional_embedding_background_size=[4, 4],
-    )  # fmt: skip
+        hidden_size=16,
+        num_attention_heads=1,
+        image_size=[s, s],
+        blocks_per_stage=[1, 1, 2, 1],
+        embed_dim_per_stage=[16, 32, 64, 128],
+        num_attention_heads_per_stage=[1, 1, 2, 2],
+        window_size_per_stage=[4, 4, 4, 4],
+        global_attention_blocks=[3],
+        window_positional_embedding_background_size=[4, 4],
+    )
     vision = Sam2VisionConfig(
-        backbone_config=backbone, backbone_channel_list=[128, 64, 32, 16],
-        backbone_feature_sizes=[[s // 4, s // 4], [s // 8, s // 8], [s // 16, s // 16]], fpn_hidden_size=32,
-    )  # fmt: skip
+        backbone_config=backbone,
+        backbone_channel_list=[128, 64, 32, 16],
+        backbone_feature_sizes=[[s // 4, s // 4], [s // 8, s // 8], [s // 16, s // 16]],
+        fpn_hidden_size=32,
+    )
     prompt = Sam2PromptEncoderConfig(hidden_size=32, image_size=s, patch_size=16, mask_input_channels=4)
     decoder = Sam2MaskDecoderConfig(
         hidden_size=32, mlp_dim=64, num_hidden_layers=1, num_attention_heads=2, iou_head_hidden_dim=32
@@ -168,9 +223,12 @@ def idefics3_tokenizer():
         single="<|im_start|> $A", pair="<|im_start|> $A $B", special_tokens=[("<|im_start|>", vocab["<|im_start|>"])]
     )
     tok = PreTrainedTokenizerFast(
-        tokenizer_object=tk, bos_token="<|im_start|>", eos_token="<end_of_utterance>", pad_token="<|endoftext|>",
+        tokenizer_object=tk,
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|endoftext|>",
         unk_token="<unk>",
-    )  # fmt: skip
+    )
     tok.add_special_tokens({"additional_special_tokens": IDEFICS3_SPECIAL_TOKENS})
     return tok
 
@@ -194,14 +252,25 @@ def build_idefics3(directory: Path, seed: int = 0) -> Path:
     )
     vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=32, patch_size=16)
     text = dict(
-        model_type="llama", vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-        num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=512,
-        pad_token_id=tok.pad_token_id, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
-    )  # fmt: skip
-    config = Idefics3Config(
-        vision_config=vision, text_config=text, scale_factor=2, image_token_id=tok.convert_tokens_to_ids("<image>"),
+        model_type="llama",
+        vocab_size=len(tok),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        max_position_embeddings=512,
         pad_token_id=tok.pad_token_id,
-    )  # fmt: skip
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
+    config = Idefics3Config(
+        vision_config=vision,
+        text_config=text,
+        scale_factor=2,
+        image_token_id=tok.convert_tokens_to_ids("<image>"),
+        pad_token_id=tok.pad_token_id,
+    )
     torch.manual_seed(seed)
     model = Idefics3ForConditionalGeneration(config)
     directory.mkdir(parents=True, exist_ok=True)

@@ -16,8 +16,16 @@ from trackref3d.scene.camera import Camera
 from trackref3d.scene.gaussians import GaussianCloud
 
 
-def random_cloud(n: int, *, seed: int, dtype=torch.float32, spread: float = 1.0, sh_degree: int = 3,
-                 log_scale=(-3.0, -1.0), opacity_logit=(-2.0, 4.0)) -> GaussianCloud:  # fmt: skip
+def random_cloud(
+    n: int,
+    *,
+    seed: int,
+    dtype=torch.float32,
+    spread: float = 1.0,
+    sh_degree: int = 3,
+    log_scale=(-3.0, -1.0),
+    opacity_logit=(-2.0, 4.0),
+) -> GaussianCloud:
     g = torch.Generator().manual_seed(seed)
 
     def u(lo, hi, *shape):
@@ -40,12 +48,14 @@ def random_camera(seed: int, *, width: int = 48, height: int = 36, distance=(2.5
     up = rng.normal(size=3)
     cam = Camera.look_at(eye, target, up, width=width, height=height, fov_x_deg=float(rng.uniform(40, 70)))
     # An off-centre principal point and fx != fy exercise the full intrinsics.
-    return Camera(cam.fx * 1.05, cam.fy * 0.95, cam.cx + rng.uniform(-3, 3), cam.cy + rng.uniform(-3, 3),
-                  width, height, cam.world_to_camera)  # fmt: skip
+    return Camera(
+        cam.fx * 1.05, cam.fy * 0.95, cam.cx + rng.uniform(-3, 3), cam.cy + rng.uniform(-3, 3), width, height, cam.world_to_camera
+    )
 
 
-def brute_force_render(gaussians: GaussianCloud, camera: Camera, features: torch.Tensor | None = None,
-                       *, alpha_max: float = 0.99, background=None):  # fmt: skip
+def brute_force_render(
+    gaussians: GaussianCloud, camera: Camera, features: torch.Tensor | None = None, *, alpha_max: float = 0.99, background=None
+):
     """(rgb (H,W,3), depth (H,W), alpha (H,W), features (H,W,D) | None), float64, the slow way."""
     from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
 
@@ -94,8 +104,17 @@ def brute_force_render(gaussians: GaussianCloud, camera: Camera, features: torch
     return rgb.reshape(h, w, 3), depth.reshape(h, w), alpha_img.reshape(h, w), feats
 
 
-def orbit_cameras(center: np.ndarray, radius: float, n: int, *, up=(0.0, 0.0, 1.0), elevation_deg: float = 20.0,
-                  width: int = 160, height: int = 120, fov_x_deg: float = 50.0) -> list[Camera]:  # fmt: skip
+def orbit_cameras(
+    center: np.ndarray,
+    radius: float,
+    n: int,
+    *,
+    up=(0.0, 0.0, 1.0),
+    elevation_deg: float = 20.0,
+    width: int = 160,
+    height: int = 120,
+    fov_x_deg: float = 50.0,
+) -> list[Camera]:
     up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
     a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)

@@ -28,8 +28,14 @@ START_TIMEOUT_S = 60.0
 
 
 def service_env(home: Path) -> dict:
-    env = {**os.environ, "TRACKREF3D_HOME": str(home), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_OFFLINE": "1", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}  # fmt: skip
+    env = {
+        **os.environ,
+        "TRACKREF3D_HOME": str(home),
+        "OMP_NUM_THREADS": "1",
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+    }
     env.pop("RAY_ADDRESS", None)
     return env
 
@@ -48,8 +54,16 @@ class Reply:
         return self.json()["error"]
 
 
-def call(url: str, method: str = "GET", *, token: str | None = None, body=None, data: bytes | None = None,
-         headers: dict | None = None, timeout: float = 60.0) -> Reply:  # fmt: skip
+def call(
+    url: str,
+    method: str = "GET",
+    *,
+    token: str | None = None,
+    body=None,
+    data: bytes | None = None,
+    headers: dict | None = None,
+    timeout: float = 60.0,
+) -> Reply:
     """One HTTP request; any status comes back as a Reply (no exception for 4xx/5xx)."""
     hdrs = dict(headers or {})
     if token is not None:
@@ -83,16 +97,30 @@ class Service:
 
     def start(self) -> Service:
         self.port = free_port()
-        args = [*CLI, "serve", "--port", str(self.port), "--database", self.database, "--ray-address", self.ray_dashboard,
-                "--max-running-jobs", str(self.max_running_jobs), "--job-python", sys.executable,
-                "--log-level", "warning"]  # fmt: skip
+        args = [
+            *CLI,
+            "serve",
+            "--port",
+            str(self.port),
+            "--database",
+            self.database,
+            "--ray-address",
+            self.ray_dashboard,
+            "--max-running-jobs",
+            str(self.max_running_jobs),
+            "--job-python",
+            sys.executable,
+            "--log-level",
+            "warning",
+        ]
         if self.max_body_bytes:
             args += ["--max-body-bytes", str(self.max_body_bytes)]
         self.starts += 1
         self.log = self.home / f"serve-{self.starts}.log"
         with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env=service_env(self.home))  # fmt: skip
+            self.proc = subprocess.Popen(
+                args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=service_env(self.home)
+            )
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             if self.proc.poll() is not None:
@@ -183,21 +211,40 @@ def labelled_service(ray_head, tmp_path_factory):
     try:
         token = service.token(str(root), name="tests")
         polls: list = []
-        r = service.api("/v1/jobs", "POST", token=token, body={
-            "kind": "label", "inputs": [str(scene_dir)], "idempotency_key": "label-kitchen",
-            "config": {"out": str(root / "datasets"), "dataset": "kitchen-ds", "detector": "simulated",
-                       "segmenter": "simulated?latency=0.25"},
-        })  # fmt: skip
+        r = service.api(
+            "/v1/jobs",
+            "POST",
+            token=token,
+            body={
+                "kind": "label",
+                "inputs": [str(scene_dir)],
+                "idempotency_key": "label-kitchen",
+                "config": {
+                    "out": str(root / "datasets"),
+                    "dataset": "kitchen-ds",
+                    "detector": "simulated",
+                    "segmenter": "simulated?latency=0.25",
+                },
+            },
+        )
         assert r.status == 201, r.body
         label_job = service.wait(token, r.json()["id"], seen=polls)
         assert label_job["state"] == "succeeded", label_job
-        r = service.api("/v1/jobs", "POST", token=token, body={
-            "kind": "train", "inputs": [str(root / "datasets" / "kitchen-ds")], "config": {"epochs": 6},
-        })  # fmt: skip
+        r = service.api(
+            "/v1/jobs",
+            "POST",
+            token=token,
+            body={
+                "kind": "train",
+                "inputs": [str(root / "datasets" / "kitchen-ds")],
+                "config": {"epochs": 6},
+            },
+        )
         assert r.status == 201, r.body
         train_job = service.wait(token, r.json()["id"])
         assert train_job["state"] == "succeeded", train_job
-        yield LabelledService(service, token, root, scene_dir, "kitchen-ds", "kitchen", "kitchen-ds:kitchen", "0003",
-                              label_job, train_job, polls)  # fmt: skip
+        yield LabelledService(
+            service, token, root, scene_dir, "kitchen-ds", "kitchen", "kitchen-ds:kitchen", "0003", label_job, train_job, polls
+        )
     finally:
         service.stop()

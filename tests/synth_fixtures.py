@@ -78,25 +78,42 @@ def make_tiny_synthref(root: Path, *, views: int = 12, width: int = 64, height: 
         frames.append(
             {
                 "file_path": f"images/{vid}.png",
-                "fl_x": float(width), "fl_y": float(width), "cx": width / 2, "cy": height / 2, "w": width, "h": height,
+                "fl_x": float(width),
+                "fl_y": float(width),
+                "cx": width / 2,
+                "cy": height / 2,
+                "w": width,
+                "h": height,
                 "transform_matrix": c2w.tolist(),
                 "synthref_split": "test" if t % 8 == 7 else "train",
             }
-        )  # fmt: skip
+        )
     (root / "transforms.json").write_text(json.dumps({"camera_model": "OPENCV", "frames": frames}))
     objects = [
         SynthObject(
-            id=oid, category=cat, color="red", rgb=tuple(c / 255 for c in COLOURS[oid]), centroid=(0.0, 0.0, 0.05),
-            size=(0.1, 0.1, 0.1), bbox_min=(-0.05, -0.05, 0.0), bbox_max=(0.05, 0.05, 0.1), yaw_deg=0.0,
-            gaussians=(0, 0), descriptions=(f"the {cat}",),
+            id=oid,
+            category=cat,
+            color="red",
+            rgb=tuple(c / 255 for c in COLOURS[oid]),
+            centroid=(0.0, 0.0, 0.05),
+            size=(0.1, 0.1, 0.1),
+            bbox_min=(-0.05, -0.05, 0.0),
+            bbox_max=(0.05, 0.05, 0.1),
+            yaw_deg=0.0,
+            gaussians=(0, 0),
+            descriptions=(f"the {cat}",),
         ).to_dict()
         for oid, cat in CATEGORIES.items()
-    ]  # fmt: skip
+    ]
     meta = {
-        "format": "synthref", "version": 1, "seed": 0, "instance_threshold": 0.5, "objects": objects,
+        "format": "synthref",
+        "version": 1,
+        "seed": 0,
+        "instance_threshold": 0.5,
+        "objects": objects,
         "split": {"train": [v for t, v in enumerate(ids) if t % 8 != 7], "test": [v for t, v in enumerate(ids) if t % 8 == 7]},
         "params": {"objects": len(objects), "views": views, "width": width, "height": height},
-    }  # fmt: skip
+    }
     (root / "synthref" / "scene.json").write_text(json.dumps(meta))
     (root / "synthref" / "visibility.json").write_text(json.dumps({"views": visibility}))
     (root / "_SUCCESS").write_text("{}")

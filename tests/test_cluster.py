@@ -34,8 +34,22 @@ SLOW = "latency=0.05"
 BATCH = 4
 #: The label job's options in every test (``--perception-resource``: actors only on the worker nodes;
 #: one actor per pool and two scenes at a time: few Ray worker processes on the tests' two cores).
-JOB = ["--detector", f"simulated?{SLOW}", "--segmenter", f"simulated?{SLOW}", "--workers", "1", "--cpus-per-worker", "0.5",
-       "--batch-size", str(BATCH), "--max-active-scenes", "2", "--perception-resource", PERCEPTION_RESOURCE]  # fmt: skip
+JOB = [
+    "--detector",
+    f"simulated?{SLOW}",
+    "--segmenter",
+    f"simulated?{SLOW}",
+    "--workers",
+    "1",
+    "--cpus-per-worker",
+    "0.5",
+    "--batch-size",
+    str(BATCH),
+    "--max-active-scenes",
+    "2",
+    "--perception-resource",
+    PERCEPTION_RESOURCE,
+]
 JOB_TIMEOUT_S = 300
 #: Capacity of the node that joins mid-job: every actor of a job.
 NODE_LATE = 4
@@ -43,8 +57,14 @@ NODE_LATE = 4
 
 def driver_env(tmp_path) -> dict:
     """The driver's environment: its own working directory and HOME, nothing of Ray's address."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1",
-           "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HOME": str(tmp_path)}  # fmt: skip
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+        "HOME": str(tmp_path),
+    }
     env.pop("RAY_ADDRESS", None)
     return env
 
@@ -52,8 +72,14 @@ def driver_env(tmp_path) -> dict:
 def start_cli(cluster: LocalCluster, tmp_path, command: str, *args: str) -> subprocess.Popen:
     (tmp_path / "driver").mkdir(exist_ok=True)
     log = open(tmp_path / f"{command}-{uuid.uuid4().hex[:6]}.log", "w+")
-    proc = subprocess.Popen([*CLI, command, *args, "--ray-address", cluster.address], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, cwd=tmp_path / "driver", env=driver_env(tmp_path))  # fmt: skip
+    proc = subprocess.Popen(
+        [*CLI, command, *args, "--ray-address", cluster.address],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        cwd=tmp_path / "driver",
+        env=driver_env(tmp_path),
+    )
     proc.log = log
     return proc
 
@@ -210,8 +236,14 @@ def baseline(cluster, scenes, bucket, tmp_path_factory) -> dict:
         assert rc == 0, text[-4000:]
     finally:
         cluster.kill(joined)
-    return {"out": out, "datasets": datasets(out), "actor_nodes": nodes, "joined": joined.node_id, "waiting": waiting,
-            "summary": job_summary(out)}  # fmt: skip
+    return {
+        "out": out,
+        "datasets": datasets(out),
+        "actor_nodes": nodes,
+        "joined": joined.node_id,
+        "waiting": waiting,
+        "summary": job_summary(out),
+    }
 
 
 # --------------------------------------------------------------------------- the cluster itself
@@ -227,12 +259,14 @@ def test_the_cluster_is_three_nodes_on_loopback_whose_workers_have_their_own_hom
     assert all(addr.startswith(("127.0.0.1:", "[::ffff:127.0.0.1]:")) for addr, _ in listening), listening
     ray.init(address=cluster.address, logging_level="WARNING")
     try:
+
         @ray.remote(num_cpus=0.1, resources={PERCEPTION_RESOURCE: 1})
         def where() -> tuple[str, str, str]:
             return ray.get_runtime_context().get_node_id(), os.getcwd(), os.environ["HOME"]
 
-        pinned = [where.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n.node_id, soft=False))
-                  for n in cluster.workers]  # fmt: skip
+        pinned = [
+            where.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n.node_id, soft=False)) for n in cluster.workers
+        ]
         got = ray.get([task.remote() for task in pinned])
         head = ray.get_runtime_context().get_node_id()
     finally:
@@ -258,12 +292,26 @@ def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scene
     assert "Traceback" not in text and not os.path.exists(local_out)
     local_scene = tmp_path / "scenes" / "local"
     make_scene(str(local_scene), SceneParams(seed=1, objects=2, views=4, width=48, height=36))
-    rc, text = finish(start_cli(cluster, tmp_path, "label-bulk", "--scenes", str(local_scene), "--out", f"{bucket}/refused",
-                                "--detector", "simulated"))  # fmt: skip
+    rc, text = finish(
+        start_cli(
+            cluster, tmp_path, "label-bulk", "--scenes", str(local_scene), "--out", f"{bucket}/refused", "--detector", "simulated"
+        )
+    )
     assert rc != 0 and "--scenes" in text and "not reachable from the cluster's workers" in text
     assert not storage.exists(f"{bucket}/refused")
-    rc, text = finish(start_cli(cluster, tmp_path, "train-bulk", "--datasets", f"{baseline['out']}/default", "--out",
-                                str(tmp_path / "fields"), "--epochs", "1"))  # fmt: skip
+    rc, text = finish(
+        start_cli(
+            cluster,
+            tmp_path,
+            "train-bulk",
+            "--datasets",
+            f"{baseline['out']}/default",
+            "--out",
+            str(tmp_path / "fields"),
+            "--epochs",
+            "1",
+        )
+    )
     assert rc != 0 and "--out" in text and "not reachable from the cluster's workers" in text
     assert not (tmp_path / "fields").exists()
 
@@ -297,9 +345,16 @@ def node_loss(cluster, scenes, bucket, baseline, tmp_path_factory) -> dict:
     service = Service(tmp_path_factory.mktemp("service") / "state", cluster.dashboard).start()
     try:
         token = service.token(bucket, name="cluster")
-        config = {"out": out, "detector": f"simulated?{SLOW}", "segmenter": f"simulated?{SLOW}", "workers": 1,
-                  "cpus_per_worker": 0.5, "batch_size": BATCH, "max_active_scenes": 2,
-                  "perception_resource": PERCEPTION_RESOURCE}  # fmt: skip
+        config = {
+            "out": out,
+            "detector": f"simulated?{SLOW}",
+            "segmenter": f"simulated?{SLOW}",
+            "workers": 1,
+            "cpus_per_worker": 0.5,
+            "batch_size": BATCH,
+            "max_active_scenes": 2,
+            "perception_resource": PERCEPTION_RESOURCE,
+        }
         r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
         assert r.status == 201, r.body
         job_id = r.json()["id"]
@@ -321,8 +376,14 @@ def node_loss(cluster, scenes, bucket, baseline, tmp_path_factory) -> dict:
     finally:
         service.stop()
         cluster.add_worker()
-    return {"out": out, "job": job, "logs": logs, "placed": placed, "victim": victim.node_id,
-            "workers": {n.node_id for n in cluster.workers} | {victim.node_id}}  # fmt: skip
+    return {
+        "out": out,
+        "job": job,
+        "logs": logs,
+        "placed": placed,
+        "victim": victim.node_id,
+        "workers": {n.node_id for n in cluster.workers} | {victim.node_id},
+    }
 
 
 def test_a_worker_node_killed_mid_job_changes_no_byte(node_loss, baseline):
@@ -351,8 +412,19 @@ def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline
     from trackref3d.field.checkpoint import load_checkpoint
 
     out = f"{bucket}/fields"
-    proc = start_cli(cluster, tmp_path, "train-bulk", "--datasets", f"{baseline['out']}/default", "--out", out,
-                     "--epochs", "2", "--retries", "2")  # fmt: skip
+    proc = start_cli(
+        cluster,
+        tmp_path,
+        "train-bulk",
+        "--datasets",
+        f"{baseline['out']}/default",
+        "--out",
+        out,
+        "--epochs",
+        "2",
+        "--retries",
+        "2",
+    )
     workers = {n.node_id: n for n in cluster.workers}
 
     def running_on_a_worker():
@@ -407,8 +479,10 @@ SOAK_SCENES, SOAK_KILLS = 20, 6
 
 
 @pytest.mark.timeout(1200)
-@pytest.mark.skipif(os.environ.get("CI") != "true" and os.environ.get("TRACKREF3D_SOAK") != "1",
-                    reason="the soak takes minutes on two cores: it runs in CI (CI=true) or with TRACKREF3D_SOAK=1")  # fmt: skip
+@pytest.mark.skipif(
+    os.environ.get("CI") != "true" and os.environ.get("TRACKREF3D_SOAK") != "1",
+    reason="the soak takes minutes on two cores: it runs in CI (CI=true) or with TRACKREF3D_SOAK=1",
+)
 def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp_path):
     import signal
 

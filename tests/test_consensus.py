@@ -112,8 +112,14 @@ def test_clustering_uses_average_linkage():
 def test_clustering_real_minilm_pairs(minilm):
     # ENV-NOTES: mug/coffee mug 0.886, mug/mugs 0.886, bowl/bowls 0.887 merge; cup/coffee cup 0.817,
     # cup/mug 0.707 and mug/container 0.343 do not.
-    for a, b, merged in [("mug", "coffee mug", True), ("mug", "mugs", True), ("bowl", "bowls", True),
-                         ("cup", "coffee cup", False), ("cup", "mug", False), ("mug", "container", False)]:  # fmt: skip
+    for a, b, merged in [
+        ("mug", "coffee mug", True),
+        ("mug", "mugs", True),
+        ("bowl", "bowls", True),
+        ("cup", "coffee cup", False),
+        ("cup", "mug", False),
+        ("mug", "container", False),
+    ]:
         phi = synonym_clusters([a, b], minilm)
         assert (phi[a] == phi[b]) is merged, (a, b)
         assert phi[a] == a  # the shorter form names the cluster
@@ -243,8 +249,18 @@ def test_keyframe_bad_input():
 def alias_embeddings() -> dict[str, np.ndarray]:
     names = ["mug", "coffee mug", "mugs", "cup", "container"]
     cos = np.eye(5)
-    for (i, j), c in {(0, 1): 0.88, (0, 2): 0.88, (0, 3): 0.71, (0, 4): 0.34, (1, 2): 0.8, (1, 3): 0.6, (2, 3): 0.6,
-                      (1, 4): 0.3, (2, 4): 0.3, (3, 4): 0.35}.items():  # fmt: skip
+    for (i, j), c in {
+        (0, 1): 0.88,
+        (0, 2): 0.88,
+        (0, 3): 0.71,
+        (0, 4): 0.34,
+        (1, 2): 0.8,
+        (1, 3): 0.6,
+        (2, 3): 0.6,
+        (1, 4): 0.3,
+        (2, 4): 0.3,
+        (3, 4): 0.35,
+    }.items():
         cos[i, j] = cos[j, i] = c
     return {n: v / np.linalg.norm(v) for n, v in gram_vectors(names, cos).items()}
 
@@ -303,8 +319,17 @@ def painted_subjects(geometry: bool = True, with_image: bool = True) -> list[Sub
         mask = np.zeros((24, 24), bool)
         mask[4:16, 6:18] = True
         image[mask] = (np.asarray(PALETTE[colour]) * 0.85 * 255).astype(np.uint8)
-        out.append(Subject(tid, label, f"{tid:04d}", mask, image if with_image else None,
-                           centroid if geometry else None, extent if geometry else None))  # fmt: skip
+        out.append(
+            Subject(
+                tid,
+                label,
+                f"{tid:04d}",
+                mask,
+                image if with_image else None,
+                centroid if geometry else None,
+                extent if geometry else None,
+            )
+        )
     return out
 
 
@@ -422,8 +447,14 @@ def two_object_scene():
 
 
 def encoder_for_scene() -> FakeEncoder:
-    vectors = {"mug": [1, 0, 0], "mugs": [1, 0.1, 0], "coffee mug": [1, 0.3, 0], "cup": [0.7, 0.7, 0],
-               "bowl": [0, 0, 1], "bowls": [0, 0.1, 1]}  # fmt: skip
+    vectors = {
+        "mug": [1, 0, 0],
+        "mugs": [1, 0.1, 0],
+        "coffee mug": [1, 0.3, 0],
+        "cup": [0.7, 0.7, 0],
+        "bowl": [0, 0, 1],
+        "bowls": [0, 0.1, 1],
+    }
     return FakeEncoder(vectors)
 
 
@@ -470,8 +501,10 @@ def test_ablation_switches():
     single = run_consensus(TrackSet.singletons(list(dets), dets), dets, encoder=enc, config=ConsensusConfig(**off))
     assert len(single.tracks) == 10 and single.config["tracker"] == "none"
     assert all(t.agreement in (0.0, 1.0) and t.n_views == 1 for t in single.tracks.values())
-    views = {s: run_consensus(tracks, dets, encoder=enc, config=ConsensusConfig(keyframe=s, **off)).tracks[0].keyframe_view
-             for s in ("max", "min", "median", "weighted")}  # fmt: skip
+    views = {
+        s: run_consensus(tracks, dets, encoder=enc, config=ConsensusConfig(keyframe=s, **off)).tracks[0].keyframe_view
+        for s in ("max", "min", "median", "weighted")
+    }
     assert views == {"max": "1", "min": "0", "median": "4", "weighted": "1"}  # areas 10, 30, 12, 14, 16
     r1 = run_consensus(tracks, dets, encoder=enc, config=ConsensusConfig(keyframe="random", seed=3, **off))
     r2 = run_consensus(tracks, dets, encoder=enc, config=ConsensusConfig(keyframe="random", seed=3, **off))
@@ -555,10 +588,16 @@ def test_bad_input():
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [({"tau_sem": 0}, "tau_sem"), ({"sigma": -1}, "sigma"), ({"keyframe": "best"}, "keyframe"),
-     ({"voting": "yes"}, "voting"), ({"alias_min_views": 0}, "alias_min_views"),
-     ({"alias_min_share": 2}, "alias_min_share"), ({"seed": 1.5}, "seed")],
-)  # fmt: skip
+    [
+        ({"tau_sem": 0}, "tau_sem"),
+        ({"sigma": -1}, "sigma"),
+        ({"keyframe": "best"}, "keyframe"),
+        ({"voting": "yes"}, "voting"),
+        ({"alias_min_views": 0}, "alias_min_views"),
+        ({"alias_min_share": 2}, "alias_min_share"),
+        ({"seed": 1.5}, "seed"),
+    ],
+)
 def test_config_validation(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         ConsensusConfig(**kwargs)
@@ -609,8 +648,11 @@ def test_synthref_consensus_repairs_labels(small_synthref, minilm):
     raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
 
     def accuracy(cons):
-        hits = [m.canonical_label == (cons.clusters.get(c, c) if (c := category[owner[(m.view_id, m.det_id)]]) in raw_labels else c)
-                for m in cons.masks if owner[(m.view_id, m.det_id)]]  # fmt: skip
+        hits = [
+            m.canonical_label == (cons.clusters.get(c, c) if (c := category[owner[(m.view_id, m.det_id)]]) in raw_labels else c)
+            for m in cons.masks
+            if owner[(m.view_id, m.det_id)]
+        ]
         return float(np.mean(hits))
 
     acc = {}
@@ -620,8 +662,9 @@ def test_synthref_consensus_repairs_labels(small_synthref, minilm):
     assert acc["raw"] <= acc["clustering"] <= acc["full"] and acc["raw"] < acc["voting"] <= acc["full"], acc
     assert acc["full"] >= acc["raw"] + 0.05, acc  # (the 95% target is measured by benchmarks/consensus_bench.py)
 
-    full = run_consensus(tracks, dets, encoder=minilm, images=sr.scene.load_image,
-                         describer=GeometryDescriber(table_extent=(0.8, 0.6)))  # fmt: skip
+    full = run_consensus(
+        tracks, dets, encoder=minilm, images=sr.scene.load_image, describer=GeometryDescriber(table_extent=(0.8, 0.6))
+    )
     emb = embed_labels([a for t in full.tracks.values() for a in (*t.aliases, t.canonical_label)], minilm)
     seen: dict[str, int] = {}
     for tid, t in full.tracks.items():

@@ -24,8 +24,9 @@ def test_relation_replaces_the_cosine_rule():
     assert got == ("coffee mug", "container")  # the hypernym whatever its cosine; the confusion "cup" out
     # rule 3 spares a hypernym: another track named "container" (a false detection) does not take it
     assert select_aliases(hist, "mug", PHI, emb, relation=MUG_RELATIONS.get, other_canonicals=["container"]) == (
-        "coffee mug", "container",
-    )  # fmt: skip
+        "coffee mug",
+        "container",
+    )
     assert select_aliases(hist, "mug", PHI, emb, relation=MUG_RELATIONS.get, other_canonicals=["coffee mug"]) == ("container",)
 
 
@@ -58,8 +59,12 @@ def test_scene_aliases_share_a_hypernym_with_every_track_under_it():
 def test_descriptions_with_other_heads_are_unique_among_their_kind():
     subjects = painted_subjects()  # two mugs, a bowl, a bottle, an apple
     plain = GeometryDescriber(table_extent=(1.0, 0.7)).describe(subjects)
-    heads = {"mug": ("vessel", "container", "object"), "bottle": ("vessel", "container", "object"),
-             "bowl": ("dish", "container", "object"), "apple": ("edible fruit", "object")}  # fmt: skip
+    heads = {
+        "mug": ("vessel", "container", "object"),
+        "bottle": ("vessel", "container", "object"),
+        "bowl": ("dish", "container", "object"),
+        "apple": ("edible fruit", "object"),
+    }
     named = [dataclasses.replace(s, heads=heads[s.label]) for s in subjects]
     got = GeometryDescriber(table_extent=(1.0, 0.7)).describe(named)
     assert GeometryDescriber(table_extent=(1.0, 0.7), per_head=0).describe(named) == plain
@@ -85,8 +90,14 @@ def test_run_consensus_with_the_wordnet_lexicon():
 
     db = require_wordnet()
     views = [f"{i:04d}" for i in range(6)]
-    labels = [["bottle", "mug"], ["bottle", "mug"], ["container", "mug"], ["bottle", "container"], ["container", "vase"],
-              ["bottle", "vase"]]  # fmt: skip
+    labels = [
+        ["bottle", "mug"],
+        ["bottle", "mug"],
+        ["container", "mug"],
+        ["bottle", "container"],
+        ["container", "vase"],
+        ["bottle", "vase"],
+    ]
     dets = {v: ViewDetections(v, (20, 20), [(0, 0, 9, 9), (10, 10, 19, 19)], labs, [0.9, 0.8]) for v, labs in zip(views, labels)}
     tracks = TrackSet.from_assignment(views, {v: np.array([0, 1]) for v in views}, "test")
     enc = load_text_encoder("minilm", device="cpu")

@@ -71,10 +71,17 @@ def oracle_labels(synth, dets: dict[str, ViewDetections]) -> tuple[TrackSet, Con
         winner = sorted(hist.items(), key=lambda kv: (-kv[1], kv[0]))[0][0]
         areas = [dets[v].masks[d].area() for v, d in t.members]
         by_track[tid] = TrackConsensus(
-            tid, winner, hist[winner] / len(raw), dict(hist), dict(hist), tuple(sorted(set(raw) - {winner}))[:2],
-            t.members[int(np.argmax(areas))][0], (f"the {winner}", f"the {winner} seen in {len(t)} views"), len(t),
+            tid,
+            winner,
+            hist[winner] / len(raw),
+            dict(hist),
+            dict(hist),
+            tuple(sorted(set(raw) - {winner}))[:2],
+            t.members[int(np.argmax(areas))][0],
+            (f"the {winner}", f"the {winner} seen in {len(t)} views"),
+            len(t),
             float(sum(dets[v].scores[d] for v, d in t.members)),
-        )  # fmt: skip
+        )
     for vid in synth.view_ids:
         for d, tid in enumerate(tracks.assignment[vid]):
             if tid != UNTRACKED:
@@ -104,8 +111,12 @@ def test_round_trip_local(tmp_path, labelled):
     uri = write_dataset(ds, str(tmp_path / "out"))
     assert uri == str(tmp_path / "out" / "v1" / synth.scene.scene_id)
     assert sorted(p.name for p in (tmp_path / "out" / "v1" / synth.scene.scene_id).iterdir()) == [
-        "_SUCCESS", "manifest.json", "masks.parquet", "tracks.parquet", "views.parquet",
-    ]  # fmt: skip
+        "_SUCCESS",
+        "manifest.json",
+        "masks.parquet",
+        "tracks.parquet",
+        "views.parquet",
+    ]
     assert [p.name for p in (tmp_path / "out" / "v1").iterdir()] == [synth.scene.scene_id]  # no staging left
     back = read_dataset(uri)
     assert back == ds and back.timings == {"detect": 0.5}

@@ -93,8 +93,12 @@ def test_referring_protocol_skips_empty_ground_truth_and_unites_categories(tiny)
 
 def test_skipped_pairs_are_counted(tiny):
     gone = [v for v in tiny.view_ids if not (tiny.instance_map(v) == 3).any()]
-    ev = evaluate(MapPredictor(tiny.scene, {}), [Query("apple", "description", (3,), id="a")], views=tiny.view_ids,
-                  instances=tiny.instance_map)  # fmt: skip
+    ev = evaluate(
+        MapPredictor(tiny.scene, {}),
+        [Query("apple", "description", (3,), id="a")],
+        views=tiny.view_ids,
+        instances=tiny.instance_map,
+    )
     s = summary(ev)
     assert s["all"]["skipped"] == len(gone) > 0
     assert s["all"]["pairs"] == len(tiny.view_ids) - len(gone)
@@ -144,11 +148,13 @@ def test_predictor_output_is_checked(tiny):
 
 def test_argmax_with_background_rule():
     probs = np.array(
-        [[[0.9, 0.2], [0.3, 0.6]],  # class 0
-         [[0.1, 0.7], [0.3, 0.6]],  # class 1
-         [[0.0, 0.1], [0.2, 0.1]]],  # class 2
+        [
+            [[0.9, 0.2], [0.3, 0.6]],  # class 0
+            [[0.1, 0.7], [0.3, 0.6]],  # class 1
+            [[0.0, 0.1], [0.2, 0.1]],
+        ],  # class 2
         np.float32,
-    )  # fmt: skip
+    )
     assert argmax_labels(probs, 0.5).tolist() == [[0, 1], [-1, 0]]  # 0.3 < 0.5: background; a tie goes to class 0
     assert argmax_labels(probs, 0.0).tolist() == [[0, 1], [0, 0]]  # pure argmax: every pixel has a class
 

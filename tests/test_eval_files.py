@@ -71,8 +71,14 @@ def test_query_file_targets(tiny, tmp_path):
     ev = evaluate(TruthPredictor(tiny.scene, answers), qs, instances=tiny.instance_map)
     assert ev.views == ["0003", "0007"]
     assert sorted((p.view_id, qs[p.query].id) for p in ev.pairs) == [
-        ("0003", "cat-mug"), ("0003", "q0"), ("0007", "cat-mug"), ("0007", "q0"), ("0007", "q2"), ("0007", "q3"), ("0007", "q4")
-    ]  # fmt: skip
+        ("0003", "cat-mug"),
+        ("0003", "q0"),
+        ("0007", "cat-mug"),
+        ("0007", "q0"),
+        ("0007", "q2"),
+        ("0007", "q3"),
+        ("0007", "q4"),
+    ]
     assert ev.miou() == 1.0
 
 

@@ -36,8 +36,27 @@ def setup(tmp_path_factory):
 def field(setup):
     out = str(setup["root"] / "field.pt")
     try:
-        main(["train", "--dataset", setup["dataset"], "--out", out, "--epochs", "25", "--text-encoder", setup["bert"],
-              "--texts-per-step", "6", "--mlp-lr", "3e-3", "--feature-lr", "1e-2", "--word-dropout", "0"])  # fmt: skip
+        main(
+            [
+                "train",
+                "--dataset",
+                setup["dataset"],
+                "--out",
+                out,
+                "--epochs",
+                "25",
+                "--text-encoder",
+                setup["bert"],
+                "--texts-per-step",
+                "6",
+                "--mlp-lr",
+                "3e-3",
+                "--feature-lr",
+                "1e-2",
+                "--word-dropout",
+                "0",
+            ]
+        )
     except SystemExit as exc:
         assert exc.code in (0, None)
     return out
@@ -54,14 +73,46 @@ def test_train_writes_a_checkpoint_and_refuses_to_overwrite(setup, field, capsys
 
 def test_train_at_a_working_resolution_on_fewer_views(setup, capsys, tmp_path):
     out = str(tmp_path / "small.pt")
-    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", out, "--epochs", "1", "--text-encoder",
-                     setup["bert"], "--texts-per-step", "6", "--train-size", "24", "--max-views", "2")  # fmt: skip
+    code, text = run(
+        capsys,
+        "train",
+        "--dataset",
+        setup["dataset"],
+        "--out",
+        out,
+        "--epochs",
+        "1",
+        "--text-encoder",
+        setup["bert"],
+        "--texts-per-step",
+        "6",
+        "--train-size",
+        "24",
+        "--max-views",
+        "2",
+    )
     assert code == 0, text
     state = load_checkpoint(out)
     assert state["config"]["train_size"] == 24 and state["config"]["max_views"] == 2 and "on 2 views" in text
     out = str(tmp_path / "full.pt")
-    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", out, "--epochs", "1", "--text-encoder",
-                     setup["bert"], "--texts-per-step", "6", "--train-size", "0", "--max-views", "0")  # fmt: skip
+    code, text = run(
+        capsys,
+        "train",
+        "--dataset",
+        setup["dataset"],
+        "--out",
+        out,
+        "--epochs",
+        "1",
+        "--text-encoder",
+        setup["bert"],
+        "--texts-per-step",
+        "6",
+        "--train-size",
+        "0",
+        "--max-views",
+        "0",
+    )
     assert code == 0, text
     config = load_checkpoint(out)["config"]
     assert config["train_size"] is None and config["max_views"] is None
@@ -95,8 +146,24 @@ def test_query_many_texts_and_views(setup, field, capsys, tmp_path):
 
     cam.write_text(json.dumps(load_scene(setup["scene"]).view("0003").camera.to_dict()))
     out = str(tmp_path / "q.png")
-    code, text = run(capsys, "query", "--field", field, "--view", "0007", "--view", "0001", "--camera", str(cam),
-                     "--text", "mug", "--text", "the green ball", "--out", out)  # fmt: skip
+    code, text = run(
+        capsys,
+        "query",
+        "--field",
+        field,
+        "--view",
+        "0007",
+        "--view",
+        "0001",
+        "--camera",
+        str(cam),
+        "--text",
+        "mug",
+        "--text",
+        "the green ball",
+        "--out",
+        out,
+    )
     assert code == 0, text
     listing = json.loads((tmp_path / "q.json").read_text())
     assert [(e["view"], e["text"]) for e in listing] == [

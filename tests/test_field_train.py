@@ -75,8 +75,16 @@ def test_training_texts_targets_and_positives(tiny):
 
 def test_descriptions_only_leaves_out_bare_names():
     # The baseline trains on referring descriptions: "the bowl" (article + label or alias) is HTS's short query.
-    track = TrackRecord(4, "bowl", 1.0, {"bowl": 3}, "0000",
-                        ("the bowl", "A  Dish", "bowl", "the blue bowl", "the bowl on the table"), ("dish",), 3)  # fmt: skip
+    track = TrackRecord(
+        4,
+        "bowl",
+        1.0,
+        {"bowl": 3},
+        "0000",
+        ("the bowl", "A  Dish", "bowl", "the blue bowl", "the bowl on the table"),
+        ("dish",),
+        3,
+    )
     mask = MaskRecord("0000", 0, 4, "dish", "bowl", "bowl", 0.9, (0.0, 0.0, 1.0, 1.0), None, None)
     assert mask_texts(mask, track, "descriptions-only") == ["the blue bowl", "the bowl on the table"]
     assert mask_texts(mask, track, "hts") == ["bowl", "dish", "the bowl", "A  Dish", "the blue bowl", "the bowl on the table"]
@@ -94,8 +102,17 @@ def test_the_words_of_a_sense_are_training_texts_shared_by_the_tracks_under_them
     def sense(label: str, hypernyms: tuple[str, ...]) -> Sense:
         return Sense(label, f"{label}.n.01", 1, "noun.artifact", "", (), hypernyms, ("object",), (f"{label}s",))
 
-    bowl = TrackRecord(1, "bowl", 1.0, {"bowl": 3}, "0000", ("the bowl", "the vessel on the left"), (), 3,
-                       sense=sense("bowl", ("dish", "container")))  # fmt: skip
+    bowl = TrackRecord(
+        1,
+        "bowl",
+        1.0,
+        {"bowl": 3},
+        "0000",
+        ("the bowl", "the vessel on the left"),
+        (),
+        3,
+        sense=sense("bowl", ("dish", "container")),
+    )
     bottle = TrackRecord(2, "bottle", 1.0, {"bottle": 3}, "0000", ("the bottle",), (), 3, sense=sense("bottle", ("container",)))
     masks = []
     for tid, col in ((1, 0), (2, 2)):
@@ -142,8 +159,9 @@ def test_resume_gives_identical_weights(tiny, tmp_path):
     sa, sb = straight.optimizer.state_dict()["state"], second.optimizer.state_dict()["state"]
     assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
     assert [r["loss"] for r in straight.history] == [r["loss"] for r in second.history]
-    other = Trainer(ds, scene, TrainConfig(epochs=2, text_encoder=tiny["bert"], **{**FAST, "mlp_lr": 1e-4}),
-                    encoder=tiny["encoder"])  # fmt: skip
+    other = Trainer(
+        ds, scene, TrainConfig(epochs=2, text_encoder=tiny["bert"], **{**FAST, "mlp_lr": 1e-4}), encoder=tiny["encoder"]
+    )
     with pytest.raises(ConfigError, match="mlp_lr"):
         other.load_state_dict(load_checkpoint(str(tmp_path / "half.pt")))
 
@@ -255,8 +273,9 @@ def test_nearest_text_backoff_answers_a_rephrasing_with_the_training_text(tiny, 
     plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none", nearest_text=False)
     texts = plain.state["texts"]
     assert "the red mug" in texts and "a red mug" not in texts
-    near = FieldPredictor(plain.model, tiny["encoder"], plain.scene, state=plain.state,
-                          nearest=NearestTexts(_BagOfWords(), texts))  # fmt: skip
+    near = FieldPredictor(
+        plain.model, tiny["encoder"], plain.scene, state=plain.state, nearest=NearestTexts(_BagOfWords(), texts)
+    )
     assert near.answers("a red mug") == ["the red mug"]
     camera = plain.scene.view("0007").camera
     got = near.predict_logits(camera, ["a red mug", "a blue cube"])
@@ -271,8 +290,9 @@ def test_max_steps_bounds_training_and_a_resume_may_extend_it(tiny, tmp_path):
     trainer = train_field(tiny["dataset"], out, cfg, encoder=tiny["encoder"])
     assert trainer.steps_per_epoch * 30 > 4 and trainer.total_steps == 4 and trainer.step == 4
     assert load_checkpoint(out)["step"] == 4
-    longer = train_field(tiny["dataset"], out, TrainConfig(**{**cfg.to_dict(), "max_steps": 6}), encoder=tiny["encoder"],
-                         resume=True)  # fmt: skip
+    longer = train_field(
+        tiny["dataset"], out, TrainConfig(**{**cfg.to_dict(), "max_steps": 6}), encoder=tiny["encoder"], resume=True
+    )
     assert longer.step == 6
     with pytest.raises(ConfigError, match="max_steps"):
         TrainConfig(max_steps=0)

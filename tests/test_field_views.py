@@ -232,8 +232,13 @@ def test_max_views_are_evenly_spaced(tiny):
     gaps = np.diff(positions)
     assert gaps.min() >= 1 and gaps.max() - gaps.min() <= 1  # evenly spaced along the views' order
     ds = read_dataset(tiny["dataset"])
-    explicit = Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], max_views=3, **FAST),
-                       views=every, encoder=tiny["encoder"])  # fmt: skip
+    explicit = Trainer(
+        ds,
+        load_scene(tiny["scene"]),
+        TrainConfig(text_encoder=tiny["bert"], max_views=3, **FAST),
+        views=every,
+        encoder=tiny["encoder"],
+    )
     assert explicit.view_ids == every  # views given explicitly are all trained on
 
 

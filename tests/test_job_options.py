@@ -76,8 +76,10 @@ def _non_defaults(record):
 
 @pytest.mark.parametrize(("command", "record", "model"), JOBS, ids=[j[0] for j in JOBS])
 def test_the_argv_of_a_record_parses_back_into_an_equal_record(command, record, model):
-    for original in (_non_defaults(record), record(**{f.name: "/x" if f.info.kind == "uri" else "minilm"
-                                                       for f in option_fields(record) if f.required})):  # fmt: skip
+    for original in (
+        _non_defaults(record),
+        record(**{f.name: "/x" if f.info.kind == "uri" else "minilm" for f in option_fields(record) if f.required}),
+    ):
         argv = to_argv(original)
         required = {"label-bulk": ["--scenes", "/s"], "train-bulk": ["--datasets", "/d"]}[command]
         cmd = get_command(app).commands[command]

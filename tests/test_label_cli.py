@@ -235,13 +235,27 @@ def test_a_view_without_detections_is_labelled(scene, tmp_path):
 
 def test_label_at_a_working_resolution(scene, tmp_path, capsys):
     root = str(tmp_path / "out")
-    code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", root, "--dataset", "w", "--detector",
-                             "simulated?profile=paper-like&seed=1", "--support-size", "48", "--in-process")  # fmt: skip
+    code, stderr = main_exit(
+        capsys,
+        "label",
+        "--scene",
+        scene,
+        "--out",
+        root,
+        "--dataset",
+        "w",
+        "--detector",
+        "simulated?profile=paper-like&seed=1",
+        "--support-size",
+        "48",
+        "--in-process",
+    )
     assert code in (0, None), stderr
     m = read_manifest(storage.join(root, "w", "s0"))
     assert m["backends"]["tracker"] == "gaussian" and m["backends"]["tracker_options"] == {"support_size": 48}
-    code, stderr = main_exit(capsys, "label", "--scene", scene, "--out", root, "--detector", "simulated",
-                             "--support-size", "8", "--in-process")  # fmt: skip
+    code, stderr = main_exit(
+        capsys, "label", "--scene", scene, "--out", root, "--detector", "simulated", "--support-size", "8", "--in-process"
+    )
     assert code == 2 and "--support-size" in stderr
 
 

@@ -103,9 +103,18 @@ def test_survey_colours_and_the_default_vocabulary():
 
 @pytest.mark.parametrize(
     ("name", "head"),
-    [("blue", "blue"), ("light blue", "blue"), ("Dark  Green", "green"), ("grey", "gray"), ("light grey", "gray"),
-     ("gray", "gray"), ("teal", "teal"), ("dark teal", "teal"), ("light", "light")],
-)  # fmt: skip
+    [
+        ("blue", "blue"),
+        ("light blue", "blue"),
+        ("Dark  Green", "green"),
+        ("grey", "gray"),
+        ("light grey", "gray"),
+        ("gray", "gray"),
+        ("teal", "teal"),
+        ("dark teal", "teal"),
+        ("light", "light"),
+    ],
+)
 def test_basic_term(name, head):
     assert basic_term(name) == head
 

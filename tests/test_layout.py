@@ -144,26 +144,56 @@ def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
 @pytest.mark.parametrize(
     ("files", "words"),
     [
-        ({"trackref3d/__init__.py": "", "trackref3d/a.py": "def f():\n    from trackref3d import b\n",
-          "trackref3d/b.py": "import trackref3d.a\n"}, "import cycle between modules"),
-        ({"trackref3d/__init__.py": "", "trackref3d/p/__init__.py": "", "trackref3d/q/__init__.py": "",
-          "trackref3d/p/x.py": "from trackref3d.q.y import g\n", "trackref3d/q/y.py": "g = 1\n",
-          "trackref3d/q/z.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from trackref3d.p import x\n"},
-         "import cycle between packages"),
-        ({"trackref3d/__init__.py": "", "trackref3d/synth/__init__.py": "", "trackref3d/perception/__init__.py": "",
-          "trackref3d/perception/registry.py": "def load():\n    from trackref3d.synth import simulated\n",
-          "trackref3d/synth/simulated.py": ""}, "imports the benchmark"),
-        ({"trackref3d/__init__.py": "", "trackref3d/a.py": "def _helper():\n    pass\n",
-          "trackref3d/b.py": "from trackref3d.a import _helper\n"}, "private name _helper"),
+        (
+            {
+                "trackref3d/__init__.py": "",
+                "trackref3d/a.py": "def f():\n    from trackref3d import b\n",
+                "trackref3d/b.py": "import trackref3d.a\n",
+            },
+            "import cycle between modules",
+        ),
+        (
+            {
+                "trackref3d/__init__.py": "",
+                "trackref3d/p/__init__.py": "",
+                "trackref3d/q/__init__.py": "",
+                "trackref3d/p/x.py": "from trackref3d.q.y import g\n",
+                "trackref3d/q/y.py": "g = 1\n",
+                "trackref3d/q/z.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from trackref3d.p import x\n",
+            },
+            "import cycle between packages",
+        ),
+        (
+            {
+                "trackref3d/__init__.py": "",
+                "trackref3d/synth/__init__.py": "",
+                "trackref3d/perception/__init__.py": "",
+                "trackref3d/perception/registry.py": "def load():\n    from trackref3d.synth import simulated\n",
+                "trackref3d/synth/simulated.py": "",
+            },
+            "imports the benchmark",
+        ),
+        (
+            {
+                "trackref3d/__init__.py": "",
+                "trackref3d/a.py": "def _helper():\n    pass\n",
+                "trackref3d/b.py": "from trackref3d.a import _helper\n",
+            },
+            "private name _helper",
+        ),
     ],
     ids=["module cycle", "package cycle", "benchmark import", "private name"],
-)  # fmt: skip
+)
 def test_each_rule_fails_on_a_tree_that_breaks_it(tmp_path, files, words):
     found = problems(_tree(tmp_path, files), packages=("trackref3d",))
     assert any(words in p for p in found), found
 
 
 def test_a_clean_tree_passes(tmp_path):
-    files = {"trackref3d/__init__.py": "", "trackref3d/synth/__init__.py": "from trackref3d.rle import encode\n",
-             "trackref3d/rle.py": "def encode():\n    pass\n", "trackref3d/eval/__init__.py": "from trackref3d import synth\n"}  # fmt: skip
+    files = {
+        "trackref3d/__init__.py": "",
+        "trackref3d/synth/__init__.py": "from trackref3d.rle import encode\n",
+        "trackref3d/rle.py": "def encode():\n    pass\n",
+        "trackref3d/eval/__init__.py": "from trackref3d import synth\n",
+    }
     assert problems(_tree(tmp_path, files), packages=("trackref3d",)) == []

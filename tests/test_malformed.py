@@ -221,9 +221,10 @@ def test_ply_renamed_opacity_in_real_file(dog: Path) -> None:
     fails(SceneFormatError, ply, "missing vertex properties opacity", call=lambda: read_ply(str(ply)))
 
 
-@pytest.mark.parametrize(("prop", "value", "label"), [("opacity", float("nan"), "opacity"),
-                                                        ("x", float("inf"), "x/y/z"),
-                                                        ("f_rest_44", float("nan"), "f_rest")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("prop", "value", "label"),
+    [("opacity", float("nan"), "opacity"), ("x", float("inf"), "x/y/z"), ("f_rest_44", float("nan"), "f_rest")],
+)
 def test_ply_nan_values(dog: Path, prop: str, value: float, label: str) -> None:
     ply = dog / DOG_PLY
     poke_float(ply, 7000, prop, value)
@@ -364,8 +365,11 @@ def test_colmap_model_directory_missing_is_a_storage_error(tmp_path: Path) -> No
 # --------------------------------------------------------------------------- transforms.json
 
 
-@pytest.mark.parametrize("change", [lambda m: m.pop("frames"), lambda m: m.update(frames=[]),
-                                    lambda m: m.update(frames={"0": 1})], ids=["missing", "empty", "not-a-list"])  # fmt: skip
+@pytest.mark.parametrize(
+    "change",
+    [lambda m: m.pop("frames"), lambda m: m.update(frames=[]), lambda m: m.update(frames={"0": 1})],
+    ids=["missing", "empty", "not-a-list"],
+)
 def test_transforms_without_frames(fox: Path, change) -> None:
     tf = edit_json(fox / "transforms.json", change)
     fails(SceneFormatError, tf, "frames", call=lambda: read_transforms(str(tf)))
@@ -530,7 +534,12 @@ def test_empty_directory(tmp_path: Path) -> None:
 def test_nonexistent_path(tmp_path: Path) -> None:
     missing = tmp_path / "does" / "not" / "exist"
     fails(StorageError, missing, "does not exist", call=lambda: load_scene(str(missing)))
-    fails(StorageError, missing / "transforms.json", "does not exist", call=lambda: read_transforms(str(missing / "transforms.json")))  # fmt: skip
+    fails(
+        StorageError,
+        missing / "transforms.json",
+        "does not exist",
+        call=lambda: read_transforms(str(missing / "transforms.json")),
+    )
     fails(StorageError, missing / "poses_bounds.npy", "does not exist", call=lambda: read_llff(str(missing)))
 
 

@@ -54,12 +54,16 @@ def record_generate(model):
 
 def test_split_and_order_descriptions():
     assert split_descriptions("1. a fox\n- an orange fox on grass\n\n* a fox\nb) tiny") == [
-        "tiny", "a fox", "an orange fox on grass",
-    ]  # fmt: skip
+        "tiny",
+        "a fox",
+        "an orange fox on grass",
+    ]
     # The context comes first even when a description is shorter; it is not repeated.
     assert ordered_descriptions("red fox", ["a fox sitting on grass", "fox", "red fox", " ", "fox"]) == [
-        "red fox", "fox", "a fox sitting on grass",
-    ]  # fmt: skip
+        "red fox",
+        "fox",
+        "a fox sitting on grass",
+    ]
     assert ordered_descriptions(None, ["bb", "a", ""]) == ["a", "bb"]
 
 

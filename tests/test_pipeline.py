@@ -87,9 +87,21 @@ def as_dict(outputs: list[StageOutput]) -> dict[str, ViewDetections]:
 # --------------------------------------------------------------------------- the failed-view limit and the config
 
 
-@pytest.mark.parametrize(("limit", "n", "expected"), [("10%", 16, 1), ("0", 16, 0), ("3", 16, 3), ("100%", 16, 16),
-                                                       ("100%", 7, 7), ("0%", 16, 0), (3, 16, 3), ("12.5%", 16, 2),
-                                                       (" 2 ", 5, 2), ("10%", 9, 0)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("limit", "n", "expected"),
+    [
+        ("10%", 16, 1),
+        ("0", 16, 0),
+        ("3", 16, 3),
+        ("100%", 16, 16),
+        ("100%", 7, 7),
+        ("0%", 16, 0),
+        (3, 16, 3),
+        ("12.5%", 16, 2),
+        (" 2 ", 5, 2),
+        ("10%", 9, 0),
+    ],
+)
 def test_failed_view_limit(limit, n, expected):
     assert failed_view_limit(limit, n) == expected
 
@@ -494,8 +506,16 @@ def all_error_classes() -> list[type]:
 
 def test_every_error_class_is_checked():
     names = {c.__name__ for c in all_error_classes()}
-    assert names >= {"TrackRef3DError", "FormatError", "SceneFormatError", "StorageError", "ConfigError",
-                     "NothingToLabelError", "NotPublishedError", "QueryFileError"}  # fmt: skip
+    assert names >= {
+        "TrackRef3DError",
+        "FormatError",
+        "SceneFormatError",
+        "StorageError",
+        "ConfigError",
+        "NothingToLabelError",
+        "NotPublishedError",
+        "QueryFileError",
+    }
 
 
 @pytest.mark.parametrize("cls", all_error_classes(), ids=lambda c: c.__name__)
@@ -527,31 +547,61 @@ def test_query_file_error_keeps_its_entry():
 
 def reports() -> list[SceneReport]:
     return [
-        SceneReport("/s/a", "published", "a", "/out/d/a", views=16, computed=10, cached=6,
-                    quarantined={"0003": "detect: boom"}, counts={"tracks": 5}, timings={"total": 2.0}),
+        SceneReport(
+            "/s/a",
+            "published",
+            "a",
+            "/out/d/a",
+            views=16,
+            computed=10,
+            cached=6,
+            quarantined={"0003": "detect: boom"},
+            counts={"tracks": 5},
+            timings={"total": 2.0},
+        ),
         SceneReport("/s/b", "failed", "b", error="transforms.json: invalid JSON", views=0),
         SceneReport("/s/c", "skipped", "c", "/out/d/c"),
-        SceneReport("/s/d", "published", "d", "/out/d/d", views=8, computed=8,
-                    quarantined={"0001": "segment: x", "0002": "detect: y"}),
-    ]  # fmt: skip
+        SceneReport(
+            "/s/d", "published", "d", "/out/d/d", views=8, computed=8, quarantined={"0001": "segment: x", "0002": "detect: y"}
+        ),
+    ]
 
 
 def test_job_summary_totals():
-    s = JobSummary("job-1", "d", "/out", reports(), workers=2, backends={"detector": "simulated"}, seconds=4.0,
-                   perception_seconds=3.0)  # fmt: skip
-    assert s.totals() == {"scenes": 4, "published": 2, "failed": 1, "skipped": 1, "views": 24, "computed": 18,
-                          "cached": 6, "quarantined": 3, "views_per_second": 4.5, "perception_seconds": 3.0,
-                          "perception_views_per_second": 6.0}  # fmt: skip
+    s = JobSummary(
+        "job-1", "d", "/out", reports(), workers=2, backends={"detector": "simulated"}, seconds=4.0, perception_seconds=3.0
+    )
+    assert s.totals() == {
+        "scenes": 4,
+        "published": 2,
+        "failed": 1,
+        "skipped": 1,
+        "views": 24,
+        "computed": 18,
+        "cached": 6,
+        "quarantined": 3,
+        "views_per_second": 4.5,
+        "perception_seconds": 3.0,
+        "perception_views_per_second": 6.0,
+    }
     assert not s.ok and [r.uri for r in s.by_status("published")] == ["/s/a", "/s/d"]
     d = s.to_dict()
     assert d["job_id"] == "job-1" and d["dataset"] == "d" and d["out"] == "/out" and d["workers"] == 2
     assert d["backends"] == {"detector": "simulated"} and d["seconds"] == 4.0 and d["totals"] == s.totals()
     assert [r["status"] for r in d["scenes"]] == ["published", "failed", "skipped", "published"]
     assert d["scenes"][0] == {
-        "uri": "/s/a", "status": "published", "scene_id": "a", "dataset_uri": "/out/d/a", "error": None, "views": 16,
-        "computed": 10, "cached": 6, "quarantined": {"0003": "detect: boom"}, "counts": {"tracks": 5},
+        "uri": "/s/a",
+        "status": "published",
+        "scene_id": "a",
+        "dataset_uri": "/out/d/a",
+        "error": None,
+        "views": 16,
+        "computed": 10,
+        "cached": 6,
+        "quarantined": {"0003": "detect: boom"},
+        "counts": {"tracks": 5},
         "timings": {"total": 2.0},
-    }  # fmt: skip
+    }
     assert d["scenes"][1]["error"] == "transforms.json: invalid JSON"
     import json
 
@@ -562,9 +612,19 @@ def test_job_summary_ok_and_no_time():
     good = JobSummary("j", "d", "/out", [r for r in reports() if r.status != "failed"], 1, {})
     assert good.ok and good.totals()["views_per_second"] == 0.0 and good.totals()["failed"] == 0
     empty = JobSummary("j", "d", "/out", [], 1, {}, seconds=3.0)
-    assert empty.ok and empty.totals() == {"scenes": 0, "published": 0, "failed": 0, "skipped": 0, "views": 0,
-                                           "computed": 0, "cached": 0, "quarantined": 0, "views_per_second": 0.0,
-                                           "perception_seconds": 0.0, "perception_views_per_second": 0.0}  # fmt: skip
+    assert empty.ok and empty.totals() == {
+        "scenes": 0,
+        "published": 0,
+        "failed": 0,
+        "skipped": 0,
+        "views": 0,
+        "computed": 0,
+        "cached": 0,
+        "quarantined": 0,
+        "views_per_second": 0.0,
+        "perception_seconds": 0.0,
+        "perception_views_per_second": 0.0,
+    }
     pending = JobSummary("j", "d", "/out", [SceneReport("/s/x")], 1, {}, seconds=1.0)
     assert pending.ok and pending.totals()["scenes"] == 1 and pending.totals()["published"] == 0
     a, b = SceneReport("/a"), SceneReport("/b")
@@ -632,8 +692,14 @@ def quarantined_dataset(scene, detections):
     from trackref3d.pipeline.local import label_detections
 
     dets = {vid: d for vid, d in as_dict(detections).items() if vid != "0003"}
-    result = label_detections(scene, dets, tracker="flow", text_encoder=HashEncoder(),
-                              quarantined={"0003": "detect: boom"}, backends={"detector": "simulated"})  # fmt: skip
+    result = label_detections(
+        scene,
+        dets,
+        tracker="flow",
+        text_encoder=HashEncoder(),
+        quarantined={"0003": "detect: boom"},
+        backends={"detector": "simulated"},
+    )
     return result, result.to_dataset("pipe")
 
 
@@ -661,10 +727,17 @@ def test_dataset_equality_ignores_timings_only(quarantined_dataset):
     assert "seconds" in stats and "opened" in stats
     timed = dataclasses.replace(
         ds,
-        tracking={**ds.tracking, "stats": {**stats, "seconds": stats["seconds"] + 60, "supports_s": 12.5,
-                                           "params": {**stats["params"], "warp_s": 1.0}}},
+        tracking={
+            **ds.tracking,
+            "stats": {
+                **stats,
+                "seconds": stats["seconds"] + 60,
+                "supports_s": 12.5,
+                "params": {**stats["params"], "warp_s": 1.0},
+            },
+        },
         timings={k: v + 1.0 for k, v in ds.timings.items()},
-    )  # fmt: skip
+    )
     assert timed == ds and ds == timed
     for changed in (
         {**stats, "opened": stats["opened"] + 1},

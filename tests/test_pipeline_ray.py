@@ -79,9 +79,16 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
     summary = job_summary(out)
     rates = {"views_per_second": 0, "perception_seconds": 0, "perception_views_per_second": 0}
     assert summary["totals"] | rates == {
-        "scenes": 1, "published": 1, "failed": 0, "skipped": 0, "views": 16, "computed": 16, "cached": 0,
-        "quarantined": 0, **rates,
-    }  # fmt: skip
+        "scenes": 1,
+        "published": 1,
+        "failed": 0,
+        "skipped": 0,
+        "views": 16,
+        "computed": 16,
+        "cached": 0,
+        "quarantined": 0,
+        **rates,
+    }
     assert summary["totals"]["perception_views_per_second"] > summary["totals"]["views_per_second"] > 0
     got = read_dataset(f"{out}/default/s0")
     assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
@@ -95,8 +102,18 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
 
 def test_a_killed_perception_actor_changes_nothing(ray_head, slow_scene, tmp_path):
     out = str(tmp_path / "out")
-    job = submit(ray_head, "--scenes", slow_scene["scene"], "--out", out, "--detector", slow_scene["detector"],
-                 "--segmenter", slow_scene["segmenter"], "--no-cache")  # fmt: skip
+    job = submit(
+        ray_head,
+        "--scenes",
+        slow_scene["scene"],
+        "--out",
+        out,
+        "--detector",
+        slow_scene["detector"],
+        "--segmenter",
+        slow_scene["segmenter"],
+        "--no-cache",
+    )
     deadline = time.monotonic() + 120
     while not (actors := ray_head.actors("DetectStage")):
         assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
@@ -163,10 +180,29 @@ def bulk(ray_head, tmp_path_factory) -> dict:
     listing.write_text("# three scenes\nscenes/good\nscenes/corrupt-image\nscenes/bad-poses\n")
     out = str(base / "out")
     r = subprocess.run(
-        [*CLI, "label-bulk", "--scenes", str(listing), "--out", out, "--detector", "simulated", "--segmenter", "simulated",
-         "--ray-address", ray_head.address, "--workers", "2", "--max-failed-views", "1"],
-        capture_output=True, text=True, timeout=600, env=ENV,
-    )  # fmt: skip
+        [
+            *CLI,
+            "label-bulk",
+            "--scenes",
+            str(listing),
+            "--out",
+            out,
+            "--detector",
+            "simulated",
+            "--segmenter",
+            "simulated",
+            "--ray-address",
+            ray_head.address,
+            "--workers",
+            "2",
+            "--max-failed-views",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=ENV,
+    )
     return {"out": out, "run": r, "scenes": scenes}
 
 
@@ -193,9 +229,30 @@ def test_bulk_job_publishes_good_scenes_and_reports_the_bad_one(bulk):
 def test_too_many_failed_views_do_not_publish(ray_head, bulk, tmp_path):
     out = str(tmp_path / "out")
     scene = str(bulk["scenes"] / "corrupt-image")
-    r = subprocess.run([*CLI, "label-bulk", "--scenes", scene, "--out", out, "--detector", "simulated", "--segmenter", "simulated",
-                        "--ray-address", ray_head.address, "--max-failed-views", "0", "--retries", "0"],
-                       capture_output=True, text=True, timeout=300, env=ENV)  # fmt: skip
+    r = subprocess.run(
+        [
+            *CLI,
+            "label-bulk",
+            "--scenes",
+            scene,
+            "--out",
+            out,
+            "--detector",
+            "simulated",
+            "--segmenter",
+            "simulated",
+            "--ray-address",
+            ray_head.address,
+            "--max-failed-views",
+            "0",
+            "--retries",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=ENV,
+    )
     assert r.returncode == 1 and "1 of 16 views failed (limit 0)" in r.stderr
     assert not storage.exists(f"{out}/default/corrupt-image")
 
@@ -228,9 +285,28 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
     captioner = f"florence2:{build_florence2(tmp_path / 'florence2', seed=2)}?max_new_tokens=8"
     # Not even the loopback variable: the command sets it itself, before Ray is imported.
     env = {k: v for k, v in ENV.items() if k not in ("RAY_ADDRESS", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
-    r = subprocess.run([*CLI, "label", "--scene", scene, "--out", str(tmp_path / "out"), "--detector", "simulated",
-                        "--segmenter", "simulated", "--captioner", captioner, "--workers", "2"],
-                       capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    r = subprocess.run(
+        [
+            *CLI,
+            "label",
+            "--scene",
+            scene,
+            "--out",
+            str(tmp_path / "out"),
+            "--detector",
+            "simulated",
+            "--segmenter",
+            "simulated",
+            "--captioner",
+            captioner,
+            "--workers",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr
     assert "1 published, 0 skipped, 0 failed of 1 scenes" in r.stderr
     ray = job_summary(str(tmp_path / "out"))["ray"]

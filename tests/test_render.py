@@ -177,7 +177,9 @@ def anisotropic_projection(n: int, seed: int, width: int, height: int) -> tuple[
     cov = rot @ torch.diag_embed(std**2 + 0.3) @ rot.transpose(1, 2)
     inv = torch.linalg.inv(cov.double()).float()
     conics = torch.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
-    opacities = torch.where(torch.rand(n, generator=g) < 0.3, ALPHA_MIN * (1 + 0.05 * torch.rand(n, generator=g)), torch.rand(n, generator=g))
+    opacities = torch.where(
+        torch.rand(n, generator=g) < 0.3, ALPHA_MIN * (1 + 0.05 * torch.rand(n, generator=g)), torch.rand(n, generator=g)
+    )
     depths = torch.rand(n, generator=g) + 1.0
     depths[: n // 10] = depths[n // 10 : 2 * (n // 10)]  # ties: equal depths keep id order
     radii = torch.full((n, 2), 5, dtype=torch.int32)

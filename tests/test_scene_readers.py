@@ -315,7 +315,7 @@ def _random_cameras(n: int, models=("PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENC
                 w2c,
                 model,
                 tuple(rng.normal(scale=0.01, size=n_dist)),
-            )  # fmt: skip
+            )
         )
     return cams
 

@@ -37,11 +37,22 @@ def test_label_job_runs_to_completion_with_progress(labelled_service):
     done = [j["progress"]["views_done"] for j in labelled_service.label_polls]
     assert done == sorted(done)
     # A retry with the same idempotency key is the same job, not a second one.
-    r = labelled_service.service.api("/v1/jobs", "POST", token=labelled_service.token, body={
-        "kind": "label", "inputs": [str(labelled_service.scene_dir)], "idempotency_key": "label-kitchen",
-        "config": {"out": str(labelled_service.root / "datasets"), "dataset": "kitchen-ds", "detector": "simulated",
-                   "segmenter": "simulated?latency=0.25"},
-    })  # fmt: skip
+    r = labelled_service.service.api(
+        "/v1/jobs",
+        "POST",
+        token=labelled_service.token,
+        body={
+            "kind": "label",
+            "inputs": [str(labelled_service.scene_dir)],
+            "idempotency_key": "label-kitchen",
+            "config": {
+                "out": str(labelled_service.root / "datasets"),
+                "dataset": "kitchen-ds",
+                "detector": "simulated",
+                "segmenter": "simulated?latency=0.25",
+            },
+        },
+    )
     assert (r.status, r.json()["id"]) == (200, job["id"])
 
 
@@ -53,9 +64,12 @@ def test_the_scene_reads_back_as_published(labelled_service):
     ]
     detail = s.api("/v1/datasets/kitchen-ds/kitchen", token=token).json()
     ds = read_dataset(str(labelled_service.root / "datasets" / "kitchen-ds" / "kitchen"))
-    assert [(t["track_id"], t["canonical_label"], t["agreement"], t["label_histogram"], t["descriptions"]) for t in detail["tracks"]] == [
-        (t.track_id, t.canonical_label, pytest.approx(t.agreement), dict(t.label_histogram), list(t.descriptions)) for t in ds.tracks
-    ]  # fmt: skip
+    assert [
+        (t["track_id"], t["canonical_label"], t["agreement"], t["label_histogram"], t["descriptions"]) for t in detail["tracks"]
+    ] == [
+        (t.track_id, t.canonical_label, pytest.approx(t.agreement), dict(t.label_histogram), list(t.descriptions))
+        for t in ds.tracks
+    ]
     assert len(detail["views"]) == 12 and detail["field"] == {
         "id": "kitchen-ds:kitchen",
         "query_url": "/v1/fields/kitchen-ds:kitchen/query",
@@ -90,8 +104,9 @@ def test_a_field_query_segments_the_object_it_names(labelled_service):
     track = max(ds.tracks, key=lambda t: t.n_views)
     view = track.keyframe_view
     target = next(mask_array(ds, m) for m in ds.masks if m.view_id == view and m.track_id == track.track_id)
-    r = s.api(f"/v1/fields/{labelled_service.field_id}/query", "POST", token=token,
-              body={"text": track.canonical_label, "view": view})  # fmt: skip
+    r = s.api(
+        f"/v1/fields/{labelled_service.field_id}/query", "POST", token=token, body={"text": track.canonical_label, "view": view}
+    )
     assert r.status == 200, r.body
     got = r.json()
     import base64
@@ -110,10 +125,16 @@ def test_a_field_query_segments_the_object_it_names(labelled_service):
 def test_logs_cancel_and_a_failing_job(labelled_service, tmp_path):
     s, token, root = labelled_service.service, labelled_service.token, labelled_service.root
     # A slow job, cancelled while it runs: its Ray job is stopped.
-    r = s.api("/v1/jobs", "POST", token=token, body={
-        "kind": "label", "inputs": [str(labelled_service.scene_dir)],
-        "config": {"out": str(root / "slow"), "detector": "simulated?latency=2", "segmenter": "simulated"},
-    })  # fmt: skip
+    r = s.api(
+        "/v1/jobs",
+        "POST",
+        token=token,
+        body={
+            "kind": "label",
+            "inputs": [str(labelled_service.scene_dir)],
+            "config": {"out": str(root / "slow"), "detector": "simulated?latency=2", "segmenter": "simulated"},
+        },
+    )
     job_id = r.json()["id"]
     deadline = time.monotonic() + 120
     while s.api(f"/v1/jobs/{job_id}", token=token).json()["progress"]["views_total"] == 0:
@@ -136,16 +157,24 @@ def test_logs_cancel_and_a_failing_job(labelled_service, tmp_path):
     bad = root / "scenes" / "bad-poses"
     shutil.copytree(labelled_service.scene_dir, bad)
     (bad / "transforms.json").write_text("{ not json")
-    r = s.api("/v1/jobs", "POST", token=token, body={
-        "kind": "label", "inputs": [str(bad)], "config": {"out": str(root / "datasets"), "dataset": "kitchen-ds",
-                                                          "detector": "simulated"},
-    })  # fmt: skip
+    r = s.api(
+        "/v1/jobs",
+        "POST",
+        token=token,
+        body={
+            "kind": "label",
+            "inputs": [str(bad)],
+            "config": {"out": str(root / "datasets"), "dataset": "kitchen-ds", "detector": "simulated"},
+        },
+    )
     job = s.wait(token, r.json()["id"])
     assert job["state"] == "failed"
     assert "transforms.json" in job["error"] and job["progress"]["scenes"][0]["status"] == "failed"
     assert s.api("/v1/jobs?state=failed", token=token).json()["total"] == 1
     assert {j["id"] for j in s.api("/v1/jobs?state=succeeded", token=token).json()["jobs"]} == {
-        labelled_service.label_job["id"], labelled_service.train_job["id"]}  # fmt: skip
+        labelled_service.label_job["id"],
+        labelled_service.train_job["id"],
+    }
 
 
 def test_serve_starts_and_stops_its_own_local_ray(tmp_path):
@@ -154,9 +183,23 @@ def test_serve_starts_and_stops_its_own_local_ray(tmp_path):
     port = free_port()
     log = tmp_path / "serve.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([*CLI, "serve", "--port", str(port), "--database", f"sqlite:///{tmp_path}/db.sqlite",
-                                 "--ray-cpus", "2", "--max-running-jobs", "0"],
-                                stdout=out, stderr=subprocess.STDOUT, env=service_env(tmp_path))  # fmt: skip
+        proc = subprocess.Popen(
+            [
+                *CLI,
+                "serve",
+                "--port",
+                str(port),
+                "--database",
+                f"sqlite:///{tmp_path}/db.sqlite",
+                "--ray-cpus",
+                "2",
+                "--max-running-jobs",
+                "0",
+            ],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=service_env(tmp_path),
+        )
     try:
         deadline = time.monotonic() + 120
         while True:
@@ -194,8 +237,11 @@ def test_a_team_on_s3_labels_and_browses_through_the_service(labelled_service, s
     team = f"{s3_bucket}/team-a"
     make_scene(f"{team}/scenes/s3scene", SceneParams(seed=2, objects=3, views=6, width=64, height=48))
     token = s.token(f"{team}/")
-    body = {"kind": "label", "inputs": [f"{team}/scenes"], "config": {"out": f"{team}/datasets", "dataset": "s3-ds",
-                                                                     "detector": "simulated", "segmenter": "simulated"}}  # fmt: skip
+    body = {
+        "kind": "label",
+        "inputs": [f"{team}/scenes"],
+        "config": {"out": f"{team}/datasets", "dataset": "s3-ds", "detector": "simulated", "segmenter": "simulated"},
+    }
     r = s.api("/v1/jobs", "POST", token=token, body=body)
     assert r.status == 201, r.body
     job = s.wait(token, r.json()["id"])

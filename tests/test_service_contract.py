@@ -23,10 +23,14 @@ SPEC = create_app(ServiceSettings(database_url="sqlite:///:memory:")).openapi()
 # Two statuses added to schemathesis' lists: a schema-valid request may still be refused with 400
 # when a URI breaks a rule JSON Schema does not state (a '..' segment, a bad S3 bucket name), and
 # an invalid one may be refused with 413 (too large) before it is even parsed.
-CONFIG = SchemathesisConfig.from_dict({"checks": {
-    "positive_data_acceptance": {"expected-statuses": ["2xx", "400", "401", "403", "404", "409"]},
-    "negative_data_rejection": {"expected-statuses": ["400", "401", "403", "404", "405", "409", "413", "422"]},
-}})  # fmt: skip
+CONFIG = SchemathesisConfig.from_dict(
+    {
+        "checks": {
+            "positive_data_acceptance": {"expected-statuses": ["2xx", "400", "401", "403", "404", "409"]},
+            "negative_data_rejection": {"expected-statuses": ["400", "401", "403", "404", "405", "409", "413", "422"]},
+        }
+    }
+)
 schema = schemathesis.openapi.from_dict(SPEC, config=CONFIG)
 
 
@@ -35,8 +39,12 @@ def contract_service(ray_head, tmp_path_factory, labelled_service):
     root = tmp_path_factory.mktemp("contract")
     service = Service(root / "state", ray_head.dashboard, max_running_jobs=0).start()
     token = service.token(str(root), str(labelled_service.root / "datasets"))
-    r = service.api("/v1/datasets", "POST", token=token,
-                    body={"name": "kitchen-ds", "uri": str(labelled_service.root / "datasets" / "kitchen-ds")})  # fmt: skip
+    r = service.api(
+        "/v1/datasets",
+        "POST",
+        token=token,
+        body={"name": "kitchen-ds", "uri": str(labelled_service.root / "datasets" / "kitchen-ds")},
+    )
     assert r.status == 201, r.body
     yield service, token
     service.stop()
@@ -45,8 +53,15 @@ def contract_service(ray_head, tmp_path_factory, labelled_service):
 def test_the_service_serves_this_spec(contract_service):
     service, _ = contract_service
     assert service.api("/openapi.json").json() == SPEC
-    assert {"/v1/jobs", "/v1/jobs/{job_id}", "/v1/jobs/{job_id}/logs", "/v1/jobs/{job_id}/cancel", "/v1/datasets",
-            "/v1/datasets/{name}/{scene}", "/v1/fields/{fid}/query"} <= set(SPEC["paths"])  # fmt: skip
+    assert {
+        "/v1/jobs",
+        "/v1/jobs/{job_id}",
+        "/v1/jobs/{job_id}/logs",
+        "/v1/jobs/{job_id}/cancel",
+        "/v1/datasets",
+        "/v1/datasets/{name}/{scene}",
+        "/v1/fields/{fid}/query",
+    } <= set(SPEC["paths"])
     assert SPEC["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
 
 

@@ -21,8 +21,12 @@ def test_concurrent_submissions_make_one_job_each_and_survive_a_restart(ray_head
         token = service.token(str(tmp_path / "data"))
 
         def body(i: int) -> dict:
-            return {"kind": "label", "inputs": [str(scene)], "idempotency_key": f"load-{i}",
-                    "config": {"out": str(tmp_path / "data" / "out"), "detector": "simulated", "batch_size": 1 + i % 7}}  # fmt: skip
+            return {
+                "kind": "label",
+                "inputs": [str(scene)],
+                "idempotency_key": f"load-{i}",
+                "config": {"out": str(tmp_path / "data" / "out"), "detector": "simulated", "batch_size": 1 + i % 7},
+            }
 
         probe = service.api("/v1/jobs", "POST", token=token, body=body(-1)).json()["id"]
         sends = list(range(SUBMISSIONS)) + list(range(RETRIES))  # the first 50 keys are sent twice
@@ -67,9 +71,11 @@ def test_concurrent_submissions_make_one_job_each_and_survive_a_restart(ray_head
         during = [p for p in probes if p[2] <= finished]
         assert len(during) >= 3 and {p[0] for p in probes} == {200}, probes[:5]
         slowest = max(p[1] for p in probes)
-        print(f"{len(sends)} submissions from {CLIENTS} clients in {elapsed:.1f} s "
-              f"({len(sends) / elapsed:.0f}/s, slowest {max(r[3] for r in results):.2f} s); "
-              f"{len(during)} status probes meanwhile, slowest {slowest:.2f} s")  # fmt: skip
+        print(
+            f"{len(sends)} submissions from {CLIENTS} clients in {elapsed:.1f} s "
+            f"({len(sends) / elapsed:.0f}/s, slowest {max(r[3] for r in results):.2f} s); "
+            f"{len(during)} status probes meanwhile, slowest {slowest:.2f} s"
+        )
         assert slowest < 10.0
         listed = service.api("/v1/jobs?state=queued&limit=500", token=token).json()
         assert listed["total"] == SUBMISSIONS + 1 and {j["id"] for j in listed["jobs"]} == ids | {probe}

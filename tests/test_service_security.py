@@ -29,8 +29,11 @@ def guarded(ray_head, tmp_path_factory):
     os.symlink(root / "team-b", root / "team-a" / "escape")
     service = Service(root / "state", ray_head.dashboard, max_running_jobs=0, max_body_bytes=MAX_BODY).start()
     try:
-        tokens = {"a": service.token(str(root / "team-a"), read_only=(str(root / "shared"),)),
-                  "b": service.token(str(root / "team-b")), "admin": service.token(str(root), name="admin")}  # fmt: skip
+        tokens = {
+            "a": service.token(str(root / "team-a"), read_only=(str(root / "shared"),)),
+            "b": service.token(str(root / "team-b")),
+            "admin": service.token(str(root), name="admin"),
+        }
         r = service.api(
             "/v1/datasets", "POST", token=tokens["b"], body={"name": "ds-b", "uri": str(root / "team-b/datasets/ds-b")}
         )
@@ -61,8 +64,15 @@ def test_refused_requests_get_clear_errors_and_write_nothing(guarded):
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-b/out"), 403, "forbidden", "may not write"),
         (tok["a"], "POST", "/v1/jobs", label(root, [b_scene], root / "team-a/out"), 403, "forbidden", "may not read"),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "shared/out"), 403, "forbidden", "read-only"),
-        (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/out", detector=f"simulated:{b_scene}"), 403,
-         "forbidden", "config.detector path"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [a_scene], root / "team-a/out", detector=f"simulated:{b_scene}"),
+            403,
+            "forbidden",
+            "config.detector path",
+        ),
         (tok["a"], "POST", "/v1/jobs", {"kind": "train", "inputs": [str(root / "team-b/datasets/ds-b")]}, 403, "forbidden", ""),
         (tok["a"], "POST", "/v1/jobs", {"kind": "train", "inputs": [str(root / "shared/scenes")]}, 403, "forbidden", "write"),
         (tok["a"], "GET", "/v1/datasets/ds-b/s0", None, 403, "forbidden", "ds-b"),
@@ -72,16 +82,48 @@ def test_refused_requests_get_clear_errors_and_write_nothing(guarded):
         # path tricks
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], f"{root}/team-a/../team-b/out"), 400, "bad_uri", "traversal"),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], f"file://{root}/team-a/../team-b"), 400, "bad_uri", "traversal"),
-        (tok["a"], "POST", "/v1/jobs", label(root, [f"{root}/team-a/../team-b/scenes/s0"], root / "team-a/o"), 400, "bad_uri", ""),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [f"{root}/team-a/../team-b/scenes/s0"], root / "team-a/o"),
+            400,
+            "bad_uri",
+            "",
+        ),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], f"{root}/team-a/./out"), 400, "bad_uri", "'.'"),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], "s3://bucket-a/team-a/../x"), 400, "bad_uri", "traversal"),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], "team-a/out"), 400, "bad_uri", "is not an absolute path"),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/escape/out"), 403, "forbidden", ""),
-        (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/out", dataset="../x"), 422, "invalid_request", "dataset"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [a_scene], root / "team-a/out", dataset="../x"),
+            422,
+            "invalid_request",
+            "dataset",
+        ),
         (tok["a"], "GET", "/v1/datasets/ds-b/..%2F..%2Fetc", None, 404, "not_found", "not found: GET"),
         # unknown schemes
-        (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], "gs://bucket/x"), 400, "bad_uri", "'gs://bucket/x' is not an absolute path, file:///path or s3"),
-        (tok["a"], "POST", "/v1/jobs", label(root, ["http://127.0.0.1/scene"], root / "team-a/o"), 400, "bad_uri", "inputs.0: 'http://"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [a_scene], "gs://bucket/x"),
+            400,
+            "bad_uri",
+            "'gs://bucket/x' is not an absolute path, file:///path or s3",
+        ),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, ["http://127.0.0.1/scene"], root / "team-a/o"),
+            400,
+            "bad_uri",
+            "inputs.0: 'http://",
+        ),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], "ftp:x"), 400, "bad_uri", "config.out: 'ftp:x'"),
         (tok["a"], "POST", "/v1/datasets", {"name": "x", "uri": "s3:/bucket"}, 400, "bad_uri", "uri: 's3:/bucket' is not"),
         (tok["a"], "GET", "/v1/jobs?stat=queued", None, 422, "invalid_request", "stat"),
@@ -89,26 +131,60 @@ def test_refused_requests_get_clear_errors_and_write_nothing(guarded):
         (tok["a"], "POST", "/v1/jobs", b'{"kind": "label", "inputs": [', 400, "malformed_json", "not valid JSON"),
         (tok["a"], "POST", "/v1/jobs", b"[1, 2]", 422, "invalid_request", ""),
         (tok["a"], "POST", "/v1/jobs", {"kind": "paint", "inputs": ["/x"]}, 422, "invalid_request", "kind"),
-        (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/o", batch_size=0), 422, "invalid_request", "batch_size"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [a_scene], root / "team-a/o", batch_size=0),
+            422,
+            "invalid_request",
+            "batch_size",
+        ),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/o", rm_rf=True), 422, "invalid_request", "rm_rf"),
-        (tok["a"], "POST", "/v1/jobs", label(root, [root / "team-a/nothing"], root / "team-a/o"), 404, "not_found", "does not exist"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [root / "team-a/nothing"], root / "team-a/o"),
+            404,
+            "not_found",
+            "does not exist",
+        ),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/o", detector="nosuch"), 400, "bad_spec", "nosuch"),
-        (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a", dataset="ds-b"), 409,
-         "dataset_name_taken", "ds-b"),
+        (
+            tok["a"],
+            "POST",
+            "/v1/jobs",
+            label(root, [a_scene], root / "team-a", dataset="ds-b"),
+            409,
+            "dataset_name_taken",
+            "ds-b",
+        ),
         (tok["a"], "POST", "/v1/jobs", label(root, [a_scene], root / "team-a/o", detector="x" * 5000), 413, "body_too_large", ""),
-    ]  # fmt: skip
+    ]
     for token, method, path, body, status, code, words in cases:
         data = body if isinstance(body, bytes) else None
-        r = s.api(path, method, token=token, body=None if data is not None else body, data=data,
-                  headers={"Content-Type": "application/json"} if data is not None else None)  # fmt: skip
+        r = s.api(
+            path,
+            method,
+            token=token,
+            body=None if data is not None else body,
+            data=data,
+            headers={"Content-Type": "application/json"} if data is not None else None,
+        )
         assert (r.status, r.error["code"]) == (status, code), (path, body, r.body)
         assert words in r.error["message"], (path, r.error)
         if status == 401:
             assert r.headers.get("www-authenticate") == "Bearer"
     # A chunked body over the limit (no Content-Length to go by) is refused too.
     conn = http.client.HTTPConnection("127.0.0.1", s.port, timeout=30)
-    conn.request("POST", "/v1/jobs", body=iter([b"{" + b" " * 3000, b" " * 3000 + b"}"]), encode_chunked=True,
-                 headers={"Authorization": f"Bearer {tok['a']}", "Content-Type": "application/json"})  # fmt: skip
+    conn.request(
+        "POST",
+        "/v1/jobs",
+        body=iter([b"{" + b" " * 3000, b" " * 3000 + b"}"]),
+        encode_chunked=True,
+        headers={"Authorization": f"Bearer {tok['a']}", "Content-Type": "application/json"},
+    )
     reply = conn.getresponse()
     assert reply.status == 413 and json.loads(reply.read())["error"]["code"] == "body_too_large"
     conn.close()
@@ -125,8 +201,13 @@ def test_tokens_see_only_their_own_prefixes(guarded):
     me = s.api("/v1/whoami", token=tok["a"]).json()
     assert me["prefixes"] == [{"prefix": f"{root}/team-a/", "write": True}, {"prefix": f"{root}/shared/", "write": False}]
     # B's job is invisible to A (404, not 403: A does not learn it exists), and A cannot cancel it.
-    r = s.api("/v1/jobs", "POST", token=tok["b"], body=label(root, [root / "team-b/scenes/s0"], root / "team-b/datasets"),
-              headers={"Idempotency-Key": "b-1"})  # fmt: skip
+    r = s.api(
+        "/v1/jobs",
+        "POST",
+        token=tok["b"],
+        body=label(root, [root / "team-b/scenes/s0"], root / "team-b/datasets"),
+        headers={"Idempotency-Key": "b-1"},
+    )
     assert r.status == 201
     job_id = r.json()["id"]
     assert s.api(f"/v1/jobs/{job_id}", token=tok["a"]).status == 404
@@ -135,15 +216,25 @@ def test_tokens_see_only_their_own_prefixes(guarded):
     assert s.api("/v1/jobs", token=tok["a"]).json()["total"] == 0
     assert s.api(f"/v1/jobs/{job_id}", token=tok["b"]).json()["state"] == "queued"
     # The same idempotency key with another request is a conflict, not a second job.
-    r = s.api("/v1/jobs", "POST", token=tok["b"], body=label(root, [root / "team-b/scenes/s0"], root / "team-b/other"),
-              headers={"Idempotency-Key": "b-1"})  # fmt: skip
+    r = s.api(
+        "/v1/jobs",
+        "POST",
+        token=tok["b"],
+        body=label(root, [root / "team-b/scenes/s0"], root / "team-b/other"),
+        headers={"Idempotency-Key": "b-1"},
+    )
     assert (r.status, r.error["code"]) == (409, "idempotency_conflict") and job_id in r.error["message"]
     assert s.api(f"/v1/jobs/{job_id}/cancel", "POST", token=tok["b"]).json()["state"] == "cancelled"
     # A revoked token is refused from then on.
     extra = s.token(str(root / "team-a"), name="short-lived")
     token_id = s.api("/v1/whoami", token=extra).json()["token_id"]
-    r = subprocess.run([*CLI, "token", "revoke", token_id, "--database", s.database], capture_output=True, text=True,
-                       env=service_env(s.home), timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [*CLI, "token", "revoke", token_id, "--database", s.database],
+        capture_output=True,
+        text=True,
+        env=service_env(s.home),
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert s.api("/v1/whoami", token=extra).status == 401
     # Tokens are stored hashed: the database never holds a secret.

@@ -55,8 +55,14 @@ def test_bad_uris_are_refused_with_the_reason(uri, words):
 
 
 def test_prefixes_end_at_folder_boundaries_and_read_only_grants_do_not_write():
-    caller = Caller(Token("tok_1", "t", (Grant(canonical_prefix("s3://bucket-a/team-a"), True),
-                                         Grant(canonical_prefix("/shared/"), False)), now()))  # fmt: skip
+    caller = Caller(
+        Token(
+            "tok_1",
+            "t",
+            (Grant(canonical_prefix("s3://bucket-a/team-a"), True), Grant(canonical_prefix("/shared/"), False)),
+            now(),
+        )
+    )
     assert caller.can("s3://bucket-a/team-a") and caller.can("s3://bucket-a/team-a/x/y", write=True)
     assert not caller.can("s3://bucket-a/team-ab/x")  # a name that merely starts the same
     assert not caller.can("s3://bucket-b/team-a/x")
@@ -76,13 +82,36 @@ def test_symlinks_are_resolved_before_the_prefix_check(tmp_path):
 
 
 def _label_job(**config) -> JobRecord:
-    base = {"out": "/d/out", "dataset": "default", "detector": "simulated", "segmenter": None, "captioner": None,
-            "tracker": "gaussian", "text_encoder": "minilm", "batch_size": 4, "workers": 1, "pipeline_depth": 1,
-            "cpus_per_worker": 1.0, "gpus_per_worker": 0.0, "max_failed_views": "10%", "retries": 2, "overwrite": False,
-            "cache": True, "device": None}  # fmt: skip
-    return JobRecord(id="job-1", token_id="tok_1", kind="label", state="queued", inputs=["/d/scenes/a b", "/d/s;x"],
-                     config=base | config, outputs={"summary_uri": "/d/out/default/_jobs/job-1.json"},
-                     created_at=now(), updated_at=now())  # fmt: skip
+    base = {
+        "out": "/d/out",
+        "dataset": "default",
+        "detector": "simulated",
+        "segmenter": None,
+        "captioner": None,
+        "tracker": "gaussian",
+        "text_encoder": "minilm",
+        "batch_size": 4,
+        "workers": 1,
+        "pipeline_depth": 1,
+        "cpus_per_worker": 1.0,
+        "gpus_per_worker": 0.0,
+        "max_failed_views": "10%",
+        "retries": 2,
+        "overwrite": False,
+        "cache": True,
+        "device": None,
+    }
+    return JobRecord(
+        id="job-1",
+        token_id="tok_1",
+        kind="label",
+        state="queued",
+        inputs=["/d/scenes/a b", "/d/s;x"],
+        config=base | config,
+        outputs={"summary_uri": "/d/out/default/_jobs/job-1.json"},
+        created_at=now(),
+        updated_at=now(),
+    )
 
 
 def test_the_ray_command_quotes_every_argument():
@@ -105,16 +134,31 @@ def test_the_ray_command_quotes_every_argument():
 
 
 def test_progress_from_running_and_final_summaries():
-    running = {"state": "running", "scenes": [
-        {"uri": "/s/a", "scene_id": "a", "status": "published", "views": 10, "computed": 6, "cached": 4, "quarantined": {}},
-        {"uri": "/s/b", "scene_id": "b", "status": "pending", "views": 8, "computed": 3, "cached": 0, "quarantined": {"0001": "x"}},
-        {"uri": "/s/c", "scene_id": None, "status": "pending", "views": 0, "computed": 0, "cached": 0, "quarantined": {}},
-    ]}  # fmt: skip
+    running = {
+        "state": "running",
+        "scenes": [
+            {"uri": "/s/a", "scene_id": "a", "status": "published", "views": 10, "computed": 6, "cached": 4, "quarantined": {}},
+            {
+                "uri": "/s/b",
+                "scene_id": "b",
+                "status": "pending",
+                "views": 8,
+                "computed": 3,
+                "cached": 0,
+                "quarantined": {"0001": "x"},
+            },
+            {"uri": "/s/c", "scene_id": None, "status": "pending", "views": 0, "computed": 0, "cached": 0, "quarantined": {}},
+        ],
+    }
     p = progress_of(running)
     assert (p["views_done"], p["views_total"], p["scenes_done"], p["scenes_total"]) == (14, 18, 1, 3)
     assert [s["status"] for s in p["scenes"]] == ["published", "running", "pending"]
-    train = {"fields": [{"dataset_uri": "/d/a", "scene_id": "a", "status": "published", "error": None},
-                        {"dataset_uri": "/d/b", "scene_id": "b", "status": "failed", "error": "bad"}]}  # fmt: skip
+    train = {
+        "fields": [
+            {"dataset_uri": "/d/a", "scene_id": "a", "status": "published", "error": None},
+            {"dataset_uri": "/d/b", "scene_id": "b", "status": "failed", "error": "bad"},
+        ]
+    }
     assert [s["status"] for s in progress_of(train)["scenes"]] == ["trained", "failed"]
     assert failure_of(train) == "1 of 2 scenes failed: /d/b: bad"
     assert failure_of(running) is None

@@ -82,10 +82,15 @@ def _two_pixel_contributions():
     from trackref3d.render import Contributions
 
     return Contributions(
-        width=2, height=1, num_gaussians=3,
-        offsets=torch.tensor([0, 2, 4]), ids=torch.tensor([0, 1, 1, 2]), weights=torch.tensor([0.6, 0.3, 0.5, 0.01]),
-        transmittance=torch.tensor([0.1, 0.49]), dropped=torch.zeros(2),
-    )  # fmt: skip
+        width=2,
+        height=1,
+        num_gaussians=3,
+        offsets=torch.tensor([0, 2, 4]),
+        ids=torch.tensor([0, 1, 1, 2]),
+        weights=torch.tensor([0.6, 0.3, 0.5, 0.01]),
+        transmittance=torch.tensor([0.1, 0.49]),
+        dropped=torch.zeros(2),
+    )
 
 
 # --------------------------------------------------------------------------- render gradient vs CSR
@@ -159,8 +164,10 @@ def test_supports_at_a_working_resolution_stay_close_to_full_resolution(scene):
     vid = scene.view_ids[3]
     ids, det = _gt_masks(scene, vid)
     full = scene_supports(scene.scene, {vid: det}, view_ids=[vid])[vid]
-    assert scene_supports(scene.scene, {vid: det}, view_ids=[vid], support_size=96)[vid].visible.weights.tolist() == \
-        full.visible.weights.tolist()  # a view already that small is unchanged  # fmt: skip
+    assert (
+        scene_supports(scene.scene, {vid: det}, view_ids=[vid], support_size=96)[vid].visible.weights.tolist()
+        == full.visible.weights.tolist()
+    )  # a view already that small is unchanged
     for size, least in ((72, 0.7), (48, 0.45)):
         work = scene_supports(scene.scene, {vid: det}, view_ids=[vid], support_size=size)[vid]
         sim = np.array([[_jaccard(a, b) for b in full.supports] for a in work.supports])
@@ -200,8 +207,9 @@ def test_track_scene_streams_the_supports_and_tracks_as_from_all_of_them(scene, 
     assert alive == [0, 0, 0, 0]
     assert sum(len(t.members) for t in ts.tracks.values()) == sum(len(d) for d in dets.values())  # every mask is tracked
     whole = scene_supports(scene.scene, dets, view_ids=vids, support_size=48, method="csr")
-    ref = GaussianIdTracker().track([v.view_id for v in scene.scene.views], dets, whole,
-                                    means=scene.scene.gaussians.means.numpy())  # fmt: skip
+    ref = GaussianIdTracker().track(
+        [v.view_id for v in scene.scene.views], dets, whole, means=scene.scene.gaussians.means.numpy()
+    )
     assert ts.assignment.keys() == ref.assignment.keys()
     assert all(np.array_equal(ts.assignment[v], ref.assignment[v]) for v in ts.assignment)
     assert ts.tracks.keys() == ref.tracks.keys()

@@ -314,8 +314,10 @@ def test_cli_synth_sheet(synthref_scene, tmp_path):
     out = tmp_path / "sheet.png"
     done = subprocess.run(
         [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--views", "0000,0024", "--scale", "2"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     sheet = storage.read_image(str(out))
     assert sheet.shape == (2 * (2 * 120 + 4), 2 * (2 * 160 + 4), 3)
@@ -331,12 +333,18 @@ def test_cli_synth_sheet(synthref_scene, tmp_path):
     assert changed[objects].mean() > 0.95 and changed[~objects].mean() < 0.05
     only_gt = subprocess.run(
         [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--count", "3", "--detector", "none"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert only_gt.returncode == 0 and storage.read_image(str(out)).shape == (3 * 120 + 4, 3 * (3 * 160 + 4), 3)
     for args, message in ((["--views", "0000,9999"], "no view(s) 9999"), (["--out", str(tmp_path / "x.jpg")], ".png")):
-        bad = subprocess.run([str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args],
-                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        bad = subprocess.run(
+            [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr
 
 

@@ -43,8 +43,16 @@ def _gap(a: ObjectFacts, b: ObjectFacts) -> float:
     return float(np.linalg.norm(np.maximum(np.abs(_xy(a) - _xy(b)) - half, 0.0)))
 
 
-_UNIT = {"left_of": (-1, 0), "right_of": (1, 0), "in_front_of": (0, -1), "behind": (0, 1),
-         "leftmost": (-1, 0), "rightmost": (1, 0), "frontmost": (0, -1), "backmost": (0, 1)}  # fmt: skip
+_UNIT = {
+    "left_of": (-1, 0),
+    "right_of": (1, 0),
+    "in_front_of": (0, -1),
+    "behind": (0, 1),
+    "leftmost": (-1, 0),
+    "rightmost": (1, 0),
+    "frontmost": (0, -1),
+    "backmost": (0, 1),
+}
 
 
 def _members(objs, domain):
@@ -109,8 +117,13 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
         m = TH.position_margin if loose else 0.0
         bx, by = w * TH.region_fraction, d * TH.region_fraction
         x0, y0 = x.centroid[:2]
-        inside = {"left": x0 <= -bx + m, "right": x0 >= bx - m, "front": y0 <= -by + m, "back": y0 >= by - m,
-                  "centre": abs(x0) <= bx + m and abs(y0) <= by + m}  # fmt: skip
+        inside = {
+            "left": x0 <= -bx + m,
+            "right": x0 >= bx - m,
+            "front": y0 <= -by + m,
+            "back": y0 >= by - m,
+            "centre": abs(x0) <= bx + m and abs(y0) <= by + m,
+        }
         return inside[c.value]
     if p == "table_edge":
         w, d = table
@@ -146,13 +159,28 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
 
 # Words the text must contain for each clause (main style): the text says what the form means.
 _WORDS = {
-    "left_of": ["left"], "right_of": ["right"], "in_front_of": ["front"], "behind": ["behind"],
-    "next_to": ["next to", "beside", "near"], "on_top_of": ["on"], "larger_than": ["larger", "bigger"],
-    "smaller_than": ["smaller"], "taller_than": ["taller"], "shorter_than": ["shorter"], "between": ["between"],
-    "leftmost": ["left"], "rightmost": ["right"], "frontmost": ["front"], "backmost": ["back"],
-    "largest": ["larger", "bigger", "largest", "biggest"], "smallest": ["small"], "tallest": ["tall"],
-    "shortest": ["short", "least tall"], "closest_to": ["closest", "nearest"], "farthest_from": ["farthest", "furthest"],
-}  # fmt: skip
+    "left_of": ["left"],
+    "right_of": ["right"],
+    "in_front_of": ["front"],
+    "behind": ["behind"],
+    "next_to": ["next to", "beside", "near"],
+    "on_top_of": ["on"],
+    "larger_than": ["larger", "bigger"],
+    "smaller_than": ["smaller"],
+    "taller_than": ["taller"],
+    "shorter_than": ["shorter"],
+    "between": ["between"],
+    "leftmost": ["left"],
+    "rightmost": ["right"],
+    "frontmost": ["front"],
+    "backmost": ["back"],
+    "largest": ["larger", "bigger", "largest", "biggest"],
+    "smallest": ["small"],
+    "tallest": ["tall"],
+    "shortest": ["short", "least tall"],
+    "closest_to": ["closest", "nearest"],
+    "farthest_from": ["farthest", "furthest"],
+}
 
 
 def check_record(rec, objs, table, style: str = "main") -> None:
@@ -400,9 +428,23 @@ def test_paraphrases_are_disjoint_and_use_other_words():
 
 def test_articles_plurals_numbers():
     assert [indefinite(w) for w in ("apple", "mug", "orange mug", "unicorn", "hour glass", "egg")] == [
-        "an apple", "a mug", "an orange mug", "a unicorn", "an hour glass", "an egg"]  # fmt: skip
+        "an apple",
+        "a mug",
+        "an orange mug",
+        "a unicorn",
+        "an hour glass",
+        "an egg",
+    ]
     assert [plural(w) for w in ("mug", "box", "glass", "cherry", "toy", "knife", "coffee mug", "dish")] == [
-        "mugs", "boxes", "glasses", "cherries", "toys", "knives", "coffee mugs", "dishes"]  # fmt: skip
+        "mugs",
+        "boxes",
+        "glasses",
+        "cherries",
+        "toys",
+        "knives",
+        "coffee mugs",
+        "dishes",
+    ]
     assert (number_word(2), number_word(20), number_word(21)) == ("two", "twenty", "21")
     objs = [ObjectFacts(i, "box", "red", (-0.3 + 0.15 * i, 0.0, 0.05), (0.1, 0.1, 0.1)) for i in range(1, 4)]
     texts = referring_expressions(objs, table_extent=TABLE)

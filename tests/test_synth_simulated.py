@@ -301,9 +301,13 @@ def test_statistics_definitions(tiny):
     blob[44:47, 50:60] = True  # background
     assert not (inst0[blob]).any()
     d0 = ViewDetections(
-        v0, inst0.shape, np.zeros((3, 4)), ("mug", "coffee mug", "bowl"), np.ones(3),
+        v0,
+        inst0.shape,
+        np.zeros((3, 4)),
+        ("mug", "coffee mug", "bowl"),
+        np.ones(3),
         (encode(inst0 == 1), encode(inst0 == 2), encode(blob)),
-    )  # fmt: skip
+    )
     d1 = ViewDetections(v1, inst1.shape, np.zeros((1, 4)), ("coffee mug",), np.ones(1), (encode((inst1 == 1) | (inst1 == 2)),))
     s = noise_statistics(tiny, {v0: d0, v1: d1})
     assert s["views"] == 2 and s["detections"] == 4 and s["false_positives_per_view"] == 0.5

@@ -81,10 +81,15 @@ def small_gaussian(small_scene):
 def _contributions() -> Contributions:
     """2 pixels, 3 Gaussians: pixel 0 <- g0 0.6, g1 0.3; pixel 1 <- g1 0.5, g2 0.01."""
     return Contributions(
-        width=2, height=1, num_gaussians=3,
-        offsets=torch.tensor([0, 2, 4]), ids=torch.tensor([0, 1, 1, 2]), weights=torch.tensor([0.6, 0.3, 0.5, 0.01]),
-        transmittance=torch.tensor([0.1, 0.49]), dropped=torch.zeros(2),
-    )  # fmt: skip
+        width=2,
+        height=1,
+        num_gaussians=3,
+        offsets=torch.tensor([0, 2, 4]),
+        ids=torch.tensor([0, 1, 1, 2]),
+        weights=torch.tensor([0.6, 0.3, 0.5, 0.01]),
+        transmittance=torch.tensor([0.1, 0.49]),
+        dropped=torch.zeros(2),
+    )
 
 
 def test_mask_supports_hand_computed():

@@ -156,16 +156,32 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     t = time.perf_counter()
     spec = f"simulated:{scene_uri}?profile={config.profile}&seed={config.seed}"
     if config.in_process:
-        result = label_scene(synth.scene, detector=spec, segmenter=f"simulated:{scene_uri}", device=config.device,
-                             progress=lambda stage, d, n: report("label", d, n) if stage == "detect" else None)  # fmt: skip
+        result = label_scene(
+            synth.scene,
+            detector=spec,
+            segmenter=f"simulated:{scene_uri}",
+            device=config.device,
+            progress=lambda stage, d, n: report("label", d, n) if stage == "detect" else None,
+        )
         dataset_uri = write_dataset(result.to_dataset("demo"), storage.join(out, "datasets"), overwrite=True)
     else:
         from trackref3d.pipeline import LabelJobConfig, run_label_job
 
-        job = LabelJobConfig(out=storage.join(out, "datasets"), dataset="demo", detector=spec, segmenter=f"simulated:{scene_uri}",
-                             device=config.device, workers=config.workers, overwrite=True)  # fmt: skip
-        summary = run_label_job([scene_uri], job, ray_address=config.ray_address,
-                                progress=lambda stage, d, n: report("label", d, n) if stage == "views" else None)  # fmt: skip
+        job = LabelJobConfig(
+            out=storage.join(out, "datasets"),
+            dataset="demo",
+            detector=spec,
+            segmenter=f"simulated:{scene_uri}",
+            device=config.device,
+            workers=config.workers,
+            overwrite=True,
+        )
+        summary = run_label_job(
+            [scene_uri],
+            job,
+            ray_address=config.ray_address,
+            progress=lambda stage, d, n: report("label", d, n) if stage == "views" else None,
+        )
         labelled = summary.scenes[0]
         if labelled.status != "published":
             raise TrackRef3DError(scene_uri, f"labelling failed: {labelled.error}")
@@ -179,8 +195,14 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     train_config = TrainConfig(seed=config.seed, **overrides)
     if storage.exists(field_uri):
         storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
-    train_field(dataset_uri, field_uri, train_config, scene_uri=scene_uri, device=config.device,
-                progress=lambda stage, d, n, _rec: report(stage, d, n))  # fmt: skip
+    train_field(
+        dataset_uri,
+        field_uri,
+        train_config,
+        scene_uri=scene_uri,
+        device=config.device,
+        progress=lambda stage, d, n, _rec: report(stage, d, n),
+    )
     timings["train"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -197,17 +219,25 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     t = time.perf_counter()
     eval_uri = storage.join(out, "eval")
     opts = EvalOptions(out=eval_uri, overwrite=True, views=test_views)
-    ev, _ = run_eval(predictor, plan_eval(opts, synth.scene, synth), opts, synth=synth,
-                     progress=lambda d, n: report("eval", d, n))  # fmt: skip
+    ev, _ = run_eval(
+        predictor, plan_eval(opts, synth.scene, synth), opts, synth=synth, progress=lambda d, n: report("eval", d, n)
+    )
     timings["eval"] = time.perf_counter() - t
     miou = {"all": ev.miou(), **{g: ev.miou(g) for g in ev.groups}}
 
     t = time.perf_counter()
     timings["total"] = time.perf_counter() - t0
     html, md = write_demo_report(
-        out, synth=synth, dataset=dataset, examples=examples, evaluation=ev, config=config, train_config=train_config,
-        timings=timings, links={"scene": scene_uri, "dataset": dataset_uri, "field": field_uri, "eval": eval_uri},
-    )  # fmt: skip
+        out,
+        synth=synth,
+        dataset=dataset,
+        examples=examples,
+        evaluation=ev,
+        config=config,
+        train_config=train_config,
+        timings=timings,
+        links={"scene": scene_uri, "dataset": dataset_uri, "field": field_uri, "eval": eval_uri},
+    )
     timings["report"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return DemoResult(out, scene_uri, dataset_uri, field_uri, eval_uri, html, md, miou, timings)

@@ -88,9 +88,17 @@ def _html_table(header: Sequence[str], rows: Sequence[Sequence[str]], raw_cols: 
 
 
 def write_demo_report(
-    out: str, *, synth, dataset, examples, evaluation, config, train_config, timings: Mapping[str, float],
+    out: str,
+    *,
+    synth,
+    dataset,
+    examples,
+    evaluation,
+    config,
+    train_config,
+    timings: Mapping[str, float],
     links: Mapping[str, str],
-) -> tuple[str, str]:  # fmt: skip
+) -> tuple[str, str]:
     """Publish ``<out>/report/`` and return the URIs of ``report.html`` and ``report.md``."""
     dest = storage.join(out, "report")
     images: dict[str, np.ndarray] = {}
@@ -109,14 +117,31 @@ def write_demo_report(
             images[name] = thumb
         descriptions = list(t.descriptions)
         shown = descriptions[:3] + ([f"(+{len(descriptions) - 3} more)"] if len(descriptions) > 3 else [])
-        common = [str(t.track_id), t.canonical_label, f"{t.agreement:.2f}", str(t.n_views), _histogram(t.label_histogram),
-                  ", ".join(t.aliases) or "-", t.sense.line() if t.sense is not None else "-", t.keyframe_view]  # fmt: skip
+        common = [
+            str(t.track_id),
+            t.canonical_label,
+            f"{t.agreement:.2f}",
+            str(t.n_views),
+            _histogram(t.label_histogram),
+            ", ".join(t.aliases) or "-",
+            t.sense.line() if t.sense is not None else "-",
+            t.keyframe_view,
+        ]
         track_rows_md.append([*common, "; ".join(shown)])
         img = f'<img src="{name}" width="{THUMB_PX}">' if thumb is not None else ""
         desc_html = "<br>".join(html.escape(d) for d in shown)
         track_rows_html.append([img, *map(html.escape, common), desc_html])
-    track_header = ["track", "canonical label", "agreement", "views", "label histogram", "aliases", "sense (WordNet)", "keyframe",
-                    "descriptions"]  # fmt: skip
+    track_header = [
+        "track",
+        "canonical label",
+        "agreement",
+        "views",
+        "label histogram",
+        "aliases",
+        "sense (WordNet)",
+        "keyframe",
+        "descriptions",
+    ]
 
     figures = []
     for i, q in enumerate(examples):
@@ -132,27 +157,58 @@ def write_demo_report(
     c = dataset.counts()
     run_rows = [[k, f"{v:.1f} s"] for k, v in timings.items()]
     objects = [[str(o.id), o.name, o.category] for o in synth.objects]
-    intro = (f"SynthRef scene seed {config.seed}: {len(synth.objects)} objects, {len(synth.scene.views)} views "
-             f"({len(synth.split.get('train', ()))} train, {len(synth.split.get('test', ()))} test) at "
-             f"{config.width}x{config.height}; simulated `{config.profile}` perception; "
-             f"{c['detections']} masks became {c['tracks']} tracks with {c['canonical_labels']} canonical labels and "
-             f"{c['descriptions']} descriptions; the field was trained with `{train_config.objective}` for "
-             f"{train_config.epochs} epochs on the training views and evaluated on the test views.")  # fmt: skip
+    intro = (
+        f"SynthRef scene seed {config.seed}: {len(synth.objects)} objects, {len(synth.scene.views)} views "
+        f"({len(synth.split.get('train', ()))} train, {len(synth.split.get('test', ()))} test) at "
+        f"{config.width}x{config.height}; simulated `{config.profile}` perception; "
+        f"{c['detections']} masks became {c['tracks']} tracks with {c['canonical_labels']} canonical labels and "
+        f"{c['descriptions']} descriptions; the field was trained with `{train_config.objective}` for "
+        f"{train_config.epochs} epochs on the training views and evaluated on the test views."
+    )
     legend = "Overlays: green = predicted and true, red = predicted only, blue = missed."
 
     md = [
-        "# trackref3d demo", "", intro, "",
-        "## Where things are", "", *(f"- {k}: `{v}`" for k, v in links.items()), "",
-        "## mIoU on the test views", "", _md_table(miou_header, miou_rows), "",
+        "# trackref3d demo",
+        "",
+        intro,
+        "",
+        "## Where things are",
+        "",
+        *(f"- {k}: `{v}`" for k, v in links.items()),
+        "",
+        "## mIoU on the test views",
+        "",
+        _md_table(miou_header, miou_rows),
+        "",
         "Groups: `category` = short category names (ground truth: every instance), `description` = the scene's "
-        "ground-truth descriptions, `paraphrase` = held-out phrasings no training text uses.", "",
-        "## Example queries", "", legend, "",
-        *(f"![{q.text.replace('[', '(').replace(']', ')')}]({name})" for name, q, _ in figures), "",
-        "## Tracks (least certain first)", "", _md_table(track_header, track_rows_md), "",
-        "## Scene objects (ground truth)", "", _md_table(["id", "name", "category"], objects), "",
-        "## Timings", "", _md_table(["stage", "time"], run_rows), "",
-        "## Configuration", "", "```json", _json(dataclasses.asdict(config)), _json(train_config.to_dict()), "```", "",
-    ]  # fmt: skip
+        "ground-truth descriptions, `paraphrase` = held-out phrasings no training text uses.",
+        "",
+        "## Example queries",
+        "",
+        legend,
+        "",
+        *(f"![{q.text.replace('[', '(').replace(']', ')')}]({name})" for name, q, _ in figures),
+        "",
+        "## Tracks (least certain first)",
+        "",
+        _md_table(track_header, track_rows_md),
+        "",
+        "## Scene objects (ground truth)",
+        "",
+        _md_table(["id", "name", "category"], objects),
+        "",
+        "## Timings",
+        "",
+        _md_table(["stage", "time"], run_rows),
+        "",
+        "## Configuration",
+        "",
+        "```json",
+        _json(dataclasses.asdict(config)),
+        _json(train_config.to_dict()),
+        "```",
+        "",
+    ]
     fig_html = "".join(
         f'<figure><img src="{name}"><figcaption>{html.escape(q.text)}<br><small>{q.kind} query, view '
         f"{html.escape(q.view_id)}, IoU {'-' if iou is None else f'{iou:.3f}'}</small></figcaption></figure>"

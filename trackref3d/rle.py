@@ -264,4 +264,3 @@ def _fill_polygon(xy: np.ndarray, height: int, width: int) -> np.ndarray:
         np.add.at(diff, (r, start), 1)
         np.add.at(diff, (r, stop), -1)
     return np.cumsum(diff[:, :width], axis=1) > 0
-

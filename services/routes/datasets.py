@@ -37,8 +37,12 @@ def published_scenes(uri: str) -> list[str]:
 def dataset_info(name: str, uri: str) -> dict:
     """The API's ``DatasetInfo``: the dataset's published scenes and its trained fields."""
     scenes = published_scenes(uri)
-    return {"name": name, "uri": uri, "scenes": scenes,
-            "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)]}  # fmt: skip
+    return {
+        "name": name,
+        "uri": uri,
+        "scenes": scenes,
+        "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)],
+    }
 
 
 @router.get("/v1/datasets", response_model=models.DatasetList, responses=ERRORS)
@@ -52,8 +56,9 @@ def list_datasets(who: Who, store: StoreDep):
     return {"datasets": out}
 
 
-@router.post("/v1/datasets", response_model=models.DatasetInfo, status_code=201,
-             responses={409: {"model": models.ErrorBody}, **ERRORS})  # fmt: skip
+@router.post(
+    "/v1/datasets", response_model=models.DatasetInfo, status_code=201, responses={409: {"model": models.ErrorBody}, **ERRORS}
+)
 def register_dataset(who: Who, store: StoreDep, body: models.RegisterDataset):
     """Make an existing dataset folder (``<root>/<dataset>``, e.g. written by the CLI) browsable under ``name``."""
     uri = who.require(body.uri, "uri")

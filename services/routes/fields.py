@@ -29,5 +29,6 @@ def list_fields(who: Who, store: StoreDep):
 def query_field(who: Who, store: StoreDep, queries: QueriesDep, fid: str, body: models.QueryRequest):
     """Render the mask of a text query (short or long) on one of the scene's views, with probability stats."""
     name, scene = parse_field_id(fid)
-    return queries.query(fid, dataset_uri(store, who, name), scene, body.text, body.view, body.threshold, body.lexicon,
-                         body.nearest_text)
+    return queries.query(
+        fid, dataset_uri(store, who, name), scene, body.text, body.view, body.threshold, body.lexicon, body.nearest_text
+    )

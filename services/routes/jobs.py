@@ -37,18 +37,32 @@ def visible_job(store: Store, who: Caller, job_id: str) -> JobRecord:
 def job_out(job: JobRecord) -> dict:
     """The API's ``Job``."""
     return {
-        "id": job.id, "kind": job.kind, "state": job.state, "created_at": job.created_at, "updated_at": job.updated_at,
-        "started_at": job.started_at, "finished_at": job.finished_at, "idempotency_key": job.idempotency_key,
-        "inputs": job.inputs, "config": job.config, "outputs": job.outputs, "error": job.error,
+        "id": job.id,
+        "kind": job.kind,
+        "state": job.state,
+        "created_at": job.created_at,
+        "updated_at": job.updated_at,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+        "idempotency_key": job.idempotency_key,
+        "inputs": job.inputs,
+        "config": job.config,
+        "outputs": job.outputs,
+        "error": job.error,
         "progress": job.progress or {},
-    }  # fmt: skip
+    }
 
 
 @router.post(
-    "/v1/jobs", response_model=models.Job, status_code=201,
-    responses={200: {"model": models.Job, "description": "The job this idempotency key already made."},
-               409: {"model": models.ErrorBody}, **ERRORS},
-)  # fmt: skip
+    "/v1/jobs",
+    response_model=models.Job,
+    status_code=201,
+    responses={
+        200: {"model": models.Job, "description": "The job this idempotency key already made."},
+        409: {"model": models.ErrorBody},
+        **ERRORS,
+    },
+)
 def submit_job(
     who: Who,
     store: StoreDep,
@@ -65,8 +79,11 @@ def submit_job(
         existing = store.job_for_key(who.token.id, key)
         if existing is not None:
             if existing.request_sha256 != request_hash(request):
-                raise ApiError(409, "idempotency_conflict", f"idempotency key {key!r} was used for job {existing.id} "
-                                                            "with a different request")  # fmt: skip
+                raise ApiError(
+                    409,
+                    "idempotency_conflict",
+                    f"idempotency key {key!r} was used for job {existing.id} with a different request",
+                )
             response.status_code = 200
             return job_out(existing)
     plan = plan_job(request, who, store.datasets(), key)
@@ -77,8 +94,9 @@ def submit_job(
     except DatasetNameTaken as exc:
         raise ApiError(409, "dataset_name_taken", f"dataset name {exc.name!r} is already the dataset at {exc.uri}") from None
     except IdempotencyConflict as exc:
-        raise ApiError(409, "idempotency_conflict", f"idempotency key {key!r} was used for job {exc.job_id} with a "
-                                                    "different request") from None  # fmt: skip
+        raise ApiError(
+            409, "idempotency_conflict", f"idempotency key {key!r} was used for job {exc.job_id} with a different request"
+        ) from None
     response.status_code = 201 if created else 200
     return job_out(job)
 
@@ -96,8 +114,9 @@ def get_job(who: Who, store: StoreDep, job_id: str):
     return job_out(visible_job(store, who, job_id))
 
 
-@router.get("/v1/jobs/{job_id}/logs", response_class=PlainTextResponse,
-            responses={200: {"content": {"text/plain": {}}}, **ERRORS_AS_JSON})  # fmt: skip
+@router.get(
+    "/v1/jobs/{job_id}/logs", response_class=PlainTextResponse, responses={200: {"content": {"text/plain": {}}}, **ERRORS_AS_JSON}
+)
 def job_logs(who: Who, store: StoreDep, runner: RunnerDep, job_id: str, q: Annotated[models.LogsQuery, Query()]):
     """The last ``tail`` lines of the job's log (empty while it is queued)."""
     return PlainTextResponse(runner.logs(visible_job(store, who, job_id), q.tail))

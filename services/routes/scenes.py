@@ -17,8 +17,7 @@ router = APIRouter(tags=["datasets"])
 PNG = {200: {"content": {"image/png": {}}, "description": "A PNG image."}}
 
 
-@router.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response,
-            responses={**PNG, **ERRORS_AS_JSON})  # fmt: skip
+@router.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response, responses={**PNG, **ERRORS_AS_JSON})
 def view_overlay(who: Who, store: StoreDep, name: str, scene: str, view: str, q: Annotated[models.OverlayQuery, Query()]):
     """The view with its masks coloured by track and labelled with canonical labels."""
     ds = load_scene_dataset(dataset_uri(store, who, name), scene)
@@ -32,8 +31,9 @@ def view_picture(who: Who, store: StoreDep, name: str, scene: str, view: str):
     return Response(png(view_image(ds, view)), media_type="image/png")
 
 
-@router.get("/v1/datasets/{name}/{scene}/tracks/{track}/thumbnail.png", response_class=Response,
-            responses={**PNG, **ERRORS_AS_JSON})  # fmt: skip
+@router.get(
+    "/v1/datasets/{name}/{scene}/tracks/{track}/thumbnail.png", response_class=Response, responses={**PNG, **ERRORS_AS_JSON}
+)
 def track_thumbnail(who: Who, store: StoreDep, name: str, scene: str, track: int):
     """The track's keyframe, cropped around its mask."""
     ds = load_scene_dataset(dataset_uri(store, who, name), scene)

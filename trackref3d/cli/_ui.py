@@ -37,8 +37,11 @@ LexiconOption = Annotated[
 ]
 #: A field query's nearest-text back-off (``load_predictor(nearest_text=...)``).
 NearestTextOption = Annotated[
-    bool, typer.Option("--nearest-text/--no-nearest-text",
-                       help="Answer a query that is not a training text by its nearest training text (default on).")
+    bool,
+    typer.Option(
+        "--nearest-text/--no-nearest-text",
+        help="Answer a query that is not a training text by its nearest training text (default on).",
+    ),
 ]
 
 
@@ -60,9 +63,13 @@ def progress(label: str) -> Iterator[Callable[[int, int], None]]:
         yield lambda done, total: None
         return
     with Progress(
-        TextColumn(f"[cyan]{label}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-        console=err, transient=True,
-    ) as bar:  # fmt: skip
+        TextColumn(f"[cyan]{label}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
         task = bar.add_task(label, total=None)
 
         def advance(done: int, total: int) -> None:
@@ -97,8 +104,14 @@ def job_progress() -> Iterator[Callable[[str, int, int], None]]:
     if not err.is_terminal:
         yield lambda stage, done, total: None
         return
-    with Progress(TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err, transient=True) as bar:  # fmt: skip
+    with Progress(
+        TextColumn("[cyan]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
         tasks = {"views": bar.add_task("views", total=None), "scenes": bar.add_task("scenes", total=None)}
 
         def report(stage: str, done: int, total: int) -> None:
@@ -118,13 +131,21 @@ def training_progress() -> Iterator[Callable]:
         def report(stage, done, total, rec):
             if stage == "train" and (done == total or time.perf_counter() - state["last"] > 30):
                 state["last"] = time.perf_counter()
-                err.print(f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
-                          highlight=False)  # fmt: skip
+                err.print(
+                    f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
+                    highlight=False,
+                )
 
         yield report
         return
-    columns = (TextColumn("[cyan]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
+    columns = (
+        TextColumn("[cyan]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[losses]}"),
+    )
     with Progress(*columns, console=err, transient=True) as bar:
         tasks: dict[str, int] = {}
 

@@ -72,9 +72,13 @@ def _show_scenes(uri: str, scenes: list[str], as_json: bool) -> None:
     for r in rows:
         c = r["counts"]
         t.add_row(
-            escape(r["scene"]), str(c.get("views", "")), str(c.get("detections", "")), str(c.get("tracks", "")),
-            str(c.get("canonical_labels", "")), r["content_hash"][:12],
-        )  # fmt: skip
+            escape(r["scene"]),
+            str(c.get("views", "")),
+            str(c.get("detections", "")),
+            str(c.get("tracks", "")),
+            str(c.get("canonical_labels", "")),
+            r["content_hash"][:12],
+        )
     out.print(t)
 
 
@@ -106,17 +110,30 @@ def _print(s: dict, n_desc: int) -> None:
         head.add_row("timings", ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items() if isinstance(v, (int, float))))
     out.print(head)
     t = Table(title="tracks, least certain first", title_justify="left")
-    for col, just in (("track", "right"), ("label", "left"), ("agreement", "right"), ("views", "right"),
-                      ("keyframe", "left"), ("aliases", "left"), ("sense", "left"), ("descriptions", "left")):  # fmt: skip
+    for col, just in (
+        ("track", "right"),
+        ("label", "left"),
+        ("agreement", "right"),
+        ("views", "right"),
+        ("keyframe", "left"),
+        ("aliases", "left"),
+        ("sense", "left"),
+        ("descriptions", "left"),
+    ):
         t.add_column(col, justify=just)
     for r in s["tracks"]:
         desc = " | ".join(_clip(d, 48) for d in r["descriptions"][:n_desc])
         more = len(r["descriptions"]) - n_desc
         t.add_row(
-            str(r["track_id"]), escape(r["canonical_label"]), f"{r['agreement']:.2f}", str(r["n_views"]),
-            escape(r["keyframe_view"]), escape(", ".join(r["aliases"]) or "-"), escape(_sense(r["sense"])),
+            str(r["track_id"]),
+            escape(r["canonical_label"]),
+            f"{r['agreement']:.2f}",
+            str(r["n_views"]),
+            escape(r["keyframe_view"]),
+            escape(", ".join(r["aliases"]) or "-"),
+            escape(_sense(r["sense"])),
             escape(desc + (f" (+{more})" if more > 0 else "")),
-        )  # fmt: skip
+        )
     out.print(t)
 
 

@@ -44,9 +44,19 @@ def demo(
 
     quiet_downloads_off_terminal()
     width, height = parse_size(size)
-    config = DemoConfig(seed=seed, objects=objects, views=views, width=width, height=height, profile=profile,
-                        epochs=epochs, device=device, ray_address=ray_address, workers=workers,
-                        in_process=in_process)  # fmt: skip
+    config = DemoConfig(
+        seed=seed,
+        objects=objects,
+        views=views,
+        width=width,
+        height=height,
+        profile=profile,
+        epochs=epochs,
+        device=device,
+        ray_address=ray_address,
+        workers=workers,
+        in_process=in_process,
+    )
     with stage_progress(STAGE_LABELS) as report:
         last = {"stage": None}
 

@@ -19,14 +19,16 @@ from trackref3d.cli._ui import LexiconOption, NearestTextOption, comma_list, err
 from trackref3d.errors import ConfigError
 
 
-def load_field_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None,
-                         nearest_text: bool = True):  # fmt: skip
+def load_field_predictor(
+    field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None, nearest_text: bool = True
+):
     """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``;
     ``lexicon``: its query-time lexical back-off, None for the default; ``nearest_text``: its nearest-text back-off)."""
     from trackref3d.field import load_predictor
 
-    return load_predictor(field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text,
-                          **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
+    return load_predictor(
+        field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {})
+    )
 
 
 def _overlays(text: str) -> int | None:
@@ -99,9 +101,18 @@ def evaluate(
 
     if oracle == (field is not None):
         raise ConfigError("--field / --oracle", "give exactly one: --field URI (a trained field) or --oracle (the ceiling)")
-    opts = EvalOptions(protocol=protocol, queries=queries, gt=gt, views=comma_list(*views) if views else None, out=out_uri,
-                       groups=tuple(comma_list(groups)), threshold=threshold, background_threshold=background_threshold,
-                       overlays=_overlays(overlays), overwrite=overwrite)  # fmt: skip
+    opts = EvalOptions(
+        protocol=protocol,
+        queries=queries,
+        gt=gt,
+        views=comma_list(*views) if views else None,
+        out=out_uri,
+        groups=tuple(comma_list(groups)),
+        threshold=threshold,
+        background_threshold=background_threshold,
+        overlays=_overlays(overlays),
+        overwrite=overwrite,
+    )
     if oracle:
         if scene is None or not is_synthref(scene):
             raise ConfigError("--oracle", "the rendering ceiling needs --scene, a SynthRef scene (it reads the true labels)")
@@ -112,8 +123,9 @@ def evaluate(
         predictor = GaussianLabelPredictor.from_synthref(synth, extra=plan.object_targets(), device=device)
         title = "mIoU: rendering ceiling (true object per Gaussian), not a method"
     else:
-        predictor = load_field_predictor(field, scene, device, nearest_text=nearest_text,
-                                         **({"lexicon": lexicon} if lexicon else {}))  # fmt: skip
+        predictor = load_field_predictor(
+            field, scene, device, nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {})
+        )
         uri = scene or predictor.scene.uri
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
         plan = plan_eval(opts, predictor.scene, synth)

@@ -32,16 +32,24 @@ def train(
         Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
     ] = None,
     train_size: Annotated[
-        Optional[int], typer.Option("--train-size", min=0, help="Long side (px) of the training views' working "
-                                    "resolution (default 320; 0: full resolution).")
+        Optional[int],
+        typer.Option(
+            "--train-size",
+            min=0,
+            help="Long side (px) of the training views' working resolution (default 320; 0: full resolution).",
+        ),
     ] = None,
     max_views: Annotated[
-        Optional[int], typer.Option("--max-views", min=0, help="Train on at most this many evenly spaced views "
-                                    "(default 64; 0: every training view).")
+        Optional[int],
+        typer.Option(
+            "--max-views", min=0, help="Train on at most this many evenly spaced views (default 64; 0: every training view)."
+        ),
     ] = None,
     max_steps: Annotated[
-        Optional[int], typer.Option("--max-steps", min=0, help="At most this many optimiser steps in all "
-                                    "(default 720; 0: every step of --epochs).")
+        Optional[int],
+        typer.Option(
+            "--max-steps", min=0, help="At most this many optimiser steps in all (default 720; 0: every step of --epochs)."
+        ),
     ] = None,
     word_dropout: Annotated[
         Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0: none).")
@@ -69,16 +77,34 @@ def train(
 
     if storage.exists(out_uri) and not (resume or overwrite):
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
-    options = {"objective": objective, "epochs": epochs, "texts_per_step": texts_per_step, "mlp_lr": mlp_lr,
-               "feature_lr": feature_lr, "pixels_per_step": pixels, "word_dropout": word_dropout, "text_encoder": text_encoder, "seed": seed}  # fmt: skip
+    options = {
+        "objective": objective,
+        "epochs": epochs,
+        "texts_per_step": texts_per_step,
+        "mlp_lr": mlp_lr,
+        "feature_lr": feature_lr,
+        "pixels_per_step": pixels,
+        "word_dropout": word_dropout,
+        "text_encoder": text_encoder,
+        "seed": seed,
+    }
     given = (("train_size", train_size), ("max_views", max_views), ("max_steps", max_steps))
     bounds = {name: value or None for name, value in given if value is not None}  # 0 lifts the bound
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, **bounds, aliases=not no_aliases)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
     with training_progress() as report:
-        trainer = train_field(dataset, out_uri, config, scene_uri=scene, views=chosen, device=device, cache_uri=cache,
-                              resume=resume and storage.exists(out_uri), progress=report)  # fmt: skip
+        trainer = train_field(
+            dataset,
+            out_uri,
+            config,
+            scene_uri=scene,
+            views=chosen,
+            device=device,
+            cache_uri=cache,
+            resume=resume and storage.exists(out_uri),
+            progress=report,
+        )
     last = trainer.history[-1] if trainer.history else {}
     err.print(
         f"trained {trainer.config.objective} on {len(trainer.view_ids)} views, {len(trainer.data.texts)} texts "
@@ -114,7 +140,7 @@ def query(
             help="mask.png: writes mask.png and mask-prob.png (one view, one text), "
             "else mask-<view>-<k>.png and ...-prob.png, and mask.json listing them.",
         ),
-    ],  # fmt: skip
+    ],
     view: Annotated[Optional[list[str]], typer.Option("--view", help="A view id of the scene; repeat for several.")] = None,
     camera: Annotated[Optional[list[str]], typer.Option("--camera", help="A camera JSON (Camera.to_dict); repeatable.")] = None,
     scene: Annotated[
@@ -143,8 +169,10 @@ def query(
     for vid in view or []:
         if vid not in known:
             ids = sorted(known)
-            raise ConfigError(f"--view {vid}", f"the scene {predictor.scene.scene_id!r} has no such view "
-                              f"({len(ids)} views: {', '.join(ids[:3])} ... {ids[-1]})")  # fmt: skip
+            raise ConfigError(
+                f"--view {vid}",
+                f"the scene {predictor.scene.scene_id!r} has no such view ({len(ids)} views: {', '.join(ids[:3])} ... {ids[-1]})",
+            )
         cameras.append((vid, known[vid].camera))
     cameras += files
     single = len(cameras) == 1 and len(texts) == 1
@@ -156,8 +184,16 @@ def query(
             mask = p >= 0.5
             storage.write_image(f"{base}.png", mask)
             storage.write_image(f"{base}-prob.png", np.round(p * 255).astype(np.uint8))
-            listing.append({"view": name, "text": t, "mask": f"{base}.png", "probability": f"{base}-prob.png",
-                            "pixels": int(mask.sum()), "max_probability": float(p.max())})  # fmt: skip
+            listing.append(
+                {
+                    "view": name,
+                    "text": t,
+                    "mask": f"{base}.png",
+                    "probability": f"{base}-prob.png",
+                    "pixels": int(mask.sum()),
+                    "max_probability": float(p.max()),
+                }
+            )
             err.print(f"{escape(name)} {escape(t)!r}: {int(mask.sum())} px -> {escape(base)}.png", highlight=False)
     if not single:
         storage.write_json(f"{stem}.json", listing)
@@ -212,12 +248,20 @@ def _train_bulk(values: dict, *, datasets: list[str], ray_address: str | None, s
 def _train_bulk_command():
     from trackref3d.pipeline.options import TrainJobConfig
 
-    datasets = keyword("datasets", Annotated[list[str], typer.Option(
-        "--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")])  # fmt: skip
-    summary = keyword("summary_uri", Annotated[Optional[str], typer.Option(
-        "--summary", help="Where to write the job summary JSON.")], None)  # fmt: skip
+    datasets = keyword(
+        "datasets",
+        Annotated[
+            list[str], typer.Option("--datasets", help="A dataset <root>/<dataset>: one field per published scene; repeatable.")
+        ],
+    )
+    summary = keyword(
+        "summary_uri", Annotated[Optional[str], typer.Option("--summary", help="Where to write the job summary JSON.")], None
+    )
     return options_command(
-        TrainJobConfig, _train_bulk, name="train-bulk", extra=[datasets, keyword("ray_address", RayAddressOption, None), summary],
+        TrainJobConfig,
+        _train_bulk,
+        name="train-bulk",
+        extra=[datasets, keyword("ray_address", RayAddressOption, None), summary],
         doc="Train one referring field per published scene of a dataset, as parallel Ray tasks.",
     )
 

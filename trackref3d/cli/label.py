@@ -29,6 +29,7 @@ SegmenterOption = Annotated[
     typer.Option("--segmenter", help="Segmenter spec, e.g. sam2:/models/sam2.1-hiera-large; 'none' keeps the detector's masks."),
 ]
 
+
 def detect(
     scene: Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")],
     detector: Annotated[
@@ -107,10 +108,18 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
     stages = {"detect": "detecting", "track": f"tracking ({config.tracker})", "consensus": "consensus + descriptions"}
     with stage_progress(stages) as report:
         result = label_scene(
-            s, detector=config.detector, segmenter=config.segmenter, captioner=config.captioner, tracker=config.tracker,
-            text_encoder=config.text_encoder, tracker_options=config.tracker_options(), batch_size=config.batch_size,
-            device=config.device, progress=report, lexicon=config.lexicon,
-        )  # fmt: skip
+            s,
+            detector=config.detector,
+            segmenter=config.segmenter,
+            captioner=config.captioner,
+            tracker=config.tracker,
+            text_encoder=config.text_encoder,
+            tracker_options=config.tracker_options(),
+            batch_size=config.batch_size,
+            device=config.device,
+            progress=report,
+            lexicon=config.lexicon,
+        )
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
     c = ds.counts()
@@ -163,35 +172,65 @@ def _label_bulk(values: dict, *, scenes: list[str], ray_address: str | None, sum
 def _commands():
     from trackref3d.pipeline.options import LabelJobConfig
 
-    scene = keyword("scene", Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")])
+    scene = keyword(
+        "scene", Annotated[str, typer.Option("--scene", help="Scene directory or file (local path, file:// or s3:// URI).")]
+    )
     in_process = keyword(
         "in_process",
-        Annotated[bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")],
+        Annotated[
+            bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")
+        ],
         False,
-    )  # fmt: skip
+    )
     label = options_command(
-        LabelJobConfig, _label, name="label", extra=[scene, keyword("ray_address", RayAddressOption, None), in_process],
-        only=("out", "detector", "dataset", "segmenter", "captioner", "tracker", "support_size", "text_encoder", "batch_size",
-              "device", "workers", "overwrite", "lexicon"),
+        LabelJobConfig,
+        _label,
+        name="label",
+        extra=[scene, keyword("ray_address", RayAddressOption, None), in_process],
+        only=(
+            "out",
+            "detector",
+            "dataset",
+            "segmenter",
+            "captioner",
+            "tracker",
+            "support_size",
+            "text_encoder",
+            "batch_size",
+            "device",
+            "workers",
+            "overwrite",
+            "lexicon",
+        ),
         doc="""Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
 
     Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)
     unless --in-process.""",
-    )  # fmt: skip
+    )
     scenes = keyword(
         "scenes",
-        Annotated[list[str], typer.Option("--scenes", help="A scene, a file listing scene URIs (one per line), or a folder / "
-                                          "s3:// prefix of scenes; repeatable.")],
-    )  # fmt: skip
+        Annotated[
+            list[str],
+            typer.Option(
+                "--scenes",
+                help="A scene, a file listing scene URIs (one per line), or a folder / s3:// prefix of scenes; repeatable.",
+            ),
+        ],
+    )
     summary = keyword(
         "summary_uri",
-        Annotated[Optional[str], typer.Option("--summary", help="Where to write the job summary JSON (default <out>/<dataset>/_jobs/).")],
+        Annotated[
+            Optional[str], typer.Option("--summary", help="Where to write the job summary JSON (default <out>/<dataset>/_jobs/).")
+        ],
         None,
-    )  # fmt: skip
+    )
     label_bulk = options_command(
-        LabelJobConfig, _label_bulk, name="label-bulk", extra=[scenes, keyword("ray_address", RayAddressOption, None), summary],
+        LabelJobConfig,
+        _label_bulk,
+        name="label-bulk",
+        extra=[scenes, keyword("ray_address", RayAddressOption, None), summary],
         doc="Label many scenes in one Ray job: perception in actor pools, tracking + consensus per scene, atomic publish.",
-    )  # fmt: skip
+    )
     return label, label_bulk
 
 

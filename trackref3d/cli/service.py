@@ -21,14 +21,18 @@ from trackref3d.errors import ConfigError
 #: A label job's pools take a CPU per actor and each scene task one more: on a 2-core machine a
 #: local Ray with 2 logical CPUs would leave a job's scene tasks waiting forever.
 LOCAL_RAY_MIN_CPUS = 8
-token_app = typer.Typer(help="Bearer tokens of the job service (stored hashed; each grants storage prefixes).",
-                        no_args_is_help=True)  # fmt: skip
+token_app = typer.Typer(
+    help="Bearer tokens of the job service (stored hashed; each grants storage prefixes).", no_args_is_help=True
+)
 
 DatabaseOption = Annotated[
     Optional[str],
-    typer.Option("--database", help="SQLAlchemy URL of the service's records (default sqlite:///~/.trackref3d/service.db, "
-                 "or $TRACKREF3D_SERVICE_DATABASE_URL)."),
-]  # fmt: skip
+    typer.Option(
+        "--database",
+        help="SQLAlchemy URL of the service's records (default sqlite:///~/.trackref3d/service.db, "
+        "or $TRACKREF3D_SERVICE_DATABASE_URL).",
+    ),
+]
 
 
 def _service():
@@ -39,8 +43,9 @@ def _service():
 
         import services  # noqa: F401
     except ImportError as exc:
-        raise ConfigError("trackref3d serve", f"the service needs the [service] extra ({exc}): "
-                          "pip install 'trackref3d[service]'") from None  # fmt: skip
+        raise ConfigError(
+            "trackref3d serve", f"the service needs the [service] extra ({exc}): pip install 'trackref3d[service]'"
+        ) from None
 
 
 def _settings(database: str | None, **overrides):
@@ -60,7 +65,7 @@ def serve(
             help="The Ray cluster's Jobs API, as for 'ray job submit' (http://HEAD:8265). "
             "Default: a local Ray started on 127.0.0.1 for the service's lifetime.",
         ),
-    ] = None,  # fmt: skip
+    ] = None,
     ray_cpus: Annotated[
         Optional[int],
         typer.Option(
@@ -69,7 +74,7 @@ def serve(
             help="Logical CPUs (scheduling slots) of the local Ray. Default: the cores, "
             f"at least {LOCAL_RAY_MIN_CPUS}, so that a job's actors and its scene tasks fit side by side.",
         ),
-    ] = None,  # fmt: skip
+    ] = None,
     max_running_jobs: Annotated[
         Optional[int], typer.Option("--max-running-jobs", min=0, help="Ray jobs at once; more wait queued (0: hold all).")
     ] = None,
@@ -81,7 +86,7 @@ def serve(
             help="The Python that runs jobs on the Ray head (default: this one, as when the "
             "service and the cluster share an image).",
         ),
-    ] = None,  # fmt: skip
+    ] = None,
     log_level: Annotated[str, typer.Option("--log-level", help="uvicorn's log level.")] = "info",
 ) -> None:
     """Run the job service (API at /v1, OpenAPI at /openapi.json, dashboard at /dashboard/)."""
@@ -93,8 +98,10 @@ def serve(
 
     with contextlib.suppress(ValueError):
         if not ipaddress.ip_address(host).is_loopback:
-            err.print(f"warning: listening on {escape(host)}: the API is reachable from other machines; "
-                      "put it behind TLS", highlight=False)  # fmt: skip
+            err.print(
+                f"warning: listening on {escape(host)}: the API is reachable from other machines; put it behind TLS",
+                highlight=False,
+            )
     limits = {"max_running_jobs": max_running_jobs, "max_body_bytes": max_body_bytes, "job_python": job_python}
     settings = _settings(database, **limits)
     with contextlib.ExitStack() as stack:
@@ -112,8 +119,11 @@ def serve(
         # (not the default handler's instant death) the local Ray below is stopped too.
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, _exit)
-        err.print(f"trackref3d service: {where}/dashboard/ (API {where}/v1, docs {where}/docs); Ray Jobs API "
-                  f"{settings.ray_dashboard}; records in {escape(settings.database_url)}", highlight=False)  # fmt: skip
+        err.print(
+            f"trackref3d service: {where}/dashboard/ (API {where}/v1, docs {where}/docs); Ray Jobs API "
+            f"{settings.ray_dashboard}; records in {escape(settings.database_url)}",
+            highlight=False,
+        )
         server.run()
 
 
@@ -143,9 +153,12 @@ def token_create(
     store = Store(settings.database_url)
     token, secret = store.create_token(name or grants[0].prefix, grants)
     store.close()
-    err.print(f"token {token.id} ({escape(token.name)}) for "
-              + ", ".join(escape(g.prefix) + ("" if g.write else " (read-only)") for g in grants)
-              + f"; stored in {escape(settings.database_url)}. It is shown once:", highlight=False)  # fmt: skip
+    err.print(
+        f"token {token.id} ({escape(token.name)}) for "
+        + ", ".join(escape(g.prefix) + ("" if g.write else " (read-only)") for g in grants)
+        + f"; stored in {escape(settings.database_url)}. It is shown once:",
+        highlight=False,
+    )
     print(secret)
 
 

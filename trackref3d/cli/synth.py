@@ -19,8 +19,11 @@ def synth_make(
     seed: Annotated[int, typer.Option("--seed", help="Random seed: the scene is a function of it and the options.")] = 0,
     profile: Annotated[
         str,
-        typer.Option("--profile", help="small: 6 objects, 48 views at 160x120, ~31k Gaussians. large: 12 objects, "
-                     "200 views at 960x720, 1.0-1.1M Gaussians (a room-scale capture). Options below override it."),
+        typer.Option(
+            "--profile",
+            help="small: 6 objects, 48 views at 160x120, ~31k Gaussians. large: 12 objects, "
+            "200 views at 960x720, 1.0-1.1M Gaussians (a room-scale capture). Options below override it.",
+        ),
     ] = "small",
     objects: Annotated[Optional[int], typer.Option("--objects", help="Objects on the table (1-40).")] = None,
     views: Annotated[Optional[int], typer.Option("--views", help="Cameras along the orbit, in capture order.")] = None,
@@ -46,9 +49,17 @@ def synth_make(
     from trackref3d.synth.generate import SceneParams, make_scene
 
     width, height = parse_size(size) if size is not None else (None, None)
-    params = SceneParams.profile(profile, seed=seed, objects=objects, views=views, width=width, height=height,
-                                 spacing=spacing, background_spacing_scale=background_spacing_scale,
-                                 test_every=test_every)  # fmt: skip
+    params = SceneParams.profile(
+        profile,
+        seed=seed,
+        objects=objects,
+        views=views,
+        width=width,
+        height=height,
+        spacing=spacing,
+        background_spacing_scale=background_spacing_scale,
+        test_every=test_every,
+    )
     with progress("rendering views") as advance:
         summary = make_scene(out_uri, params, overwrite=overwrite, jobs=jobs, progress=advance)
     err.print(

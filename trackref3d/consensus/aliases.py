@@ -151,9 +151,16 @@ def scene_aliases(
     for tid, t in tracks.items():
         rel = None if relation is None or tid not in sensed else (lambda c, tid=tid: relation(tid, c))
         found[tid] = select_aliases(
-            t.label_histogram, t.canonical, phi, embeddings, other_canonicals=labels,
-            min_views=min_views, min_share=min_share, min_similarity=min_similarity, relation=rel,
-        )  # fmt: skip
+            t.label_histogram,
+            t.canonical,
+            phi,
+            embeddings,
+            other_canonicals=labels,
+            min_views=min_views,
+            min_share=min_share,
+            min_similarity=min_similarity,
+            relation=rel,
+        )
     owners: dict[str, set[int]] = {}
     for tid, names in found.items():
         for a in names:
@@ -171,4 +178,3 @@ def scene_aliases(
                 if a not in out[tid] and a != canonicals[tid] and tid in sensed and relation(tid, a) == "hypernym":
                     out[tid].append(a)
     return {tid: tuple(names) for tid, names in out.items()}
-

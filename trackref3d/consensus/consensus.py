@@ -223,12 +223,15 @@ def run_consensus(
     if config.aliases:
         by_relation = lexicon is not None and lexicon.config.aliases == "relation"
         aliases = scene_aliases(
-            {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()}, phi, embeddings,
-            min_views=config.alias_min_views, min_share=config.alias_min_share,
+            {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()},
+            phi,
+            embeddings,
+            min_views=config.alias_min_views,
+            min_share=config.alias_min_share,
             min_similarity=config.alias_min_similarity,
             relation=(lambda tid, label: lexicon.relation(label, senses[tid].offset)) if by_relation else None,
             sensed=set(senses),
-        )  # fmt: skip
+        )
     descriptions: Mapping[int, tuple[str, ...]] = {tid: () for tid in votes}
     describer_name = None
     if config.descriptions and votes:

@@ -212,9 +212,7 @@ class GeometryDescriber:
         flat = _representatives(flat, 1)
         lay = Layout(every, None, th)
         attributes = run(every, max_per_object=_POOL, table_extent=None, max_references=0)  # no relations: cheap
-        pools = {
-            tid: [r for r in recs if r.kind in ATTRIBUTE_KINDS and _colour_safe(r, lay)] for tid, recs in attributes.items()
-        }
+        pools = {tid: [r for r in recs if r.kind in ATTRIBUTE_KINDS and _colour_safe(r, lay)] for tid, recs in attributes.items()}
         if geo:
             facts = self._facts(geo, colors, True)
             lay = Layout(facts, self.table_extent, th)

@@ -47,9 +47,15 @@ def to_coco(ds: ConsensusDataset, *, compressed: bool = True) -> dict:
     for k, v in enumerate(ds.views, start=1):
         image_ids[v.view_id] = k
         images.append(
-            {"id": k, "file_name": _file_name(v.view_id, v.image_uri), "width": v.width, "height": v.height,
-             "view_id": v.view_id, "image_uri": v.image_uri}
-        )  # fmt: skip
+            {
+                "id": k,
+                "file_name": _file_name(v.view_id, v.image_uri),
+                "width": v.width,
+                "height": v.height,
+                "view_id": v.view_id,
+                "image_uri": v.image_uri,
+            }
+        )
     labels = sorted({t.canonical_label for t in ds.tracks})
     category_ids = {name: j for j, name in enumerate(labels, start=1)}
     annotations = []
@@ -76,11 +82,18 @@ def to_coco(ds: ConsensusDataset, *, compressed: bool = True) -> dict:
             ann["area"] = float((x2 - x1) * (y2 - y1))
         annotations.append(ann)
     tracks = [
-        {"track_id": t.track_id, "category_id": category_ids[t.canonical_label], "canonical_label": t.canonical_label,
-         "agreement": t.agreement, "keyframe_view": t.keyframe_view, "n_views": t.n_views,
-         "descriptions": list(t.descriptions), "aliases": list(t.aliases)}
+        {
+            "track_id": t.track_id,
+            "category_id": category_ids[t.canonical_label],
+            "canonical_label": t.canonical_label,
+            "agreement": t.agreement,
+            "keyframe_view": t.keyframe_view,
+            "n_views": t.n_views,
+            "descriptions": list(t.descriptions),
+            "aliases": list(t.aliases),
+        }
         for t in ds.tracks
-    ]  # fmt: skip
+    ]
     return {
         "info": {
             "description": f"trackref3d consensus dataset {ds.name}/{ds.scene_id}",
@@ -122,9 +135,14 @@ def ref_lerf_documents(ds: ConsensusDataset) -> dict[str, tuple[dict, list[tuple
             t = tracks[m.track_id]
             path = f"{REF_LERF_MASKS}/{frame}/track_{m.track_id:04d}.png"
             objects.append(
-                {"category": t.canonical_label, "segmentation": path,
-                 "sentence": list(t.descriptions) or [t.canonical_label], "track_id": t.track_id, "aliases": list(t.aliases)}
-            )  # fmt: skip
+                {
+                    "category": t.canonical_label,
+                    "segmentation": path,
+                    "sentence": list(t.descriptions) or [t.canonical_label],
+                    "track_id": t.track_id,
+                    "aliases": list(t.aliases),
+                }
+            )
             files.append((path, m))
         info = {"name": v.view_id, "frame": k, "width": v.width, "height": v.height, "image_uri": v.image_uri}
         out[frame] = ({"info": info, "objects": objects}, files)

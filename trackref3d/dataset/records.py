@@ -238,8 +238,7 @@ class ConsensusDataset:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ConsensusDataset):
             return NotImplemented
-        keys = ("name", "scene_id", "scene_hash", "views", "masks", "tracks", "scene_uri", "backends", "consensus",
-                "quarantined")  # fmt: skip
+        keys = ("name", "scene_id", "scene_hash", "views", "masks", "tracks", "scene_uri", "backends", "consensus", "quarantined")
         # Timings are measurements, not content: the dataset-level ones and the tracker's own.
         same = all(getattr(self, k) == getattr(other, k) for k in keys)
         return same and _without_seconds(self.tracking) == _without_seconds(other.tracking)
@@ -328,22 +327,39 @@ def build_dataset(
             rle = det.masks[i] if det.masks is not None else None
             masks.append(
                 MaskRecord(
-                    vid, i, tid, raw,
+                    vid,
+                    i,
+                    tid,
+                    raw,
                     ml.cluster_label if ml is not None else consensus.clusters.get(raw),
                     ml.canonical_label if ml is not None else None,
-                    float(det.scores[i]), tuple(det.boxes[i]), None, rle,
+                    float(det.scores[i]),
+                    tuple(det.boxes[i]),
+                    None,
+                    rle,
                 )
-            )  # fmt: skip
+            )
     recs = []
     for tid, tc in sorted(consensus.tracks.items()):
         t = tracks.tracks[tid]
         recs.append(
             TrackRecord(
-                tid, tc.canonical_label, tc.agreement, dict(tc.label_histogram), tc.keyframe_view,
-                tuple(tc.descriptions), tuple(tc.aliases), tc.n_views, dict(tc.cluster_histogram), tc.score,
-                t.centroid, t.extent, len(t.support) if t.support is not None else None, tc.sense,
+                tid,
+                tc.canonical_label,
+                tc.agreement,
+                dict(tc.label_histogram),
+                tc.keyframe_view,
+                tuple(tc.descriptions),
+                tuple(tc.aliases),
+                tc.n_views,
+                dict(tc.cluster_histogram),
+                tc.score,
+                t.centroid,
+                t.extent,
+                len(t.support) if t.support is not None else None,
+                tc.sense,
             )
-        )  # fmt: skip
+        )
     return ConsensusDataset(
         name=name,
         scene_id=scene.scene_id,

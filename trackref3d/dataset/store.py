@@ -74,20 +74,48 @@ def _schemas(sense: bool = False):
     hist = pa.map_(s, i32)
     return {
         "views.parquet": pa.schema(
-            [("view_id", s), ("image_uri", s), ("width", i32), ("height", i32), ("K", pa.list_(f64)),
-             ("world_to_camera", pa.list_(f64))]
+            [
+                ("view_id", s),
+                ("image_uri", s),
+                ("width", i32),
+                ("height", i32),
+                ("K", pa.list_(f64)),
+                ("world_to_camera", pa.list_(f64)),
+            ]
         ),
         "masks.parquet": pa.schema(
-            [("view_id", s), ("mask_id", i32), ("track_id", i64), ("raw_label", s), ("cluster_label", s),
-             ("canonical_label", s), ("score", f32), ("bbox", pa.list_(f32)), ("area", i64), ("rle", s)]
+            [
+                ("view_id", s),
+                ("mask_id", i32),
+                ("track_id", i64),
+                ("raw_label", s),
+                ("cluster_label", s),
+                ("canonical_label", s),
+                ("score", f32),
+                ("bbox", pa.list_(f32)),
+                ("area", i64),
+                ("rle", s),
+            ]
         ),
         "tracks.parquet": pa.schema(
-            [("track_id", i64), ("canonical_label", s), ("agreement", f64), ("label_histogram", hist),
-             ("cluster_histogram", hist), ("keyframe_view", s), ("descriptions", pa.list_(s)), ("aliases", pa.list_(s)),
-             ("n_views", i32), ("score", f64), ("centroid", pa.list_(f64)), ("extent", pa.list_(f64)), ("support_size", i64)]
+            [
+                ("track_id", i64),
+                ("canonical_label", s),
+                ("agreement", f64),
+                ("label_histogram", hist),
+                ("cluster_histogram", hist),
+                ("keyframe_view", s),
+                ("descriptions", pa.list_(s)),
+                ("aliases", pa.list_(s)),
+                ("n_views", i32),
+                ("score", f64),
+                ("centroid", pa.list_(f64)),
+                ("extent", pa.list_(f64)),
+                ("support_size", i64),
+            ]
             + ([("sense", s)] if sense else [])
         ),
-    }  # fmt: skip
+    }
 
 
 def _hist(h: dict[str, int]) -> list[tuple[str, int]]:
@@ -109,25 +137,51 @@ def dataset_tables(ds: ConsensusDataset) -> dict:
     lexical = any(t.sense is not None for t in ds.tracks)
     rows = {
         "views.parquet": [
-            {"view_id": v.view_id, "image_uri": v.image_uri, "width": v.width, "height": v.height,
-             "K": _rows_major(v.K), "world_to_camera": _rows_major(v.world_to_camera)}
+            {
+                "view_id": v.view_id,
+                "image_uri": v.image_uri,
+                "width": v.width,
+                "height": v.height,
+                "K": _rows_major(v.K),
+                "world_to_camera": _rows_major(v.world_to_camera),
+            }
             for v in ds.views
         ],
         "masks.parquet": [
-            {"view_id": m.view_id, "mask_id": m.mask_id, "track_id": m.track_id, "raw_label": m.raw_label,
-             "cluster_label": m.cluster_label, "canonical_label": m.canonical_label, "score": m.score,
-             "bbox": list(m.bbox), "area": m.area, "rle": None if m.rle is None else compress_counts(m.rle.counts)}
+            {
+                "view_id": m.view_id,
+                "mask_id": m.mask_id,
+                "track_id": m.track_id,
+                "raw_label": m.raw_label,
+                "cluster_label": m.cluster_label,
+                "canonical_label": m.canonical_label,
+                "score": m.score,
+                "bbox": list(m.bbox),
+                "area": m.area,
+                "rle": None if m.rle is None else compress_counts(m.rle.counts),
+            }
             for m in ds.masks
         ],
         "tracks.parquet": [
-            {"track_id": t.track_id, "canonical_label": t.canonical_label, "agreement": t.agreement,
-             "label_histogram": _hist(t.label_histogram), "cluster_histogram": _hist(t.cluster_histogram),
-             "keyframe_view": t.keyframe_view, "descriptions": list(t.descriptions), "aliases": list(t.aliases),
-             "n_views": t.n_views, "score": t.score, "centroid": _opt(t.centroid), "extent": _opt(t.extent),
-             "support_size": t.support_size, **({"sense": _sense_json(t.sense)} if lexical else {})}
+            {
+                "track_id": t.track_id,
+                "canonical_label": t.canonical_label,
+                "agreement": t.agreement,
+                "label_histogram": _hist(t.label_histogram),
+                "cluster_histogram": _hist(t.cluster_histogram),
+                "keyframe_view": t.keyframe_view,
+                "descriptions": list(t.descriptions),
+                "aliases": list(t.aliases),
+                "n_views": t.n_views,
+                "score": t.score,
+                "centroid": _opt(t.centroid),
+                "extent": _opt(t.extent),
+                "support_size": t.support_size,
+                **({"sense": _sense_json(t.sense)} if lexical else {}),
+            }
             for t in ds.tracks
         ],
-    }  # fmt: skip
+    }
     out = {}
     for name, schema in _schemas(lexical).items():
         meta = json.dumps({"format": FORMAT, "schema_version": SCHEMA_VERSION, "table": name.split(".")[0]}).encode()
@@ -328,12 +382,22 @@ def read_dataset(uri: str) -> ConsensusDataset:
         try:
             tracks.append(
                 TrackRecord(
-                    r["track_id"], r["canonical_label"], r["agreement"], dict(r["label_histogram"] or []),
-                    r["keyframe_view"], tuple(r["descriptions"] or ()), tuple(r["aliases"] or ()), r["n_views"],
-                    dict(r["cluster_histogram"] or []), r["score"] or 0.0, r["centroid"], r["extent"], r["support_size"],
+                    r["track_id"],
+                    r["canonical_label"],
+                    r["agreement"],
+                    dict(r["label_histogram"] or []),
+                    r["keyframe_view"],
+                    tuple(r["descriptions"] or ()),
+                    tuple(r["aliases"] or ()),
+                    r["n_views"],
+                    dict(r["cluster_histogram"] or []),
+                    r["score"] or 0.0,
+                    r["centroid"],
+                    r["extent"],
+                    r["support_size"],
                     _sense_of(r.get("sense"), f"{where} row {i}"),
                 )
-            )  # fmt: skip
+            )
         except ValueError as exc:
             raise FormatError(where, f"row {i}: {exc}") from exc
     track_ids = {t.track_id for t in tracks}
@@ -353,9 +417,19 @@ def read_dataset(uri: str) -> ConsensusDataset:
             if r["rle"] is not None:
                 rle = RLE(size[0], size[1], decompress_counts(r["rle"], f"{where} row {i}"))
             masks.append(
-                MaskRecord(r["view_id"], r["mask_id"], r["track_id"], r["raw_label"], r["cluster_label"],
-                           r["canonical_label"], r["score"], tuple(r["bbox"]), r["area"], rle)
-            )  # fmt: skip
+                MaskRecord(
+                    r["view_id"],
+                    r["mask_id"],
+                    r["track_id"],
+                    r["raw_label"],
+                    r["cluster_label"],
+                    r["canonical_label"],
+                    r["score"],
+                    tuple(r["bbox"]),
+                    r["area"],
+                    rle,
+                )
+            )
         except ValueError as exc:
             raise FormatError(where, f"row {i}: {exc}") from exc
     scene = m["scene"]

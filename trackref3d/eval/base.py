@@ -169,8 +169,15 @@ class PairResult:
         return None if self.skipped else self.intersection / self.union
 
     def to_dict(self, query_id: str) -> dict:
-        return {"view": self.view_id, "query": query_id, "iou": self.iou, "gt_pixels": self.gt_pixels,
-                "pred_pixels": self.pred_pixels, "intersection": self.intersection, "union": self.union}  # fmt: skip
+        return {
+            "view": self.view_id,
+            "query": query_id,
+            "iou": self.iou,
+            "gt_pixels": self.gt_pixels,
+            "pred_pixels": self.pred_pixels,
+            "intersection": self.intersection,
+            "union": self.union,
+        }
 
 
 def pair_counts(view_id: str, query: int, pred: np.ndarray, gt: np.ndarray) -> PairResult:

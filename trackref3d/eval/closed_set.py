@@ -113,9 +113,13 @@ def evaluate_closed_set(
             ev.keep(v, i, pred, gt)
         if progress is not None:
             progress(done + 1, len(order))
-    ev.meta = {"predictor": describe_predictor(predictor), "scene": {"id": scene.scene_id, "uri": scene.uri},
-               "classes": classes, "background_threshold": background_threshold,
-               "seconds": {"total": time.perf_counter() - t0, "predict": predict_s}}  # fmt: skip
+    ev.meta = {
+        "predictor": describe_predictor(predictor),
+        "scene": {"id": scene.scene_id, "uri": scene.uri},
+        "classes": classes,
+        "background_threshold": background_threshold,
+        "seconds": {"total": time.perf_counter() - t0, "predict": predict_s},
+    }
     return ev
 
 

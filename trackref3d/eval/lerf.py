@@ -113,6 +113,6 @@ def read_lerf_ovs(uri: str, scene: Scene) -> list[Query]:
             category=cat,
             id=f"category:{cat}",
             source=f"{uri} (category {cat!r})",
-        )  # fmt: skip
+        )
         for cat, m in per_cat.items()
     ]

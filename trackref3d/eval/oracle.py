@@ -39,9 +39,17 @@ class GaussianLabelPredictor:
         label: what the predictor is, as reports name it (default ``"rendering ceiling"``).
     """
 
-    def __init__(self, scene: Scene, labels: np.ndarray, vocabulary: Mapping[str, Sequence[int]], *,
-                 device: str | torch.device | None = None, k: int | None = None, cache_size: int = 64,
-                 label: str = "rendering ceiling"):  # fmt: skip
+    def __init__(
+        self,
+        scene: Scene,
+        labels: np.ndarray,
+        vocabulary: Mapping[str, Sequence[int]],
+        *,
+        device: str | torch.device | None = None,
+        k: int | None = None,
+        cache_size: int = 64,
+        label: str = "rendering ceiling",
+    ):
         if scene.gaussians is None:
             raise ConfigError(scene.uri, "the rendering ceiling needs the scene's Gaussians (a 3DGS .ply)")
         labels = np.asarray(labels)
@@ -88,8 +96,13 @@ class GaussianLabelPredictor:
         return cls(synth.scene, synth.gaussian_object_ids(), {**vocab, **fixed}, **kwargs)
 
     def describe(self) -> dict:
-        return {"name": "GaussianLabelPredictor", "label": f"{self.label} (each Gaussian labelled with its true object)",
-                "kind": "oracle", "gaussians": len(self.scene.gaussians), "k": self.k}  # fmt: skip
+        return {
+            "name": "GaussianLabelPredictor",
+            "label": f"{self.label} (each Gaussian labelled with its true object)",
+            "kind": "oracle",
+            "gaussians": len(self.scene.gaussians),
+            "k": self.k,
+        }
 
     def contributions(self, camera: Camera) -> Contributions:
         """The view's complete contribution lists (computed once, then cached)."""

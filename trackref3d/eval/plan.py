@@ -99,15 +99,31 @@ def run_eval(predictor, plan: EvalPlan, opts: EvalOptions, *, synth=None, progre
 
     keep = opts.out is not None and opts.overlays != 0
     if plan.protocol == "3d-ovs":
-        ev = evaluate_closed_set(predictor, plan.classes, plan.truth, views=opts.views or None,
-                                 background_threshold=opts.background_threshold, keep_masks=keep, progress=progress)  # fmt: skip
+        ev = evaluate_closed_set(
+            predictor,
+            plan.classes,
+            plan.truth,
+            views=opts.views or None,
+            background_threshold=opts.background_threshold,
+            keep_masks=keep,
+            progress=progress,
+        )
     else:
-        ev = evaluate(predictor, plan.queries, views=opts.views or None, instances=None if synth is None else synth.instance_map,
-                      threshold=opts.threshold, keep_masks=keep, protocol=plan.protocol, progress=progress)  # fmt: skip
+        ev = evaluate(
+            predictor,
+            plan.queries,
+            views=opts.views or None,
+            instances=None if synth is None else synth.instance_map,
+            threshold=opts.threshold,
+            keep_masks=keep,
+            protocol=plan.protocol,
+            progress=progress,
+        )
     written = None
     if opts.out is not None:
-        written = write_report(ev, opts.out, load_image=image_loader(predictor.scene), overlays=opts.overlays,
-                               overwrite=opts.overwrite)  # fmt: skip
+        written = write_report(
+            ev, opts.out, load_image=image_loader(predictor.scene), overlays=opts.overlays, overwrite=opts.overwrite
+        )
     return ev, written
 
 

@@ -81,8 +81,10 @@ def read_query_file(uri: str, scene: Scene, synth=None) -> list[Query]:
     if extra:
         raise QueryFileError(uri, f"unknown top-level key(s) {extra} (allowed: {', '.join(TOP_LEVEL)})")
     if raw.get("format", FORMAT) != FORMAT or raw.get("version", VERSION) != VERSION:
-        raise QueryFileError(uri, f'unsupported format {raw.get("format")!r} version {raw.get("version")!r} '
-                                  f'(expected "{FORMAT}" version {VERSION})')  # fmt: skip
+        raise QueryFileError(
+            uri,
+            f'unsupported format {raw.get("format")!r} version {raw.get("version")!r} (expected "{FORMAT}" version {VERSION})',
+        )
     entries = raw.get("queries")
     if not isinstance(entries, list) or not entries:
         raise QueryFileError(uri, "'queries' must be a non-empty list")
@@ -107,8 +109,9 @@ def _query(entry: object, i: int, uri: str, scene: Scene, synth, default_views) 
     what = f"queries[{i}] ({text!r})"
     unknown = sorted(set(entry) - {"text", *TARGETS, *OPTIONAL})
     if unknown:
-        raise QueryFileError(uri, f"{what}: unknown key(s) {unknown} (targets: {', '.join(TARGETS)}; "
-                                  f"options: {', '.join(OPTIONAL)})", i)  # fmt: skip
+        raise QueryFileError(
+            uri, f"{what}: unknown key(s) {unknown} (targets: {', '.join(TARGETS)}; options: {', '.join(OPTIONAL)})", i
+        )
     given = [t for t in TARGETS if t in entry]
     # "category" beside a mask target is the breakdown label, not a target.
     if len(given) > 1 and "category" in given:
@@ -132,15 +135,27 @@ def _query(entry: object, i: int, uri: str, scene: Scene, synth, default_views) 
         cats = {synth.object(o).category for o in objects}
         category = entry.get("category") or (cats.pop() if len(cats) == 1 else None)
         default_target = category if kind == "category" else " + ".join(f"{o} {synth.object(o).name}" for o in objects)
-        return Query(group=entry.get("group", "category" if kind == "category" else "custom"), objects=objects, views=views,
-                     target=entry.get("target", default_target), category=category, **common)  # fmt: skip
+        return Query(
+            group=entry.get("group", "category" if kind == "category" else "custom"),
+            objects=objects,
+            views=views,
+            target=entry.get("target", default_target),
+            category=category,
+            **common,
+        )
     masks = _masks(entry[kind], kind, what, uri, scene, i)
     if views is not None:
         missing = [v for v in views if v not in masks]
         if missing:
             raise QueryFileError(uri, f"{what}: no ground truth for view(s) {missing[:5]} listed in 'views'", i)
-    return Query(group=entry.get("group", "custom"), masks=masks, views=views, target=entry.get("target", text),
-                 category=entry.get("category"), **common)  # fmt: skip
+    return Query(
+        group=entry.get("group", "custom"),
+        masks=masks,
+        views=views,
+        target=entry.get("target", text),
+        category=entry.get("category"),
+        **common,
+    )
 
 
 def _objects(entry: dict, kind: str, what: str, uri: str, synth, i: int) -> tuple[int, ...]:

@@ -69,8 +69,10 @@ class Evaluation:
         if self.masks is None or (view_id, query) not in self.masks:
             raise KeyError(f"no masks kept for view {view_id!r}, query {query} (evaluate with keep_masks=True)")
         pred, gt, (h, w) = self.masks[(view_id, query)]
-        return (np.unpackbits(pred, count=h * w).reshape(h, w).astype(bool),
-                np.unpackbits(gt, count=h * w).reshape(h, w).astype(bool))  # fmt: skip
+        return (
+            np.unpackbits(pred, count=h * w).reshape(h, w).astype(bool),
+            np.unpackbits(gt, count=h * w).reshape(h, w).astype(bool),
+        )
 
     def keep(self, view_id: str, query: int, pred: np.ndarray, gt: np.ndarray) -> None:
         if self.masks is not None:
@@ -167,8 +169,11 @@ def evaluate(
         if progress is not None:
             progress(done + 1, len(order))
     scene = predictor.scene
-    ev.meta = {"predictor": describe_predictor(predictor), "scene": {"id": scene.scene_id, "uri": scene.uri},
-               "seconds": {"total": time.perf_counter() - t0, "predict": predict_s}}  # fmt: skip
+    ev.meta = {
+        "predictor": describe_predictor(predictor),
+        "scene": {"id": scene.scene_id, "uri": scene.uri},
+        "seconds": {"total": time.perf_counter() - t0, "predict": predict_s},
+    }
     return ev
 
 

@@ -81,8 +81,9 @@ def choose_tiles(ev: Evaluation, view_id: str, limit: int | None) -> list[int]:
     return sorted(chosen)
 
 
-def overlay_grid(ev: Evaluation, view_id: str, image: np.ndarray, *, limit: int | None = DEFAULT_OVERLAYS,
-                 columns: int = 6) -> np.ndarray:  # fmt: skip
+def overlay_grid(
+    ev: Evaluation, view_id: str, image: np.ndarray, *, limit: int | None = DEFAULT_OVERLAYS, columns: int = 6
+) -> np.ndarray:
     """One view's overlay tiles in a grid under a title line; needs an evaluation with kept masks."""
     from PIL import Image, ImageDraw
 
@@ -126,8 +127,10 @@ def markdown(ev: Evaluation, overlays: dict[str, str] | None = None) -> str:
         f"- views: {len(ev.views)} ({', '.join(ev.views[:12])}{', ...' if len(ev.views) > 12 else ''})",
     ]
     if "background_threshold" in meta:
-        lines.append(f"- closed set: per-pixel argmax over {len(ev.queries)} classes; background where the "
-                     f"largest probability < {meta['background_threshold']}; mIoU over views x classes")  # fmt: skip
+        lines.append(
+            f"- closed set: per-pixel argmax over {len(ev.queries)} classes; background where the "
+            f"largest probability < {meta['background_threshold']}; mIoU over views x classes"
+        )
     else:
         lines.append(f"- mask: probability >= {ev.threshold}; mIoU = mean IoU over (view, query) pairs")
     lines.append(f"- {a['skipped']} pairs with empty ground truth skipped")
@@ -140,8 +143,13 @@ def markdown(ev: Evaluation, overlays: dict[str, str] | None = None) -> str:
         rows = s[key]
         if not rows or (key == "by_target" and rows.keys() == s["by_category"].keys()):
             continue
-        lines += ["", f"## {title}", "", "| " + " | ".join([title.split()[-1], *groups, "all"]) + " |",
-                  "| --- |" + " ---: |" * (len(groups) + 1)]  # fmt: skip
+        lines += [
+            "",
+            f"## {title}",
+            "",
+            "| " + " | ".join([title.split()[-1], *groups, "all"]) + " |",
+            "| --- |" + " ---: |" * (len(groups) + 1),
+        ]
         for name, row in rows.items():
             cells = [fmt(row[g]["miou"]) if g in row else "" for g in groups]
             lines.append(f"| {name} | " + " | ".join(cells) + f" | {fmt(row['all']['miou'])} |")

@@ -49,8 +49,9 @@ def summary(ev: Evaluation) -> dict:
     per_query = []
     for i, q in enumerate(ev.queries):
         c = cell(p for p in ev.pairs if p.query == i)
-        per_query.append({"id": q.label, "text": q.text, "group": q.group, "target": q.target or None,
-                          "category": q.category, **c})  # fmt: skip
+        per_query.append(
+            {"id": q.label, "text": q.text, "group": q.group, "target": q.target or None, "category": q.category, **c}
+        )
     return {
         "all": cell(ev.pairs, len(ev.queries)),
         "groups": groups,

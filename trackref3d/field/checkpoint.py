@@ -45,7 +45,7 @@ def trainer_state(trainer) -> dict:
             "content_hash": trainer.dataset.scene_hash,
             "gaussians_hash": gaussians.content_hash(),
             "num_gaussians": len(gaussians),
-        },  # fmt: skip
+        },
         "dataset": dict(trainer.dataset_version),
         "views": list(trainer.view_ids),
         "texts": list(trainer.data.texts),
@@ -92,8 +92,10 @@ def check_scene(state: dict, gaussians, where: str) -> None:
     """ConfigError unless ``gaussians`` are the cloud the checkpoint was trained on."""
     sc = state["scene"]
     if len(gaussians) != sc["num_gaussians"]:
-        raise ConfigError(where, f"the field was trained on {sc['num_gaussians']} Gaussians of scene {sc['id']!r}, "
-                          f"this scene has {len(gaussians)}")  # fmt: skip
+        raise ConfigError(
+            where,
+            f"the field was trained on {sc['num_gaussians']} Gaussians of scene {sc['id']!r}, this scene has {len(gaussians)}",
+        )
     if gaussians.content_hash() != sc["gaussians_hash"]:
         raise ConfigError(where, f"the scene's Gaussians differ from those the field was trained on (scene {sc['id']!r})")
 

@@ -139,8 +139,16 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in ("attn_dim", "max_steps", "pixels_per_step", "max_pixels_per_step", "max_gaussians_per_step", "train_size",
-                     "max_views", "max_contributors"):
+        for name in (
+            "attn_dim",
+            "max_steps",
+            "pixels_per_step",
+            "max_pixels_per_step",
+            "max_gaussians_per_step",
+            "train_size",
+            "max_views",
+            "max_contributors",
+        ):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")

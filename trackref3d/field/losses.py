@@ -70,8 +70,9 @@ def contrastive_loss(queries: Tensor, pool: Tensor, positives: Tensor, tau: floa
     return per_query.mean()
 
 
-def top_ratio(step: int, start: float = RATIO_START, decay: float = RATIO_DECAY, every: int = RATIO_EVERY,
-              floor: float = RATIO_FLOOR) -> float:  # fmt: skip
+def top_ratio(
+    step: int, start: float = RATIO_START, decay: float = RATIO_DECAY, every: int = RATIO_EVERY, floor: float = RATIO_FLOOR
+) -> float:
     """The share of Gaussians that make ``f_q`` at optimiser step ``step`` (0-based):
     ``max(floor, start * decay ** (step // every))``."""
     if step < 0:

@@ -131,8 +131,16 @@ class ReferringField(nn.Module):
         attn_dim: A, width of the attention's queries and keys (default ``width``).
     """
 
-    def __init__(self, means: Tensor, text_dim: int, *, feature_dim: int = FEATURE_DIM, width: int = WIDTH,
-                 hidden: int = WIDTH, attn_dim: int | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        means: Tensor,
+        text_dim: int,
+        *,
+        feature_dim: int = FEATURE_DIM,
+        width: int = WIDTH,
+        hidden: int = WIDTH,
+        attn_dim: int | None = None,
+    ) -> None:
         super().__init__()
         if means.ndim != 2 or means.shape[1] != 3 or means.shape[0] == 0:
             raise ValueError(f"means must be (N, 3) with N >= 1, got {tuple(means.shape)}")
@@ -159,8 +167,13 @@ class ReferringField(nn.Module):
 
     def spec(self) -> dict:
         """The constructor's sizes (what a checkpoint needs to rebuild the module)."""
-        return {"text_dim": self.text_dim, "feature_dim": self.feature_dim, "width": self.width,
-                "hidden": self.hidden, "attn_dim": self.attn_dim}  # fmt: skip
+        return {
+            "text_dim": self.text_dim,
+            "feature_dim": self.feature_dim,
+            "width": self.width,
+            "hidden": self.hidden,
+            "attn_dim": self.attn_dim,
+        }
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         """Every parameter except the per-Gaussian features."""
@@ -170,8 +183,9 @@ class ReferringField(nn.Module):
     def encode_texts(self, words: Tensor, mask: Tensor) -> Texts:
         """Project frozen word features ``(T, L, D)`` with ``mask`` ``(T, L)`` (False at padding)."""
         if words.ndim != 3 or words.shape[2] != self.text_dim or mask.shape != words.shape[:2]:
-            raise ValueError(f"words must be (T, L, {self.text_dim}) with a (T, L) mask, got {tuple(words.shape)}, "
-                             f"{tuple(mask.shape)}")  # fmt: skip
+            raise ValueError(
+                f"words must be (T, L, {self.text_dim}) with a (T, L) mask, got {tuple(words.shape)}, {tuple(mask.shape)}"
+            )
         m = mask.to(words.device).bool()
         mf = m[..., None].to(words.dtype)
         w = self.text_mlp(words) * mf
@@ -204,8 +218,9 @@ class ReferringField(nn.Module):
         for start in range(0, len(texts), BUCKET):
             idx = order[start : start + BUCKET]
             longest = max(1, int(texts.lengths[idx].max()))
-            parts.append(_WordAttention.apply(q, texts.keys[idx, :longest], texts.scores[idx, :longest],
-                                              bias[idx, :longest], scale))  # fmt: skip
+            parts.append(
+                _WordAttention.apply(q, texts.keys[idx, :longest], texts.scores[idx, :longest], bias[idx, :longest], scale)
+            )
         attended = torch.cat(parts, dim=1)[:, torch.argsort(order)]
         return Responses(h @ texts.total.T + attended, h, q)
 

@@ -88,8 +88,14 @@ def build_field(state: dict, gaussians, device: torch.device, where: str) -> Ref
     """The checkpoint's field over ``gaussians`` (checked against the recorded cloud)."""
     check_scene(state, gaussians, where)
     spec = state["model"]
-    model = ReferringField(gaussians.means.to(device), spec["text_dim"], feature_dim=spec["feature_dim"],
-                           width=spec["width"], hidden=spec["hidden"], attn_dim=spec["attn_dim"])  # fmt: skip
+    model = ReferringField(
+        gaussians.means.to(device),
+        spec["text_dim"],
+        feature_dim=spec["feature_dim"],
+        width=spec["width"],
+        hidden=spec["hidden"],
+        attn_dim=spec["attn_dim"],
+    )
     model.load_state_dict({k: v.to(device) for k, v in state["state"].items()})
     return model.eval()
 
@@ -115,11 +121,21 @@ class FieldPredictor:
             included (odd; default :data:`~trackref3d.field.smoothing.NEIGHBOURS`; 1: as computed).
     """
 
-    def __init__(self, model: ReferringField, encoder, scene: Scene, *, state: dict | None = None,
-                 device: torch.device | str = "cpu", cache_uri: str | None = None,
-                 local_dir: str | None = None, backoff: LexicalBackoff | None = None,
-                 nearest: NearestTexts | None = None, logit_offset: float | None = None,
-                 neighbours: int = NEIGHBOURS) -> None:  # fmt: skip
+    def __init__(
+        self,
+        model: ReferringField,
+        encoder,
+        scene: Scene,
+        *,
+        state: dict | None = None,
+        device: torch.device | str = "cpu",
+        cache_uri: str | None = None,
+        local_dir: str | None = None,
+        backoff: LexicalBackoff | None = None,
+        nearest: NearestTexts | None = None,
+        logit_offset: float | None = None,
+        neighbours: int = NEIGHBOURS,
+    ) -> None:
         self.model, self.encoder, self.scene = model, encoder, scene
         self.backoff, self.nearest = backoff, nearest
         self.state = state or {}
@@ -299,8 +315,9 @@ class FieldPredictor:
         return (torch.sigmoid(r) >= threshold) & self.seen
 
 
-def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None = None,
-               device: str | None = None) -> tuple[ReferringField, dict, Scene]:  # fmt: skip
+def load_field(
+    field_uri: str, scene: Scene | None = None, scene_uri: str | None = None, device: str | None = None
+) -> tuple[ReferringField, dict, Scene]:
     """``(field, checkpoint state, scene)``; the scene is loaded from ``scene_uri`` or the checkpoint's record."""
     from trackref3d.scene.scene import load_scene
 
@@ -316,9 +333,17 @@ def load_field(field_uri: str, scene: Scene | None = None, scene_uri: str | None
     return build_field(state, scene.gaussians, dev, field_uri), state, scene
 
 
-def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | None = None, *,
-                   encoder=None, cache_uri: str | None = None, local_dir: str | None = None,
-                   lexicon: str | Lexicon | None = DEFAULT_BACKOFF, nearest_text: bool = True) -> FieldPredictor:  # fmt: skip
+def load_predictor(
+    field_uri: str,
+    scene_uri: str | None = None,
+    device: str | None = None,
+    *,
+    encoder=None,
+    cache_uri: str | None = None,
+    local_dir: str | None = None,
+    lexicon: str | Lexicon | None = DEFAULT_BACKOFF,
+    nearest_text: bool = True,
+) -> FieldPredictor:
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
     Args:
@@ -346,5 +371,6 @@ def load_predictor(field_uri: str, scene_uri: str | None = None, device: str | N
     lex = load_lexicon(lexicon)
     backoff = LexicalBackoff(lex, state["texts"]) if lex is not None and state.get("texts") else None
     nearest = NearestTexts(encoder, state["texts"]) if nearest_text and state.get("texts") else None
-    return FieldPredictor(model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir,
-                          backoff=backoff, nearest=nearest)  # fmt: skip
+    return FieldPredictor(
+        model, encoder, scene, state=state, device=dev, cache_uri=cache_uri, local_dir=local_dir, backoff=backoff, nearest=nearest
+    )

@@ -119,8 +119,14 @@ class TrainingTexts:
         return sum(len(v.text_ids) for v in self.views)
 
 
-def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str = "hts", *,
-                   aliases: bool = True, sizes: Mapping[str, tuple[int, int]] | None = None) -> TrainingTexts:  # fmt: skip
+def training_texts(
+    ds: ConsensusDataset,
+    view_ids: Sequence[str],
+    objective: str = "hts",
+    *,
+    aliases: bool = True,
+    sizes: Mapping[str, tuple[int, int]] | None = None,
+) -> TrainingTexts:
     """The queries of ``ds`` on the training views ``view_ids`` (see the module docstring).
 
     ``sizes`` maps a view to the ``(height, width)`` it trains at when that is not its masks' size:
@@ -165,8 +171,11 @@ def training_texts(ds: ConsensusDataset, view_ids: Sequence[str], objective: str
         membership = np.zeros((len(ids), len(masks)), bool)
         for row, t in enumerate(ids):
             membership[row, sorted(text_rows[t])] = True
-        views.append(ViewTargets(vid, torch.from_numpy(np.stack(masks)), torch.tensor(ids, dtype=torch.int64),
-                                 torch.from_numpy(membership)))  # fmt: skip
+        views.append(
+            ViewTargets(
+                vid, torch.from_numpy(np.stack(masks)), torch.tensor(ids, dtype=torch.int64), torch.from_numpy(membership)
+            )
+        )
     if not views:
         raise ConfigError(
             f"{ds.name}/{ds.scene_id}", f"no tracked masks with {objective} texts in the {len(view_ids)} training views"
@@ -201,8 +210,9 @@ class WordCache:
         return (words, mask) if device is None else (words.to(device), mask.to(device))
 
 
-def encode_words(encoder, texts: Sequence[str], *, sentence_token: bool = False, batch_size: int = 64,
-                 device: torch.device | str = "cpu") -> WordCache:  # fmt: skip
+def encode_words(
+    encoder, texts: Sequence[str], *, sentence_token: bool = False, batch_size: int = 64, device: torch.device | str = "cpu"
+) -> WordCache:
     """Word features of ``texts`` from a frozen :class:`~trackref3d.perception.base.TextEncoder`.
 
     With ``sentence_token`` every text gets one more token in front: the mean of its word features

@@ -93,15 +93,26 @@ class Trainer:
         check_scene: compare the scene's content hash with the dataset's.
     """
 
-    def __init__(self, dataset: ConsensusDataset, scene: Scene, config: TrainConfig | None = None, *,
-                 views: Sequence[str] | None = None, device: str | None = None, encoder=None,
-                 cache_uri: str | None = None, dataset_version: dict | None = None, check_scene: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        dataset: ConsensusDataset,
+        scene: Scene,
+        config: TrainConfig | None = None,
+        *,
+        views: Sequence[str] | None = None,
+        device: str | None = None,
+        encoder=None,
+        cache_uri: str | None = None,
+        dataset_version: dict | None = None,
+        check_scene: bool = True,
+    ) -> None:
         self.config = config = config or TrainConfig()
         if scene.gaussians is None:
             raise ConfigError(scene.uri, "the scene has no 3DGS model: a referring field needs its Gaussians")
         if check_scene and dataset.scene_hash != scene.content_hash():
-            raise ConfigError(scene.uri, f"is not the scene dataset {dataset.name}/{dataset.scene_id} was labelled on "
-                              "(content hashes differ)")  # fmt: skip
+            raise ConfigError(
+                scene.uri, f"is not the scene dataset {dataset.name}/{dataset.scene_id} was labelled on (content hashes differ)"
+            )
         self.device, _ = select_device(device, where="device")
         self.dataset, self.scene = dataset, scene
         self.dataset_version = dict(dataset_version or {"name": dataset.name, "scene_id": dataset.scene_id})
@@ -111,8 +122,7 @@ class Trainer:
             self.view_ids = [self.view_ids[i] for i in picks]
         self.cameras = {vid: training_camera(scene.view(vid).camera, config.train_size) for vid in self.view_ids}
         sizes = {vid: (c.height, c.width) for vid, c in self.cameras.items()}
-        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases,
-                                                  sizes=sizes)  # fmt: skip
+        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases, sizes=sizes)
         for v in self.data.views:
             v.masks, v.membership = v.masks.to(self.device), v.membership.to(self.device)
         self.encoder = encoder if encoder is not None else _load_encoder(config.text_encoder, self.device)
@@ -121,15 +131,24 @@ class Trainer:
         self.incidence = self.data.incidence.to(self.device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            model = ReferringField(scene.gaussians.means, int(self.words.features.shape[2]), feature_dim=config.feature_dim,
-                                   width=config.width, hidden=config.hidden, attn_dim=config.attn_dim)  # fmt: skip
+            model = ReferringField(
+                scene.gaussians.means,
+                int(self.words.features.shape[2]),
+                feature_dim=config.feature_dim,
+                width=config.width,
+                hidden=config.hidden,
+                attn_dim=config.attn_dim,
+            )
         self.model = model.to(self.device)
         # Fused: one kernel per parameter instead of a dozen passes over every Gaussian's feature
         # (Adam updates all N rows each step; 5x less time at a million Gaussians on CPU).
-        self.optimizer = torch.optim.Adam([
-            {"params": [self.model.features], "lr": config.feature_lr},
-            {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
-        ], fused=True)  # fmt: skip
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": [self.model.features], "lr": config.feature_lr},
+                {"params": self.model.mlp_parameters(), "lr": config.mlp_lr},
+            ],
+            fused=True,
+        )
         self.cache = ViewCache(scene.gaussians.to(self.device), cache_uri, config.weight_share, k=config.max_contributors)
         b = config.texts_per_step
         self.steps_per_epoch = sum(math.ceil(len(v.text_ids) / b) for v in self.data.views)
@@ -271,9 +290,16 @@ class Trainer:
         loss, seg, con = loss.detach(), seg.detach(), con.detach()
         self.optimizer.step()
         self.step += 1
-        record = {"step": self.step, "loss": loss.item(), "seg": seg.item(), "con": con.item(), "ratio": ratio,
-                  "texts": int(len(ids)), "gaussians": int(len(index)),
-                  "pixels": camera.width * camera.height if pixels is None else int(len(pixels))}  # fmt: skip
+        record = {
+            "step": self.step,
+            "loss": loss.item(),
+            "seg": seg.item(),
+            "con": con.item(),
+            "ratio": ratio,
+            "texts": int(len(ids)),
+            "gaussians": int(len(index)),
+            "pixels": camera.width * camera.height if pixels is None else int(len(pixels)),
+        }
         if cfg.max_contributors is not None:
             record["dropped"] = float(dropped.mean()) if len(dropped) else 0.0
         self.history.append(record)
@@ -315,10 +341,19 @@ def _load_encoder(spec: str, device):
     return load_text_encoder(spec, device=str(device))
 
 
-def train_field(dataset_uri: str, out_uri: str | None = None, config: TrainConfig | None = None, *,
-                scene_uri: str | None = None, views: Sequence[str] | None = None, device: str | None = None,
-                encoder=None, cache_uri: str | None = None, resume: bool = False,
-                progress: Progress | None = None) -> Trainer:  # fmt: skip
+def train_field(
+    dataset_uri: str,
+    out_uri: str | None = None,
+    config: TrainConfig | None = None,
+    *,
+    scene_uri: str | None = None,
+    views: Sequence[str] | None = None,
+    device: str | None = None,
+    encoder=None,
+    cache_uri: str | None = None,
+    resume: bool = False,
+    progress: Progress | None = None,
+) -> Trainer:
     """Read a consensus dataset and its scene from any storage URIs, train, and save to ``out_uri``.
 
     ``scene_uri`` defaults to the scene the dataset records. With ``resume`` and a checkpoint at
@@ -339,14 +374,20 @@ def train_field(dataset_uri: str, out_uri: str | None = None, config: TrainConfi
     dataset_uri = storage.normalize(dataset_uri)
     ds = read_dataset(dataset_uri)
     manifest = read_manifest(dataset_uri)
-    version = {"uri": dataset_uri, "name": ds.name, "scene_id": ds.scene_id,
-               "schema_version": manifest["schema_version"], "content_hash": manifest["content_hash"]}  # fmt: skip
+    version = {
+        "uri": dataset_uri,
+        "name": ds.name,
+        "scene_id": ds.scene_id,
+        "schema_version": manifest["schema_version"],
+        "content_hash": manifest["content_hash"],
+    }
     scene_uri = scene_uri or ds.scene_uri
     if not scene_uri:
         raise ConfigError(dataset_uri, "the dataset does not record its scene's location: pass the scene URI")
     scene = load_scene(scene_uri)
-    trainer = Trainer(ds, scene, config, views=views, device=device, encoder=encoder, cache_uri=cache_uri,
-                      dataset_version=version)  # fmt: skip
+    trainer = Trainer(
+        ds, scene, config, views=views, device=device, encoder=encoder, cache_uri=cache_uri, dataset_version=version
+    )
     if state is not None:
         trainer.load_state_dict(state, where=out_uri)
     trainer.prepare(progress)

@@ -39,8 +39,14 @@ from trackref3d.scene.gaussians import GaussianCloud
 LAYOUT = "trackref3d.view-lists"
 LAYOUT_VERSION = 1
 #: Arrays of a stored view: name -> dtype (``ids`` index into ``visible``).
-ARRAYS = {"visible": np.int64, "offsets": np.int64, "ids": np.int32, "weights": np.float32,
-          "transmittance": np.float32, "dropped": np.float32}  # fmt: skip
+ARRAYS = {
+    "visible": np.int64,
+    "offsets": np.int64,
+    "ids": np.int32,
+    "weights": np.float32,
+    "transmittance": np.float32,
+    "dropped": np.float32,
+}
 #: Whole views kept in memory by default (bytes): every SynthRef view (160x120, about 8 MB
 #: each) of a scene, or two 960x720 views of a million Gaussians.
 MAX_BYTES = 2**30
@@ -96,8 +102,9 @@ class VisibleView:
             offsets = offsets_from_counts(torch.bincount(rows, minlength=c.num_pixels))
             ids, weights = ids[keep], weights[keep]
         visible, local_ids = torch.unique(ids, sorted=True, return_inverse=True)
-        local = Contributions(c.width, c.height, int(len(visible)), offsets, local_ids.to(torch.int64), weights,
-                              c.transmittance, c.dropped, c.k)  # fmt: skip
+        local = Contributions(
+            c.width, c.height, int(len(visible)), offsets, local_ids.to(torch.int64), weights, c.transmittance, c.dropped, c.k
+        )
         return cls(visible, local)
 
     def kept(self, keep: Tensor) -> VisibleView:
@@ -112,8 +119,12 @@ class VisibleView:
         offsets = offsets_from_counts(torch.bincount(rows, minlength=c.num_pixels))
         local_ids = (torch.cumsum(keep.to(torch.int64), 0) - 1)[c.ids[keep_e]]
         visible = self.visible[keep]
-        return VisibleView(visible, Contributions(c.width, c.height, int(len(visible)), offsets, local_ids, c.weights[keep_e],
-                                                  c.transmittance, c.dropped, c.k))  # fmt: skip
+        return VisibleView(
+            visible,
+            Contributions(
+                c.width, c.height, int(len(visible)), offsets, local_ids, c.weights[keep_e], c.transmittance, c.dropped, c.k
+            ),
+        )
 
 
 def heaviest(c: Contributions, weight_share: float) -> Tensor | None:
@@ -194,8 +205,9 @@ class StoredView:
         def t(name, dtype=None):
             return torch.from_numpy(np.array(a[name], dtype=dtype or ARRAYS[name])).to(device)
 
-        local = Contributions(self.width, self.height, n, t("offsets"), t("ids", np.int64), t("weights"),
-                              t("transmittance"), t("dropped"), self.k)  # fmt: skip
+        local = Contributions(
+            self.width, self.height, n, t("offsets"), t("ids", np.int64), t("weights"), t("transmittance"), t("dropped"), self.k
+        )
         view = VisibleView(t("visible"), local)
         return view if self.keep is None else view.kept(torch.from_numpy(np.array(self.keep)).to(device))
 
@@ -224,9 +236,15 @@ class StoredView:
         def t(x, dtype):
             return torch.from_numpy(np.ascontiguousarray(x, dtype=dtype)).to(device)
 
-        return SampledView(pixels.to(device), t(reach, np.int64), t(sub, np.int64), t(local[ids], np.int64),
-                           t(a["weights"][entries], np.float32), t(a["transmittance"][px], np.float32),
-                           t(a["dropped"][px], np.float32))  # fmt: skip
+        return SampledView(
+            pixels.to(device),
+            t(reach, np.int64),
+            t(sub, np.int64),
+            t(local[ids], np.int64),
+            t(a["weights"][entries], np.float32),
+            t(a["transmittance"][px], np.float32),
+            t(a["dropped"][px], np.float32),
+        )
 
 
 def _row_entries(offsets: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -288,8 +306,14 @@ def write_view(folder: str, view: VisibleView, num_gaussians: int) -> None:
     it marks a complete view; the weight shares' keep files of an older view there are removed)."""
     os.makedirs(folder, exist_ok=True)
     c = view.local
-    arrays = {"visible": view.visible, "offsets": c.offsets, "ids": c.ids, "weights": c.weights,
-              "transmittance": c.transmittance, "dropped": c.dropped}  # fmt: skip
+    arrays = {
+        "visible": view.visible,
+        "offsets": c.offsets,
+        "ids": c.ids,
+        "weights": c.weights,
+        "transmittance": c.transmittance,
+        "dropped": c.dropped,
+    }
     meta_path = os.path.join(folder, "meta.json")
     if os.path.exists(meta_path):
         os.remove(meta_path)
@@ -301,9 +325,16 @@ def write_view(folder: str, view: VisibleView, num_gaussians: int) -> None:
         with open(tmp, "wb") as f:
             np.save(f, tensor.detach().cpu().numpy().astype(ARRAYS[name], copy=False))
         os.replace(tmp, os.path.join(folder, f"{name}.npy"))
-    meta = {"format": LAYOUT, "version": LAYOUT_VERSION, "width": c.width, "height": c.height,
-            "num_gaussians": int(num_gaussians), "visible": int(len(view.visible)), "entries": int(len(c.ids)),
-            "k": c.k}  # fmt: skip
+    meta = {
+        "format": LAYOUT,
+        "version": LAYOUT_VERSION,
+        "width": c.width,
+        "height": c.height,
+        "num_gaussians": int(num_gaussians),
+        "visible": int(len(view.visible)),
+        "entries": int(len(c.ids)),
+        "k": c.k,
+    }
     with open(meta_path + ".tmp", "w") as f:
         json.dump(meta, f)
     os.replace(meta_path + ".tmp", meta_path)
@@ -372,9 +403,17 @@ class ViewCache:
         max_bytes, max_open: the memory bounds above.
     """
 
-    def __init__(self, gaussians: GaussianCloud, cache_uri: str | None = None, weight_share: float = 1.0, *,
-                 k: int | None = None, local_dir: str | None = None, max_bytes: int = MAX_BYTES,
-                 max_open: int = MAX_OPEN) -> None:  # fmt: skip
+    def __init__(
+        self,
+        gaussians: GaussianCloud,
+        cache_uri: str | None = None,
+        weight_share: float = 1.0,
+        *,
+        k: int | None = None,
+        local_dir: str | None = None,
+        max_bytes: int = MAX_BYTES,
+        max_open: int = MAX_OPEN,
+    ) -> None:
         if not 0 < weight_share <= 1:
             raise ValueError(f"weight_share must be in (0, 1], got {weight_share}")
         self.gaussians = gaussians
@@ -448,8 +487,17 @@ class ViewCache:
         if keep is None:
             complete = view.full(self.gaussians.device, where=self._local(key))
             c = complete.local
-            glob = Contributions(c.width, c.height, len(self.gaussians), c.offsets, complete.visible[c.ids], c.weights,
-                                 c.transmittance, c.dropped, c.k)  # fmt: skip
+            glob = Contributions(
+                c.width,
+                c.height,
+                len(self.gaussians),
+                c.offsets,
+                complete.visible[c.ids],
+                c.weights,
+                c.transmittance,
+                c.dropped,
+                c.k,
+            )
             mask = heaviest(glob, self.weight_share)
             keep = np.ones(len(complete.visible), bool) if mask is None else mask[complete.visible].cpu().numpy()
             write_keep(self._local(key), keep, self.weight_share)

@@ -273,9 +273,11 @@ class Lexicon:
         level = [synset]
         for _ in range(self.config.hypernym_levels):
             level = [
-                self.db.synset(u) for s in level for u in s.hypernyms
+                self.db.synset(u)
+                for s in level
+                for u in s.hypernyms
                 if self.db.synset(u).lexname == synset.lexname and self.db.depth(u) >= MIN_HYPERNYM_DEPTH
-            ]  # fmt: skip
+            ]
             if not level:
                 break
             hypernyms += [s.head for s in level]

@@ -19,14 +19,30 @@ STYLES = ("main", "paraphrase")
 
 # Paraphrase-style nouns. A synonym is used only when none of its words is another category of the scene.
 DEFAULT_SYNONYMS: Mapping[str, str] = {
-    "mug": "coffee mug", "cup": "drinking cup", "bowl": "serving bowl", "plate": "dinner plate",
-    "can": "tin can", "box": "carton", "vase": "flower vase",
-}  # fmt: skip
+    "mug": "coffee mug",
+    "cup": "drinking cup",
+    "bowl": "serving bowl",
+    "plate": "dinner plate",
+    "can": "tin can",
+    "box": "carton",
+    "vase": "flower vase",
+}
 
 _NUMBERS = "zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen".split()
 _NUMBERS += "sixteen seventeen eighteen nineteen twenty".split()
-_IRREGULAR = {"knife": "knives", "leaf": "leaves", "loaf": "loaves", "shelf": "shelves", "mouse": "mice", "person": "people",
-              "child": "children", "foot": "feet", "tooth": "teeth", "potato": "potatoes", "tomato": "tomatoes"}  # fmt: skip
+_IRREGULAR = {
+    "knife": "knives",
+    "leaf": "leaves",
+    "loaf": "loaves",
+    "shelf": "shelves",
+    "mouse": "mice",
+    "person": "people",
+    "child": "children",
+    "foot": "feet",
+    "tooth": "teeth",
+    "potato": "potatoes",
+    "tomato": "tomatoes",
+}
 _AN_EXCEPTIONS = ("one", "once", "uni", "use", "usu", "eu", "ewe")  # vowel letter, consonant sound: "a unicorn"
 _A_EXCEPTIONS = ("hour", "honest", "honou", "heir")  # silent h: "an hour"
 
@@ -113,49 +129,85 @@ _MODIFIERS: dict[str, dict[str, tuple[str, ...]]] = {
 # Superlatives within a domain "{d}" (plural "{ds}", "{n}" its size in words): two members, then three or more.
 _EXTREMES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "main": {
-        "leftmost": (("the left {d}", "the {d} on the left", "the leftmost of the two {ds}"),
-                     ("the leftmost {d}", "the {d} furthest to the left", "the leftmost of the {n} {ds}")),
-        "rightmost": (("the right-hand {d}", "the {d} on the right", "the rightmost of the two {ds}"),
-                      ("the rightmost {d}", "the {d} furthest to the right", "the rightmost of the {n} {ds}")),
-        "frontmost": (("the front {d}", "the {d} in front", "the frontmost of the two {ds}"),
-                      ("the frontmost {d}", "the {d} closest to the front", "the frontmost of the {n} {ds}")),
-        "backmost": (("the back {d}", "the {d} at the back", "the backmost of the two {ds}"),
-                     ("the backmost {d}", "the {d} furthest back", "the backmost of the {n} {ds}")),
-        "largest": (("the larger {d}", "the bigger {d}", "the larger of the two {ds}"),
-                    ("the largest {d}", "the biggest {d}", "the largest of the {n} {ds}")),
-        "smallest": (("the smaller {d}", "the small {d}", "the smaller of the two {ds}"),
-                     ("the smallest {d}", "the smallest of the {n} {ds}")),
-        "tallest": (("the taller {d}", "the tall {d}", "the taller of the two {ds}"),
-                    ("the tallest {d}", "the tallest of the {n} {ds}")),
-        "shortest": (("the shorter {d}", "the short {d}", "the shorter of the two {ds}"),
-                     ("the shortest {d}", "the least tall {d}", "the shortest of the {n} {ds}")),
+        "leftmost": (
+            ("the left {d}", "the {d} on the left", "the leftmost of the two {ds}"),
+            ("the leftmost {d}", "the {d} furthest to the left", "the leftmost of the {n} {ds}"),
+        ),
+        "rightmost": (
+            ("the right-hand {d}", "the {d} on the right", "the rightmost of the two {ds}"),
+            ("the rightmost {d}", "the {d} furthest to the right", "the rightmost of the {n} {ds}"),
+        ),
+        "frontmost": (
+            ("the front {d}", "the {d} in front", "the frontmost of the two {ds}"),
+            ("the frontmost {d}", "the {d} closest to the front", "the frontmost of the {n} {ds}"),
+        ),
+        "backmost": (
+            ("the back {d}", "the {d} at the back", "the backmost of the two {ds}"),
+            ("the backmost {d}", "the {d} furthest back", "the backmost of the {n} {ds}"),
+        ),
+        "largest": (
+            ("the larger {d}", "the bigger {d}", "the larger of the two {ds}"),
+            ("the largest {d}", "the biggest {d}", "the largest of the {n} {ds}"),
+        ),
+        "smallest": (
+            ("the smaller {d}", "the small {d}", "the smaller of the two {ds}"),
+            ("the smallest {d}", "the smallest of the {n} {ds}"),
+        ),
+        "tallest": (
+            ("the taller {d}", "the tall {d}", "the taller of the two {ds}"),
+            ("the tallest {d}", "the tallest of the {n} {ds}"),
+        ),
+        "shortest": (
+            ("the shorter {d}", "the short {d}", "the shorter of the two {ds}"),
+            ("the shortest {d}", "the least tall {d}", "the shortest of the {n} {ds}"),
+        ),
     },
     "paraphrase": {
-        "leftmost": (("of the two {ds}, the one on the left", "the {d} further to the left"),
-                     ("of all the {ds}, the one furthest left", "the {d} at the far left")),
-        "rightmost": (("of the two {ds}, the one on the right", "the {d} further to the right"),
-                      ("of all the {ds}, the one furthest right", "the {d} at the far right")),
-        "frontmost": (("of the two {ds}, the one in front", "the {d} nearer the front"),
-                      ("of all the {ds}, the one nearest the front", "the {d} closest to the viewer")),
-        "backmost": (("of the two {ds}, the one at the back", "the {d} further back"),
-                     ("of all the {ds}, the one furthest back", "the rearmost {d}")),
-        "largest": (("of the two {ds}, the bigger one", "the {d} that is larger"),
-                    ("of all the {ds}, the biggest one", "the {d} of the greatest size")),
-        "smallest": (("of the two {ds}, the smaller one", "the {d} that is smaller", "the little {d}"),
-                     ("of all the {ds}, the smallest one", "the most compact {d}")),
-        "tallest": (("of the two {ds}, the taller one", "the {d} that stands taller"),
-                    ("of all the {ds}, the tallest one", "the {d} that stands tallest")),
-        "shortest": (("of the two {ds}, the shorter one", "the {d} that is less tall"),
-                     ("of all the {ds}, the shortest one", "the {d} with the least height")),
+        "leftmost": (
+            ("of the two {ds}, the one on the left", "the {d} further to the left"),
+            ("of all the {ds}, the one furthest left", "the {d} at the far left"),
+        ),
+        "rightmost": (
+            ("of the two {ds}, the one on the right", "the {d} further to the right"),
+            ("of all the {ds}, the one furthest right", "the {d} at the far right"),
+        ),
+        "frontmost": (
+            ("of the two {ds}, the one in front", "the {d} nearer the front"),
+            ("of all the {ds}, the one nearest the front", "the {d} closest to the viewer"),
+        ),
+        "backmost": (
+            ("of the two {ds}, the one at the back", "the {d} further back"),
+            ("of all the {ds}, the one furthest back", "the rearmost {d}"),
+        ),
+        "largest": (
+            ("of the two {ds}, the bigger one", "the {d} that is larger"),
+            ("of all the {ds}, the biggest one", "the {d} of the greatest size"),
+        ),
+        "smallest": (
+            ("of the two {ds}, the smaller one", "the {d} that is smaller", "the little {d}"),
+            ("of all the {ds}, the smallest one", "the most compact {d}"),
+        ),
+        "tallest": (
+            ("of the two {ds}, the taller one", "the {d} that stands taller"),
+            ("of all the {ds}, the tallest one", "the {d} that stands tallest"),
+        ),
+        "shortest": (
+            ("of the two {ds}, the shorter one", "the {d} that is less tall"),
+            ("of all the {ds}, the shortest one", "the {d} with the least height"),
+        ),
     },
-}  # fmt: skip
+}
 
 _CLOSEST = {
-    "main": {"closest_to": ("the {d} closest to {r}", "the {d} nearest to {r}", "the {d} nearest {r}"),
-             "farthest_from": ("the {d} farthest from {r}", "the {d} furthest from {r}")},
-    "paraphrase": {"closest_to": ("of the {ds}, the one nearest to {r}", "the {d} with the shortest distance to {r}"),
-                   "farthest_from": ("of the {ds}, the one farthest away from {r}", "the {d} most distant from {r}")},
-}  # fmt: skip
+    "main": {
+        "closest_to": ("the {d} closest to {r}", "the {d} nearest to {r}", "the {d} nearest {r}"),
+        "farthest_from": ("the {d} farthest from {r}", "the {d} furthest from {r}"),
+    },
+    "paraphrase": {
+        "closest_to": ("of the {ds}, the one nearest to {r}", "the {d} with the shortest distance to {r}"),
+        "farthest_from": ("of the {ds}, the one farthest away from {r}", "the {d} most distant from {r}"),
+    },
+}
 
 # "{h}" the head ("the red mug"), "{m}", "{m1}", "{m2}" modifier phrases.
 _JOIN_ONE = {"main": ("{h} {m}", "{h} that is {m}"), "paraphrase": ("{h} {m}", "{h} which is {m}")}

@@ -336,8 +336,11 @@ def _between(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
         return False
     t = (px * ux + py * uy) / length**2
     e = abs(px * uy - py * ux) / length
-    (lo, hi), k = (layout.th.loose_between_span, layout.th.loose_between_offset) if loose else (
-        layout.th.between_span, layout.th.between_offset)  # fmt: skip
+    (lo, hi), k = (
+        (layout.th.loose_between_span, layout.th.loose_between_offset)
+        if loose
+        else (layout.th.between_span, layout.th.between_offset)
+    )
     return lo <= t <= hi and e <= k * length
 
 
@@ -351,9 +354,12 @@ def _table_region(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> boo
     hx, hy = layout.th.region_fraction * layout.table[0], layout.th.region_fraction * layout.table[1]
     cx, cy = x.centroid[0], x.centroid[1]
     return {
-        "left": cx <= -hx + m, "right": cx >= hx - m, "front": cy <= -hy + m, "back": cy >= hy - m,
+        "left": cx <= -hx + m,
+        "right": cx >= hx - m,
+        "front": cy <= -hy + m,
+        "back": cy >= hy - m,
         "centre": abs(cx) <= hx + m and abs(cy) <= hy + m,
-    }[c.value]  # fmt: skip
+    }[c.value]
 
 
 def _table_edge(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
@@ -365,9 +371,11 @@ def _table_edge(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
     band = layout.th.edge_fraction * min(w, d) + (layout.th.position_margin if loose else 0.0)
     (cx, cy, _), (sx, sy, _) = x.centroid, x.size
     return {
-        "left": cx - sx / 2 <= -w / 2 + band, "right": cx + sx / 2 >= w / 2 - band,
-        "front": cy - sy / 2 <= -d / 2 + band, "back": cy + sy / 2 >= d / 2 - band,
-    }[c.value]  # fmt: skip
+        "left": cx - sx / 2 <= -w / 2 + band,
+        "right": cx + sx / 2 >= w / 2 - band,
+        "front": cy - sy / 2 <= -d / 2 + band,
+        "back": cy + sy / 2 >= d / 2 - band,
+    }[c.value]
 
 
 def _extreme(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
@@ -409,8 +417,16 @@ def _closest(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
 
 
 _PREDICATES = {
-    "category": _category, "color": _color, **{d: _direction for d in DIRECTIONS}, "next_to": _next_to,
-    "on_top_of": _on_top_of, **{k: _comparison for k in COMPARISONS}, "between": _between,
-    "table_region": _table_region, "table_edge": _table_edge, "extreme": _extreme,
-    "closest_to": _closest, "farthest_from": _closest,
-}  # fmt: skip
+    "category": _category,
+    "color": _color,
+    **{d: _direction for d in DIRECTIONS},
+    "next_to": _next_to,
+    "on_top_of": _on_top_of,
+    **{k: _comparison for k in COMPARISONS},
+    "between": _between,
+    "table_region": _table_region,
+    "table_edge": _table_edge,
+    "extreme": _extreme,
+    "closest_to": _closest,
+    "farthest_from": _closest,
+}

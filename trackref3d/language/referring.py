@@ -50,9 +50,18 @@ __all__ = ["KINDS", "ObjectFacts", "ReferringExpression", "Thresholds", "referri
 
 # Kinds of expressions, in the order the selection visits them.
 KINDS = (
-    "category", "color", "size", "position", "relation", "table", "superlative",
-    "closest", "between", "comparison", "combination",
-)  # fmt: skip
+    "category",
+    "color",
+    "size",
+    "position",
+    "relation",
+    "table",
+    "superlative",
+    "closest",
+    "between",
+    "comparison",
+    "combination",
+)
 MAX_COMBINATIONS = 8  # combination forms kept per object: those adding disambiguation, then those ending on the table
 
 Head = tuple[str, str | None]  # (category, colour or None): how the described object itself is named

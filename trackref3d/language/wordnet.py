@@ -38,8 +38,15 @@ INSTALL_HINT = (
 )
 #: morphy(7WN)'s detachment rules for nouns: (inflected suffix, base suffix), tried in this order.
 NOUN_DETACHMENT = (
-    ("s", ""), ("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"), ("men", "man"), ("ies", "y"),
-)  # fmt: skip
+    ("s", ""),
+    ("ses", "s"),
+    ("xes", "x"),
+    ("zes", "z"),
+    ("ches", "ch"),
+    ("shes", "sh"),
+    ("men", "man"),
+    ("ies", "y"),
+)
 _LEXNAME_ROW = re.compile(r"^(\d\d)\s+([a-z]+\.[A-Za-z]+)\b")
 
 

@@ -103,10 +103,15 @@ def select_device(
             dt = torch.float32
     else:
         names = {
-            "float32": torch.float32, "fp32": torch.float32, "float": torch.float32,
-            "float16": torch.float16, "fp16": torch.float16, "half": torch.float16,
-            "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-        }  # fmt: skip
+            "float32": torch.float32,
+            "fp32": torch.float32,
+            "float": torch.float32,
+            "float16": torch.float16,
+            "fp16": torch.float16,
+            "half": torch.float16,
+            "bfloat16": torch.bfloat16,
+            "bf16": torch.bfloat16,
+        }
         if str(dtype).lower() not in names:
             raise ConfigError(where, f"unknown dtype {dtype!r} (use float32, float16 or bfloat16)")
         dt = names[str(dtype).lower()]

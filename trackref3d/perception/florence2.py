@@ -133,9 +133,10 @@ def detections_from_parsed(
     arr = np.clip(arr, 0, np.array([w, h, w, h], dtype=np.float32))
     labels = [str(lab).strip() for lab in labels]
     keep = [
-        i for i in range(len(arr))
+        i
+        for i in range(len(arr))
         if labels[i] and arr[i, 2] - arr[i, 0] >= min_box_size and arr[i, 3] - arr[i, 1] >= min_box_size
-    ]  # fmt: skip
+    ]
     return ViewDetections(view_id, image_size, arr[keep], tuple(labels[i] for i in keep), np.ones(len(keep), np.float32))
 
 

@@ -152,12 +152,15 @@ class ViewDetections:
                     "det_id": i,
                     "label": self.labels[i],
                     "score": float(self.scores[i]),
-                    "x1": x1, "y1": y1, "x2": x2, "y2": y2,
+                    "x1": x1,
+                    "y1": y1,
+                    "x2": x2,
+                    "y2": y2,
                     "rle_counts": None if self.masks is None else self.masks[i].counts.tolist(),
                     "height": self.height,
                     "width": self.width,
                 }
-            )  # fmt: skip
+            )
         return out
 
 
@@ -167,11 +170,19 @@ def parquet_schema():
     f32, i32 = pa.float32(), pa.int32()
     return pa.schema(
         [
-            ("view_id", pa.string()), ("det_id", i32), ("label", pa.string()), ("score", f32),
-            ("x1", f32), ("y1", f32), ("x2", f32), ("y2", f32),
-            ("rle_counts", pa.list_(pa.uint32())), ("height", i32), ("width", i32),
+            ("view_id", pa.string()),
+            ("det_id", i32),
+            ("label", pa.string()),
+            ("score", f32),
+            ("x1", f32),
+            ("y1", f32),
+            ("x2", f32),
+            ("y2", f32),
+            ("rle_counts", pa.list_(pa.uint32())),
+            ("height", i32),
+            ("width", i32),
         ]
-    )  # fmt: skip
+    )
 
 
 def to_table(detections: Iterable[ViewDetections]):

@@ -79,9 +79,14 @@ def connect(
                 "is set to something other than 0, which would make a local Ray listen on the machine's external address",
             )
         ray.init(
-            num_cpus=num_cpus, object_store_memory=object_store_memory, include_dashboard=False,
-            dashboard_host=LOOPBACK, runtime_env=runtime_env, logging_level="WARNING", log_to_driver=False,
-        )  # fmt: skip
+            num_cpus=num_cpus,
+            object_store_memory=object_store_memory,
+            include_dashboard=False,
+            dashboard_host=LOOPBACK,
+            runtime_env=runtime_env,
+            logging_level="WARNING",
+            log_to_driver=False,
+        )
         started = True
     else:  # an existing cluster: this process only connects (and disconnects at the end)
         try:

@@ -109,18 +109,28 @@ def _pools(config: LabelJobConfig, cache_root: str | None) -> dict[str, _Pool]:
 
     from trackref3d.pipeline.stages import CaptionStage, DetectStage, SegmentStage
 
-    classes = {"detect": (DetectStage, config.detector), "segment": (SegmentStage, config.segmenter),
-               "caption": (CaptionStage, config.captioner)}  # fmt: skip
+    classes = {
+        "detect": (DetectStage, config.detector),
+        "segment": (SegmentStage, config.segmenter),
+        "caption": (CaptionStage, config.captioner),
+    }
     pools = {}
     for stage in config.pools:
         cls, spec = classes[stage]
         resources = {config.perception_resource: 1} if config.perception_resource else None
         remote = ray.remote(cls).options(
-            num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, resources=resources,
-            max_restarts=config.actor_restarts, max_task_retries=config.actor_restarts,
-        )  # fmt: skip
-        kwargs = {"device": config.device, "batch_size": config.batch_size, "cache_root": cache_root,
-                  "num_cpus": config.cpus_per_worker}  # fmt: skip
+            num_cpus=config.cpus_per_worker,
+            num_gpus=config.gpus_per_worker,
+            resources=resources,
+            max_restarts=config.actor_restarts,
+            max_task_retries=config.actor_restarts,
+        )
+        kwargs = {
+            "device": config.device,
+            "batch_size": config.batch_size,
+            "cache_root": cache_root,
+            "num_cpus": config.cpus_per_worker,
+        }
 
         def factory(remote=remote, spec=spec, kwargs=kwargs):
             return remote.remote(spec, **kwargs)
@@ -192,8 +202,10 @@ class LabelDriver:
         else:
             r = s.report
             q = f", {len(r.quarantined)} quarantined" if r.quarantined else ""
-            self.say(f"published {r.dataset_uri}: {r.views} views ({r.computed} computed, {r.cached} cached{q}), "
-                     f"{r.counts.get('tracks', 0)} tracks in {r.timings['total']:.1f} s")  # fmt: skip
+            self.say(
+                f"published {r.dataset_uri}: {r.views} views ({r.computed} computed, {r.cached} cached{q}), "
+                f"{r.counts.get('tracks', 0)} tracks in {r.timings['total']:.1f} s"
+            )
 
     def _release(self, s: _Scene) -> None:
         if s.holds_slot:
@@ -252,8 +264,9 @@ class LabelDriver:
         limit = failed_view_limit(self.config.max_failed_views, r.views)
         if len(r.quarantined) > limit:
             first = next(iter(r.quarantined.items()))
-            return self._end(s, FAILED, f"{len(r.quarantined)} of {r.views} views failed (limit {limit}); "
-                                        f"first: view {first[0]}: {first[1]}")  # fmt: skip
+            return self._end(
+                s, FAILED, f"{len(r.quarantined)} of {r.views} views failed (limit {limit}); first: view {first[0]}: {first[1]}"
+            )
         captioners = self.pools["caption"].actors if "caption" in self.pools else []
         timings = {"prepare": r.timings.get("prepare", 0.0), "perception": r.timings["perception"]}
         ref = self.finish_task.remote(s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings)
@@ -330,8 +343,9 @@ class LabelDriver:
         except self.ray.exceptions.ActorDiedError as exc:  # restarts used up: a fresh actor takes its place
             pool.replace(actor_index)
             self._answered_by.pop((work.stage, actor_index), None)
-            self.retries.append({"kind": "actor replaced", "stage": work.stage, "actor": actor_index,
-                                 "error": error_message(exc)})  # fmt: skip
+            self.retries.append(
+                {"kind": "actor replaced", "stage": work.stage, "actor": actor_index, "error": error_message(exc)}
+            )
             return self._failed(work, exc)
         except (self.ray.exceptions.RayError, Exception) as exc:  # noqa: BLE001 - the view's own failure
             return self._failed(work, exc)
@@ -356,8 +370,9 @@ class LabelDriver:
         before = self._answered_by.get((stage, actor_index))
         self._answered_by[(stage, actor_index)] = worker
         if before is not None and before != worker:
-            self.retries.append({"kind": "actor restarted", "stage": stage, "actor": actor_index,
-                                 "from": list(before), "to": list(worker)})  # fmt: skip
+            self.retries.append(
+                {"kind": "actor restarted", "stage": stage, "actor": actor_index, "from": list(before), "to": list(worker)}
+            )
             self.say(f"{stage} actor {actor_index} was restarted (node {before[0][:8]} -> {worker[0][:8]})")
 
     def _prepare_done(self, s: _Scene, ref) -> None:
@@ -384,9 +399,11 @@ class LabelDriver:
         pools = self.config.cluster_cpus() - 2 * self.config.scene_cpus
         if cpus < pools + self.config.scene_cpus:
             # Not an error: an autoscaling cluster adds nodes on demand. A fixed one would wait forever.
-            self.say(f"warning: the cluster has {cpus:g} CPUs now; the perception actors take {pools:g} and each scene "
-                     f"task {self.config.scene_cpus:g}: scene tasks wait until nodes are added (lower --cpus-per-worker "
-                     f"or --workers on a fixed cluster)")  # fmt: skip
+            self.say(
+                f"warning: the cluster has {cpus:g} CPUs now; the perception actors take {pools:g} and each scene "
+                f"task {self.config.scene_cpus:g}: scene tasks wait until nodes are added (lower --cpus-per-worker "
+                f"or --workers on a fixed cluster)"
+            )
         self._admit()
         self._await_ready(self.config.ready_timeout)
         while True:

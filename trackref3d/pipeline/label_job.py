@@ -77,17 +77,32 @@ def run_label_job(
     user_report: Progress = progress or (lambda stage, done, total: None)
     t_job = time.perf_counter()
     local_cpus = max(os.cpu_count() or 1, math.ceil(config.cluster_cpus()))
-    backends = {"detector": config.detector, "segmenter": config.segmenter, "captioner": config.captioner,
-                "tracker": config.tracker, "text_encoder": config.text_encoder}  # fmt: skip
+    backends = {
+        "detector": config.detector,
+        "segmenter": config.segmenter,
+        "captioner": config.captioner,
+        "tracker": config.tracker,
+        "text_encoder": config.text_encoder,
+    }
     live: dict[str, Any] = {"driver": None, "written": 0.0, "ray": {}}
 
     def summarise(reports: list[SceneReport], state: str) -> JobSummary:
         first, last = live["driver"].perception_span if live["driver"] else (None, None)
-        return JobSummary(job_id, config.dataset, config.out, reports, config.workers, backends,
-                          time.perf_counter() - t_job, summary_uri, options=as_dict(config),
-                          perception_seconds=(last - first) if first is not None and last is not None else 0.0,
-                          ray=live["ray"], state=state,
-                          retries=list(live["driver"].retries) if live["driver"] else [])  # fmt: skip
+        return JobSummary(
+            job_id,
+            config.dataset,
+            config.out,
+            reports,
+            config.workers,
+            backends,
+            time.perf_counter() - t_job,
+            summary_uri,
+            options=as_dict(config),
+            perception_seconds=(last - first) if first is not None and last is not None else 0.0,
+            ray=live["ray"],
+            state=state,
+            retries=list(live["driver"].retries) if live["driver"] else [],
+        )
 
     def report(stage: str, done: int, total: int) -> None:
         user_report(stage, done, total)

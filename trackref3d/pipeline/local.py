@@ -78,10 +78,16 @@ class LabelResult:
 
     def to_dataset(self, name: str = DEFAULT_DATASET) -> ConsensusDataset:
         return build_dataset(
-            self.scene, self.detections, self.tracks, self.consensus,
-            name=name, backends=self.backends, timings=self.timings, scene_hash=self.scene_hash,
+            self.scene,
+            self.detections,
+            self.tracks,
+            self.consensus,
+            name=name,
+            backends=self.backends,
+            timings=self.timings,
+            scene_hash=self.scene_hash,
             quarantined=self.quarantined,
-        )  # fmt: skip
+        )
 
 
 def detect_views(
@@ -184,10 +190,20 @@ def label_scene(
     names = {"detector": det_name, "segmenter": seg_name, "captioner": cap_name}
     describer = CaptionerDescriber(cap) if cap is not None else None
     return label_detections(
-        scene, dets, tracker=tracker, text_encoder=text_encoder, describer=describer, config=config,
-        tracker_options=tracker_options, device=device, progress=report, backends=names, timings=timings, start=start,
+        scene,
+        dets,
+        tracker=tracker,
+        text_encoder=text_encoder,
+        describer=describer,
+        config=config,
+        tracker_options=tracker_options,
+        device=device,
+        progress=report,
+        backends=names,
+        timings=timings,
+        start=start,
         lexicon=lex,
-    )  # fmt: skip
+    )
 
 
 def label_detections(
@@ -249,7 +265,12 @@ def label_detections(
     report("consensus", 0, 1)
     encoder = text_encoder if not isinstance(text_encoder, (str, Spec)) else load_text_encoder(text_encoder, device=device)
     consensus = run_consensus(
-        tracks, dets, encoder=encoder, describer=describer, images=scene.load_image, config=config or ConsensusConfig(),
+        tracks,
+        dets,
+        encoder=encoder,
+        describer=describer,
+        images=scene.load_image,
+        config=config or ConsensusConfig(),
         lexicon=lex,
     )
     report("consensus", 1, 1)

@@ -273,39 +273,60 @@ class LabelJobConfig:
     segmenter: str | None = option(
         None, "Segmenter spec (e.g. sam2:/models/sam2.1-hiera-large); 'none': the detector's masks.", kind="spec"
     )
-    captioner: str | None = option(None, "Captioner spec for descriptions; 'none' describes from the scene's geometry.",
-                                   kind="spec")  # fmt: skip
-    tracker: str = option("gaussian", "gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).",
-                          choices=_trackers)  # fmt: skip
-    support_size: int | None = option(None, "Gaussian tracker: compute mask supports at this long side in pixels "
-                                      "(views scale down, never up; default: full resolution).", minimum=16)  # fmt: skip
+    captioner: str | None = option(
+        None, "Captioner spec for descriptions; 'none' describes from the scene's geometry.", kind="spec"
+    )
+    tracker: str = option(
+        "gaussian", "gaussian (needs the 3DGS model), flow, none, or oracle (SynthRef ground truth).", choices=_trackers
+    )
+    support_size: int | None = option(
+        None,
+        "Gaussian tracker: compute mask supports at this long side in pixels "
+        "(views scale down, never up; default: full resolution).",
+        minimum=16,
+    )
     text_encoder: str = option("minilm", "Text encoder spec for synonym clustering.", kind="spec")
     batch_size: int = option(4, "Views per perception call.", minimum=1, maximum=256)
-    device: str | None = option(None, "cpu, cuda or cuda:N (default: CUDA where a worker has a GPU).", pattern=DEVICE_PATTERN,
-                                pattern_help="cpu, cuda or cuda:N")  # fmt: skip
+    device: str | None = option(
+        None,
+        "cpu, cuda or cuda:N (default: CUDA where a worker has a GPU).",
+        pattern=DEVICE_PATTERN,
+        pattern_help="cpu, cuda or cuda:N",
+    )
     workers: int = option(1, "Actors in each perception pool (detector, segmenter, captioner).", minimum=1, maximum=256)
     pipeline_depth: int = option(1, "Chunks in flight per worker (2: a worker's stages overlap).", minimum=1, maximum=8)
     cpus_per_worker: float = option(1.0, "CPUs each perception actor requests.", minimum=0, maximum=256)
     gpus_per_worker: float = option(0.0, "GPUs each perception actor requests (fractions share a GPU).", minimum=0, maximum=16)
-    max_failed_views: int | str = option("10%", "A scene with more failed views does not publish: a count or a share (10%).",
-                                         pattern=FAILED_VIEWS_PATTERN,
-                                         pattern_help="a count (3) or a share of the views (10%)")  # fmt: skip
+    max_failed_views: int | str = option(
+        "10%",
+        "A scene with more failed views does not publish: a count or a share (10%).",
+        pattern=FAILED_VIEWS_PATTERN,
+        pattern_help="a count (3) or a share of the views (10%)",
+    )
     retries: int = option(2, "Extra attempts of a failing view before it is quarantined.", minimum=0, maximum=10)
     actor_restarts: int = option(3, "Restarts of a perception actor whose process died.", minimum=0, maximum=10)
     cache: bool = option(True, "Read and write the per-view cache (--no-cache: neither).")
     overwrite: bool = option(False, "Re-label scenes already published (default: skip them).")
-    max_active_scenes: int = option(4, "Scenes read and in perception at once (bounds the driver's memory).",
-                                    minimum=1, maximum=64)  # fmt: skip
+    max_active_scenes: int = option(
+        4, "Scenes read and in perception at once (bounds the driver's memory).", minimum=1, maximum=64
+    )
     scene_cpus: float = option(1.0, "CPUs of each scene's prepare and finish task.", minimum=0, maximum=256)
-    ready_timeout: float = option(900.0, "Seconds to wait for the perception actors to be placed and loaded.",
-                                  minimum=1, maximum=86400)  # fmt: skip
-    perception_resource: str | None = option(None, "Custom Ray resource each perception actor requests one unit of "
-                                             "(e.g. perception: actors go only to nodes that offer it).",
-                                             pattern=RESOURCE_PATTERN, pattern_help="a Ray resource name")  # fmt: skip
-    shared_filesystem: bool = option(False, "Local paths are on a filesystem every Ray node mounts (else a multi-node "
-                                     "cluster refuses them).")  # fmt: skip
-    lexicon: str = option("wordnet", "Lexical knowledge: wordnet (senses, synonyms, hypernyms, plurals) or none.",
-                          choices=("wordnet", "none"))  # fmt: skip
+    ready_timeout: float = option(
+        900.0, "Seconds to wait for the perception actors to be placed and loaded.", minimum=1, maximum=86400
+    )
+    perception_resource: str | None = option(
+        None,
+        "Custom Ray resource each perception actor requests one unit of "
+        "(e.g. perception: actors go only to nodes that offer it).",
+        pattern=RESOURCE_PATTERN,
+        pattern_help="a Ray resource name",
+    )
+    shared_filesystem: bool = option(
+        False, "Local paths are on a filesystem every Ray node mounts (else a multi-node cluster refuses them)."
+    )
+    lexicon: str = option(
+        "wordnet", "Lexical knowledge: wordnet (senses, synonyms, hypernyms, plurals) or none.", choices=("wordnet", "none")
+    )
 
     def __post_init__(self) -> None:
         check(self)
@@ -345,19 +366,23 @@ class TrainJobConfig:
     """
 
     out: str | None = option(None, "Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).", kind="uri")
-    scenes: tuple[str, ...] | None = option(None, "Comma-separated scene ids (default: all published).", kind="name",
-                                            many=True)  # fmt: skip
+    scenes: tuple[str, ...] | None = option(None, "Comma-separated scene ids (default: all published).", kind="name", many=True)
     objective: str = option("hts", "hts or descriptions-only.", choices=("hts", "descriptions-only"))
     epochs: int | None = option(None, "Passes over the (view, text) pairs (default: the trainer's).", minimum=1, maximum=1000)
     seed: int = option(0, "Seeds initialisation, data order and pixel sampling.", minimum=0, maximum=2**31 - 1)
     cpus_per_task: float = option(1.0, "CPUs each training task requests.", minimum=0, maximum=256)
     gpus_per_task: float = option(0.0, "GPUs each training task requests.", minimum=0, maximum=16)
-    device: str | None = option(None, "cpu, cuda or cuda:N (default: CUDA if the task has one).", pattern=DEVICE_PATTERN,
-                                pattern_help="cpu, cuda or cuda:N")  # fmt: skip
+    device: str | None = option(
+        None,
+        "cpu, cuda or cuda:N (default: CUDA if the task has one).",
+        pattern=DEVICE_PATTERN,
+        pattern_help="cpu, cuda or cuda:N",
+    )
     retries: int = option(1, "Re-runs of a training task whose worker died.", minimum=0, maximum=10)
     overwrite: bool = option(False, "Retrain scenes that already have a field.")
-    shared_filesystem: bool = option(False, "Local paths are on a filesystem every Ray node mounts (else a multi-node "
-                                     "cluster refuses them).")  # fmt: skip
+    shared_filesystem: bool = option(
+        False, "Local paths are on a filesystem every Ray node mounts (else a multi-node cluster refuses them)."
+    )
 
     def __post_init__(self) -> None:
         if self.scenes is not None:

@@ -86,8 +86,9 @@ class PoolDescriber:
         return out
 
 
-def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobConfig, captioners: Sequence[Any],
-                 timings: dict) -> dict:  # fmt: skip
+def finish_scene(
+    scene, detections: dict, quarantined: dict, config: LabelJobConfig, captioners: Sequence[Any], timings: dict
+) -> dict:
     """Tracking, consensus and descriptions on a scene's detections, then the atomic publish.
     Returns the dataset's URI and counts."""
     from trackref3d.dataset import write_dataset
@@ -103,10 +104,18 @@ def finish_scene(scene, detections: dict, quarantined: dict, config: LabelJobCon
     }
     describer = PoolDescriber(captioners, scene.uri) if captioners else None
     result = label_detections(
-        scene, ordered, tracker=config.tracker, text_encoder=config.text_encoder, describer=describer,
-        tracker_options=config.tracker_options(), device=config.device, backends=names, timings=timings,
-        quarantined=quarantined, lexicon=config.lexicon,
-    )  # fmt: skip
+        scene,
+        ordered,
+        tracker=config.tracker,
+        text_encoder=config.text_encoder,
+        describer=describer,
+        tracker_options=config.tracker_options(),
+        device=config.device,
+        backends=names,
+        timings=timings,
+        quarantined=quarantined,
+        lexicon=config.lexicon,
+    )
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
     counts = {**ds.counts(), "captioner_calls": describer.calls if describer is not None else 0}

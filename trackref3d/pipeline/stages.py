@@ -89,8 +89,15 @@ def limit_threads(num_cpus: float | None) -> int:
 class _BackendStage:
     kind = ""
 
-    def __init__(self, spec: str, *, device: str | None = None, batch_size: int = 4, cache_root: str | None = None,
-                 num_cpus: float | None = None):  # fmt: skip
+    def __init__(
+        self,
+        spec: str,
+        *,
+        device: str | None = None,
+        batch_size: int = 4,
+        cache_root: str | None = None,
+        num_cpus: float | None = None,
+    ):
         self.spec = spec
         self.device = device
         self.batch_size = int(batch_size)

@@ -63,9 +63,16 @@ class TrainJobSummary:
 
     def to_dict(self) -> dict:
         counts = {s: sum(f.status == s for f in self.fields) for s in (PUBLISHED, SKIPPED, FAILED)}
-        return {"job_id": self.job_id, "state": self.state, "datasets": self.datasets, "out": self.out, "seconds": self.seconds,
-                "options": self.options, "totals": {"fields": len(self.fields), **counts},
-                "fields": [f.to_dict() for f in self.fields]}  # fmt: skip
+        return {
+            "job_id": self.job_id,
+            "state": self.state,
+            "datasets": self.datasets,
+            "out": self.out,
+            "seconds": self.seconds,
+            "options": self.options,
+            "totals": {"fields": len(self.fields), **counts},
+            "fields": [f.to_dict() for f in self.fields],
+        }
 
 
 def trained_line(rep: FieldReport) -> str:
@@ -136,9 +143,13 @@ def run_train_job(
     config = options.train_config()
     job_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
     first_out = storage.normalize(out) if out else storage.join(uris[0], FIELDS_DIR)
-    summary = TrainJobSummary(job_id, uris[0] if len(uris) == 1 else ",".join(uris), first_out,
-                              summary_uri=summary_uri or storage.join(first_out, JOBS_DIR, f"{job_id}.json"),
-                              options=as_dict(options))  # fmt: skip
+    summary = TrainJobSummary(
+        job_id,
+        uris[0] if len(uris) == 1 else ",".join(uris),
+        first_out,
+        summary_uri=summary_uri or storage.join(first_out, JOBS_DIR, f"{job_id}.json"),
+        options=as_dict(options),
+    )
     t0 = time.perf_counter()
     todo = []
     for dataset_uri, sid in found:
@@ -172,8 +183,9 @@ def run_train_job(
             check_reachable({"--datasets": uris, "--out": [first_out]}, shared_filesystem=options.shared_filesystem)
             snapshot("running")
 
-            task = ray.remote(train_one).options(num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task,
-                                                max_retries=options.retries)  # fmt: skip
+            task = ray.remote(train_one).options(
+                num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=options.retries
+            )
             threads = max(1, int(options.cpus_per_task))
             refs = {}
             for rep in todo:

@@ -130,8 +130,17 @@ class Contributions:
             dropped = dropped.index_add(0, rows[~keep], weights[~keep])
             offsets = offsets_from_counts(torch.bincount(rows[keep], minlength=len(offsets) - 1))
             ids, weights = ids[keep], weights[keep]
-        return cls(entries.width, entries.height, int(num_gaussians), offsets, ids, weights,
-                   entries.transmittance.detach().float(), dropped, k)  # fmt: skip
+        return cls(
+            entries.width,
+            entries.height,
+            int(num_gaussians),
+            offsets,
+            ids,
+            weights,
+            entries.transmittance.detach().float(),
+            dropped,
+            k,
+        )
 
     # ---- derived
     @property
@@ -157,8 +166,13 @@ class Contributions:
         return self.offsets.device
 
     def to(self, device) -> Contributions:
-        return Contributions(self.width, self.height, self.num_gaussians, *(t.to(device) for t in
-                             (self.offsets, self.ids, self.weights, self.transmittance, self.dropped)), self.k)  # fmt: skip
+        return Contributions(
+            self.width,
+            self.height,
+            self.num_gaussians,
+            *(t.to(device) for t in (self.offsets, self.ids, self.weights, self.transmittance, self.dropped)),
+            self.k,
+        )
 
     def transpose(self, dtype: torch.dtype) -> Tensor:
         """(N, P) CSR transpose, built once per dtype (the backward pass of :func:`render_cached`)."""
@@ -208,8 +222,14 @@ class Contributions:
     # ---- serialisation
     def to_bytes(self) -> bytes:
         """A self-describing ``.npz`` (ids as int32, weights float32): what the cache stores."""
-        meta = {"format": "trackref3d.contributions", "version": FORMAT_VERSION, "width": self.width,
-                "height": self.height, "num_gaussians": self.num_gaussians, "k": self.k}  # fmt: skip
+        meta = {
+            "format": "trackref3d.contributions",
+            "version": FORMAT_VERSION,
+            "width": self.width,
+            "height": self.height,
+            "num_gaussians": self.num_gaussians,
+            "k": self.k,
+        }
         id_dtype = np.int32 if self.num_gaussians < 2**31 else np.int64
         buf = io.BytesIO()
         np.savez(
@@ -248,8 +268,17 @@ class Contributions:
         if problems:
             raise FormatError(where, "corrupt contributions: " + "; ".join(problems))
         t = torch.from_numpy
-        return cls(w, h, n, offsets_from_counts(t(counts)), t(ids), t(arrays["weights"].astype(np.float32)),
-                   t(arrays["transmittance"].astype(np.float32)), t(arrays["dropped"].astype(np.float32)), meta["k"])  # fmt: skip
+        return cls(
+            w,
+            h,
+            n,
+            offsets_from_counts(t(counts)),
+            t(ids),
+            t(arrays["weights"].astype(np.float32)),
+            t(arrays["transmittance"].astype(np.float32)),
+            t(arrays["dropped"].astype(np.float32)),
+            meta["k"],
+        )
 
     def save(self, uri: str) -> None:
         from .. import storage

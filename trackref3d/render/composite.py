@@ -138,8 +138,17 @@ def pixel_boxes(
 
 
 def _candidates(
-    means2d: Tensor, conics: Tensor, opacities: Tensor, ranks: Tensor, boxes: tuple[Tensor, Tensor, Tensor, Tensor],
-    width: int, *, alpha_min: float, alpha_max: float, step_elements: int, ended: Tensor | None = None,
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    ranks: Tensor,
+    boxes: tuple[Tensor, Tensor, Tensor, Tensor],
+    width: int,
+    *,
+    alpha_min: float,
+    alpha_max: float,
+    step_elements: int,
+    ended: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, dict]:
     """Every (pixel, Gaussian) pair with ``sigma >= 0`` and ``alpha >= alpha_min``, unsorted.
 
@@ -269,8 +278,16 @@ def composite(
     means2d, conics = proj.means2d.detach()[ids], proj.conics.detach()[ids]
     reached, (x0, x1, y0, y1) = _reached_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)  # front to back
     area = (x1 - x0) * (y1 - y0)
-    stats = {"visible": n, "intersections": len(reached), "evaluations": int(area.sum()), "evaluated": 0, "steps": 0,
-             "candidates": 0, "culled": 0, "chunks": 0}  # fmt: skip
+    stats = {
+        "visible": n,
+        "intersections": len(reached),
+        "evaluations": int(area.sum()),
+        "evaluated": 0,
+        "steps": 0,
+        "candidates": 0,
+        "culled": 0,
+        "chunks": 0,
+    }
 
     n_pixels = width * height
     counts = torch.zeros(n_pixels, dtype=torch.int64, device=device)
@@ -281,15 +298,35 @@ def composite(
     for chunk in _depth_chunks((x0, x1, y0, y1), area, ended, width, height, budget, stats):
         ranks = reached[chunk]
         boxes = (x0[chunk], x1[chunk], y0[chunk], y1[chunk])
-        keys, falloffs, counters = _candidates(means2d, conics, opac, ranks, boxes, width, alpha_min=alpha_min,
-                                               alpha_max=alpha_max, step_elements=step_elements, ended=ended)  # fmt: skip
+        keys, falloffs, counters = _candidates(
+            means2d,
+            conics,
+            opac,
+            ranks,
+            boxes,
+            width,
+            alpha_min=alpha_min,
+            alpha_max=alpha_max,
+            step_elements=step_elements,
+            ended=ended,
+        )
         for name, value in (*counters.items(), ("candidates", len(keys)), ("chunks", 1)):
             stats[name] += value
         keys, order = torch.sort(keys)
         falloffs = falloffs[order]
         del order
-        found += _resolve(keys, falloffs, opac, ids, counts, log_t, ended,
-                          alpha_max=alpha_max, transmittance_min=transmittance_min, step_elements=step_elements)  # fmt: skip
+        found += _resolve(
+            keys,
+            falloffs,
+            opac,
+            ids,
+            counts,
+            log_t,
+            ended,
+            alpha_max=alpha_max,
+            transmittance_min=transmittance_min,
+            step_elements=step_elements,
+        )
     offsets = offsets_from_counts(counts)
     total = int(offsets[-1])
     gid = torch.empty(total, dtype=torch.int64, device=device)
@@ -303,7 +340,12 @@ def composite(
 
 
 def _depth_chunks(
-    boxes: tuple[Tensor, Tensor, Tensor, Tensor], area: Tensor, ended: Tensor, width: int, height: int, budget: int,
+    boxes: tuple[Tensor, Tensor, Tensor, Tensor],
+    area: Tensor,
+    ended: Tensor,
+    width: int,
+    height: int,
+    budget: int,
     stats: dict,
 ) -> Iterator[Tensor]:
     """Positions (into the front-to-back ``boxes``) of the Gaussians of each depth chunk of :func:`composite`.
@@ -338,8 +380,17 @@ def _depth_chunks(
 
 
 def _resolve(
-    keys: Tensor, falloffs: Tensor, opac: Tensor, ids: Tensor, counts: Tensor, log_t: Tensor, ended: Tensor, *,
-    alpha_max: float, transmittance_min: float, step_elements: int,
+    keys: Tensor,
+    falloffs: Tensor,
+    opac: Tensor,
+    ids: Tensor,
+    counts: Tensor,
+    log_t: Tensor,
+    ended: Tensor,
+    *,
+    alpha_max: float,
+    transmittance_min: float,
+    step_elements: int,
 ) -> list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
     """Apply the compositing rule to (K,) sorted candidate keys (``pixel * M + rank``) and their falloffs,
     continuing each pixel from the state the earlier depth chunks left.
@@ -439,8 +490,9 @@ def group_alphas(
         base = groups[ids].long() * n_pixels
         reached, boxes = _reached_boxes(proj, opacities, ids, width, height, alpha_min=alpha_min)
         for ranks, band in _banded(reached, boxes, height, band_elements):
-            keys, falloffs, _ = _candidates(means2d, conics, opac, ranks, band, width,
-                                            alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements)  # fmt: skip
+            keys, falloffs, _ = _candidates(
+                means2d, conics, opac, ranks, band, width, alpha_min=alpha_min, alpha_max=alpha_max, step_elements=step_elements
+            )
             pixel = keys // n
             rank = keys - pixel * n
             alpha = (opac[rank] * falloffs).clamp_(max=alpha_max)

@@ -40,15 +40,22 @@ class RenderOutput:
     backend: str
 
 
-def project_gaussians(gaussians: GaussianCloud, camera: Camera, *, eps2d: float = EPS_2D,
-                      near_plane: float = NEAR_PLANE, far_plane: float = FAR_PLANE) -> Projection:  # fmt: skip
+def project_gaussians(
+    gaussians: GaussianCloud,
+    camera: Camera,
+    *,
+    eps2d: float = EPS_2D,
+    near_plane: float = NEAR_PLANE,
+    far_plane: float = FAR_PLANE,
+) -> Projection:
     """Screen-space means, conics, depths and radii of every Gaussian in ``camera`` (no gradients)."""
     means = gaussians.means.detach()
     viewmat, K = camera_matrices(camera, device=means.device, dtype=means.dtype)
     with torch.no_grad():
         covars = covariances(gaussians.quats.detach(), gaussians.scales.detach())
-        return project(means, covars, viewmat, K, camera.width, camera.height,
-                       eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
+        return project(
+            means, covars, viewmat, K, camera.width, camera.height, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane
+        )
 
 
 def _entries(gaussians: GaussianCloud, camera: Camera, *, alpha_max: float, **projection) -> tuple[Entries, Projection]:
@@ -113,14 +120,22 @@ def rasterize(
     chosen = _pick_backend(backend, gaussians)
     if chosen == "gsplat":
         flat = None if features is None else features.reshape(n, -1)
-        rgb, depth, alpha, feats = rasterize_gsplat(gaussians, camera, features=flat, sh_degree=degree, background=bg,
-                                                    near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, tile_size=tile_size)  # fmt: skip
+        rgb, depth, alpha, feats = rasterize_gsplat(
+            gaussians,
+            camera,
+            features=flat,
+            sh_degree=degree,
+            background=bg,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            eps2d=eps2d,
+            tile_size=tile_size,
+        )
         if feats is not None:  # the same shape as the torch backend gives: (H, W) + features.shape[1:]
             feats = feats.reshape((camera.height, camera.width) + tuple(features.shape[1:]))
         return RenderOutput(rgb, depth, alpha, feats, "gsplat")
 
-    entries, proj = _entries(gaussians, camera, alpha_max=alpha_max,
-                             eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
+    entries, proj = _entries(gaussians, camera, alpha_max=alpha_max, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
     opacities = gaussians.opacities
     if opacities.requires_grad and torch.is_grad_enabled():
         weights = differentiable_weights(entries, opacities, alpha_max=alpha_max)
@@ -163,6 +178,5 @@ def contributions(
     ``k`` keeps each pixel's ``k`` largest weights and records the dropped weight. Always
     computed by the torch compositor, on the cloud's device.
     """
-    entries, _ = _entries(gaussians, camera, alpha_max=alpha_max,
-                          eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)  # fmt: skip
+    entries, _ = _entries(gaussians, camera, alpha_max=alpha_max, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
     return Contributions.from_entries(entries, len(gaussians), k=k)

@@ -23,11 +23,23 @@ from trackref3d.errors import SceneFormatError
 from trackref3d.scene.gaussians import GaussianCloud, sh_degree_from_coefficients
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}  # fmt: skip
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 
 _MAX_HEADER_BYTES = 1 << 20
 
@@ -82,8 +94,22 @@ def _parse_header(data: bytes, where: str) -> tuple[str, list[tuple[str, int, li
 
 def _required_properties(names: list[str], where: str) -> tuple[int, list[str]]:
     """Check the 3DGS property set; return (number of f_rest per channel, missing list)."""
-    base = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
-            "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]  # fmt: skip
+    base = [
+        "x",
+        "y",
+        "z",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     present = set(names)
     missing = [n for n in base if n not in present]
     if missing:

@@ -203,9 +203,15 @@ def detect(uri: str) -> _Found:
     names = storage.list_dir(uri)
     colmap_dir = _find_colmap(uri)
     # Priority when several are present: transforms.json, then LLFF, then COLMAP.
-    sources = [f for f, present in (("transforms", "transforms.json" in names),
-                                    ("llff", "poses_bounds.npy" in names),
-                                    ("colmap", colmap_dir is not None)) if present]  # fmt: skip
+    sources = [
+        f
+        for f, present in (
+            ("transforms", "transforms.json" in names),
+            ("llff", "poses_bounds.npy" in names),
+            ("colmap", colmap_dir is not None),
+        )
+        if present
+    ]
     cams = sources[0] if sources else None
     return _Found(cams, colmap_dir, _find_ply(uri, names), uri, others=tuple(sources[1:]))
 

@@ -30,8 +30,23 @@ from trackref3d import storage
 from trackref3d.errors import FormatError, SceneFormatError
 from trackref3d.scene.camera import OPENGL_TO_OPENCV, Camera, check_rigid, rigid_inverse
 
-_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y",
-                   "k1", "k2", "k3", "k4", "p1", "p2", "camera_model")  # fmt: skip
+_INTRINSIC_KEYS = (
+    "fl_x",
+    "fl_y",
+    "cx",
+    "cy",
+    "w",
+    "h",
+    "camera_angle_x",
+    "camera_angle_y",
+    "k1",
+    "k2",
+    "k3",
+    "k4",
+    "p1",
+    "p2",
+    "camera_model",
+)
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 
 
@@ -192,9 +207,14 @@ def transforms_dict(views: list[tuple[str, Camera]]) -> dict:
         d = cam.distortion_dict
         frame = {
             "file_path": path,
-            "fl_x": cam.fx, "fl_y": cam.fy, "cx": cam.cx, "cy": cam.cy, "w": cam.width, "h": cam.height,
+            "fl_x": cam.fx,
+            "fl_y": cam.fy,
+            "cx": cam.cx,
+            "cy": cam.cy,
+            "w": cam.width,
+            "h": cam.height,
             "transform_matrix": opencv_w2c_to_opengl_c2w(cam.world_to_camera).tolist(),
-        }  # fmt: skip
+        }
         if cam.model == "OPENCV_FISHEYE":
             frame["camera_model"] = "OPENCV_FISHEYE"
         if cam.model == "FULL_OPENCV":

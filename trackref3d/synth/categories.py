@@ -166,8 +166,14 @@ def _banana(rng, size, h, rgb) -> Model:
 def _vase(rng, size, h, rgb) -> Model:
     r, height = _lerp(0.045, 0.07, size), _lerp(0.16, 0.26, size)
     neck = rng.uniform(0.38, 0.5)
-    profile = [(0.0, 0.0), (0.62 * r, 0.0), (r, 0.3 * height), (0.9 * r, 0.55 * height), (neck * r, 0.82 * height),
-               (neck * r * 1.25, height)]  # fmt: skip
+    profile = [
+        (0.0, 0.0),
+        (0.62 * r, 0.0),
+        (r, 0.3 * height),
+        (0.9 * r, 0.55 * height),
+        (neck * r, 0.82 * height),
+        (neck * r * 1.25, height),
+    ]
     return Model(revolve(profile, h, rng), (rgb,))
 
 

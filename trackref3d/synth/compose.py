@@ -169,8 +169,12 @@ def background_surfels(
     top = plane((-w / 2, -d / 2, -TOP_INSET), (w, 0, 0), (0, d, 0), spacing["top"], rng)
     items.append((top, wood_texture(top.points, rng)))
     edge_color = np.asarray(TABLE_COLOR) * 0.8
-    for origin, u in (((-w / 2, -d / 2, -TABLE_THICKNESS), (w, 0, 0)), ((-w / 2, d / 2, -TABLE_THICKNESS), (w, 0, 0)),
-                      ((-w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0)), ((w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0))):  # fmt: skip
+    for origin, u in (
+        ((-w / 2, -d / 2, -TABLE_THICKNESS), (w, 0, 0)),
+        ((-w / 2, d / 2, -TABLE_THICKNESS), (w, 0, 0)),
+        ((-w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0)),
+        ((w / 2, -d / 2, -TABLE_THICKNESS), (0, d, 0)),
+    ):
         e = plane(origin, u, (0, 0, TABLE_THICKNESS), spacing["edge"], rng)
         items.append((e, np.broadcast_to(edge_color, e.points.shape)))
     leg_h = TABLE_HEIGHT - TABLE_THICKNESS
@@ -185,8 +189,12 @@ def background_surfels(
     floor_rgb = np.where(tiles[:, None] > 0, [[0.42, 0.40, 0.38]], [[0.55, 0.53, 0.50]])
     items.append((floor, floor_rgb))
     tints = ((0.78, 0.74, 0.66), (0.66, 0.72, 0.78), (0.76, 0.70, 0.72), (0.70, 0.76, 0.68))
-    walls = (((-ROOM_HALF, -ROOM_HALF), (2 * ROOM_HALF, 0)), ((-ROOM_HALF, ROOM_HALF), (2 * ROOM_HALF, 0)),
-             ((-ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)), ((ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)))  # fmt: skip
+    walls = (
+        ((-ROOM_HALF, -ROOM_HALF), (2 * ROOM_HALF, 0)),
+        ((-ROOM_HALF, ROOM_HALF), (2 * ROOM_HALF, 0)),
+        ((-ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)),
+        ((ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)),
+    )
     for (o, u), tint in zip(walls, tints):
         wall = plane((o[0], o[1], floor_z), (u[0], u[1], 0), (0, 0, ROOM_HEIGHT), spacing["wall"], rng)
         # A soft vertical gradient: darker near the floor.

@@ -156,15 +156,27 @@ def build_scene(params: SceneParams) -> BuiltScene:
         parts.append(to_gaussians(o.surfels, shade(o.rgb, o.surfels.normals)))
         lo, hi = o.bbox
         stop = start + len(o.surfels)
-        objects.append(SynthObject(
-            id=o.id, category=o.category, color=o.color, rgb=PALETTE[o.color],
-            centroid=tuple(float(v) for v in (lo + hi) / 2), size=tuple(float(v) for v in hi - lo),
-            bbox_min=tuple(float(v) for v in lo), bbox_max=tuple(float(v) for v in hi),
-            yaw_deg=round(o.yaw_deg, 4), gaussians=(start, stop),
-        ))  # fmt: skip
+        objects.append(
+            SynthObject(
+                id=o.id,
+                category=o.category,
+                color=o.color,
+                rgb=PALETTE[o.color],
+                centroid=tuple(float(v) for v in (lo + hi) / 2),
+                size=tuple(float(v) for v in hi - lo),
+                bbox_min=tuple(float(v) for v in lo),
+                bbox_max=tuple(float(v) for v in hi),
+                yaw_deg=round(o.yaw_deg, 4),
+                gaussians=(start, stop),
+            )
+        )
         start = stop
-    cloud = GaussianCloud(*(torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in
-                            ("means", "quats", "log_scales", "opacity_logits", "sh")))  # fmt: skip
+    cloud = GaussianCloud(
+        *(
+            torch.from_numpy(np.concatenate([p[k] for p in parts]))
+            for k in ("means", "quats", "log_scales", "opacity_logits", "sh")
+        )
+    )
     cameras = orbit_cameras(rng, params.views, params.width, params.height, layout.table_size, fov_x_deg=params.fov_x_deg)
     return BuiltScene(cloud, objects, cameras, split_views(params.views, params.test_every), layout.table_size)
 
@@ -181,8 +193,15 @@ class RenderedView:
 def _extended(camera: Camera, margin: float) -> Camera:
     """The same camera with its canvas grown by ``margin`` of the image size on every side."""
     mx, my = int(math.ceil(camera.width * margin)), int(math.ceil(camera.height * margin))
-    return Camera(camera.fx, camera.fy, camera.cx + mx, camera.cy + my, camera.width + 2 * mx, camera.height + 2 * my,
-                  camera.world_to_camera)  # fmt: skip
+    return Camera(
+        camera.fx,
+        camera.fy,
+        camera.cx + mx,
+        camera.cy + my,
+        camera.width + 2 * mx,
+        camera.height + 2 * my,
+        camera.world_to_camera,
+    )
 
 
 def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANCE_THRESHOLD) -> RenderedView:
@@ -243,8 +262,9 @@ def _worker_view(stage: storage.Staging, index: int, view_id: str) -> dict:
     return _write_view(_WORKER_SCENE, stage, view_id, _WORKER_SCENE.cameras[index])
 
 
-def _rendered(built: BuiltScene, params: SceneParams, stage: storage.Staging, view_ids: list[str],
-              jobs: int) -> Iterator[tuple[str, dict]]:  # fmt: skip
+def _rendered(
+    built: BuiltScene, params: SceneParams, stage: storage.Staging, view_ids: list[str], jobs: int
+) -> Iterator[tuple[str, dict]]:
     """Each view's id and visibility record, in view order, once its files are written."""
     if jobs == 1:
         for view_id, cam in zip(view_ids, built.cameras):
@@ -252,8 +272,9 @@ def _rendered(built: BuiltScene, params: SceneParams, stage: storage.Staging, vi
         return
     # spawn, not fork: a forked copy of a process whose torch thread pool is running can deadlock.
     threads = max(1, torch.get_num_threads() // jobs)
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_start_worker, initargs=(params, threads)) as pool:  # fmt: skip
+    with ProcessPoolExecutor(
+        jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker, initargs=(params, threads)
+    ) as pool:
         futures = [pool.submit(_worker_view, stage, i, v) for i, v in enumerate(view_ids)]
         try:
             for view_id, future in zip(view_ids, futures):

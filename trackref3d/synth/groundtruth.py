@@ -94,12 +94,19 @@ class SynthObject:
 
     def to_dict(self) -> dict:
         return {
-            "id": self.id, "category": self.category, "color": self.color, "rgb": list(self.rgb),
-            "centroid": list(self.centroid), "size": list(self.size),
-            "bbox_min": list(self.bbox_min), "bbox_max": list(self.bbox_max),
-            "yaw_deg": self.yaw_deg, "gaussians": list(self.gaussians), "descriptions": list(self.descriptions),
+            "id": self.id,
+            "category": self.category,
+            "color": self.color,
+            "rgb": list(self.rgb),
+            "centroid": list(self.centroid),
+            "size": list(self.size),
+            "bbox_min": list(self.bbox_min),
+            "bbox_max": list(self.bbox_max),
+            "yaw_deg": self.yaw_deg,
+            "gaussians": list(self.gaussians),
+            "descriptions": list(self.descriptions),
             "paraphrases": list(self.paraphrases),
-        }  # fmt: skip
+        }
 
     @classmethod
     def from_dict(cls, d: dict, where: str) -> SynthObject:
@@ -115,12 +122,19 @@ class SynthObject:
             if not 0 <= start <= stop:
                 raise ValueError(f"'gaussians' must be [start, stop] with 0 <= start <= stop, got {d['gaussians']}")
             return cls(
-                id=int(d["id"]), category=str(d["category"]), color=str(d["color"]), rgb=vec("rgb"),
-                centroid=vec("centroid"), size=vec("size"), bbox_min=vec("bbox_min"), bbox_max=vec("bbox_max"),
-                yaw_deg=float(d.get("yaw_deg", 0.0)), gaussians=(start, stop),
+                id=int(d["id"]),
+                category=str(d["category"]),
+                color=str(d["color"]),
+                rgb=vec("rgb"),
+                centroid=vec("centroid"),
+                size=vec("size"),
+                bbox_min=vec("bbox_min"),
+                bbox_max=vec("bbox_max"),
+                yaw_deg=float(d.get("yaw_deg", 0.0)),
+                gaussians=(start, stop),
                 descriptions=tuple(str(t) for t in d.get("descriptions", [])),
                 paraphrases=tuple(str(t) for t in d.get("paraphrases", [])),
-            )  # fmt: skip
+            )
         except KeyError as exc:
             raise SceneFormatError(where, f"object {d.get('id', '?')} has no field {exc}") from exc
         except (TypeError, ValueError) as exc:
@@ -156,9 +170,11 @@ class Visibility:
         try:
             bbox = d.get("bbox")
             return cls(
-                int(d["visible_pixels"]), int(d["amodal_pixels"]), float(d["visible_fraction"]),
+                int(d["visible_pixels"]),
+                int(d["amodal_pixels"]),
+                float(d["visible_fraction"]),
                 None if bbox is None else tuple(float(x) for x in bbox),  # type: ignore[arg-type]
-            )  # fmt: skip
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise SceneFormatError(where, f"bad visibility record {d!r}: {exc}") from exc
 

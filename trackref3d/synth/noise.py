@@ -258,22 +258,48 @@ class NoiseProfile:
 PRESETS: dict[str, NoiseProfile] = {
     # Perfect perception of what is visible: the ground truth's visible masks and category names.
     "clean": NoiseProfile(
-        canonical_weight=1.0, variant_weight=0.0, hypernym_weight=0.0, confusable_weight=0.0, rare_weight=0.0,
-        label_persistence=0.0, detect_max=1.0, visibility_slope=0.0, area_slope=0.0,
-        min_visible_fraction=0.1, min_visible_pixels=5, boundary_noise=0.0, merge_prob=0.0,
-        false_positives=0.0, score_noise=0.0,
+        canonical_weight=1.0,
+        variant_weight=0.0,
+        hypernym_weight=0.0,
+        confusable_weight=0.0,
+        rare_weight=0.0,
+        label_persistence=0.0,
+        detect_max=1.0,
+        visibility_slope=0.0,
+        area_slope=0.0,
+        min_visible_fraction=0.1,
+        min_visible_pixels=5,
+        boundary_noise=0.0,
+        merge_prob=0.0,
+        false_positives=0.0,
+        score_noise=0.0,
     ),
     # Calibrated to per-view Florence-2 labels as the paper reports them: ~60% exact labels, a
     # handful of distinct strings per object, ~90% recall of mostly visible objects.
     "paper-like": NoiseProfile(),
     # A weak detector on a cluttered scene.
     "hard": NoiseProfile(
-        canonical_weight=0.40, variant_weight=0.22, hypernym_weight=0.14, confusable_weight=0.16, rare_weight=0.08,
-        label_persistence=0.8, detect_max=0.9, visibility_midpoint=0.5, visibility_slope=10.0,
-        area_midpoint=80.0, area_slope=1.5, min_visible_fraction=0.05, boundary_noise=0.8, boundary_max_px=2,
-        merge_prob=0.4, false_positives=0.6, fp_max_radius=0.1, fp_score=0.4, score_noise=0.1,
+        canonical_weight=0.40,
+        variant_weight=0.22,
+        hypernym_weight=0.14,
+        confusable_weight=0.16,
+        rare_weight=0.08,
+        label_persistence=0.8,
+        detect_max=0.9,
+        visibility_midpoint=0.5,
+        visibility_slope=10.0,
+        area_midpoint=80.0,
+        area_slope=1.5,
+        min_visible_fraction=0.05,
+        boundary_noise=0.8,
+        boundary_max_px=2,
+        merge_prob=0.4,
+        false_positives=0.6,
+        fp_max_radius=0.1,
+        fp_score=0.4,
+        score_noise=0.1,
     ),
-}  # fmt: skip
+}
 
 
 def label_distribution(category: str, profile: NoiseProfile) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:

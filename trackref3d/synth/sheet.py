@@ -19,10 +19,24 @@ from trackref3d.synth.groundtruth import SynthRef
 
 #: Distinct overlay colours, indexed by instance id (or detection index) modulo the length.
 OVERLAY = np.array(
-    [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
-     (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (170, 110, 40), (128, 0, 0), (0, 0, 128)],
+    [
+        (230, 25, 75),
+        (60, 180, 75),
+        (255, 225, 25),
+        (0, 130, 200),
+        (245, 130, 48),
+        (145, 30, 180),
+        (70, 240, 240),
+        (240, 50, 230),
+        (210, 245, 60),
+        (250, 190, 212),
+        (0, 128, 128),
+        (170, 110, 40),
+        (128, 0, 0),
+        (0, 0, 128),
+    ],
     np.uint8,
-)  # fmt: skip
+)
 
 
 def _tint(image: np.ndarray, mask: np.ndarray, color: np.ndarray, strength: float = 0.55) -> None:

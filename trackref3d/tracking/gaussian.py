@@ -108,8 +108,13 @@ class GaussianIdTracker:
         prune_below: float = 0.05,
         duplicate_threshold: float | None = 0.9,
     ):
-        for name, value in (("match_threshold", match_threshold), ("merge_threshold", merge_threshold),
-                            ("min_common", min_common), ("min_support", min_support), ("prune_below", prune_below)):  # fmt: skip
+        for name, value in (
+            ("match_threshold", match_threshold),
+            ("merge_threshold", merge_threshold),
+            ("min_common", min_common),
+            ("min_support", min_support),
+            ("prune_below", prune_below),
+        ):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
                 raise ValueError(f"GaussianIdTracker: {name} must be a number in [0, 1], got {value!r}")
         self.match_threshold = float(match_threshold)
@@ -122,17 +127,24 @@ class GaussianIdTracker:
             raise ValueError(f"GaussianIdTracker: max_candidates must be a positive integer, got {max_candidates!r}")
         self.max_candidates = max_candidates
         if duplicate_threshold is not None and (
-            isinstance(duplicate_threshold, bool) or not isinstance(duplicate_threshold, (int, float))
+            isinstance(duplicate_threshold, bool)
+            or not isinstance(duplicate_threshold, (int, float))
             or not 0.0 < float(duplicate_threshold) <= 1.0
-        ):  # fmt: skip
+        ):
             raise ValueError(f"GaussianIdTracker: duplicate_threshold must be in (0, 1] or None, got {duplicate_threshold!r}")
         self.duplicate_threshold = None if duplicate_threshold is None else float(duplicate_threshold)
 
     def params(self) -> dict:
-        return {"match_threshold": self.match_threshold, "merge_threshold": self.merge_threshold,
-                "min_common": self.min_common, "min_support": self.min_support, "merge": self.merge,
-                "max_candidates": self.max_candidates, "prune_below": self.prune_below,
-                "duplicate_threshold": self.duplicate_threshold}  # fmt: skip
+        return {
+            "match_threshold": self.match_threshold,
+            "merge_threshold": self.merge_threshold,
+            "min_common": self.min_common,
+            "min_support": self.min_support,
+            "merge": self.merge,
+            "max_candidates": self.max_candidates,
+            "prune_below": self.prune_below,
+            "duplicate_threshold": self.duplicate_threshold,
+        }
 
     # ---- entry points
     def track_scene(
@@ -154,9 +166,15 @@ class GaussianIdTracker:
         _check_views(view_ids, detections)
         needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
         computed = iter_scene_supports(
-            scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=needed,
-            support_size=support_size, method=support_method, progress=progress,
-        )  # fmt: skip
+            scene,
+            detections,
+            min_weight=min_weight,
+            min_visible=min_visible,
+            view_ids=needed,
+            support_size=support_size,
+            method=support_method,
+            progress=progress,
+        )
         timer = {"supports_s": 0.0}
 
         def streamed() -> Iterator[tuple[str, list, np.ndarray]]:
@@ -200,9 +218,14 @@ class GaussianIdTracker:
         compact = np.unique(np.concatenate([ids for _, masks, _ in views for ids, _ in masks] + [np.zeros(0, np.int64)]))
         return self._track_views(view_ids, detections, iter(views), compact, means)
 
-    def _track_views(self, view_ids: list[str], detections: Mapping[str, ViewDetections],
-                     views: Iterator[tuple[str, list, np.ndarray]], compact: np.ndarray,
-                     means: np.ndarray | None) -> TrackSet:  # fmt: skip
+    def _track_views(
+        self,
+        view_ids: list[str],
+        detections: Mapping[str, ViewDetections],
+        views: Iterator[tuple[str, list, np.ndarray]],
+        compact: np.ndarray,
+        means: np.ndarray | None,
+    ) -> TrackSet:
         """Rules 1-4 over ``views`` (``(view_id, [(ids, shares) per detection], visible ids)`` in
         capture order, one per view id); ``compact``: sorted Gaussian ids holding every masked one."""
         t0 = time.perf_counter()
@@ -341,8 +364,10 @@ class GaussianIdTracker:
             for k in assignment[vid]:
                 if k != UNTRACKED and groups[k] not in renumber:
                     renumber[groups[k]] = len(renumber)
-        final = {vid: np.array([renumber[groups[k]] if k != UNTRACKED else UNTRACKED for k in a], np.int64)
-                 for vid, a in assignment.items()}  # fmt: skip
+        final = {
+            vid: np.array([renumber[groups[k]] if k != UNTRACKED else UNTRACKED for k in a], np.int64)
+            for vid, a in assignment.items()
+        }
         fields = {}
         for g, tid in renumber.items():
             ids, b = store.mean(g)

@@ -122,4 +122,3 @@ def tracking_metrics(tracks: TrackSet, gt: Mapping[str, np.ndarray]) -> dict:
         untracked=int(((tr == UNTRACKED) & (ob > 0)).sum()),
     )
     return out
-

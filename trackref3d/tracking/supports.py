@@ -163,8 +163,9 @@ def render_backproject(gaussians, camera, pixel_values: torch.Tensor, *, backend
     if tuple(pixel_values.shape[:2]) != (h, w) or pixel_values.ndim != 3:
         raise ValueError(f"pixel_values has shape {tuple(pixel_values.shape)}; expected ({h}, {w}, C)")
     # geometry and opacities are constants here: only the features carry a gradient
-    cloud = GaussianCloud(*(t.detach() for t in (gaussians.means, gaussians.quats, gaussians.log_scales,
-                                                 gaussians.opacity_logits, gaussians.sh)))  # fmt: skip
+    cloud = GaussianCloud(
+        *(t.detach() for t in (gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, gaussians.sh))
+    )
     features = torch.zeros(len(cloud), pixel_values.shape[2], dtype=torch.float32, device=cloud.device, requires_grad=True)
     with torch.enable_grad():
         rendered = rasterize(cloud, camera, features=features, backend=backend).features  # (H, W, C)
@@ -188,8 +189,9 @@ def mask_supports(
 def visible_gaussians(contributions: Contributions, *, min_visible: float = MIN_VISIBLE) -> GaussianSupport:
     """The Gaussians whose total weight ``sum_p w_pg`` in the view exceeds ``min_visible`` (pixels),
     with those totals as weights."""
-    return view_supports(contributions, np.zeros((0, contributions.height, contributions.width), bool),
-                         min_visible=min_visible).visible  # fmt: skip
+    return view_supports(
+        contributions, np.zeros((0, contributions.height, contributions.width), bool), min_visible=min_visible
+    ).visible
 
 
 def support_method(method: str) -> str:
@@ -228,8 +230,9 @@ def camera_supports(
         back = render_contributions(gaussians, work).backproject(_channels(arr))
     else:
         back = render_backproject(gaussians, work, _channels(arr), backend=backend)
-    return _from_backprojection(back.cpu().numpy().astype(np.float64), min_weight=min_weight, min_visible=min_visible,
-                                view_id=view_id)  # fmt: skip
+    return _from_backprojection(
+        back.cpu().numpy().astype(np.float64), min_weight=min_weight, min_visible=min_visible, view_id=view_id
+    )
 
 
 def scene_supports(
@@ -262,9 +265,18 @@ def scene_supports(
     """
     return {
         s.view_id: s
-        for s in iter_scene_supports(scene, detections, min_weight=min_weight, min_visible=min_visible, view_ids=view_ids,
-                                     support_size=support_size, method=method, backend=backend, progress=progress)
-    }  # fmt: skip
+        for s in iter_scene_supports(
+            scene,
+            detections,
+            min_weight=min_weight,
+            min_visible=min_visible,
+            view_ids=view_ids,
+            support_size=support_size,
+            method=method,
+            backend=backend,
+            progress=progress,
+        )
+    }
 
 
 def iter_scene_supports(
@@ -296,11 +308,22 @@ def iter_scene_supports(
         camera = scene.view(vid).camera
         det = detections.get(vid)
         if det is not None and det.image_size != (camera.height, camera.width):
-            raise ValueError(f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}")
+            raise ValueError(
+                f"view {vid!r}: detections are {det.width}x{det.height}, the camera is {camera.width}x{camera.height}"
+            )
         masks = _detection_masks(det, (camera.height, camera.width))
         with torch.no_grad():
-            out = camera_supports(gaussians, camera, masks, support_size=support_size, method=chosen, backend=backend,
-                                  min_weight=min_weight, min_visible=min_visible, view_id=vid)  # fmt: skip
+            out = camera_supports(
+                gaussians,
+                camera,
+                masks,
+                support_size=support_size,
+                method=chosen,
+                backend=backend,
+                min_weight=min_weight,
+                min_visible=min_visible,
+                view_id=vid,
+            )
         if progress is not None:
             progress(i + 1, len(ids))
         yield out
