@@ -35,7 +35,7 @@ from trackref3d.synth import load_synthref
 MIN_PIXELS = 20
 
 
-def namers() -> dict[str, object]:
+def namers() -> dict[str, ColorNamer | PaletteColorNamer]:
     return {"palette": PaletteColorNamer(), "survey": ColorNamer(), "+grays": ColorNamer(palette=survey_colours())}
 
 
@@ -44,7 +44,8 @@ def scene_masks(uri: str, min_pixels: int = MIN_PIXELS) -> tuple[list[tuple[str,
     {namer: name})``, and the indices of the keyframe rows (one per object)."""
     sr = load_synthref(uri, load_gaussians=False)
     by_namer = namers()
-    rows, areas = [], defaultdict(list)
+    rows: list[tuple[str, int, str, dict]] = []
+    areas: defaultdict[int, list[tuple[int, float]]] = defaultdict(list)
     for v in sr.view_ids:
         inst, image = sr.instance_map(v), sr.scene.load_image(v)
         for o in sr.objects:

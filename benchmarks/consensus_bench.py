@@ -42,6 +42,7 @@ import shutil
 import sys
 import time
 from collections import Counter
+from typing import Any, TypedDict
 
 import numpy as np
 from synthref_scenes import add_scene_arguments, published_scene, scene_root
@@ -57,11 +58,19 @@ from trackref3d.synth.simulated import SimulatedDetector
 from trackref3d.synth.stats import assign_objects
 from trackref3d.tracking.records import TrackSet
 
+
+class Switches(TypedDict):
+    """The ablation's :class:`ConsensusConfig` switches."""
+
+    clustering: bool
+    voting: bool
+
+
 ABLATION = {
-    "raw": dict(clustering=False, voting=False),
-    "clustering": dict(clustering=True, voting=False),
-    "voting": dict(clustering=False, voting=True),
-    "full": dict(clustering=True, voting=True),
+    "raw": Switches(clustering=False, voting=False),
+    "clustering": Switches(clustering=True, voting=False),
+    "voting": Switches(clustering=False, voting=True),
+    "full": Switches(clustering=True, voting=True),
 }
 # (row name, strategy, sigma): the paper's strategies, and the weighting with sigma scaled to these small images.
 KEYFRAMES = (
@@ -165,7 +174,8 @@ def alias_stats(cons, sr, obj_of) -> tuple[list[int], Counter]:
     """Aliases per object track, and the object tracks' aliases by :func:`alias_kind`."""
     categories = {o.id: o.category for o in sr.objects}
     owner = track_objects(cons, obj_of)
-    per_track, kinds = [], Counter()
+    per_track: list[int] = []
+    kinds: Counter[str] = Counter()
     for tid, t in cons.tracks.items():
         if owner[tid] == 0:
             continue
@@ -278,7 +288,7 @@ def main() -> int:
             oracle, obj_of = oracle_tracks(sr, dets)
             tracks = oracle if args.tracker == "oracle" else real_tracks(sr, dets, args.tracker, args.support_size)
             raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
-            row = {"seed": seed}
+            row: dict[str, Any] = {"seed": seed}
             for name, switches in ABLATION.items():
                 cfg = ConsensusConfig(**switches, descriptions=False, aliases=False)
                 row[name] = accuracy(run_consensus(tracks, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels)
@@ -340,7 +350,7 @@ def report(rows, args) -> int:
         print(f"{s:>14}  {k['visible']:>8.3f}  {k['iou']:>6.3f}  {k['merged']:>7.3f}  {k['colour']:>7.3f}")
 
     per_track = [n for r in rows for n in r["aliases_per_track"]]
-    kinds = sum((r["alias_kinds"] for r in rows), Counter())
+    kinds: Counter[str] = sum((r["alias_kinds"] for r in rows), Counter())
     total = sum(kinds.values())
     print(
         f"\naliases (full consensus): {np.mean(per_track):.2f} per object track (max {max(per_track, default=0)}); "

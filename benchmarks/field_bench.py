@@ -51,12 +51,14 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 from synthref_scenes import published_scene
 
-VARIANTS = {
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "hts": ("full", {"objective": "hts"}),
     "hts-no-lexicon": ("nolex", {"objective": "hts"}),
     "hts-relation-aliases": ("relation", {"objective": "hts"}),
@@ -107,12 +109,13 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
     if storage.is_published(dest):
         return dest
     det = f"simulated:{scene_uri}?profile=paper-like&seed={seed}"
-    lexicon = {
+    lexicons: dict[str, Lexicon | str] = {
         "full": Lexicon(LexiconConfig(split="train-half")),
         "nolex": "none",
         "relation": Lexicon(LexiconConfig(split="train-half", aliases="relation")),
         "raw": "none",
-    }[labels]
+    }
+    lexicon = lexicons[labels]
     if labels != "raw":
         result = label_scene(scene, detector=det, segmenter=f"simulated:{scene_uri}", lexicon=lexicon)
     else:
@@ -156,7 +159,7 @@ def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
             continue
         names = {"synonym", "hypernym"}
         ids = tuple(
-            o.id for o in synth.objects if senses[o.category] is not None and test.relation(w, senses[o.category].offset) in names
+            o.id for o in synth.objects if (sense := senses[o.category]) is not None and test.relation(w, sense.offset) in names
         )
         if ids:
             out.append((f"the {w}", ids))
@@ -170,7 +173,7 @@ def run_one(
     dataset_uri: str,
     workdir: str,
     options: dict,
-    lexical: list[tuple[str, tuple[int, ...]]] = (),
+    lexical: Sequence[tuple[str, tuple[int, ...]]] = (),
 ) -> list[dict]:
     """Train one field and evaluate it with both back-offs, the lexical one only and neither; returns per evaluation the
     mIoU per group and the times (seconds, one thread)."""

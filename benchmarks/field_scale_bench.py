@@ -29,15 +29,31 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypedDict
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+class Scale(TypedDict):
+    """The :class:`~trackref3d.synth.generate.SceneParams` of one scale."""
+
+    objects: int
+    spacing: float
+    width: int
+    height: int
+
+
 SCALES = {
-    "small": {"objects": 6, "spacing": 0.005, "width": 160, "height": 120},
-    "large": {"objects": 22, "spacing": 0.001, "width": 960, "height": 720},
+    "small": Scale(objects=6, spacing=0.005, width=160, height=120),
+    "large": Scale(objects=22, spacing=0.001, width=960, height=720),
 }
 #: Training configurations: the defaults, and pixels sampled at a fixed count (4096 px at 160x120).
-MODES = {"default": lambda scale: {}, "sampled": lambda scale: {"pixels_per_step": 4096 if scale == "small" else 65536}}
+MODES: dict[str, Callable[[str], dict[str, Any]]] = {
+    "default": lambda scale: {},
+    "sampled": lambda scale: {"pixels_per_step": 4096 if scale == "small" else 65536},
+}
 
 
 def _scene(scale: str):
@@ -76,9 +92,7 @@ def _scene(scale: str):
         )
         descriptions = (f"the {o.color} {o.category}", f"a {o.category} that is {o.color}")
         tracks.append(TrackRecord(o.id, label, 1.0, {label: 1}, "0000", descriptions, (), 1))
-    records = tuple(
-        ViewRecord(v.view_id, None, v.camera.width, v.camera.height, v.camera.K, v.camera.world_to_camera) for v in views
-    )
+    records = tuple(ViewRecord.of_camera(v.view_id, None, v.camera) for v in views)
     ds = ConsensusDataset("bench", "bench", "unchecked", records, tuple(masks), tuple(tracks), scene_uri=scene.uri)
     return scene, ds
 

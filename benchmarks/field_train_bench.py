@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import torch
 
@@ -45,10 +46,12 @@ def main() -> None:
 
     clock = Clock()
     ds = read_dataset(args.dataset)
+    if ds.scene_uri is None:
+        ap.error(f"{args.dataset}: the dataset does not say where its scene is")
     scene = load_scene(ds.scene_uri)
     config = TrainConfig() if args.epochs is None else TrainConfig(epochs=args.epochs)
     trainer = Trainer(ds, scene, config, device=args.device)
-    report = {"config": config.to_dict(), "load": clock.lap()}
+    report: dict[str, Any] = {"config": config.to_dict(), "load": clock.lap()}
     trainer.prepare()
     report["contributions"] = {**clock.lap(), "views": len(trainer.view_ids)}
     report["per_epoch"] = {"steps": trainer.steps_per_epoch, "pairs": trainer.data.num_pairs}

@@ -43,8 +43,8 @@ def labelled(synth, seed: int = 0) -> dict[str, ViewDetections]:
     objects = sorted({int(o) for gt in synth.ground_truth.values() for o in gt if o > 0})
     chains = {}
     for o in objects:
-        labels, _, p = label_distribution(names[o % len(names)], profile)
-        chains[o] = [labels[i] for i in label_chain(p, n_views, profile.label_persistence, rng)]
+        choices, _, p = label_distribution(names[o % len(names)], profile)
+        chains[o] = [choices[i] for i in label_chain(p, n_views, profile.label_persistence, rng)]
     out = {}
     for t, vid in enumerate(synth.view_ids):
         gt, sups = synth.ground_truth[vid], synth.supports[vid].supports

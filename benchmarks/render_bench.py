@@ -159,6 +159,7 @@ def main() -> None:
     cloud, cam = garden_scene(30_000, 160, 120)
     f = torch.rand(30_000, 1)
     full = rasterize(cloud, cam, features=f).features
+    assert full is not None
     for k in (16, 32, 64, 128, None):
         c = contributions(cloud, cam, k=k)
         err = (render_cached(c, f) - full).abs().reshape(-1)
@@ -174,6 +175,7 @@ def main() -> None:
         cloud, cam = garden_scene(n, w, h)
         f = torch.rand(n, 1)
         ours = rasterize(cloud, cam, features=f).features
+        assert ours is not None
         naive = naive_dense(cloud, cam, f)
         t_full, t_naive = best_of(
             [partial(rasterize, cloud, cam, features=f), partial(naive_dense, cloud, cam, f)], max(1, args.repeats - 1)

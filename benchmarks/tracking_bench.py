@@ -141,7 +141,8 @@ def compare_support_sizes(args, root: Path) -> bool:
         + "  |  "
         + "  ".join(f"{'sup s ' + n:>11}" for n in names)
     )
-    idf1, acc = {n: [] for n in names}, {n: [] for n in names}
+    idf1: dict[str, list[float]] = {n: [] for n in names}
+    acc: dict[str, list[float]] = {n: [] for n in names}
     secs: dict[str, list[float]] = {n: [] for n in names}
     for seed in range(args.seeds):
         sr, dets, gt = _seed_inputs(root, seed, args)

@@ -8,12 +8,16 @@ final), 413 body too large, 422 invalid fields or unprocessable input, 500 a bug
 from __future__ import annotations
 
 import logging
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar, cast
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import iter_route_contexts
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+from starlette.types import ExceptionHandler
 
 from services import models
 from services.auth import ApiError
@@ -22,12 +26,14 @@ from trackref3d.errors import TrackRef3DError
 log = logging.getLogger("trackref3d.service")
 
 #: The error responses a JSON route declares in OpenAPI.
-ERRORS = {code: {"model": models.ErrorBody} for code in (400, 401, 403, 404, 413, 422)}
+ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": models.ErrorBody} for code in (400, 401, 403, 404, 413, 422)}
 # Routes answering PNG or text still answer errors as JSON: say so (a bare model would be listed
 # under the route's own media type).
 _JSON_ERROR = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
 #: The error responses a PNG or text route declares in OpenAPI.
-ERRORS_AS_JSON = {code: {"description": "Error", "content": _JSON_ERROR} for code in (400, 401, 403, 404, 413, 422, 503)}
+ERRORS_AS_JSON: dict[int | str, dict[str, Any]] = {
+    code: {"description": "Error", "content": _JSON_ERROR} for code in (400, 401, 403, 404, 413, 422, 503)
+}
 
 
 def error_response(status: int, code: str, message: str, headers: dict | None = None) -> JSONResponse:
@@ -86,10 +92,20 @@ async def _bug(_request: Request, exc: Exception) -> JSONResponse:
     return error_response(500, "internal", f"internal error ({type(exc).__name__}); the service log has the details")
 
 
+E = TypeVar("E", bound=Exception)
+
+
+def _handle(app: FastAPI, exc_class: type[E], handler: Callable[[Request, E], Awaitable[Response]]) -> None:
+    """Register ``handler`` for ``exc_class`` (and its subclasses), checking that the two agree."""
+    # Starlette calls a handler only with instances of the class it is registered for; its
+    # ExceptionHandler type, a handler of any Exception, cannot say so.
+    app.add_exception_handler(exc_class, cast(ExceptionHandler, handler))
+
+
 def install_handlers(app: FastAPI) -> None:
     """Answer every exception a route or FastAPI raises with the JSON error body."""
-    app.add_exception_handler(ApiError, _api_error)
-    app.add_exception_handler(RequestValidationError, _invalid)
-    app.add_exception_handler(StarletteHTTPException, _http)
-    app.add_exception_handler(TrackRef3DError, _input)
-    app.add_exception_handler(Exception, _bug)
+    _handle(app, ApiError, _api_error)
+    _handle(app, RequestValidationError, _invalid)
+    _handle(app, StarletteHTTPException, _http)
+    _handle(app, TrackRef3DError, _input)
+    _handle(app, Exception, _bug)

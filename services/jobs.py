@@ -218,7 +218,7 @@ def failure_of(summary: dict | None) -> str | None:
     """One line naming the failed scenes of a summary, or None."""
     if not summary:
         return None
-    items = summary.get("fields") if "fields" in summary else summary.get("scenes", [])
+    items = summary["fields"] if "fields" in summary else summary.get("scenes", [])
     failed = [s for s in items if s.get("status") == "failed"]
     if not failed:
         return None

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
@@ -49,7 +49,8 @@ def options_model(name: str, record: type, doc: str) -> type[Strict]:
     """The request model of a job's options: one field per field of ``record`` (a job's options
     record, :mod:`trackref3d.pipeline.options`), with its default, bounds, choices and help."""
     kinds = {"uri": Uri, "spec": Spec, "name": Name}
-    fields = {}
+    # Any: create_model takes the fields as keyword arguments beside its own (__base__, __doc__, ...).
+    fields: dict[str, Any] = {}
     for f in option_fields(record):
         info = f.info
         limits: dict = {"description": info.help}
@@ -58,11 +59,11 @@ def options_model(name: str, record: type, doc: str) -> type[Strict]:
         annotation: Any = kinds.get(info.kind, f.base)
         allowed = info.allowed()
         if allowed is not None:
-            annotation = Literal[allowed]  # type: ignore[valid-type]
+            annotation = Literal[allowed]
         elif info.pattern is not None:
             annotation = Annotated[str, Field(pattern=f"^(?:{info.pattern})$")]
         if info.many:
-            annotation = Annotated[list[annotation], Field(max_length=10000)]  # type: ignore[valid-type]
+            annotation = Annotated[list[annotation], Field(max_length=10000)]
         if f.optional:
             annotation = annotation | None
         default = ... if f.required else (list(f.default) if info.many and f.default is not None else f.default)
@@ -70,8 +71,19 @@ def options_model(name: str, record: type, doc: str) -> type[Strict]:
     return create_model(name, __base__=Strict, __doc__=doc, **fields)
 
 
-LabelOptions = options_model("LabelOptions", LabelJobConfig, "Options of a label job (``trackref3d label-bulk``).")
-TrainOptions = options_model("TrainOptions", TrainJobConfig, "Options of a train job (``trackref3d train-bulk``).")
+if TYPE_CHECKING:
+    # The models' fields are made at runtime from the records, where mypy cannot see them: to mypy
+    # each is a Strict model whose fields are Any.
+    class _RuntimeFields(Strict):
+        def __getattr__(self, name: str) -> Any: ...
+
+    class LabelOptions(_RuntimeFields): ...
+
+    class TrainOptions(_RuntimeFields): ...
+
+else:
+    LabelOptions = options_model("LabelOptions", LabelJobConfig, "Options of a label job (``trackref3d label-bulk``).")
+    TrainOptions = options_model("TrainOptions", TrainJobConfig, "Options of a train job (``trackref3d train-bulk``).")
 
 
 class LabelJobRequest(Strict):

@@ -170,10 +170,10 @@ def overlay(ds, view_id: str, *, highlight: int | None = None, labels: bool = Tr
             x, y = int(m.bbox[0]), int(m.bbox[1])
             box = draw.textbbox((x, y), text, font=font)
             shift = max(0, box[3] - out.size[1]), max(0, box[2] - out.size[0])
-            x, y = x - shift[1], y - shift[0]
-            box = draw.textbbox((x, y), text, font=font)
+            at = x - shift[1], y - shift[0]  # float: a text box may have fractional edges
+            box = draw.textbbox(at, text, font=font)
             draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=track_color(m.track_id))
-            draw.text((x, y), text, fill=(0, 0, 0), font=font)
+            draw.text(at, text, fill=(0, 0, 0), font=font)
     return np.asarray(out)
 
 

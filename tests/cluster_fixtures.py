@@ -25,10 +25,14 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from trackref3d.pipeline.options import PERCEPTION_RESOURCE
 
 from conftest import HOST, free_port
+
+if TYPE_CHECKING:
+    from ray.cluster_utils import Cluster
 
 #: CPUs of each worker node (logical: the tests' perception is mostly sleeping) and its ``perception``
 #: capacity: one node alone holds every actor of a job of 2 workers x 2 pools.
@@ -68,7 +72,7 @@ class LocalCluster:
     def __init__(self, workers: int = 2, *, head_cpus: int = 1):
         self.base = Path(tempfile.mkdtemp(prefix="rc-", dir="/tmp"))  # short: Ray's unix sockets live there
         self.n_workers, self.head_cpus = workers, head_cpus
-        self.cluster = None
+        self.cluster: Cluster | None = None
         self.workers: list = []
         self._nodes_started = 0
         self._pids: set[int] = set()
@@ -113,6 +117,7 @@ class LocalCluster:
         home = self.base / f"node{self._nodes_started}"
         home.mkdir()
         env = {"HOME": str(home), "OMP_NUM_THREADS": "1"}
+        assert self.cluster is not None, "start() first"
         with _working_directory(home):
             node = self.cluster.add_node(
                 num_cpus=cpus,
@@ -128,12 +133,15 @@ class LocalCluster:
 
     def kill(self, node) -> None:
         """Kill every process of a worker node at once (SIGKILL: a lost machine, not a drained one)."""
+        assert self.cluster is not None, "start() first"
         self.cluster.remove_node(node, allow_graceful=False)
         self.workers.remove(node)
 
     def kill_head(self) -> None:
         """Kill the head's processes (GCS, its raylet, the dashboard) at once."""
-        self.cluster.remove_node(self.cluster.head_node, allow_graceful=False)
+        assert self.cluster is not None, "start() first"
+        # Ray's Cluster does not annotate head_node (None until a head starts): mypy takes it as always None.
+        self.cluster.remove_node(self.cluster.head_node, allow_graceful=False)  # type: ignore[arg-type]
 
     def restart(self) -> LocalCluster:
         """Everything gone (what is left of the old nodes killed), then a new head and worker nodes."""

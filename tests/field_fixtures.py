@@ -105,7 +105,7 @@ def make_tiny_dataset(scene_uri: str, out_root: Path, *, name: str = "default") 
     views, masks, maps = [], [], {}
     for v in scene.views:
         cam = v.camera
-        views.append(ViewRecord(v.view_id, v.image_uri, cam.width, cam.height, cam.K, cam.world_to_camera))
+        views.append(ViewRecord.of_camera(v.view_id, v.image_uri, cam))
         inst = instance_map(cloud, owner, cam)
         maps[v.view_id] = inst
         for k, oid in enumerate(sorted(OBJECTS)):

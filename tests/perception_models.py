@@ -85,7 +85,8 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         image_std=[0.229, 0.224, 0.225],
         resample=3,
     )
-    image_processor.image_seq_length = (128 // 32) ** 2 + 1
+    # Florence2Processor reads this off its image processor; CLIPImageProcessor does not declare it.
+    image_processor.image_seq_length = (128 // 32) ** 2 + 1  # type: ignore[attr-defined]
     processor = Florence2Processor(
         image_processor=image_processor, tokenizer=tok, post_processor_config={t: {} for t in POST_PROCESSOR_TASKS}
     )
@@ -111,7 +112,8 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         bos_token_id=2,
         eos_token_id=3,
         decoder_start_token_id=2,
-        forced_bos_token_id=2,
+        # Configs take generation and legacy keys through a kwargs wrapper their signature does not show.
+        forced_bos_token_id=2,  # type: ignore[call-arg]
         forced_eos_token_id=3,
     )
     torch.manual_seed(seed)
@@ -269,7 +271,8 @@ def build_idefics3(directory: Path, seed: int = 0) -> Path:
         text_config=text,
         scale_factor=2,
         image_token_id=tok.convert_tokens_to_ids("<image>"),
-        pad_token_id=tok.pad_token_id,
+        # A legacy key the config's kwargs wrapper accepts; its signature does not show it.
+        pad_token_id=tok.pad_token_id,  # type: ignore[call-arg]
     )
     torch.manual_seed(seed)
     model = Idefics3ForConditionalGeneration(config)

@@ -72,10 +72,10 @@ def brute_force_render(
     center = torch.as_tensor(camera.center, dtype=d)
     colors = torch.clamp_min(_spherical_harmonics(gaussians.sh_degree, means - center, gaussians.sh.to(d)) + 0.5, 0.0)
     opac = gaussians.opacities.to(d)
-    values = [colors, depths[:, None]]
+    columns = [colors, depths[:, None]]
     if features is not None:
-        values.append(features.reshape(len(means), -1).to(d))
-    values = torch.cat(values, 1)
+        columns.append(features.reshape(len(means), -1).to(d))
+    values = torch.cat(columns, 1)
 
     ys, xs = torch.meshgrid(torch.arange(camera.height, dtype=d), torch.arange(camera.width, dtype=d), indexing="ij")
     px, py = xs.reshape(-1) + 0.5, ys.reshape(-1) + 0.5

@@ -23,6 +23,12 @@ COLOURS = {1: (200, 40, 40), 2: (40, 60, 200), 3: (60, 190, 60), 4: (230, 200, 4
 DRAW_ORDER = (2, 4, 3, 1)
 
 
+def _unit_rgb(rgb: tuple[int, int, int]) -> tuple[float, float, float]:
+    """An 8-bit colour as floats in [0, 1]."""
+    r, g, b = rgb
+    return r / 255, g / 255, b / 255
+
+
 def _shape(oid: int, t: int, height: int, width: int) -> np.ndarray:
     """Bool mask of object ``oid`` in view ``t`` on the canvas extended by MARGIN on every side."""
     ys, xs = np.mgrid[-MARGIN : height + MARGIN, -MARGIN : width + MARGIN] + 0.5
@@ -94,7 +100,7 @@ def make_tiny_synthref(root: Path, *, views: int = 12, width: int = 64, height: 
             id=oid,
             category=cat,
             color="red",
-            rgb=tuple(c / 255 for c in COLOURS[oid]),
+            rgb=_unit_rgb(COLOURS[oid]),
             centroid=(0.0, 0.0, 0.05),
             size=(0.1, 0.1, 0.1),
             bbox_min=(-0.05, -0.05, 0.0),

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 import uuid
+from typing import IO
 
 import pytest
 from cluster_fixtures import LocalCluster
@@ -69,10 +70,16 @@ def driver_env(tmp_path) -> dict:
     return env
 
 
-def start_cli(cluster: LocalCluster, tmp_path, command: str, *args: str) -> subprocess.Popen:
+class CliProcess(subprocess.Popen[bytes]):
+    """A CLI process and the file its stdout and stderr go to (read back by :func:`finish`)."""
+
+    log: IO[str]
+
+
+def start_cli(cluster: LocalCluster, tmp_path, command: str, *args: str) -> CliProcess:
     (tmp_path / "driver").mkdir(exist_ok=True)
     log = open(tmp_path / f"{command}-{uuid.uuid4().hex[:6]}.log", "w+")
-    proc = subprocess.Popen(
+    proc = CliProcess(
         [*CLI, command, *args, "--ray-address", cluster.address],
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -84,7 +91,7 @@ def start_cli(cluster: LocalCluster, tmp_path, command: str, *args: str) -> subp
     return proc
 
 
-def finish(proc: subprocess.Popen, timeout: float = JOB_TIMEOUT_S) -> tuple[int, str]:
+def finish(proc: CliProcess, timeout: float = JOB_TIMEOUT_S) -> tuple[int, str]:
     try:
         rc = proc.wait(timeout)
     except subprocess.TimeoutExpired:
@@ -98,7 +105,7 @@ def finish(proc: subprocess.Popen, timeout: float = JOB_TIMEOUT_S) -> tuple[int,
     return rc, text
 
 
-def label(cluster, tmp_path, scenes: str, out: str, *extra: str) -> subprocess.Popen:
+def label(cluster, tmp_path, scenes: str, out: str, *extra: str) -> CliProcess:
     return start_cli(cluster, tmp_path, "label-bulk", "--scenes", scenes, "--out", out, *JOB, *extra)
 
 
@@ -161,7 +168,7 @@ def datasets(out: str) -> dict[str, dict[str, bytes]]:
     return {sid: files(storage.join(root, sid)) for sid in storage.list_dir(root) if not sid.startswith(("_", "."))}
 
 
-def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+def wait_for(predicate, timeout: float, what: str, proc: CliProcess | None = None) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
         if proc is not None and proc.poll() is not None:

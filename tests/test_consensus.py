@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pytest
@@ -45,7 +46,7 @@ class FakeEncoder:
 
     name = "fake"
 
-    def __init__(self, vectors: dict[str, np.ndarray] | None = None, dim: int = 64):
+    def __init__(self, vectors: Mapping[str, Sequence[float] | np.ndarray] | None = None, dim: int = 64):
         self.dim = dim
         self.vectors = {k: np.pad(np.asarray(v, float), (0, dim - len(v))) for k, v in (vectors or {}).items()}
         self.calls = 0
@@ -447,7 +448,7 @@ def two_object_scene():
 
 
 def encoder_for_scene() -> FakeEncoder:
-    vectors = {
+    vectors: dict[str, list[float]] = {
         "mug": [1, 0, 0],
         "mugs": [1, 0.1, 0],
         "coffee mug": [1, 0.3, 0],

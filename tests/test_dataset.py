@@ -37,11 +37,18 @@ from trackref3d.dataset import (
 )
 from trackref3d.perception.precomputed import parse_coco, read_precomputed
 from trackref3d.perception.records import ViewDetections
+from trackref3d.rle import RLE
 from trackref3d.synth import SimulatedDetector, load_synthref
 from trackref3d.synth.stats import assign_objects
 from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet
 
 from synth_fixtures import make_tiny_synthref
+
+
+def _masks(view: ViewDetections) -> tuple[RLE, ...]:
+    """The masks of a segmented view (the simulated detector always segments)."""
+    assert view.masks is not None
+    return view.masks
 
 
 def oracle_labels(synth, dets: dict[str, ViewDetections]) -> tuple[TrackSet, Consensus]:
@@ -69,7 +76,7 @@ def oracle_labels(synth, dets: dict[str, ViewDetections]) -> tuple[TrackSet, Con
         raw = [dets[v].labels[d] for v, d in t.members]
         hist = Counter(raw)
         winner = sorted(hist.items(), key=lambda kv: (-kv[1], kv[0]))[0][0]
-        areas = [dets[v].masks[d].area() for v, d in t.members]
+        areas = [_masks(dets[v])[d].area() for v, d in t.members]
         by_track[tid] = TrackConsensus(
             tid,
             winner,
@@ -85,8 +92,8 @@ def oracle_labels(synth, dets: dict[str, ViewDetections]) -> tuple[TrackSet, Con
     for vid in synth.view_ids:
         for d, tid in enumerate(tracks.assignment[vid]):
             if tid != UNTRACKED:
-                raw = dets[vid].labels[d]
-                masks.append(MaskLabel(vid, d, int(tid), raw, raw, by_track[int(tid)].canonical_label))
+                label = dets[vid].labels[d]
+                masks.append(MaskLabel(vid, d, int(tid), label, label, by_track[int(tid)].canonical_label))
     clusters = {m.raw_label: m.raw_label for m in masks}
     return tracks, Consensus(by_track, clusters, masks, {"tau_sem": 0.85, "sigma": 100.0, "keyframe": "weighted"})
 

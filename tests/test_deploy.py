@@ -187,11 +187,14 @@ def option_names(args: list[str]) -> list[str]:
 
 def cli_command(name: str):
     """The click command behind ``trackref3d NAME`` (a clear failure when it does not exist yet)."""
+    import typer.core
     import typer.main
 
     from trackref3d.cli import app
 
-    commands = typer.main.get_command(app).commands
+    group = typer.main.get_command(app)
+    assert isinstance(group, typer.core.TyperGroup), "the trackref3d app has subcommands"
+    commands = group.commands
     assert name in commands, (
         f"`trackref3d {name}` does not exist (trackref3d.cli has: {', '.join(sorted(commands))}); "
         f"deploy/ runs {', '.join(s for s, c in JOB_COMMANDS.items() if c == name)} with its options"
@@ -278,7 +281,8 @@ def test_build_commands_follow_images_json():
 # --------------------------------------------------------------------------- images
 
 
-def manifest_images() -> list[tuple[str, str]]:
+def manifest_images() -> list[tuple[str, str | None]]:
+    """``(where, image)`` of every container and launcher node type (None: a container names no image)."""
     out = [(cwhere, c.get("image")) for where, doc in k8s_documents() for cwhere, c in containers(doc, where)]
     cfg = launcher()
     for key in ("image", "head_image", "worker_image"):

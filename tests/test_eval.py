@@ -24,7 +24,8 @@ class MapPredictor:
     """Answers ``(view, text)`` with a given probability map (zeros for anything else)."""
 
     def __init__(self, scene, maps: dict[tuple[str, str], np.ndarray]):
-        self.scene, self.maps, self.calls = scene, maps, []
+        self.scene, self.maps = scene, maps
+        self.calls: list[tuple[str, list[str]]] = []
 
     def predict(self, camera, texts):
         view = next(v.view_id for v in self.scene.views if v.camera is camera)

@@ -131,7 +131,9 @@ def cli(capsys, *args: str) -> tuple[int, str, str]:
     with pytest.raises(SystemExit) as info:
         main(list(args))
     captured = capsys.readouterr()
-    return info.value.code, captured.out, captured.err
+    code = info.value.code
+    assert isinstance(code, int), f"exit code {code!r}"
+    return code, captured.out, captured.err
 
 
 def test_cli_oracle(scene_uri, evaluation, tmp_path, capsys):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+from typer.core import TyperGroup
 from typer.main import get_command
 
 from services import models
@@ -18,7 +19,9 @@ JOBS = [("label-bulk", LabelJobConfig, models.LabelOptions), ("train-bulk", Trai
 
 
 def _cli_params(command: str) -> dict:
-    return {p.name: p for p in get_command(app).commands[command].params}
+    group = get_command(app)
+    assert isinstance(group, TyperGroup), "the trackref3d app has subcommands"
+    return {p.name: p for p in group.commands[command].params}
 
 
 def _cli_default(f, param):
@@ -121,8 +124,8 @@ def test_the_service_refuses_what_the_record_refuses():
     assert models.LabelOptions(out="/o", detector="simulated", tracker="oracle").tracker == "oracle"
 
 
-def test_records_are_frozen_and_compare_by_value():
+def test_records_are_frozen_and_compare_by_value() -> None:
     a = LabelJobConfig(out="/o", detector="simulated")
     assert a == dataclasses.replace(a) and hash(a) == hash(dataclasses.replace(a))
     with pytest.raises(dataclasses.FrozenInstanceError):
-        a.workers = 2  # type: ignore[misc]
+        a.workers = 2  # type: ignore[misc]  # writing to a frozen record is what this checks

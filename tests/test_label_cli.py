@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from wordnet_db import require_wordnet
 
@@ -61,7 +62,9 @@ def accuracy(synth, ds, which: str) -> float:
         rows = [m for m in ds.masks_in(vid) if m.tracked]
         if not rows:
             continue
-        det = ViewDetections(vid, (72, 96), [m.bbox for m in rows], [m.raw_label for m in rows], [m.score for m in rows])
+        boxes = np.array([m.bbox for m in rows], np.float32)
+        scores = np.array([m.score for m in rows], np.float32)
+        det = ViewDetections(vid, (72, 96), boxes, tuple(m.raw_label for m in rows), scores)
         obj, _ = assign_objects(synth, det.with_masks([m.rle for m in rows]))
         for m, o in zip(rows, obj):
             if o > 0:
@@ -265,7 +268,9 @@ def main_exit(capsys, *args: str) -> tuple[int, str]:
 
     with pytest.raises(SystemExit) as exc:
         main(list(args))
-    return exc.value.code, capsys.readouterr().err
+    code = exc.value.code
+    assert isinstance(code, int), f"exit code {code!r}"
+    return code, capsys.readouterr().err
 
 
 def test_bad_input_is_one_line(scene, tmp_path, capsys):

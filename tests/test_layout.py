@@ -45,7 +45,7 @@ def imports(mods: dict[str, Path]) -> dict[str, list[tuple[str, str | None, int]
 
     out: dict[str, list[tuple[str, str | None, int]]] = {}
     for mod, path in mods.items():
-        found = []
+        found: list[tuple[str, str | None, int]] = []
         package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):

@@ -16,7 +16,7 @@ import shutil
 import struct
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -135,7 +135,7 @@ def cameras_txt(path: Path, lines: list[str]) -> Path:
     return path
 
 
-def images_txt(path: Path, entries: list[tuple[int, tuple[float, ...], int, str]]) -> Path:
+def images_txt(path: Path, entries: Sequence[tuple[int, tuple[float, ...], int, str]]) -> Path:
     """``entries``: (image id, qw qx qy qz tx ty tz, camera id, name); empty POINTS2D lines."""
     text = "# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME\n"
     for iid, pose, cid, name in entries:
@@ -144,7 +144,7 @@ def images_txt(path: Path, entries: list[tuple[int, tuple[float, ...], int, str]
     return path
 
 
-def images_bin(path: Path, entries: list[tuple[int, tuple[float, ...], int, str]]) -> Path:
+def images_bin(path: Path, entries: Sequence[tuple[int, tuple[float, ...], int, str]]) -> Path:
     """COLMAP binary images file, no 2D points (layout of reconstruction_io.cc)."""
     chunks = [struct.pack("<Q", len(entries))]
     for iid, pose, cid, name in entries:
@@ -544,7 +544,14 @@ def test_nonexistent_path(tmp_path: Path) -> None:
 
 
 def test_unknown_format(fox: Path) -> None:
-    fails(ConfigError, fox, "unknown format 'nerf'", "transforms", call=lambda: load_scene(str(fox), format="nerf"))
+    # An unsupported format name on purpose: the error is the point.
+    fails(
+        ConfigError,
+        fox,
+        "unknown format 'nerf'",
+        "transforms",
+        call=lambda: load_scene(str(fox), format="nerf"),  # type: ignore[arg-type]
+    )
 
 
 def test_format_colmap_without_model(fox: Path) -> None:

@@ -260,9 +260,9 @@ def hand_made(view_id: str = "0001") -> ViewDetections:
     masks = np.zeros((2, *SIZE), bool)
     masks[0, 10:20, 5:30] = True
     masks[1, 40:71, 60:96] = True
-    return ViewDetections(view_id, SIZE, [[5, 10, 30, 20], [60, 40, 96, 71]], ["mug", "coffee table"], [0.9, 0.25]).with_masks(
-        masks
-    )
+    boxes = np.array([[5, 10, 30, 20], [60, 40, 96, 71]], np.float32)
+    scores = np.array([0.9, 0.25], np.float32)
+    return ViewDetections(view_id, SIZE, boxes, ("mug", "coffee table"), scores).with_masks(masks)
 
 
 def test_stage_cache_round_trip(tmp_path):
@@ -496,7 +496,8 @@ def all_error_classes() -> list[type]:
     import trackref3d.eval.queryfile  # noqa: F401
     import trackref3d.pipeline.local  # noqa: F401
 
-    out, todo = [], [TrackRef3DError]
+    out: list[type] = []
+    todo: list[type] = [TrackRef3DError]
     while todo:
         cls = todo.pop()
         out.append(cls)

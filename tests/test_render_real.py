@@ -35,7 +35,9 @@ def save_png(name: str, image: torch.Tensor) -> None:
 
 @pytest.fixture(scope="module")
 def dog() -> GaussianCloud:
-    return load_scene(str(sample("plush_dog"))).gaussians
+    gaussians = load_scene(str(sample("plush_dog"))).gaussians
+    assert gaussians is not None
+    return gaussians
 
 
 def test_plush_dog_orbit(dog):

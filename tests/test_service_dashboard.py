@@ -50,8 +50,12 @@ class PageWatch:
         self.console_errors: list[str] = []
         self.foreign: list[str] = []
         page.on("pageerror", lambda exc: self.page_errors.append(str(exc)))
-        page.on("console", lambda msg: msg.type == "error" and self.console_errors.append(msg.text))
+        page.on("console", self._console)
         page.on("request", self._request)
+
+    def _console(self, msg):
+        if msg.type == "error":
+            self.console_errors.append(msg.text)
 
     def _request(self, request):
         url = request.url

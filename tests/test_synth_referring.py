@@ -117,6 +117,7 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
         m = TH.position_margin if loose else 0.0
         bx, by = w * TH.region_fraction, d * TH.region_fraction
         x0, y0 = x.centroid[:2]
+        assert c.value is not None
         inside = {
             "left": x0 <= -bx + m,
             "right": x0 >= bx - m,
@@ -128,10 +129,16 @@ def truth(c: Clause, x: ObjectFacts, objs, table, loose: bool) -> bool:
     if p == "table_edge":
         w, d = table
         band = TH.edge_fraction * min(w, d) + (TH.position_margin if loose else 0.0)
-        lo = np.array(x.centroid[:2]) - np.array(x.size[:2]) / 2
-        hi = np.array(x.centroid[:2]) + np.array(x.size[:2]) / 2
-        dist = {"left": lo[0] + w / 2, "right": w / 2 - hi[0], "front": lo[1] + d / 2, "back": d / 2 - hi[1]}
-        return dist[c.value] <= band
+        lo_xy = np.array(x.centroid[:2]) - np.array(x.size[:2]) / 2
+        hi_xy = np.array(x.centroid[:2]) + np.array(x.size[:2]) / 2
+        edge_dist = {
+            "left": lo_xy[0] + w / 2,
+            "right": w / 2 - hi_xy[0],
+            "front": lo_xy[1] + d / 2,
+            "back": d / 2 - hi_xy[1],
+        }
+        assert c.value is not None
+        return edge_dist[c.value] <= band
     if p == "extreme":
         dom = _members(objs, c.domain)
         others = [z for z in dom if z.id != x.id]

@@ -185,14 +185,14 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
         labelled = summary.scenes[0]
         if labelled.status != "published":
             raise TrackRef3DError(scene_uri, f"labelling failed: {labelled.error}")
+        assert labelled.dataset_uri is not None  # a published scene names its dataset
         dataset_uri = labelled.dataset_uri
     dataset = read_dataset(dataset_uri)
     timings["label"] = time.perf_counter() - t
 
     t = time.perf_counter()
     field_uri = storage.join(out, "field", "field.pt")
-    overrides = {} if config.epochs is None else {"epochs": config.epochs}
-    train_config = TrainConfig(seed=config.seed, **overrides)
+    train_config = TrainConfig(seed=config.seed) if config.epochs is None else TrainConfig(seed=config.seed, epochs=config.epochs)
     if storage.exists(field_uri):
         storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
     train_field(

@@ -130,4 +130,7 @@ def cancel_job(who: Who, store: StoreDep, runner: RunnerDep, job_id: str):
     if job.state in FINAL:
         raise ApiError(409, "job_final", f"job {job_id} is already {job.state}")
     runner.cancel(job)
-    return job_out(store.get_job(job_id))
+    cancelled = store.get_job(job_id)
+    if cancelled is None:  # the store never deletes a job
+        raise RuntimeError(f"job {job_id} is no longer in the store")
+    return job_out(cancelled)

@@ -3,7 +3,7 @@ track overlay, a track's keyframe thumbnail. Errors are still JSON."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 
@@ -14,7 +14,7 @@ from services.routes.datasets import dataset_uri
 from services.scenes import load_scene_dataset, overlay, png, thumbnail, view_image
 
 router = APIRouter(tags=["datasets"])
-PNG = {200: {"content": {"image/png": {}}, "description": "A PNG image."}}
+PNG: dict[int | str, dict[str, Any]] = {200: {"content": {"image/png": {}}, "description": "A PNG image."}}
 
 
 @router.get("/v1/datasets/{name}/{scene}/views/{view}/overlay.png", response_class=Response, responses={**PNG, **ERRORS_AS_JSON})

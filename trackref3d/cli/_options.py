@@ -31,14 +31,12 @@ def typer_parameter(f: OptionField) -> inspect.Parameter:
         annotation: Any = Annotated[bool, typer.Option(*flags, help=info.help)]
         return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=bool(f.default), annotation=annotation)
     base = str if info.many else f.base
-    bounds = {}
-    if base in (int, float):
-        bounds = {"min": info.minimum, "max": info.maximum}
+    numeric = base in (int, float)
     help_text = info.help
     allowed = info.choices if isinstance(info.choices, tuple) else None
     if allowed and not any(c in help_text for c in allowed):
         help_text += f" One of: {', '.join(allowed)}."
-    opt = typer.Option(f.flag, help=help_text, **bounds)
+    opt = typer.Option(f.flag, help=help_text, min=info.minimum if numeric else None, max=info.maximum if numeric else None)
     if f.required:
         return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[base, opt])
     default = f.default

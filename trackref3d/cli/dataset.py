@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
 from trackref3d.cli._ui import out
+
+if TYPE_CHECKING:
+    from rich.console import JustifyMethod
 
 dataset_app = typer.Typer(help="Consensus datasets written by `trackref3d label`.", no_args_is_help=True)
 
@@ -110,7 +113,7 @@ def _print(s: dict, n_desc: int) -> None:
         head.add_row("timings", ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items() if isinstance(v, (int, float))))
     out.print(head)
     t = Table(title="tracks, least certain first", title_justify="left")
-    for col, just in (
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
         ("track", "right"),
         ("label", "left"),
         ("agreement", "right"),
@@ -119,7 +122,8 @@ def _print(s: dict, n_desc: int) -> None:
         ("aliases", "left"),
         ("sense", "left"),
         ("descriptions", "left"),
-    ):
+    )
+    for col, just in columns:
         t.add_column(col, justify=just)
     for r in s["tracks"]:
         desc = " | ".join(_clip(d, 48) for d in r["descriptions"][:n_desc])

@@ -58,7 +58,7 @@ def demo(
         in_process=in_process,
     )
     with stage_progress(STAGE_LABELS) as report:
-        last = {"stage": None}
+        last: dict[str, str | None] = {"stage": None}
 
         def progress(stage: str, done: int, total: int) -> None:
             if stage != last["stage"] and not err.is_terminal:  # a line per stage in logs, bars on a terminal

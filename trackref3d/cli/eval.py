@@ -9,7 +9,7 @@ imported only there).
 from __future__ import annotations
 
 import json
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.markup import escape
@@ -17,6 +17,9 @@ from rich.table import Table
 
 from trackref3d.cli._ui import LexiconOption, NearestTextOption, comma_list, err, out, progress
 from trackref3d.errors import ConfigError
+
+if TYPE_CHECKING:
+    from trackref3d.synth import SynthRef
 
 
 def load_field_predictor(
@@ -113,6 +116,7 @@ def evaluate(
         overlays=_overlays(overlays),
         overwrite=overwrite,
     )
+    synth: SynthRef | None
     if oracle:
         if scene is None or not is_synthref(scene):
             raise ConfigError("--oracle", "the rendering ceiling needs --scene, a SynthRef scene (it reads the true labels)")
@@ -123,6 +127,7 @@ def evaluate(
         predictor = GaussianLabelPredictor.from_synthref(synth, extra=plan.object_targets(), device=device)
         title = "mIoU: rendering ceiling (true object per Gaussian), not a method"
     else:
+        assert field is not None  # exactly one of --field and --oracle, checked above
         predictor = load_field_predictor(
             field, scene, device, nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {})
         )

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import posixpath
 import time
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.markup import escape
@@ -77,7 +77,7 @@ def train(
 
     if storage.exists(out_uri) and not (resume or overwrite):
         raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
-    options = {
+    options: dict[str, Any] = {  # TrainConfig's keyword arguments, of their fields' types
         "objective": objective,
         "epochs": epochs,
         "texts_per_step": texts_per_step,
@@ -89,7 +89,7 @@ def train(
         "seed": seed,
     }
     given = (("train_size", train_size), ("max_views", max_views), ("max_steps", max_steps))
-    bounds = {name: value or None for name, value in given if value is not None}  # 0 lifts the bound
+    bounds: dict[str, Any] = {name: value or None for name, value in given if value is not None}  # 0 lifts the bound
     config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, **bounds, aliases=not no_aliases)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
@@ -236,6 +236,7 @@ def _train_bulk(values: dict, *, datasets: list[str], ray_address: str | None, s
 
     summary = run_train_job(datasets, TrainJobConfig(**values), ray_address=ray_address, summary_uri=summary_uri, log=say)
     totals = summary.to_dict()["totals"]
+    assert summary.summary_uri is not None  # run_train_job always sets where it wrote the summary
     err.print(
         f"{totals['published']} trained, {totals['skipped']} skipped, {totals['failed']} failed of {totals['fields']} scenes "
         f"in {summary.seconds:.1f} s; fields under {escape(summary.out)}; summary: {escape(summary.summary_uri)}",

@@ -68,7 +68,8 @@ def detect(
         raise TrackRef3DError(s.uri, "the scene has no views with images")
     options = {"device": device, "dtype": dtype, "batch_size": batch_size}  # None: the spec's value or the default
     det = load_detector(spec_for_scene(detector, s.uri), **options)
-    seg = None if optional_spec(segmenter) is None else load_segmenter(spec_for_scene(segmenter, s.uri), **options)
+    seg_spec = optional_spec(segmenter)
+    seg = None if seg_spec is None else load_segmenter(spec_for_scene(seg_spec, s.uri), **options)
     start = time.perf_counter()
     with progress("detecting") as advance:
         results = list(detect_views(s, views, det, seg, batch_size, lambda _stage, done, total: advance(done, total)).values())
@@ -140,6 +141,7 @@ def run_label(scenes: list[str], config, *, ray_address: str | None, summary_uri
     with job_progress() as report:
         summary = run_label_job(scenes, config, ray_address=ray_address, summary_uri=summary_uri, progress=report, log=say)
     t = summary.totals()
+    assert summary.summary_uri is not None  # run_label_job always sets where it wrote the summary
     err.print(
         f"{t['published']} published, {t['skipped']} skipped, {t['failed']} failed of {t['scenes']} scenes; "
         f"{t['computed']} views computed, {t['cached']} from the cache, {t['quarantined']} quarantined "

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional, cast
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
 from trackref3d.cli._ui import out, progress
+
+if TYPE_CHECKING:
+    from trackref3d.scene.scene import SceneFormat
 
 scene_app = typer.Typer(help="Inspect captures (transforms.json, COLMAP, LLFF, 3DGS .ply).", no_args_is_help=True)
 
@@ -27,7 +30,8 @@ def scene_info(
     from trackref3d.scene import load_scene
     from trackref3d.scene.summary import summarize
 
-    scene = load_scene(uri, format=format)
+    # load_scene checks the word against FORMATS and raises ConfigError for any other.
+    scene = load_scene(uri, format=cast("SceneFormat | None", format))
     with progress("checking images") as advance:
         summary = summarize(scene, check_images=check_images, progress=advance)
     if as_json:

@@ -57,10 +57,11 @@ def embed_labels(labels: Iterable[str], encoder: TextEncoder) -> dict[str, np.nd
     names = sorted({n for n in (normalize_label(v) for v in labels) if n})
     if not names:
         return {}
-    emb = encoder.encode_sentences(names)
-    if hasattr(emb, "detach"):  # a torch tensor
-        emb = emb.detach().float().cpu().numpy()
-    emb = np.asarray(emb, dtype=np.float64)
+    raw = encoder.encode_sentences(names)
+    if hasattr(raw, "detach"):  # a torch tensor (some encoders return arrays)
+        emb = np.asarray(raw.detach().float().cpu().numpy(), dtype=np.float64)
+    else:
+        emb = np.asarray(raw, dtype=np.float64)
     if emb.ndim != 2 or emb.shape[0] != len(names):
         raise ValueError(f"text encoder {getattr(encoder, 'name', '?')!r}: {len(names)} labels gave embeddings {emb.shape}")
     norms = np.linalg.norm(emb, axis=1, keepdims=True)

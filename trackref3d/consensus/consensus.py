@@ -221,7 +221,7 @@ def run_consensus(
         senses = _senses(lexicon, {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}, encoder)
     aliases: dict[int, tuple[str, ...]] = {tid: () for tid in votes}
     if config.aliases:
-        by_relation = lexicon is not None and lexicon.config.aliases == "relation"
+        relation_lexicon = lexicon if lexicon is not None and lexicon.config.aliases == "relation" else None
         aliases = scene_aliases(
             {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()},
             phi,
@@ -229,7 +229,9 @@ def run_consensus(
             min_views=config.alias_min_views,
             min_share=config.alias_min_share,
             min_similarity=config.alias_min_similarity,
-            relation=(lambda tid, label: lexicon.relation(label, senses[tid].offset)) if by_relation else None,
+            relation=(lambda tid, label: relation_lexicon.relation(label, senses[tid].offset))
+            if relation_lexicon is not None
+            else None,
             sensed=set(senses),
         )
     descriptions: Mapping[int, tuple[str, ...]] = {tid: () for tid in votes}

@@ -27,6 +27,7 @@ canonical label alone when it has none).
 from __future__ import annotations
 
 import posixpath
+from typing import Any
 
 from trackref3d import __version__, storage
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord
@@ -58,7 +59,7 @@ def to_coco(ds: ConsensusDataset, *, compressed: bool = True) -> dict:
         )
     labels = sorted({t.canonical_label for t in ds.tracks})
     category_ids = {name: j for j, name in enumerate(labels, start=1)}
-    annotations = []
+    annotations: list[dict[str, Any]] = []
     for m in ds.masks:
         if not m.tracked or m.canonical_label is None:
             continue
@@ -156,5 +157,7 @@ def write_ref_lerf(ds: ConsensusDataset, uri: str, *, overwrite: bool = False) -
         for frame, (doc, files) in docs.items():
             storage.write_json(stage.path(REF_LERF_JSON, f"{frame}.json"), doc)
             for path, m in files:
+                if m.rle is None:  # ref_lerf_documents lists only masks with an RLE
+                    raise ValueError(f"mask {m.mask_id} of view {m.view_id!r} has no RLE")
                 storage.write_image(stage.path(*path.split("/")), m.rle.decode())
     return stage.destination

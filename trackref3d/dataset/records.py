@@ -13,12 +13,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, is_dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar, overload
 
 import numpy as np
+import numpy.typing as npt
 
 from trackref3d.language.lexicon import Sense
 from trackref3d.rle import RLE
+
+if TYPE_CHECKING:
+    from trackref3d.scene.camera import Camera
 
 DEFAULT_DATASET = "default"
 
@@ -28,7 +32,12 @@ def _f32(x: float) -> float:
     return float(np.float32(x))
 
 
-def _vec(v: Sequence[float] | None, n: int, what: str) -> tuple[float, ...] | None:
+@overload
+def _vec(v: None, n: int, what: str) -> None: ...
+@overload
+def _vec(v: npt.ArrayLike, n: int, what: str) -> tuple[float, ...]: ...
+def _vec(v: npt.ArrayLike | None, n: int, what: str) -> tuple[float, ...] | None:
+    """``v`` (any nesting) flattened to ``n`` finite floats; None stays None."""
     if v is None:
         return None
     out = tuple(float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1))
@@ -66,6 +75,13 @@ class ViewRecord:
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "K", tuple(k[i : i + 3] for i in range(0, 9, 3)))
         object.__setattr__(self, "world_to_camera", tuple(w2c[i : i + 4] for i in range(0, 16, 4)))
+
+    @classmethod
+    def of_camera(cls, view_id: str, image_uri: str | None, camera: Camera) -> ViewRecord:
+        """The record of a view seen by ``camera`` (its size, intrinsics and pose)."""
+        k = tuple(tuple(float(x) for x in row) for row in camera.K)
+        w2c = tuple(tuple(float(x) for x in row) for row in camera.world_to_camera)
+        return cls(view_id, image_uri, camera.width, camera.height, k, w2c)
 
 
 @dataclass(frozen=True)
@@ -243,7 +259,9 @@ class ConsensusDataset:
         same = all(getattr(self, k) == getattr(other, k) for k in keys)
         return same and _without_seconds(self.tracking) == _without_seconds(other.tracking)
 
-    __hash__ = None
+    # Unhashable: mutable, equality is by value. mypy has no way to drop the inherited
+    # object.__hash__ other than overriding it with None.
+    __hash__: ClassVar[None] = None  # type: ignore[assignment]
 
 
 def _without_seconds(obj: Any) -> Any:
@@ -309,8 +327,7 @@ def build_dataset(
     labels = {(m.view_id, m.det_id): m for m in consensus.masks}
     views = []
     for vid in tracks.view_ids:
-        cam = scene.view(vid).camera
-        views.append(ViewRecord(vid, scene.view(vid).image_uri, cam.width, cam.height, cam.K, cam.world_to_camera))
+        views.append(ViewRecord.of_camera(vid, scene.view(vid).image_uri, scene.view(vid).camera))
     masks = []
     for vid in tracks.view_ids:
         det = dets.get(vid)

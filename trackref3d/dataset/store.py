@@ -42,6 +42,7 @@ import hashlib
 import io
 import json
 import re
+from typing import Any
 
 import numpy as np
 
@@ -199,7 +200,8 @@ def _sense_of(text: str | None, where: str) -> Sense | None:
         return None
     try:
         d = json.loads(text)
-        return Sense(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return Sense(**fields)
     except (ValueError, TypeError) as exc:
         raise FormatError(where, f"malformed sense {text[:80]!r} ({exc})") from exc
 

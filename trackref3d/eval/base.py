@@ -191,7 +191,7 @@ def pair_counts(view_id: str, query: int, pred: np.ndarray, gt: np.ndarray) -> P
 
 def mean_iou(pairs: Sequence[PairResult]) -> float | None:
     """Mean IoU over the pairs with non-empty ground truth; None when there is none."""
-    ious = [p.iou for p in pairs if not p.skipped]
+    ious = [p.iou for p in pairs if p.iou is not None]  # None exactly when skipped
     return float(np.mean(ious)) if ious else None
 
 

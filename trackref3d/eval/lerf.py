@@ -34,7 +34,7 @@ def _stem(name: str) -> str:
 
 def frame_views(scene: Scene) -> dict[str, str]:
     """``frame name stem -> view id``: view ids and the stems of the views' image files."""
-    out = {}
+    out: dict[str, str] = {}
     for v in scene.views:
         if v.image_uri:
             out.setdefault(_stem(v.image_uri), v.view_id)

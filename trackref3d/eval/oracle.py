@@ -100,7 +100,7 @@ class GaussianLabelPredictor:
             "name": "GaussianLabelPredictor",
             "label": f"{self.label} (each Gaussian labelled with its true object)",
             "kind": "oracle",
-            "gaussians": len(self.scene.gaussians),
+            "gaussians": len(self._gaussians),
             "k": self.k,
         }
 

@@ -99,6 +99,8 @@ def run_eval(predictor, plan: EvalPlan, opts: EvalOptions, *, synth=None, progre
 
     keep = opts.out is not None and opts.overlays != 0
     if plan.protocol == "3d-ovs":
+        if plan.classes is None or plan.truth is None:
+            raise ValueError("a 3d-ovs EvalPlan needs its classes and truth")
         ev = evaluate_closed_set(
             predictor,
             plan.classes,
@@ -109,6 +111,8 @@ def run_eval(predictor, plan: EvalPlan, opts: EvalOptions, *, synth=None, progre
             progress=progress,
         )
     else:
+        if plan.queries is None:
+            raise ValueError(f"a {plan.protocol} EvalPlan needs its queries")
         ev = evaluate(
             predictor,
             plan.queries,

@@ -89,7 +89,8 @@ def read_query_file(uri: str, scene: Scene, synth=None) -> list[Query]:
     if not isinstance(entries, list) or not entries:
         raise QueryFileError(uri, "'queries' must be a non-empty list")
     default_views = _views(raw["views"], uri, "top level", scene, None) if "views" in raw else None
-    out, ids = [], {}
+    out: list[Query] = []
+    ids: dict[str, int] = {}  # query id -> index of its entry
     for i, entry in enumerate(entries):
         q = _query(entry, i, uri, scene, synth, default_views)
         if q.label in ids:
@@ -123,6 +124,7 @@ def _query(entry: object, i: int, uri: str, scene: Scene, synth, default_views) 
         if key in entry and (not isinstance(entry[key], str) or not entry[key].strip()):
             raise QueryFileError(uri, f"{what}: '{key}' must be a non-empty string", i)
     # The file's "views" are the default of object and category targets; masks bring their own views.
+    views: tuple[str, ...] | None
     if "views" in entry:
         views = _views(entry["views"], uri, what, scene, i)
     else:
@@ -134,7 +136,10 @@ def _query(entry: object, i: int, uri: str, scene: Scene, synth, default_views) 
         objects = _objects(entry, kind, what, uri, synth, i)
         cats = {synth.object(o).category for o in objects}
         category = entry.get("category") or (cats.pop() if len(cats) == 1 else None)
-        default_target = category if kind == "category" else " + ".join(f"{o} {synth.object(o).name}" for o in objects)
+        # A category target's category is entry["category"] (checked by _objects).
+        default_target: str = (
+            entry["category"] if kind == "category" else " + ".join(f"{o} {synth.object(o).name}" for o in objects)
+        )
         return Query(
             group=entry.get("group", "category" if kind == "category" else "custom"),
             objects=objects,
@@ -168,18 +173,18 @@ def _objects(entry: dict, kind: str, what: str, uri: str, synth, i: int) -> tupl
             cats = sorted({o.category for o in synth.objects})
             raise QueryFileError(uri, f"{what}: the scene has no object of category {cat!r} (it has {', '.join(cats)})", i)
         return ids
-    ids = entry["objects"]
-    if isinstance(ids, int) and not isinstance(ids, bool):
-        ids = [ids]
-    if not isinstance(ids, list) or not ids or not all(isinstance(v, int) and not isinstance(v, bool) for v in ids):
+    given = entry["objects"]
+    if isinstance(given, int) and not isinstance(given, bool):
+        given = [given]
+    if not isinstance(given, list) or not given or not all(isinstance(v, int) and not isinstance(v, bool) for v in given):
         raise QueryFileError(
             uri, f"{what}: 'objects' must be a non-empty list of integer object ids, got {entry['objects']!r}", i
         )
     known = {o.id for o in synth.objects}
-    bad = [v for v in ids if v not in known]
+    bad = [v for v in given if v not in known]
     if bad:
         raise QueryFileError(uri, f"{what}: unknown object id(s) {bad} (the scene's objects are 1..{len(known)})", i)
-    return tuple(sorted(set(ids)))
+    return tuple(sorted(set(given)))
 
 
 def _masks(value: object, kind: str, what: str, uri: str, scene: Scene, i: int) -> dict:

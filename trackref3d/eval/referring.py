@@ -150,7 +150,7 @@ def evaluate(
         members = per_view[view_id]
         texts = list(dict.fromkeys(queries[i].text for i in members))
         t1 = time.perf_counter()
-        probs = {}
+        probs: dict[str, np.ndarray] = {}
         for start in range(0, len(texts), batch_size):
             chunk = texts[start : start + batch_size]
             out = check_probabilities(predictor.predict(camera, chunk), camera, len(chunk), who)

@@ -36,10 +36,10 @@ def overlay_tile(image: np.ndarray, pred: np.ndarray, gt: np.ndarray, caption: l
     """(H*scale + caption, W*scale, 3) uint8: the image with TP/FP/FN tinted and the caption lines below."""
     from PIL import Image, ImageDraw
 
-    tile = image.astype(np.float32).copy()
+    tinted = image.astype(np.float32).copy()
     for mask, color in ((pred & gt, TP), (pred & ~gt, FP), (~pred & gt, FN)):
-        tile[mask] = 0.45 * tile[mask] + 0.55 * np.asarray(color, np.float32)
-    tile = tile.astype(np.uint8)
+        tinted[mask] = 0.45 * tinted[mask] + 0.55 * np.asarray(color, np.float32)
+    tile: np.ndarray = tinted.astype(np.uint8)
     if scale > 1:
         tile = cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     h, w = tile.shape[:2]
@@ -75,9 +75,9 @@ def choose_tiles(ev: Evaluation, view_id: str, limit: int | None) -> list[int]:
     queues = [keys[key] for key in sorted(keys, key=lambda key: rank[key[0]])]
     chosen: list[int] = []
     while len(chosen) < limit and any(queues):
-        for q in queues:
-            if q and len(chosen) < limit:
-                chosen.append(q.pop(0))
+        for queue in queues:
+            if queue and len(chosen) < limit:
+                chosen.append(queue.pop(0))
     return sorted(chosen)
 
 

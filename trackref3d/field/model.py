@@ -82,7 +82,7 @@ class _WordAttention(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, q: Tensor, keys: Tensor, scores: Tensor, bias: Tensor, scale: float) -> Tensor:  # type: ignore[override]
+    def forward(ctx, q: Tensor, keys: Tensor, scores: Tensor, bias: Tensor, scale: float) -> Tensor:
         t, length, a_dim = keys.shape
         flat = keys.reshape(t * length, a_dim)
         att = torch.addmm(bias.reshape(1, t * length), q, flat.T, alpha=scale).view(-1, t, length)
@@ -96,7 +96,7 @@ class _WordAttention(torch.autograd.Function):
         return r
 
     @staticmethod
-    def backward(ctx, grad: Tensor):  # type: ignore[override]
+    def backward(ctx, grad: Tensor):
         q, flat, scores, att, r = ctx.saved_tensors
         n, t, length = att.shape
         grad_scores = torch.einsum("nt,ntl->tl", grad, att)
@@ -130,6 +130,11 @@ class ReferringField(nn.Module):
         hidden: hidden width of the three MLPs.
         attn_dim: A, width of the attention's queries and keys (default ``width``).
     """
+
+    # Buffers (registered in __init__), declared so their type is not nn.Module.__getattr__'s.
+    means: Tensor
+    center: Tensor
+    half_extent: Tensor
 
     def __init__(
         self,

@@ -145,6 +145,8 @@ class FieldPredictor:
         self.neighbours = check_neighbours(neighbours)
         self._neighbour_index: Tensor | None = None  # (N, k), computed on the first query
         self.device = torch.device(device)
+        if scene.gaussians is None:
+            raise ConfigError(scene.uri, "the scene has no 3DGS model: the field lives on its Gaussians")
         self.views = ViewCache(scene.gaussians.to(self.device), cache_uri, local_dir=local_dir, max_bytes=VIEW_CACHE_BYTES)
         self._words: dict[str, tuple[Tensor, Tensor]] = {}
         self.sentence_token = bool(self.state.get("config", {}).get("sentence_token", False))

@@ -144,7 +144,8 @@ def training_texts(
     for m in ds.masks:
         by_view.setdefault(m.view_id, []).append(m)
     for vid in view_ids:
-        masks, text_rows = [], {}
+        masks: list[np.ndarray] = []
+        text_rows: dict[int, set[int]] = {}  # text index -> rows of masks it describes
         size = (sizes or {}).get(vid)
         for m in by_view.get(vid, []):
             if m.track_id < 0 or m.rle is None or m.track_id not in tracks:
@@ -157,7 +158,8 @@ def training_texts(
             k = len(masks)
             full = mask_array(ds, m)
             if size is not None and tuple(size) != full.shape:
-                full = area_resample(full[None], tuple(size))[0]
+                h, w = size
+                full = area_resample(full[None], (h, w))[0]
             masks.append(full.reshape(-1))
             for t in texts:
                 if t not in index:
@@ -169,8 +171,8 @@ def training_texts(
             continue
         ids = sorted(text_rows)
         membership = np.zeros((len(ids), len(masks)), bool)
-        for row, t in enumerate(ids):
-            membership[row, sorted(text_rows[t])] = True
+        for row, ti in enumerate(ids):
+            membership[row, sorted(text_rows[ti])] = True
         views.append(
             ViewTargets(
                 vid, torch.from_numpy(np.stack(masks)), torch.tensor(ids, dtype=torch.int64), torch.from_numpy(membership)
@@ -183,8 +185,8 @@ def training_texts(
     identities = sorted(set().union(*members))
     col = {name: i for i, name in enumerate(identities)}
     incidence = torch.zeros(len(index), len(identities), dtype=torch.bool)
-    for t, ids in enumerate(members):
-        incidence[t, [col[i] for i in ids]] = True
+    for row, names in enumerate(members):
+        incidence[row, [col[i] for i in names]] = True
     return TrainingTexts(objective, list(index), identities, incidence, views)
 
 

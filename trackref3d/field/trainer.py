@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -70,7 +71,7 @@ def encoder_spec(encoder, given: str | None = None) -> str:
     """A spec string that rebuilds ``encoder`` (``given`` when it was built from one)."""
     if given is not None:
         return given
-    cfg = getattr(encoder, "config", lambda: {})() or {}
+    cfg: dict[str, Any] = getattr(encoder, "config", lambda: {})() or {}
     name = cfg.get("name") or getattr(encoder, "name", None)
     if name is None:
         raise ConfigError("text_encoder", f"cannot record {type(encoder).__name__} in a checkpoint: it has no name")
@@ -217,23 +218,25 @@ class Trainer:
             if targets_of.view_id not in self._seen_views:
                 self._note_seen(targets_of.view_id, self.cache.prepare(camera))
             if self._seen_views[targets_of.view_id] > cfg.max_gaussians_per_step:
-                return self._patches(camera, targets_of, rows, g)
+                return self._patches(camera, targets_of, rows, g, cfg.max_gaussians_per_step)
         n = cfg.pixels_per_step if cfg.pixels_per_step is not None else cfg.max_pixels_per_step
         if n is None or n >= num_pixels:
             return None
         return torch.randperm(num_pixels, generator=g)[:n].sort().values.to(self.device)
 
-    def _patches(self, camera, targets_of: ViewTargets, rows: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-        """Patch pixels of a step (``TrainConfig.max_gaussians_per_step``): centres alternate between a
-        random target pixel of each text of the step (any pixel for a text absent from the view) and a
-        random pixel of the image."""
+    def _patches(
+        self, camera, targets_of: ViewTargets, rows: torch.Tensor, g: torch.Generator, max_gaussians: int
+    ) -> torch.Tensor:
+        """Patch pixels of a step (``max_gaussians``: ``TrainConfig.max_gaussians_per_step``): centres
+        alternate between a random target pixel of each text of the step (any pixel for a text absent
+        from the view) and a random pixel of the image."""
         num_pixels = camera.width * camera.height
         weights = (targets_of.targets(rows) >= 0.5).to(torch.float32).cpu()
         weights[weights.sum(dim=1) == 0] = 1.0
         on_targets = torch.multinomial(weights, 1, generator=g).squeeze(1)
         anywhere = torch.randint(0, num_pixels, (len(rows),), generator=g)
         centres = torch.stack([on_targets, anywhere], dim=1).reshape(-1).numpy()
-        pixels = patch_pixels(self.cache.stored(camera), centres, self.config.patch_size, self.config.max_gaussians_per_step)
+        pixels = patch_pixels(self.cache.stored(camera), centres, self.config.patch_size, max_gaussians)
         return torch.from_numpy(pixels).to(self.device)
 
     def _drop_words(self, mask: torch.Tensor) -> torch.Tensor:
@@ -388,7 +391,7 @@ def train_field(
     trainer = Trainer(
         ds, scene, config, views=views, device=device, encoder=encoder, cache_uri=cache_uri, dataset_version=version
     )
-    if state is not None:
+    if state is not None and out_uri is not None:  # state is out_uri's checkpoint
         trainer.load_state_dict(state, where=out_uri)
     trainer.prepare(progress)
     while trainer.step < trainer.total_steps:

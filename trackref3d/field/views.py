@@ -267,7 +267,8 @@ def patch_pixels(view: StoredView, centres: np.ndarray, size: int, max_gaussians
     w, h = view.width, view.height
     a = view.arrays
     touched = np.zeros(len(a["visible"]), dtype=bool)
-    reached, chosen = 0, []
+    reached = 0
+    chosen: list[np.ndarray] = []
     for centre in np.asarray(centres, dtype=np.int64).tolist():
         y, x = divmod(centre, w)
         y0, x0 = min(max(y - size // 2, 0), max(h - size, 0)), min(max(x - size // 2, 0), max(w - size, 0))
@@ -447,6 +448,8 @@ class ViewCache:
         return os.path.join(self.local_root, self._cloud(), self._name(key))
 
     def _remote(self, key: str) -> str:
+        if self.cache_uri is None:  # only a remote cache_uri has remote copies
+            raise ValueError("ViewCache without a cache_uri has no remote copies")
         return storage.join(self.cache_uri, self._cloud(), self._name(key))
 
     def _fetch(self, key: str) -> bool:

@@ -104,7 +104,8 @@ def _survey() -> dict[str, tuple[float, float, float]]:
             continue
         name, hex_rgb = line.split("\t")
         words = ["gray" if w == "grey" else w for w in name.split()]
-        out[" ".join(words)] = tuple(int(hex_rgb[i : i + 2], 16) / 255.0 for i in (1, 3, 5))  # type: ignore[misc]
+        r, g, b = (int(hex_rgb[i : i + 2], 16) / 255.0 for i in (1, 3, 5))
+        out[" ".join(words)] = (r, g, b)
     return out
 
 

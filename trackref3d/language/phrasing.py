@@ -198,7 +198,7 @@ _EXTREMES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     },
 }
 
-_CLOSEST = {
+_CLOSEST: dict[str, dict[str, tuple[str, ...]]] = {
     "main": {
         "closest_to": ("the {d} closest to {r}", "the {d} nearest to {r}", "the {d} nearest {r}"),
         "farthest_from": ("the {d} farthest from {r}", "the {d} furthest from {r}"),
@@ -210,9 +210,15 @@ _CLOSEST = {
 }
 
 # "{h}" the head ("the red mug"), "{m}", "{m1}", "{m2}" modifier phrases.
-_JOIN_ONE = {"main": ("{h} {m}", "{h} that is {m}"), "paraphrase": ("{h} {m}", "{h} which is {m}")}
-_JOIN_TWO = {"main": ("{h} {m1}, {m2}", "{h} {m1} and {m2}"), "paraphrase": ("{h} which is {m1} and {m2}", "{h}, {m1} and {m2}")}
-_JOIN_TWO_COMMA = {"main": ("{h} {m1}, {m2}",), "paraphrase": ("{h} which is {m1}, {m2}",)}  # a modifier says "and"
+_JOIN_ONE: dict[str, tuple[str, ...]] = {"main": ("{h} {m}", "{h} that is {m}"), "paraphrase": ("{h} {m}", "{h} which is {m}")}
+_JOIN_TWO: dict[str, tuple[str, ...]] = {
+    "main": ("{h} {m1}, {m2}", "{h} {m1} and {m2}"),
+    "paraphrase": ("{h} which is {m1} and {m2}", "{h}, {m1} and {m2}"),
+}
+_JOIN_TWO_COMMA: dict[str, tuple[str, ...]] = {
+    "main": ("{h} {m1}, {m2}",),
+    "paraphrase": ("{h} which is {m1}, {m2}",),
+}  # a modifier says "and"
 
 
 class Phrasing:

@@ -350,6 +350,8 @@ def _table_region(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> boo
     moved outwards by position_margin."""
     if layout.table is None:
         return False
+    if c.value is None:
+        raise ValueError("a table_region clause needs a value (the region: left, right, front, back, centre)")
     m = layout.th.position_margin if loose else 0.0
     hx, hy = layout.th.region_fraction * layout.table[0], layout.th.region_fraction * layout.table[1]
     cx, cy = x.centroid[0], x.centroid[1]
@@ -367,6 +369,8 @@ def _table_edge(layout: Layout, x: ObjectFacts, c: Clause, loose: bool) -> bool:
     the table's front edge (y_min <= -d/2 + band); left, right, back alike. Loose: band + position_margin."""
     if layout.table is None:
         return False
+    if c.value is None:
+        raise ValueError("a table_edge clause needs a value (the edge: left, right, front, back)")
     w, d = layout.table
     band = layout.th.edge_fraction * min(w, d) + (layout.th.position_margin if loose else 0.0)
     (cx, cy, _), (sx, sy, _) = x.centroid, x.size

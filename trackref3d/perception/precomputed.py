@@ -107,6 +107,7 @@ def parse_coco(doc: object, where: str, *, single_view: str | None = None) -> di
     for iid, (view, h, w) in by_id.items():
         dets = grouped[iid]
         has = [d[3] is not None for d in dets]
+        masks = [d[3] for d in dets if d[3] is not None]  # all of them when all(has)
         if any(has) and not all(has):
             raise FormatError(where, f"image id {iid} ({view}): some annotations have a segmentation and others do not")
         out[view] = ViewDetections(
@@ -115,7 +116,7 @@ def parse_coco(doc: object, where: str, *, single_view: str | None = None) -> di
             np.array([d[0] for d in dets], dtype=np.float32).reshape(-1, 4),
             tuple(d[1] for d in dets),
             np.array([d[2] for d in dets], dtype=np.float32),
-            tuple(d[3] for d in dets) if dets and all(has) else None,
+            tuple(masks) if dets and all(has) else None,
         )
     return out
 

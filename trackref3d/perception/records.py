@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -139,7 +140,9 @@ class ViewDetections:
             and self.masks == other.masks
         )
 
-    __hash__ = None  # mutable numpy payload; equality is by value
+    # Unhashable: mutable numpy payload, equality is by value. mypy has no way to drop the
+    # inherited object.__hash__ other than overriding it with None.
+    __hash__: ClassVar[None] = None  # type: ignore[assignment]
 
     def rows(self) -> list[dict]:
         """One dict per detection with the Parquet columns (see the module docstring)."""

@@ -167,6 +167,8 @@ class Sam2Segmenter:
                 if not len(boxes[i]):
                     out.append((np.zeros((0, h, w), bool), np.zeros(0, np.float32)))
                     continue
+                if embeddings is None:  # chunk holds i, so it is not empty
+                    raise RuntimeError(f"{self.where}: image {i} has boxes but was not embedded")
                 j = chunk.index(i)
                 out.append(self._decode([e[j : j + 1] for e in embeddings], boxes[i], (h, w)))
         return out

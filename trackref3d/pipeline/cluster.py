@@ -11,6 +11,7 @@ printing it beside the command's own lines; on a cluster it goes to the job's lo
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
 
@@ -41,9 +42,7 @@ def _worker_env() -> dict[str, str]:
 
 
 @contextlib.contextmanager
-def connect(
-    address: str | None = None, *, num_cpus: float | None = None, object_store_memory: int | None = None
-) -> Iterator[dict]:
+def connect(address: str | None = None, *, num_cpus: int | None = None, object_store_memory: int | None = None) -> Iterator[dict]:
     """Ray, connected for the duration of the block; yields ``{"address", "started", "resources"}``.
 
     Args:
@@ -84,13 +83,13 @@ def connect(
             include_dashboard=False,
             dashboard_host=LOOPBACK,
             runtime_env=runtime_env,
-            logging_level="WARNING",
+            logging_level=logging.WARNING,
             log_to_driver=False,
         )
         started = True
     else:  # an existing cluster: this process only connects (and disconnects at the end)
         try:
-            ray.init(address=address, runtime_env=runtime_env, logging_level="WARNING")
+            ray.init(address=address, runtime_env=runtime_env, logging_level=logging.WARNING)
         except (ConnectionError, ValueError, RuntimeError) as exc:
             raise ConfigError("--ray-address", f"cannot connect to Ray at {address!r}: {exc}") from exc
         started = False

@@ -20,7 +20,7 @@ import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 from trackref3d.errors import ConfigError
 from trackref3d.pipeline.options import LabelJobConfig, failed_view_limit
@@ -173,7 +173,8 @@ class LabelDriver:
 
     def _await_ready(self, timeout: float) -> None:
         """Wait until every actor has loaded its model; ConfigError naming the backend otherwise."""
-        specs = {"detect": self.config.detector, "segment": self.config.segmenter, "caption": self.config.captioner}
+        given = {"detect": self.config.detector, "segment": self.config.segmenter, "caption": self.config.captioner}
+        specs = {stage: spec for stage, spec in given.items() if spec is not None}  # every stage with a pool
         for stage, pool in self.pools.items():
             try:
                 self.ray.get([a.ready.remote() for a in pool.actors], timeout=timeout)
@@ -192,7 +193,7 @@ class LabelDriver:
         s.report.status, s.report.error = status, error
         s.report.timings["total"] = time.perf_counter() - s.started
         self._release(s)
-        s.scene_ref = s.results = None  # let the object store drop the scene
+        s.scene_ref, s.results = None, {}  # let the object store drop the scene
         self.scenes_done += 1
         self.report("scenes", self.scenes_done, len(self.scenes))
         if status == FAILED:
@@ -218,7 +219,8 @@ class LabelDriver:
             s.started = time.perf_counter()
             s.holds_slot = True
             self.active += 1
-            meta_ref, scene_ref = self.prepare_task.remote(s.report.uri, self.config)
+            # num_returns=2: a list of two refs, where Ray's stubs say one ObjectRef of the tuple.
+            meta_ref, scene_ref = cast("list[Any]", self.prepare_task.remote(s.report.uri, self.config))
             s.scene_ref = scene_ref
             self.inflight[meta_ref] = PrepareCall(s)
 
@@ -366,7 +368,8 @@ class LabelDriver:
 
     def _note_worker(self, stage: str, actor_index: int, worker: tuple[str, int]) -> None:
         """Record an actor's restart: its answer came from another process than its last one."""
-        worker = tuple(worker)
+        node, pid = worker  # hashable and comparable with the last even when it arrives as a list
+        worker = (node, pid)
         before = self._answered_by.get((stage, actor_index))
         self._answered_by[(stage, actor_index)] = worker
         if before is not None and before != worker:

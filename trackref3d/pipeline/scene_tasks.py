@@ -37,7 +37,7 @@ def prepare_scene(uri: str, config: LabelJobConfig) -> tuple[dict, Any]:
     if not views:
         raise NothingToLabelError(scene.uri, "the scene has no views with images")
     dest = dataset_scene_uri(config.out, config.dataset, scene.scene_id)
-    meta = {"scene_id": scene.scene_id, "dataset_uri": dest, "views": views, "cached": {}, "fingerprints": {}}
+    meta: dict[str, Any] = {"scene_id": scene.scene_id, "dataset_uri": dest, "views": views, "cached": {}, "fingerprints": {}}
     if storage.is_published(dest) and not config.overwrite:
         meta["published"] = True
         return meta, None
@@ -73,7 +73,8 @@ class PoolDescriber:
 
         from trackref3d.consensus.describe import order_texts
 
-        refs, out = {}, {}
+        refs: dict[int, tuple[Any, Any]] = {}  # track id -> (subject, the caption's object ref)
+        out: dict[int, list[str]] = {}
         for i, s in enumerate(subjects):
             if s.image is None or s.mask is None or not np.asarray(s.mask).any():
                 out[s.track_id] = []

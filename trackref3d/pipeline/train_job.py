@@ -143,11 +143,12 @@ def run_train_job(
     config = options.train_config()
     job_id = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:6]}"
     first_out = storage.normalize(out) if out else storage.join(uris[0], FIELDS_DIR)
+    summary_at = summary_uri or storage.join(first_out, JOBS_DIR, f"{job_id}.json")
     summary = TrainJobSummary(
         job_id,
         uris[0] if len(uris) == 1 else ",".join(uris),
         first_out,
-        summary_uri=summary_uri or storage.join(first_out, JOBS_DIR, f"{job_id}.json"),
+        summary_uri=summary_at,
         options=as_dict(options),
     )
     t0 = time.perf_counter()
@@ -171,9 +172,9 @@ def run_train_job(
     def snapshot(state: str) -> None:
         summary.seconds, summary.state = time.perf_counter() - t0, state
         if state == "finished":
-            storage.write_json(summary.summary_uri, summary.to_dict())
+            storage.write_json(summary_at, summary.to_dict())
         else:
-            write_snapshot(summary.summary_uri, summary, say)
+            write_snapshot(summary_at, summary, say)
 
     if todo:
         local_cpus = max(os.cpu_count() or 1, math.ceil(options.cpus_per_task))
@@ -215,7 +216,7 @@ def run_train_job(
     return summary
 
 
-def _published_scenes(uris: list[str], scenes: list[str] | None) -> list[tuple[str, str]]:
+def _published_scenes(uris: list[str], scenes: Sequence[str] | None) -> list[tuple[str, str]]:
     """(dataset URI, scene id) of every published scene of ``uris`` (only ``scenes``, when given)."""
     from trackref3d.dataset.store import list_scenes
 

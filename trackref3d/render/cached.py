@@ -40,12 +40,12 @@ class _SparseGather(torch.autograd.Function):
     """``A @ values`` for a constant CSR matrix ``A``; backward ``A^T @ grad``."""
 
     @staticmethod
-    def forward(ctx, values: Tensor, matrix: Tensor, transpose_fn):  # type: ignore[override]
+    def forward(ctx, values: Tensor, matrix: Tensor, transpose_fn):
         ctx.transpose_fn = transpose_fn
         return matrix @ values
 
     @staticmethod
-    def backward(ctx, grad: Tensor):  # type: ignore[override]
+    def backward(ctx, grad: Tensor):
         return ctx.transpose_fn(grad.dtype) @ grad.contiguous(), None, None
 
 
@@ -166,13 +166,10 @@ class Contributions:
         return self.offsets.device
 
     def to(self, device) -> Contributions:
-        return Contributions(
-            self.width,
-            self.height,
-            self.num_gaussians,
-            *(t.to(device) for t in (self.offsets, self.ids, self.weights, self.transmittance, self.dropped)),
-            self.k,
+        offsets, ids, weights, transmittance, dropped = (
+            t.to(device) for t in (self.offsets, self.ids, self.weights, self.transmittance, self.dropped)
         )
+        return Contributions(self.width, self.height, self.num_gaussians, offsets, ids, weights, transmittance, dropped, self.k)
 
     def transpose(self, dtype: torch.dtype) -> Tensor:
         """(N, P) CSR transpose, built once per dtype (the backward pass of :func:`render_cached`)."""
@@ -315,6 +312,7 @@ def render_cached(
     if values.shape[0] != c.num_gaussians:
         raise ValueError(f"values has {values.shape[0]} rows, the contributions index {c.num_gaussians} Gaussians")
     flat = values.reshape(c.num_gaussians, -1)
+    shape: tuple[int, ...]  # (H, W), or (S,) for pixels
     if pixels is None:
         out = weighted_sum(c.offsets, c.ids, c.weights, flat, c.num_gaussians, transpose=c.transpose)
         transmittance, shape = c.transmittance, (c.height, c.width)

@@ -131,7 +131,7 @@ def rasterize(
             eps2d=eps2d,
             tile_size=tile_size,
         )
-        if feats is not None:  # the same shape as the torch backend gives: (H, W) + features.shape[1:]
+        if feats is not None and features is not None:  # the torch backend's shape: (H, W) + features.shape[1:]
             feats = feats.reshape((camera.height, camera.width) + tuple(features.shape[1:]))
         return RenderOutput(rgb, depth, alpha, feats, "gsplat")
 

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from trackref3d.errors import SceneFormatError
 
@@ -263,9 +264,9 @@ class Camera:
     @classmethod
     def look_at(
         cls,
-        eye: np.ndarray,
-        target: np.ndarray,
-        up: np.ndarray = (0.0, 0.0, 1.0),
+        eye: npt.ArrayLike,
+        target: npt.ArrayLike,
+        up: npt.ArrayLike = (0.0, 0.0, 1.0),
         *,
         width: int = 640,
         height: int = 480,

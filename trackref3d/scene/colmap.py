@@ -299,6 +299,10 @@ class ColmapModel:
     def views(self) -> list[tuple[str, Camera]]:
         """``(image name, posed Camera)`` per registered image, sorted by name (capture order
         for the usual numbered file names)."""
+        if not self.images:
+            return []
+        if self.images_uri is None:
+            raise ValueError("ColmapModel has images but no images_uri (the file they were read from)")
         out = []
         for img in sorted(self.images.values(), key=lambda im: im.name):
             if img.camera_id not in self.cameras:

@@ -274,6 +274,8 @@ def load_scene(
         scene.warnings += warns
         scene.views = _finish_views(records, storage.join(root, "poses_bounds.npy"), missing_images, scene.warnings)
     elif cams == "colmap":
+        if found.colmap_dir is None:  # detect() names colmap only when it found the model
+            raise SceneFormatError(uri, "no COLMAP model (cameras.bin/cameras.txt) in sparse/0, sparse or the root")
         _load_colmap(scene, root, found.colmap_dir, missing_images)
     if found.ply is not None:
         scene.gaussians_uri = found.ply
@@ -351,6 +353,8 @@ def _finish_views(
                 w, h = storage.read_image_size(rec.image_uri)
             except FormatError as exc:
                 raise SceneFormatError(rec.image_uri, exc.problem) from exc
+            if rec.camera_for_size is None:
+                raise ValueError(f"frame {i} ({rec.view_id}): a FrameRecord without a camera needs camera_for_size")
             cam = rec.camera_for_size(w, h)
         mask = rec.mask_uri
         if mask is not None and not index.exists(mask):

@@ -189,6 +189,8 @@ def read_transforms(uri: str) -> tuple[list[FrameRecord], list[str]]:
 def _camera(params: dict, w2c: np.ndarray, where: str, frame_no: int, width: int | None, height: int | None) -> Camera:
     w = params.get("w", width)
     h = params.get("h", height)
+    if w is None or h is None:
+        raise SceneFormatError(where, f"frame {frame_no}: invalid image size w={w!r}, h={h!r}")
     try:
         w_i, h_i = int(round(float(w))), int(round(float(h)))
     except (TypeError, ValueError):

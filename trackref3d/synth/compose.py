@@ -195,8 +195,8 @@ def background_surfels(
         ((-ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)),
         ((ROOM_HALF, -ROOM_HALF), (0, 2 * ROOM_HALF)),
     )
-    for (o, u), tint in zip(walls, tints):
-        wall = plane((o[0], o[1], floor_z), (u[0], u[1], 0), (0, 0, ROOM_HEIGHT), spacing["wall"], rng)
+    for (corner, run), tint in zip(walls, tints):
+        wall = plane((corner[0], corner[1], floor_z), (run[0], run[1], 0), (0, 0, ROOM_HEIGHT), spacing["wall"], rng)
         # A soft vertical gradient: darker near the floor.
         shade = 0.8 + 0.2 * (wall.points[:, 2] - floor_z) / ROOM_HEIGHT
         items.append((wall, np.asarray(tint)[None] * shade[:, None]))

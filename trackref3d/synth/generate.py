@@ -141,6 +141,11 @@ class BuiltScene:
         return self.gaussians.subset(torch.arange(start, len(self.gaussians))), index
 
 
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return (x, y, z)
+
+
 def build_scene(params: SceneParams) -> BuiltScene:
     """Compose the scene of ``params`` and turn it into Gaussians (nothing is rendered yet)."""
     params.check()
@@ -162,10 +167,10 @@ def build_scene(params: SceneParams) -> BuiltScene:
                 category=o.category,
                 color=o.color,
                 rgb=PALETTE[o.color],
-                centroid=tuple(float(v) for v in (lo + hi) / 2),
-                size=tuple(float(v) for v in hi - lo),
-                bbox_min=tuple(float(v) for v in lo),
-                bbox_max=tuple(float(v) for v in hi),
+                centroid=_vec3((lo + hi) / 2),
+                size=_vec3(hi - lo),
+                bbox_min=_vec3(lo),
+                bbox_max=_vec3(hi),
                 yaw_deg=round(o.yaw_deg, 4),
                 gaussians=(start, stop),
             )
@@ -208,6 +213,8 @@ def render_view(built: BuiltScene, camera: Camera, *, threshold: float = INSTANC
     """Render a view and derive its instance map and per-object visibility (module docs of groundtruth)."""
     with torch.no_grad():
         out = rasterize(built.gaussians, camera, features=built.indicator, background=BACKGROUND_RGB, backend="torch")
+    if out.features is None:
+        raise RuntimeError("rasterize rendered no features though it was given the object indicator")
     weights = out.features.numpy()  # (H, W, K) blend weight of each object
     best = weights.argmax(axis=2)
     owned = np.take_along_axis(weights, best[..., None], axis=2)[..., 0] >= threshold

@@ -116,7 +116,7 @@ class SynthObject:
                 v = tuple(float(x) for x in d[key])
                 if len(v) != 3 or not all(np.isfinite(v)):
                     raise ValueError(f"'{key}' must be 3 finite numbers")
-                return v  # type: ignore[return-value]
+                return v
 
             start, stop = (int(x) for x in d["gaussians"])
             if not 0 <= start <= stop:

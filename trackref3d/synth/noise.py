@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -236,7 +237,8 @@ class NoiseProfile:
         unknown = sorted(set(overrides) - set(types))
         if unknown:
             raise ConfigError(where, f"unknown noise profile field(s) {', '.join(unknown)}; fields are {', '.join(types)}")
-        cast: dict[str, float | int] = {}
+        # Each value matches its own field's type (checked above), which a dict type cannot say per key.
+        cast: dict[str, Any] = {}
         for key, value in overrides.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigError(where, f"{key} must be a number, got {value!r}")

@@ -51,9 +51,10 @@ def oracle_tracks(
         if g.shape != (n,):
             raise ValueError(f"view {vid!r}: {n} detections but {g.shape[0]} ground-truth ids")
         a = np.full(n, UNTRACKED, np.int64)
+        scores = det.scores if det is not None else np.zeros(0, np.float32)
         for o in np.unique(g[g > 0]):
             idx = np.flatnonzero(g == o)
-            best = int(idx[np.lexsort((idx, -det.scores[idx]))][0])
+            best = int(idx[np.lexsort((idx, -scores[idx]))][0])
             a[best] = order.setdefault(int(o), len(order))
         extra.extend((vid, int(d)) for d in np.flatnonzero(a == UNTRACKED))
         assignment[vid] = a

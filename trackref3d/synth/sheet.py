@@ -65,11 +65,12 @@ def ground_truth_overlay(synth: SynthRef, view_id: str, scale: int = 3) -> np.nd
     inst_big = cv2.resize(inst, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     for o in synth.objects:
         m = inst_big == o.id
-        if not m.any():
+        box = mask_box(m)
+        if box is None:  # not visible in this view
             continue
         color = OVERLAY[o.id % len(OVERLAY)]
         _tint(big, m, color)
-        x1, y1, _, _ = mask_box(m)
+        x1, y1, _, _ = box
         _label(big, f"{o.id} {o.category}", (int(x1), int(y1) - 11), color)
     return big
 

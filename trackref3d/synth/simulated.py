@@ -324,10 +324,15 @@ class SimulatedDetector(_SimulatedScene):
                 i = parent[i]
             return i
 
-        grown = [cv2.dilate(c.visible.astype(np.uint8), kernel).astype(bool) for c in cands]
+        visible: list[np.ndarray] = []
+        for c in cands:
+            if c.visible is None:
+                raise ValueError(f"object {c.object_id}: a detected object's candidate needs its visible pixels")
+            visible.append(c.visible)
+        grown = [cv2.dilate(v.astype(np.uint8), kernel).astype(bool) for v in visible]
         for i in range(len(cands)):
             for j in range(i + 1, len(cands)):
-                if (grown[i] & cands[j].visible).any() and rng.random() < self.profile.merge_prob:
+                if (grown[i] & visible[j]).any() and rng.random() < self.profile.merge_prob:
                     parent[root(j)] = root(i)
         groups: dict[int, list[_Candidate]] = {}
         for i, c in enumerate(cands):

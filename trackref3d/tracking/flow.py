@@ -104,7 +104,7 @@ class FlowTracker:
         unknown = sorted(v for v in detections if v not in set(view_ids))
         if unknown:
             raise ValueError(f"detections of views the scene lacks: {unknown[:5]}")
-        dis = cv2.DISOpticalFlow_create(PRESETS[self.preset])
+        dis = cv2.DISOpticalFlow.create(PRESETS[self.preset])
         assignment: dict[str, np.ndarray] = {}
         masks: np.ndarray | None = None  # (K, H, W) open tracks' masks in the previous view
         ids: list[int] = []  # their track ids
@@ -120,12 +120,13 @@ class FlowTracker:
                 raise ValueError(f"view {vid!r}: image is {size}, the previous one {prev_gray.shape[1]}x{prev_gray.shape[0]}")
             if masks is None:
                 masks = np.zeros((0, *gray.shape), bool)
-            if ids:
-                masks = warp_masks(masks, dis.calc(gray, prev_gray, None))
+            if ids and prev_gray is not None:  # open tracks come from a previous view
+                # cv2's stubs require the output flow; None (let calc allocate it) is valid.
+                masks = warp_masks(masks, dis.calc(gray, prev_gray, None))  # type: ignore[call-overload]
             n = len(det) if det is not None else 0
             a = np.full(n, UNTRACKED, np.int64)
             missed = [m + 1 for m in missed]
-            if n:
+            if det is not None and n:
                 if det.masks is None:
                     raise ValueError(f"view {vid!r}: detections have no masks (run a segmenter before tracking)")
                 dm = det.mask_array()

@@ -122,9 +122,11 @@ class TrackSet:
                     raise ValueError(f"track {tid}: detection {d} of view {v!r} is assigned to {self.track_of(v, d)}")
         held = {(v, int(d)) for t in self.tracks.values() for v, d in t.members}
         for vid, a in self.assignment.items():
-            for d in np.flatnonzero(a != UNTRACKED):
-                if (vid, int(d)) not in held:
-                    raise ValueError(f"detection {d} of view {vid!r} is assigned to track {a[d]}, which does not hold it")
+            for det_id in np.flatnonzero(a != UNTRACKED):
+                if (vid, int(det_id)) not in held:
+                    raise ValueError(
+                        f"detection {det_id} of view {vid!r} is assigned to track {a[det_id]}, which does not hold it"
+                    )
 
     @classmethod
     def from_assignment(

@@ -169,7 +169,11 @@ def render_backproject(gaussians, camera, pixel_values: torch.Tensor, *, backend
     features = torch.zeros(len(cloud), pixel_values.shape[2], dtype=torch.float32, device=cloud.device, requires_grad=True)
     with torch.enable_grad():
         rendered = rasterize(cloud, camera, features=features, backend=backend).features  # (H, W, C)
+        if rendered is None:
+            raise RuntimeError(f"rasterize (backend {backend!r}) rendered no features though it was given some")
         (rendered * pixel_values.to(device=rendered.device, dtype=rendered.dtype)).sum().backward()
+    if features.grad is None:
+        raise RuntimeError(f"rasterize (backend {backend!r}) gave no gradient with respect to the features")
     return features.grad
 
 

@@ -77,8 +77,8 @@ def synthetic_supports(
     n = objects * gaussians_per_object + background
     perm = rng.permutation(n)
     owner = np.zeros(n, np.int64)
-    for o in range(objects):
-        owner[perm[o * gaussians_per_object : (o + 1) * gaussians_per_object]] = o + 1
+    for k in range(objects):
+        owner[perm[k * gaussians_per_object : (k + 1) * gaussians_per_object]] = k + 1
     facing = rng.uniform(0, 2 * np.pi, n)
     centres = np.c_[rng.uniform(-1, 1, (objects, 2)), np.zeros(objects)]
     means = np.zeros((n, 3))
@@ -113,12 +113,12 @@ def synthetic_supports(
             vis_bg = bg[visible[bg]]
             bleed = rng.choice(vis_bg, size=min(len(vis_bg), max(1, len(keep) // 20)), replace=False)
             masks.append((np.r_[keep, bleed], np.r_[rng.uniform(0.5, 1, len(keep)), rng.uniform(0.05, 0.5, len(bleed))]))
-            labels.append(o + 1)
+            labels.append(int(o) + 1)
             if rng.random() < duplicate:
                 part = keep[_arc(facing[keep], rng, 2.5)]
                 if len(part):
                     masks.append((part, rng.uniform(0.5, 1, len(part))))
-                    labels.append(o + 1)
+                    labels.append(int(o) + 1)
         for i in range(len(masks) - 1):
             if labels[i] and labels[i + 1] and labels[i] != labels[i + 1] and rng.random() < merge:
                 (ia, wa), (ib, wb) = masks[i], masks[i + 1]
