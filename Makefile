@@ -16,7 +16,7 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER = 0
 export HF_HUB_OFFLINE = 1
 export TRANSFORMERS_OFFLINE = 1
 
-.PHONY: demo test lint format browser wordnet
+.PHONY: demo test lint format docs browser wordnet
 
 # The main job on one generated SynthRef scene: label, train, query, evaluate, report
 # (about 5 minutes on 2 CPU cores). DEMO_ARGS passes options, e.g. DEMO_ARGS="--seed 3".
@@ -35,6 +35,11 @@ lint: $(VENV)/.installed-test
 format: $(VENV)/.installed-test
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
+
+# Regenerate the reference docs from the code: docs/cli.md (the typer app), docs/api.md and
+# docs/openapi.json (the service's OpenAPI spec). tests/test_reference_docs.py fails when they are stale.
+docs: $(VENV)/.installed-test
+	$(BIN)/python docs/generate_reference.py
 
 # The dashboard test drives Debian's Chromium (headless). Installed here when missing, if this is
 # root with apt-get; otherwise that test is skipped (with CI=true it fails instead).
