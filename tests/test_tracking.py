@@ -485,3 +485,33 @@ def test_register_a_tracker(small_scene, monkeypatch):
         register_tracker("alone", every_mask_alone)
     with pytest.raises(ValueError, match="built-in"):
         register_tracker("flow", every_mask_alone)
+
+
+def every_mask_alone_by_reference(scene, detections, *, tag="x"):
+    """A tracker registered by its ``module:attribute`` reference."""
+    return TrackSet.singletons([v.view_id for v in scene.views], detections)
+
+
+def test_register_a_tracker_by_reference(small_scene, monkeypatch):
+    """A ``module:attribute`` reference is imported at first use; its options are checked then, with
+    the errors of a tracker registered as a function, and one that does not import is a ConfigError."""
+    from trackref3d.tracking import api
+
+    sr, dets, _ = small_scene
+    monkeypatch.setattr(api, "_ADDED", dict(api._ADDED))  # restored afterwards
+    register_tracker("later", f"{__name__}:every_mask_alone_by_reference")
+    assert "later" in trackers() and api._ADDED["later"] == f"{__name__}:every_mask_alone_by_reference"
+    with pytest.raises(ConfigError, match=r"tracker=later: unknown option\(s\) tags; it takes tag"):
+        track_scene(sr.scene, dets, tracker="later", tags="y")
+    assert api._ADDED["later"] is every_mask_alone_by_reference  # imported once, then kept
+    assert len(track_scene(sr.scene, dets, tracker="later", tag="y")) == sum(len(d) for d in dets.values())
+
+    register_tracker("missing", "trackref3d.no_such_module:track")
+    register_tracker("misnamed", f"{__name__}:no_such_tracker")
+    with pytest.raises(ConfigError, match=r"^tracker=missing: cannot load trackref3d.no_such_module:track: ModuleNotFound"):
+        check_tracker("missing")
+    with pytest.raises(ConfigError, match=r"^tracker=misnamed: cannot load .*:no_such_tracker: AttributeError"):
+        track_scene(sr.scene, dets, tracker="misnamed")
+    for bad in ("no_colon", ":track", "module:", 3):
+        with pytest.raises(ValueError, match="module:attribute"):
+            register_tracker("bad", bad)

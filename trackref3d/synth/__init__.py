@@ -8,13 +8,52 @@ See ``docs/synthref.md``; the on-disk layout and the canonical frame are documen
 - :func:`load_synthref`: a scene and its ground truth (:class:`SynthRef`, :class:`SynthObject`, :class:`Visibility`).
 - :class:`SimulatedDetector`, :class:`SimulatedSegmenter`, :class:`NoiseProfile`: the ``simulated`` backends.
 - :func:`noise_statistics`: how noisy detections are against the ground truth.
+
+Importing this package imports none of its modules: each name is imported from its module the first
+time it is asked for, so loading the ``synthref`` plugin (:mod:`trackref3d.synth.plugin`) to list the
+registries' names does not import torch.
 """
 
-from trackref3d.synth.generate import SceneParams, make_scene
-from trackref3d.synth.groundtruth import SynthObject, SynthRef, Visibility, is_synthref, load_synthref
-from trackref3d.synth.noise import NoiseProfile
-from trackref3d.synth.simulated import SimulatedDetector, SimulatedSegmenter
-from trackref3d.synth.stats import noise_statistics
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from trackref3d.synth.generate import SceneParams, make_scene
+    from trackref3d.synth.groundtruth import SynthObject, SynthRef, Visibility, is_synthref, load_synthref
+    from trackref3d.synth.noise import NoiseProfile
+    from trackref3d.synth.simulated import SimulatedDetector, SimulatedSegmenter
+    from trackref3d.synth.stats import noise_statistics
+
+#: Where each public name lives.
+_WHERE = {
+    "SceneParams": "generate",
+    "make_scene": "generate",
+    "SynthObject": "groundtruth",
+    "SynthRef": "groundtruth",
+    "Visibility": "groundtruth",
+    "is_synthref": "groundtruth",
+    "load_synthref": "groundtruth",
+    "NoiseProfile": "noise",
+    "SimulatedDetector": "simulated",
+    "SimulatedSegmenter": "simulated",
+    "noise_statistics": "stats",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_WHERE})
+
 
 __all__ = [
     "NoiseProfile",

@@ -6,22 +6,72 @@
   (:func:`mask_supports`, :func:`camera_supports` for one view, :func:`scene_supports`).
 - :class:`FlowTracker`: DEVA-style optical-flow propagation and IoU matching.
 - :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation) against ground-truth object ids.
+
+Importing this package imports none of its modules: each name is imported from its module the first
+time it is asked for (``from trackref3d.tracking import trackers`` loads only the registry, not torch
+or OpenCV).
 """
 
-from trackref3d.tracking.api import check_tracker, register_tracker, track_scene, trackers
-from trackref3d.tracking.flow import FlowTracker
-from trackref3d.tracking.gaussian import GaussianIdTracker
-from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics
-from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, TrackSet
-from trackref3d.tracking.supports import (
-    ViewSupports,
-    camera_supports,
-    iter_scene_supports,
-    mask_supports,
-    scene_supports,
-    view_supports,
-    visible_gaussians,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from trackref3d.tracking.api import check_tracker, register_tracker, track_scene, trackers
+    from trackref3d.tracking.flow import FlowTracker
+    from trackref3d.tracking.gaussian import GaussianIdTracker
+    from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics
+    from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, TrackSet
+    from trackref3d.tracking.supports import (
+        ViewSupports,
+        camera_supports,
+        iter_scene_supports,
+        mask_supports,
+        scene_supports,
+        view_supports,
+        visible_gaussians,
+    )
+
+#: Where each public name lives.
+_WHERE = {
+    "check_tracker": "api",
+    "register_tracker": "api",
+    "track_scene": "api",
+    "trackers": "api",
+    "FlowTracker": "flow",
+    "GaussianIdTracker": "gaussian",
+    "fragmentation": "metrics",
+    "id_switches": "metrics",
+    "idf1": "metrics",
+    "purity": "metrics",
+    "tracking_metrics": "metrics",
+    "UNTRACKED": "records",
+    "GaussianSupport": "records",
+    "Track": "records",
+    "TrackSet": "records",
+    "ViewSupports": "supports",
+    "camera_supports": "supports",
+    "iter_scene_supports": "supports",
+    "mask_supports": "supports",
+    "scene_supports": "supports",
+    "view_supports": "supports",
+    "visible_gaussians": "supports",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_WHERE})
+
 
 __all__ = [
     "UNTRACKED",

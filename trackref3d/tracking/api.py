@@ -2,23 +2,29 @@
 
 Built in: ``gaussian``, ``flow`` and ``none``. Plugins (:mod:`trackref3d.plugins`) add others with
 :func:`register_tracker`, e.g. SynthRef's ``oracle`` (ground-truth tracks).
+
+Naming the trackers imports none of them: the built-in ones are imported by their functions here,
+and a registered one may be a ``"module:attr"`` reference, imported the first time it is used. So
+listing or checking tracker names (the job options, the service's request models) stays free of
+torch and OpenCV.
 """
 
 from __future__ import annotations
 
+import importlib
 import inspect
 from collections.abc import Callable, Mapping, Sequence
 
 from trackref3d.errors import ConfigError
 from trackref3d.perception.records import ViewDetections
 from trackref3d.plugins import failed_note, load_plugins
-from trackref3d.tracking.flow import FlowTracker
-from trackref3d.tracking.gaussian import GaussianIdTracker
 from trackref3d.tracking.records import TrackSet
 
 #: ``tracker(scene, detections, **options) -> TrackSet``; ``detections`` maps view ids of the scene
 #: to their detections (views without detections may be missing).
 Tracker = Callable[..., TrackSet]
+#: A tracker, or a reference ``"package.module:attribute"`` to one, imported when it is first used.
+TrackerRef = Tracker | str
 _GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "support_size", "support_method", "progress")
 
 
@@ -45,6 +51,8 @@ def _build(name: str, cls, params: dict):
 
 
 def _gaussian(scene, detections: dict[str, ViewDetections], **options) -> TrackSet:
+    from trackref3d.tracking.gaussian import GaussianIdTracker  # torch: imported when the tracker runs
+
     params, rest = _options("gaussian", GaussianIdTracker, options, _GAUSSIAN_SCENE_OPTIONS)
     impl = _build("gaussian", GaussianIdTracker, params)
     check_tracker("gaussian", scene)
@@ -52,6 +60,8 @@ def _gaussian(scene, detections: dict[str, ViewDetections], **options) -> TrackS
 
 
 def _flow(scene, detections: dict[str, ViewDetections], **options) -> TrackSet:
+    from trackref3d.tracking.flow import FlowTracker  # OpenCV: imported when the tracker runs
+
     params, _ = _options("flow", FlowTracker, options)
     return _build("flow", FlowTracker, params).track([v.view_id for v in scene.views], detections, scene)
 
@@ -61,21 +71,48 @@ def _none(scene, detections: dict[str, ViewDetections]) -> TrackSet:
 
 
 _BUILT_IN: dict[str, Tracker] = {"gaussian": _gaussian, "flow": _flow, "none": _none}
-_ADDED: dict[str, Tracker] = {}
+_ADDED: dict[str, TrackerRef] = {}
 
 
-def register_tracker(name: str, tracker: Tracker, *, replace: bool = False) -> None:
+def register_tracker(name: str, tracker: TrackerRef, *, replace: bool = False) -> None:
     """Make ``name`` a choice of :func:`track_scene`: ``tracker(scene, detections, **options)``.
 
-    The options it takes are its keyword parameters after the first two; unknown ones are a
-    ConfigError naming them (unless it takes ``**options``). ValueError for a built-in name, or a
-    name already registered without ``replace``.
+    ``tracker`` is the function, or a reference ``"package.module:attribute"`` to it that is
+    imported only when the tracker is first used (so a plugin registers without importing its
+    tracker's dependencies). The options it takes are its keyword parameters after the first two;
+    unknown ones are a ConfigError naming them (unless it takes ``**options``). ValueError for a
+    built-in name, a name already registered without ``replace``, or a reference that is not
+    ``module:attribute``.
     """
     if name in _BUILT_IN:
         raise ValueError(f"{name!r} is a built-in tracker")
     if name in _ADDED and not replace:
         raise ValueError(f"a tracker named {name!r} is already registered")
+    if isinstance(tracker, str):
+        module, sep, attr = tracker.partition(":")
+        if not (sep and module and attr):
+            raise ValueError(f"tracker {name!r}: reference {tracker!r} is not 'package.module:attribute'")
+    elif not callable(tracker):
+        raise ValueError(f"tracker {name!r}: {tracker!r} is neither callable nor a 'module:attribute' reference")
     _ADDED[name] = tracker
+
+
+def _resolve(name: str) -> Tracker:
+    """The tracker registered as ``name``, its reference imported (once) if it is one; ConfigError
+    naming the tracker and the reference when that import fails."""
+    tracker = _BUILT_IN.get(name) or _ADDED[name]
+    if not isinstance(tracker, str):
+        return tracker
+    module, _, attr = tracker.partition(":")
+    try:
+        found = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"tracker={name}", f"cannot load {tracker}: {type(exc).__name__}: {exc}") from exc
+    if not callable(found):
+        raise ConfigError(f"tracker={name}", f"{tracker} is not callable")
+    if _ADDED.get(name) == tracker:  # not replaced meanwhile
+        _ADDED[name] = found
+    return found
 
 
 def trackers() -> list[str]:
@@ -86,11 +123,14 @@ def trackers() -> list[str]:
 
 
 def check_tracker(name: str, scene=None) -> None:
-    """ConfigError for an unknown tracker, or for ``gaussian`` on a ``scene`` without Gaussians."""
+    """ConfigError for an unknown tracker, a registered reference that does not import, or for
+    ``gaussian`` on a ``scene`` without Gaussians."""
     if name not in _BUILT_IN and name not in _ADDED:
         load_plugins()
         if name not in _ADDED:
             raise ConfigError("tracker", f"unknown tracker {name!r} (choose from {', '.join(trackers())}){failed_note()}")
+    if name in _ADDED:
+        _resolve(name)
     if name == "gaussian" and scene is not None and scene.gaussians is None:
         raise ConfigError(
             scene.uri, "the gaussian tracker needs the scene's 3DGS model, and this scene has none (use the flow tracker)"
@@ -136,6 +176,6 @@ def track_scene(
     unknown = sorted(v for v in dets if v not in known)
     if unknown:
         raise ConfigError(f"scene {scene.scene_id!r}", f"detections of views the scene lacks: {unknown[:5]}")
-    impl = _BUILT_IN.get(tracker) or _ADDED[tracker]
+    impl = _resolve(tracker)
     _check_options(tracker, impl, options)
     return impl(scene, dets, **options)
