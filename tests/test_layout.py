@@ -2,6 +2,7 @@
 inside functions and under ``TYPE_CHECKING``):
 
 - no import cycle between modules, and none between the packages of ``trackref3d`` (the layers);
+- every package imports only packages of earlier rows of :data:`LAYERS` (the layer order);
 - ``trackref3d.synth`` (the SynthRef benchmark) is imported only by itself, ``eval``, the CLI and the demo;
 - no name starting with ``_`` is imported from another module.
 
@@ -20,6 +21,27 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("trackref3d", "services")
 #: Who may import the benchmark: the benchmark itself, the evaluation on its scenes, the command line, the demo.
 MAY_IMPORT_SYNTH = ("trackref3d.synth", "trackref3d.eval", "trackref3d.cli", "trackref3d.demo", "trackref3d.demo_report")
+#: The layer order, lowest first: a package imports only itself and the packages of earlier rows (so
+#: the packages of one row do not import each other). A package is what :func:`layer_of` names:
+#: ``trackref3d.X...`` is ``X`` (``trackref3d/rle.py`` too), the root package's own ``__init__`` is
+#: ``trackref3d``, and ``services...`` is ``services``. Imports inside functions and under
+#: ``TYPE_CHECKING`` count like the others: a type-only import is still a dependency of the design,
+#: and the lazy packages (``tracking``, ``synth``) name their modules only there.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("errors",),
+    ("trackref3d",),
+    ("storage", "rle", "versions", "plugins", "language"),
+    ("scene",),
+    ("perception", "render"),
+    ("tracking",),
+    ("consensus", "dataset", "eval"),
+    ("field",),
+    ("pipeline", "synth"),
+    ("demo_report",),
+    ("demo",),
+    ("services",),
+    ("cli",),
+)
 
 
 def modules(root: Path, packages=PACKAGES) -> dict[str, Path]:
@@ -106,6 +128,40 @@ def layer(module: str) -> str:
     return ".".join(parts[:2])
 
 
+def layer_of(module: str) -> str:
+    """The entry of :data:`LAYERS` a module belongs to: ``trackref3d.render.cached`` -> ``render``,
+    ``trackref3d.rle`` -> ``rle``, ``trackref3d`` -> ``trackref3d``, ``services.routes.jobs`` -> ``services``."""
+    parts = module.split(".")
+    if parts[0] == "trackref3d" and len(parts) > 1:
+        return parts[1]
+    return parts[0]
+
+
+def order_problems(root: Path, packages=PACKAGES, layers=LAYERS) -> list[str]:
+    """Every import of a package of the same or a later row of ``layers``, and every package that has
+    no row, each naming the importing file and line, the imported package and the order."""
+    row = {name: i for i, names in enumerate(layers) for name in names}
+    order = "; ".join(", ".join(names) for names in layers)
+    mods = modules(root, packages)
+    out = [
+        f"{mods[m].relative_to(root)}: package {layer_of(m)!r} has no row in LAYERS (the layer order: {order})"
+        for m in mods
+        if layer_of(m) not in row
+    ]
+    for m, found in imports(mods).items():
+        src = layer_of(m)
+        for target, _, line in found:
+            dst = layer_of(target)
+            if src == dst or src not in row or dst not in row or row[dst] < row[src]:
+                continue
+            where = "the same row as" if row[dst] == row[src] else "a later row than"
+            out.append(
+                f"{mods[m].relative_to(root)}:{line}: {src!r} imports {dst!r} ({target}), on {where} {src!r};"
+                f" a package imports only packages of earlier rows (the layer order: {order})"
+            )
+    return list(dict.fromkeys(out))
+
+
 def problems(root: Path, packages=PACKAGES) -> list[str]:
     mods = modules(root, packages)
     graph = imports(mods)
@@ -131,6 +187,17 @@ def problems(root: Path, packages=PACKAGES) -> list[str]:
 def test_the_tree_keeps_its_import_rules():
     found = problems(ROOT)
     assert not found, "\n".join(found)
+
+
+def test_the_packages_keep_the_layer_order():
+    found = order_problems(ROOT)
+    assert not found, "\n".join(found)
+
+
+def test_the_development_guide_shows_the_layer_order():
+    order = "; ".join(", ".join(names) for names in LAYERS)
+    lines = (ROOT / "docs" / "development.md").read_text().splitlines()
+    assert order in lines, f"docs/development.md does not show the layer order of LAYERS on a line of its own: {order}"
 
 
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
@@ -197,3 +264,50 @@ def test_a_clean_tree_passes(tmp_path):
         "trackref3d/eval/__init__.py": "from trackref3d import synth\n",
     }
     assert problems(_tree(tmp_path, files), packages=("trackref3d",)) == []
+
+
+def _layered(tmp_path: Path, extra: dict[str, str]) -> Path:
+    base = {
+        "trackref3d/__init__.py": "from trackref3d.errors import ConfigError\n",
+        "trackref3d/errors.py": "class ConfigError(Exception):\n    pass\n",
+        "trackref3d/dataset/__init__.py": "",
+        "trackref3d/field/__init__.py": "",
+        "trackref3d/field/train.py": "from trackref3d.dataset import x\n",
+    }
+    return _tree(tmp_path, {**base, **extra})
+
+
+@pytest.mark.parametrize(
+    ("extra", "words"),
+    [
+        (
+            {"trackref3d/dataset/x.py": "def f():\n    import trackref3d.field\n"},
+            "trackref3d/dataset/x.py:2: 'dataset' imports 'field' (trackref3d.field), on a later row than 'dataset'",
+        ),
+        (
+            {"trackref3d/dataset/x.py": "from trackref3d.eval import score\n", "trackref3d/eval/score.py": ""},
+            "trackref3d/dataset/x.py:1: 'dataset' imports 'eval' (trackref3d.eval.score), on the same row as 'dataset'",
+        ),
+        (
+            {"trackref3d/dataset/x.py": "", "trackref3d/errors.py": "from trackref3d import dataset\n"},
+            "trackref3d/errors.py:1: 'errors' imports 'dataset' (trackref3d.dataset)",
+        ),
+        (
+            {"trackref3d/dataset/x.py": "", "trackref3d/extras/y.py": ""},
+            "trackref3d/extras/y.py: package 'extras' has no row in LAYERS",
+        ),
+    ],
+    ids=["later row", "same row", "into the bottom row", "package without a row"],
+)
+def test_the_layer_order_fails_on_a_tree_that_breaks_it(tmp_path, extra, words):
+    found = order_problems(_layered(tmp_path, extra), packages=("trackref3d",))
+    assert any(words in p for p in found), found
+    assert all("(the layer order: errors; trackref3d; storage, rle, versions, plugins, language;" in p for p in found)
+
+
+def test_a_tree_in_layer_order_passes(tmp_path):
+    extra = {
+        "trackref3d/dataset/x.py": "from trackref3d.errors import ConfigError\nfrom trackref3d.dataset import y\n",
+        "trackref3d/dataset/y.py": "import trackref3d\n",
+    }
+    assert order_problems(_layered(tmp_path, extra), packages=("trackref3d",)) == []
