@@ -193,8 +193,6 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     t = time.perf_counter()
     field_uri = storage.join(out, "field", "field.pt")
     train_config = TrainConfig(seed=config.seed) if config.epochs is None else TrainConfig(seed=config.seed, epochs=config.epochs)
-    if storage.exists(field_uri):
-        storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
     train_field(
         dataset_uri,
         field_uri,

@@ -257,6 +257,21 @@ def remove(uri: str, recursive: bool = False) -> None:
             fs.rm(path, recursive=recursive)
 
 
+def move(src: str, dst: str) -> None:
+    """Move the object at ``src`` to ``dst`` (same store). Local files are renamed (atomic on one
+    filesystem); on S3 the object is copied (one server-side copy: ``dst`` appears whole) and then
+    ``src`` deleted."""
+    fs, src_path = _filesystem(src)
+    _, dst_path = _filesystem(dst)
+    with _io(src):
+        if scheme(src) == "file":
+            os.makedirs(os.path.dirname(dst_path), exist_ok=True)
+            os.replace(src_path, dst_path)
+        else:
+            fs.copy(src_path, dst_path)
+            fs.rm(src_path)
+
+
 # --------------------------------------------------------------------------- typed content
 
 

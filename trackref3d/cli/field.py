@@ -68,15 +68,35 @@ def train(
         Optional[str], typer.Option("--cache", help="Folder to keep per-view contribution lists across runs.")
     ] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue the checkpoint at --out (same settings).")] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a checkpoint already at --out.")] = False,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume", help="Continue the interrupted run staged beside --out, else the field at --out (same settings)."
+        ),
+    ] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Train afresh and replace the field at --out once the new one is published.")
+    ] = False,
 ) -> None:
-    """Train a referring field on a consensus dataset (HTS by default) and write its checkpoint."""
+    """Train a referring field on a consensus dataset (HTS by default) and publish it at --out.
+
+    Checkpoints go to a staging folder beside --out after every epoch; the finished field is
+    published at --out with its manifest and _SUCCESS marker."""
     from trackref3d import storage
     from trackref3d.field import TrainConfig, train_field
+    from trackref3d.field.publish import FieldPaths
 
-    if storage.exists(out_uri) and not (resume or overwrite):
-        raise StorageError(out_uri, "a checkpoint is already there (pass --resume to continue it or --overwrite to replace it)")
+    if resume and overwrite:
+        raise ConfigError("--resume", "and --overwrite exclude each other (continue the run, or start over)")
+    paths = FieldPaths.of(out_uri)
+    if not (resume or overwrite):
+        if storage.exists(out_uri):
+            raise StorageError(out_uri, "a field is already there (pass --resume to continue it or --overwrite to replace it)")
+        if storage.exists(paths.staging):
+            raise StorageError(
+                paths.staging,
+                "an interrupted run of this field is staged here (pass --resume to continue it or --overwrite to start over)",
+            )
     options: dict[str, Any] = {  # TrainConfig's keyword arguments, of their fields' types
         "objective": objective,
         "epochs": epochs,
@@ -102,14 +122,14 @@ def train(
             views=chosen,
             device=device,
             cache_uri=cache,
-            resume=resume and storage.exists(out_uri),
+            resume=resume,
             progress=report,
         )
     last = trainer.history[-1] if trainer.history else {}
     err.print(
         f"trained {trainer.config.objective} on {len(trainer.view_ids)} views, {len(trainer.data.texts)} texts "
         f"({trainer.data.num_pairs} pairs/epoch): {trainer.step} steps, final loss {last.get('loss', float('nan')):.4f} "
-        f"in {time.perf_counter() - t0:.1f} s; wrote {escape(out_uri)}",
+        f"in {time.perf_counter() - t0:.1f} s; published {escape(out_uri)}",
         highlight=False,
     )
 

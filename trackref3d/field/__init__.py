@@ -4,7 +4,7 @@ any camera and select Gaussians in 3D.
 
 - :class:`ReferringField` (:mod:`.model`), the losses (:mod:`.losses`), the training texts
   (:mod:`.texts`), :class:`TrainConfig`, :class:`Trainer` and :func:`train_field`,
-  checkpoints (:mod:`.checkpoint`), :class:`FieldPredictor` and :func:`load_predictor`.
+  checkpoints (:mod:`.checkpoint`), publishing (:mod:`.publish`), :class:`FieldPredictor` and :func:`load_predictor`.
 """
 
 from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
@@ -12,20 +12,24 @@ from trackref3d.field.config import TrainConfig
 from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
 from trackref3d.field.model import ReferringField
 from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
+from trackref3d.field.publish import FieldNotPublishedError, field_state, load_published
 from trackref3d.field.texts import OBJECTIVES, TrainingTexts, mask_texts, training_texts
 from trackref3d.field.trainer import Trainer, train_field, train_view_ids
 
 __all__ = [
     "OBJECTIVES",
+    "FieldNotPublishedError",
     "FieldPredictor",
     "ReferringField",
     "TrainConfig",
     "Trainer",
     "TrainingTexts",
     "contrastive_loss",
+    "field_state",
     "load_checkpoint",
     "load_field",
     "load_predictor",
+    "load_published",
     "mask_texts",
     "positive_pairs",
     "save_checkpoint",

@@ -72,8 +72,21 @@ def save_checkpoint(uri: str, state: dict) -> None:
 
 
 def load_checkpoint(uri: str) -> dict:
-    """Read and check a checkpoint; FormatError naming ``uri`` if it is not one, StorageError if missing."""
-    data = storage.read_bytes(uri)
+    """Read and check a checkpoint file, published or not (a field's users read it with
+    :func:`~trackref3d.field.publish.load_published`); FormatError naming ``uri`` if it is not one,
+    StorageError if missing."""
+    return parse_checkpoint(storage.read_bytes(uri), uri)
+
+
+def finished(state: dict) -> bool:
+    """True when a checkpoint's run trained its ``epochs`` (or its ``max_steps``)."""
+    config = state.get("config") or {}
+    cap = config.get("max_steps")
+    return float(state.get("epoch", 0.0)) >= float(config.get("epochs", 0)) or (cap is not None and int(state["step"]) >= cap)
+
+
+def parse_checkpoint(data: bytes, uri: str) -> dict:
+    """The checked checkpoint dictionary in ``data`` (read from ``uri``, which errors name)."""
     try:
         state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle / zip errors all mean "not a checkpoint"

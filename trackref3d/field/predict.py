@@ -45,7 +45,7 @@ from torch import Tensor
 
 from trackref3d.errors import ConfigError
 from trackref3d.field.backoff import LexicalBackoff, NearestTexts
-from trackref3d.field.checkpoint import check_scene, load_checkpoint
+from trackref3d.field.checkpoint import check_scene
 from trackref3d.field.model import ReferringField
 from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours, nearest_neighbours, neighbour_median
 from trackref3d.field.texts import encode_words
@@ -320,10 +320,13 @@ class FieldPredictor:
 def load_field(
     field_uri: str, scene: Scene | None = None, scene_uri: str | None = None, device: str | None = None
 ) -> tuple[ReferringField, dict, Scene]:
-    """``(field, checkpoint state, scene)``; the scene is loaded from ``scene_uri`` or the checkpoint's record."""
+    """``(field, checkpoint state, scene)`` of the published field at ``field_uri``
+    (:func:`~trackref3d.field.publish.load_published`: FieldNotPublishedError for one still training
+    or interrupted); the scene is loaded from ``scene_uri`` or the checkpoint's record."""
+    from trackref3d.field.publish import load_published
     from trackref3d.scene.scene import load_scene
 
-    state = load_checkpoint(field_uri)
+    state = load_published(field_uri)
     if scene is None:
         uri = scene_uri or state["scene"].get("uri")
         if not uri:

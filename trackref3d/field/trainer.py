@@ -357,21 +357,32 @@ def train_field(
     resume: bool = False,
     progress: Progress | None = None,
 ) -> Trainer:
-    """Read a consensus dataset and its scene from any storage URIs, train, and save to ``out_uri``.
+    """Read a consensus dataset and its scene from any storage URIs, train, and publish the field at ``out_uri``.
 
-    ``scene_uri`` defaults to the scene the dataset records. With ``resume`` and a checkpoint at
-    ``out_uri``, training continues from it (its configuration wins, except ``epochs`` and ``max_steps``
-    from ``config`` when given). Saves after every epoch and at the end. Returns the trainer.
+    ``scene_uri`` defaults to the scene the dataset records. Training writes its checkpoint after
+    every epoch to the staging folder beside ``out_uri`` (:mod:`trackref3d.field.publish`), and the
+    finished field is published at ``out_uri`` atomically, replacing one already there; until then
+    that one stays published. With ``resume``, training continues the staged checkpoint of an
+    interrupted run, else the field at ``out_uri`` (its configuration wins, except ``epochs`` and
+    ``max_steps`` from ``config`` when given); without, a staged run is discarded. ``out_uri`` None
+    saves nothing. Returns the trainer.
     """
     from trackref3d import storage
     from trackref3d.dataset.store import read_dataset, read_manifest
     from trackref3d.field.checkpoint import load_checkpoint
+    from trackref3d.field.publish import FieldPaths, discard_staging, field_manifest, publish_field, write_progress
     from trackref3d.scene.scene import load_scene
 
-    state = None
-    if resume and out_uri is not None and storage.exists(out_uri):
-        state = load_checkpoint(out_uri)
-        saved = TrainConfig.from_dict(state["config"], where=out_uri)
+    t_start = time.perf_counter()
+    state, source = None, None
+    paths = FieldPaths.of(out_uri) if out_uri is not None else None
+    if paths is not None and resume:
+        source = next((u for u in (paths.staged, paths.field) if storage.exists(u)), None)
+    elif paths is not None:
+        discard_staging(paths.field)
+    if source is not None:
+        state = load_checkpoint(source)
+        saved = TrainConfig.from_dict(state["config"], where=source)
         length = config if config else saved
         config = TrainConfig.from_dict({**saved.to_dict(), "epochs": length.epochs, "max_steps": length.max_steps})
     dataset_uri = storage.normalize(dataset_uri)
@@ -391,14 +402,45 @@ def train_field(
     trainer = Trainer(
         ds, scene, config, views=views, device=device, encoder=encoder, cache_uri=cache_uri, dataset_version=version
     )
-    if state is not None and out_uri is not None:  # state is out_uri's checkpoint
-        trainer.load_state_dict(state, where=out_uri)
-    trainer.prepare(progress)
+    if state is not None and source is not None:
+        trainer.load_state_dict(state, where=source)
+    report = progress
+    if paths is not None:
+        report = _recording(paths.field, trainer, progress)
+        write_progress(paths.field, "prepare", trainer.step, trainer.total_steps, trainer.epoch, None)
+    t_prepare = time.perf_counter()
+    trainer.prepare(report)
+    t_train = time.perf_counter()
     while trainer.step < trainer.total_steps:
         epoch_end = (trainer.step // trainer.steps_per_epoch + 1) * trainer.steps_per_epoch
-        trainer.run(min(epoch_end, trainer.total_steps) - trainer.step, progress)
-        if out_uri is not None:
-            trainer.save(out_uri)
-    if out_uri is not None and not trainer.history:
-        trainer.save(out_uri)
+        trainer.run(min(epoch_end, trainer.total_steps) - trainer.step, report)
+        if paths is not None:
+            trainer.save(paths.staged)
+            last = trainer.history[-1]["loss"] if trainer.history else None
+            write_progress(paths.field, "train", trainer.step, trainer.total_steps, trainer.epoch, last)
+    if paths is not None:
+        if not storage.exists(paths.staged):
+            trainer.save(paths.staged)  # no epoch ran (nothing left to train): publish what the run was given
+        t_end = time.perf_counter()
+        timings = {"prepare": t_train - t_prepare, "train": t_end - t_train, "total": t_end - t_start}
+        publish_field(paths.field, field_manifest(trainer, timings, storage.read_bytes(paths.staged)))
     return trainer
+
+
+def _recording(uri: str, trainer: Trainer, progress: Progress | None) -> Progress:
+    """``progress``, also rewriting the staged run's progress.json at most every ``HEARTBEAT_S`` seconds."""
+    from trackref3d.field.publish import write_progress
+    from trackref3d.liveness import HEARTBEAT_S
+
+    written = [time.monotonic()]
+
+    def report(stage: str, done: int, total: int, record: dict) -> None:
+        if progress is not None:
+            progress(stage, done, total, record)
+        now = time.monotonic()
+        if now - written[0] >= HEARTBEAT_S:
+            written[0] = now
+            phase = "train" if stage == "train" else "prepare"
+            write_progress(uri, phase, trainer.step, trainer.total_steps, trainer.epoch, record.get("loss"))
+
+    return report
