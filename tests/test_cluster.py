@@ -448,7 +448,7 @@ def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline
     assert sorted(ids) == sorted(baseline["datasets"]) and len(set(ids)) == len(ids)
     assert all(f["status"] == "published" for f in summary["fields"]), summary["fields"]
     for sid in ids:  # each a complete checkpoint, and nothing else beside it (no staging, no partial file)
-        assert storage.list_dir(storage.join(out, sid)) == ["field.pt"]
+        assert storage.list_dir(storage.join(out, sid)) == ["field.pt", "field.pt._SUCCESS", "field.pt.manifest.json"]
         assert float(load_checkpoint(storage.join(out, sid, "field.pt"))["epoch"]) == 2.0
     cluster.add_worker()
 

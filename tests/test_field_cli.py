@@ -201,3 +201,111 @@ def test_select_exports_a_readable_ply(setup, field, capsys, tmp_path):
     assert len(cloud) > 50 and (cloud.means - ball_centre).norm(dim=1).median() < 0.2
     code, text = run(capsys, "select", "--field", field, "--text", "mug", "--out", str(tmp_path / "x.ply"), "--threshold", "1.5")
     assert code == 2 and "threshold" in text
+
+
+SHORT = (
+    "--epochs",
+    "4",
+    "--texts-per-step",
+    "6",
+    "--mlp-lr",
+    "3e-3",
+    "--feature-lr",
+    "1e-2",
+    "--word-dropout",
+    "0",
+    "--seed",
+    "1",
+)
+
+
+def published_copy(field: str, out) -> dict[str, bytes]:
+    """Copy the published field ``field`` (checkpoint, manifest, marker) to ``out``; returns the bytes by file."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    copied = {}
+    for suffix in ("", ".manifest.json", "._SUCCESS"):
+        data = storage.read_bytes(field + suffix)
+        storage.write_bytes(str(out) + suffix, data)
+        copied[suffix] = data
+    return copied
+
+
+def test_a_train_killed_mid_epoch_leaves_the_old_field_and_resume_ends_as_an_uninterrupted_run(setup, field, capsys, tmp_path):
+    import multiprocessing
+    import os
+    import signal
+    import time
+
+    from trackref3d.field import FieldNotPublishedError, field_state, load_published
+    from trackref3d.field.publish import FieldPaths
+
+    out = tmp_path / "f" / "field.pt"
+    before = published_copy(field, out)
+    args = ["train", "--dataset", setup["dataset"], "--out", str(out), "--text-encoder", setup["bert"], *SHORT]
+    # A forked child runs the command: it inherits the imported torch and transformers, so it starts
+    # training at once instead of after seconds of imports.
+    proc = multiprocessing.get_context("fork").Process(target=main, args=([*args, "--overwrite"],))
+    proc.start()
+    paths = FieldPaths.of(str(out))
+    deadline = time.monotonic() + 60
+    while not os.path.exists(paths.staged):  # the first epoch's checkpoint: the second epoch is under way
+        assert proc.is_alive(), f"the run ended (exit code {proc.exitcode}) before its first epoch was staged"
+        assert time.monotonic() < deadline, "no staged checkpoint after 60 s"
+        time.sleep(0.002)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join()
+    assert proc.exitcode == -signal.SIGKILL
+    assert {s: storage.read_bytes(str(out) + s) for s in before} == before  # byte-identical, still published
+    state = field_state(str(out))
+    assert state.status == "published" and state.progress is not None and not state.training  # its trainer is dead
+    assert load_published(str(out))["step"] == load_checkpoint(field)["step"]
+    partial = tmp_path / "partial.pt"  # the staged checkpoint alone: an unfinished run, refused
+    storage.write_bytes(str(partial), storage.read_bytes(paths.staged))
+    with pytest.raises(FieldNotPublishedError, match="unfinished"):
+        load_published(str(partial))
+    code, text = run(capsys, *args)
+    assert code == 2 and "--resume" in text
+
+    code, text = run(capsys, *args, "--resume")
+    assert code == 0 and "published" in text, text
+    assert not os.path.exists(paths.staging)
+    whole = tmp_path / "g" / "field.pt"
+    code, text = run(capsys, "train", "--dataset", setup["dataset"], "--out", str(whole), "--text-encoder", setup["bert"], *SHORT)
+    assert code == 0, text
+    resumed, uninterrupted = load_published(str(out)), load_published(str(whole))
+    assert resumed["step"] == uninterrupted["step"] and resumed["config"] == uninterrupted["config"]
+    assert [r["loss"] for r in resumed["history"]] == [r["loss"] for r in uninterrupted["history"]]
+    assert all(torch.equal(resumed["state"][k], uninterrupted["state"][k]) for k in uninterrupted["state"])
+    manifest = json.loads(storage.read_text(f"{out}.manifest.json"))
+    assert manifest["steps"] == resumed["step"] and manifest["config"]["epochs"] == 4
+    assert manifest["final_loss"] == resumed["history"][-1]["loss"] and manifest["dataset"]["uri"] == setup["dataset"]
+    assert manifest["scene"]["content_hash"] == resumed["scene"]["content_hash"] and "torch" in manifest["versions"]
+    assert set(manifest["timings"]) == {"prepare", "train", "total"}
+
+
+def test_overwrite_whose_training_fails_leaves_the_old_field(setup, field, capsys, tmp_path):
+    from trackref3d.field import load_published
+
+    out = tmp_path / "field.pt"
+    before = published_copy(field, out)
+    code, text = run(
+        capsys, "train", "--dataset", setup["dataset"], "--out", str(out), "--overwrite", "--views", "0001,0099", *SHORT
+    )
+    assert code == 2 and "0099" in text
+    assert {s: storage.read_bytes(str(out) + s) for s in before} == before
+    assert load_published(str(out))["step"] > 0
+
+
+def test_only_a_published_field_loads(setup, field, capsys, tmp_path):
+    from trackref3d.field import FieldNotPublishedError, load_published
+
+    out = tmp_path / "field.pt"
+    published_copy(field, out)
+    storage.write_json(f"{out}._SUCCESS", {"sha256": "0" * 64, "steps": 1})  # names other content
+    with pytest.raises(FieldNotPublishedError, match="not the one"):
+        load_published(str(out))
+    storage.remove(f"{out}._SUCCESS")  # a manifest and no marker: a publish under way or failed
+    code, text = run(capsys, "query", "--field", str(out), "--view", "0007", "--text", "mug", "--out", str(tmp_path / "a.png"))
+    assert code == 2 and "not published" in text and "_SUCCESS" in text
+    storage.remove(f"{out}.manifest.json")  # a finished checkpoint written before fields were published: read
+    assert load_published(str(out))["step"] == load_checkpoint(field)["step"]
