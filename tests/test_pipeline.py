@@ -666,6 +666,63 @@ def test_trained_line_with_and_without_a_final_loss():
     assert trained_line(none) == "trained s0: 0 steps, final loss n/a in 3.0 s; wrote /d/_fields/s0/field.pt"
 
 
+def test_the_train_plan_trains_resumes_and_skips_without_ray():
+    from trackref3d.pipeline.options import TrainJobConfig
+    from trackref3d.pipeline.train_job import RESUME, SKIP, TRAIN, FieldSeen, plan_train_job
+
+    seen = {
+        "a": FieldSeen(),  # nothing there
+        "b": FieldSeen(trained=(6.0, 84)),  # published for the epochs asked
+        "c": FieldSeen(trained=(6.0, 84), staged=True),  # published, and a retrain was interrupted
+        "e": FieldSeen(trained=(2.0, 28)),  # published for fewer epochs
+        "f": FieldSeen(busy=True),  # another run trains it now
+        "g": FieldSeen(partial=True),  # an unfinished checkpoint of the kind written before publishing
+    }
+
+    def look(uri: str) -> FieldSeen:
+        assert uri == f"/d/_fields/{uri.split('/')[-2]}/field.pt"
+        return seen[uri.split("/")[-2]]
+
+    found = [("/d", sid) for sid in seen]
+    plan = plan_train_job(["/d"], TrainJobConfig(epochs=6), found, look, job_id="j")
+    assert [f.action for f in plan.fields] == [TRAIN, SKIP, RESUME, RESUME, SKIP, RESUME]
+    assert plan.summary_uri == "/d/_fields/_jobs/j.json" and [f.scene_id for f in plan.todo] == ["a", "c", "e", "g"]
+    assert plan.fields[0].dataset_uri == "/d/a" and plan.config.epochs == 6
+    over = plan_train_job(["/d"], TrainJobConfig(epochs=6, overwrite=True), found, look, job_id="j")
+    assert [f.action for f in over.fields] == [TRAIN, TRAIN, TRAIN, TRAIN, SKIP, TRAIN]
+    assert "stays until the new one replaces it" in over.fields[1].reason
+    elsewhere = plan_train_job(["/d"], TrainJobConfig(out="/o"), found[:1], lambda uri: FieldSeen(), job_id="k")
+    assert elsewhere.fields[0].field_uri == "/o/a/field.pt" and elsewhere.summary_uri == "/o/_jobs/k.json"
+
+
+def test_a_snapshot_whose_driver_died_reads_lost(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from trackref3d.pipeline.summary import RUNNING, LiveSummary, observed_state
+    from trackref3d.pipeline.train_job import TrainJobSummary
+
+    uri = str(tmp_path / "j.json")
+    summary = TrainJobSummary("j", "/d", "/d/_fields", [FieldReport("/d/s0", "s0", "/d/_fields/s0/field.pt", RUNNING)])
+    with LiveSummary(uri, print, every=0.05) as live:
+        live.running(summary)
+        first = storage.read_json(uri)
+        assert first["state"] == "running" and first["driver"]["pid"] == os.getpid() and observed_state(first) == "running"
+        time.sleep(0.3)
+        assert storage.read_json(uri)["driver"]["heartbeat_at"] > first["driver"]["heartbeat_at"]  # the heartbeat
+        live.finish(summary)
+    final = storage.read_json(uri)
+    assert final["state"] == "finished" and "driver" not in final and observed_state(final) == "finished"
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    dead = {**first, "driver": {**first["driver"], "pid": int(gone.stdout)}}  # this host, a process that exited
+    assert observed_state(dead) == "lost"
+    beat = {"host": "another-host", "pid": os.getpid()}
+    assert observed_state({**first, "driver": {**beat, "heartbeat_at": time.time() - 3600}}) == "lost"
+    assert observed_state({**first, "driver": {**beat, "heartbeat_at": time.time()}}) == "running"
+    assert observed_state({k: v for k, v in first.items() if k != "driver"}) == "running"  # no record: cannot tell
+
+
 # --------------------------------------------------------------------------- quarantined views in the dataset
 
 

@@ -37,7 +37,7 @@ from typing import Any
 from trackref3d import storage
 from trackref3d.errors import ConfigError
 from trackref3d.pipeline.options import LabelJobConfig, as_dict
-from trackref3d.pipeline.summary import JobSummary, Log, Progress, SceneReport, write_snapshot
+from trackref3d.pipeline.summary import JobSummary, LiveSummary, Log, Progress, SceneReport
 
 #: Seconds between the progress snapshots written to the summary URI while a job runs.
 LIVE_SUMMARY_EVERY_S = 2.0
@@ -110,14 +110,14 @@ def run_label_job(
         now = time.perf_counter()
         if live["driver"] is not None and (stage == "scenes" or now - live["written"] >= LIVE_SUMMARY_EVERY_S):
             live["written"] = now
-            write_snapshot(summary_uri, summarise(live["driver"].reports(), "running"), say)
+            snapshots.running(summarise(live["driver"].reports(), "running"))
 
-    with connect(ray_address, num_cpus=local_cpus) as cluster:
+    with LiveSummary(summary_uri, say) as snapshots, connect(ray_address, num_cpus=local_cpus) as cluster:
         check_reachable({"--scenes": list(scenes), "--out": [config.out]}, shared_filesystem=config.shared_filesystem)
         live["ray"] = {"address": cluster["address"], "started_here": cluster["started"]}
         driver = LabelDriver(list(scenes), config, cache_root(config.out, config.dataset) if config.cache else None, report, say)
         live["driver"] = driver
         reports = driver.run()
-    summary = summarise(reports, "finished")
-    storage.write_json(summary_uri, summary.to_dict())
+        summary = summarise(reports, "finished")
+        snapshots.finish(summary)
     return summary

@@ -2,22 +2,27 @@
 
 :class:`SceneReport` and :class:`JobSummary` are plain records; ``to_dict`` gives the JSON the
 job writes (``<out>/<dataset>/_jobs/<job id>.json`` by default) and the service reads.
-:func:`error_message` and :func:`write_snapshot` are what the label and the train job share to
-report failures and progress.
+:func:`error_message`, :func:`write_snapshot` and :class:`LiveSummary` are what the label and the
+train job share to report failures and progress; a snapshot names its driver (host, pid, heartbeat),
+so :func:`observed_state` reads one whose driver died as ``lost``, not ``running``.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from trackref3d import storage
+from trackref3d.liveness import HEARTBEAT_S, is_alive, owner
 
 #: A scene's possible outcomes.
 PUBLISHED, FAILED, SKIPPED = "published", "failed", "skipped"
 #: A train job's field while its task runs.
 RUNNING = "running"
+#: A job summary's state when its snapshot says ``running`` but its driver is gone (:func:`observed_state`).
+LOST = "lost"
 Log = Callable[[str], None]
 #: ``progress(stage, done, total)``: ``stage`` is ``views`` or ``scenes``.
 Progress = Callable[[str, int, int], None]
@@ -34,13 +39,66 @@ def error_message(exc: BaseException) -> str:
 
 
 def write_snapshot(uri: str, summary: Any, log: Log) -> None:
-    """Write a running job's summary (anything with ``to_dict()``) to ``uri``; a failed write is
-    logged, never fatal (the job's final summary is written with :func:`storage.write_json`, whose
-    failure is)."""
+    """Write a running job's summary (anything with ``to_dict()``, or a dict) to ``uri``; a failed
+    write is logged, never fatal (the job's final summary is written with :func:`storage.write_json`,
+    whose failure is)."""
     try:
-        storage.write_json(uri, summary.to_dict())
+        storage.write_json(uri, summary if isinstance(summary, dict) else summary.to_dict())
     except Exception as exc:  # noqa: BLE001 - progress reporting must not fail the job
         log(f"warning: could not write the progress snapshot to {uri}: {exc}")
+
+
+def observed_state(summary: dict) -> str:
+    """A job summary's ``state`` as its reader should take it: ``lost`` for a ``running`` snapshot whose
+    driver is gone (:func:`trackref3d.liveness.is_alive` on its ``driver`` record), else as written.
+    A running snapshot without a driver record (written before snapshots carried one) stays ``running``."""
+    state = str(summary.get("state", "finished"))
+    if state == "running" and "driver" in summary and not is_alive(summary["driver"]):
+        return LOST
+    return state
+
+
+class LiveSummary:
+    """A job's summary at ``uri`` while the job runs: :meth:`running` writes a snapshot (state
+    ``running``, with the driver's :func:`~trackref3d.liveness.owner` record), a thread rewrites the
+    last one with a fresh heartbeat every ``every`` seconds, and :meth:`finish` stops it and writes
+    the final summary (whose failure is fatal). Use as a context manager around the job's run."""
+
+    def __init__(self, uri: str, log: Log, every: float = HEARTBEAT_S):
+        self.uri, self.log, self.every = uri, log, every
+        self._last: dict | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="trackref3d-summary-heartbeat", daemon=True)
+
+    def __enter__(self) -> LiveSummary:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.every + 5)
+
+    def running(self, summary: Any) -> None:
+        """Write ``summary`` (with ``to_dict()``) as the running snapshot."""
+        snapshot = {**summary.to_dict(), "state": "running"}
+        with self._lock:
+            if self._stop.is_set():
+                return
+            self._last = snapshot
+            write_snapshot(self.uri, {**snapshot, "driver": owner()}, self.log)
+
+    def finish(self, summary: Any) -> None:
+        """Stop the heartbeat and write the final ``summary``."""
+        with self._lock:
+            self._stop.set()
+            storage.write_json(self.uri, summary.to_dict())
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            with self._lock:
+                if self._last is not None and not self._stop.is_set():
+                    write_snapshot(self.uri, {**self._last, "driver": owner()}, self.log)
 
 
 @dataclass
