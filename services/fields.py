@@ -1,7 +1,8 @@
 """Text queries against trained referring fields: ``POST /v1/fields/{id}/query``.
 
 A field's id is ``<dataset name>:<scene id>``; its checkpoint is ``<dataset>/_fields/<scene id>/field.pt``
-(where ``train`` jobs write it). Loaded predictors are kept (least recently used first out), keyed
+(where ``train`` jobs publish it, :mod:`trackref3d.field.publish`): only a published one (its
+``_SUCCESS`` marker beside it) is listed or queried. Loaded predictors are kept (least recently used first out), keyed
 by the checkpoint's URI, size and modification time (a retrained field is loaded afresh); queries run one at a time, since each uses every core.
 """
 
@@ -18,6 +19,7 @@ from services.scenes import load_scene_dataset, png, view_image
 from trackref3d import storage
 from trackref3d.dataset.store import field_uri
 from trackref3d.errors import TrackRef3DError
+from trackref3d.field.publish import PUBLISHED, FieldPaths, FieldState, field_state
 
 
 def field_id(dataset: str, scene_id: str) -> str:
@@ -32,8 +34,29 @@ def parse_field_id(fid: str) -> tuple[str, str]:
 
 
 def trained_scenes(dataset_uri: str, scenes: list[str]) -> list[str]:
-    """Those of ``scenes`` with a field checkpoint."""
-    return [s for s in scenes if storage.exists(field_uri(dataset_uri, s))]
+    """Those of ``scenes`` with a published field (its ``_SUCCESS`` marker is there)."""
+    return [s for s in scenes if storage.exists(FieldPaths.of(field_uri(dataset_uri, s)).marker)]
+
+
+def field_states(dataset_uri: str, scenes: list[str]) -> dict[str, FieldState]:
+    """The :class:`~trackref3d.field.publish.FieldState` of each of ``scenes`` that has a published field
+    or a live run training one."""
+    out = {}
+    for s in scenes:
+        state = field_state(field_uri(dataset_uri, s))
+        if state.status == PUBLISHED or state.training:
+            out[s] = state
+    return out
+
+
+def training_of(scene_id: str, state: FieldState) -> dict | None:
+    """The API's ``FieldTraining`` of a live run on ``state``'s field (None without one)."""
+    if not state.training or state.progress is None:
+        return None
+    p = state.progress
+    phase = p.get("phase") if p.get("phase") in ("prepare", "train") else "train"
+    step, total, epoch = int(p.get("step") or 0), int(p.get("total_steps") or 0), float(p.get("epoch") or 0.0)
+    return {"scene_id": scene_id, "phase": phase, "step": step, "total_steps": total, "epoch": epoch}
 
 
 class FieldQueries:
@@ -77,6 +100,8 @@ class FieldQueries:
         """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay) and probability stats (``lexicon``: the
         query-time lexical back-off, None for the default; ``nearest_text``: the nearest-text back-off)."""
         ds = load_scene_dataset(dataset_uri, scene_id)
+        if not trained_scenes(dataset_uri, [scene_id]):
+            raise ApiError(404, "not_found", f"no published field {fid!r} (GET /v1/fields lists them)")
         with self._lock:
             predictor = self._predictor(field_uri(dataset_uri, scene_id), lexicon, nearest_text)
             cameras = {v.view_id: v.camera for v in predictor.scene.views}

@@ -21,6 +21,7 @@ from services.store import QUEUED, JobRecord, now
 from trackref3d import storage
 from trackref3d.dataset.store import FIELDS_DIR, JOBS_DIR
 from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.pipeline.summary import LOST, observed_state
 
 #: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
 DATA_BACKENDS = ("simulated", "precomputed")
@@ -172,7 +173,9 @@ def entrypoint(job: JobRecord, python: str = "python") -> str:
 
 
 def progress_of(summary: dict) -> dict:
-    """The API's ``progress`` from a job's summary (a running snapshot or the final one)."""
+    """The API's ``progress`` from a job's summary (a running snapshot or the final one). ``state`` is
+    the summary's (:func:`~trackref3d.pipeline.summary.observed_state`): ``lost`` when a running
+    snapshot's driver is gone, and then its unfinished scenes are ``lost`` too."""
     scenes = []
     if "fields" in summary:  # a train job
         for f in summary["fields"]:
@@ -204,8 +207,12 @@ def progress_of(summary: dict) -> dict:
                     "error": s.get("error"),
                 }
             )
-    final = ("published", "skipped", "failed", "trained")
+    final = ("published", "skipped", "failed", "trained", "lost")
+    state = observed_state(summary)
+    if state == LOST:  # the driver died with these unfinished: nothing will finish them
+        scenes = [sc | {"status": LOST} if sc["status"] in ("pending", "running") else sc for sc in scenes]
     return {
+        "state": state,
         "views_done": sum(s["done"] for s in scenes),
         "views_total": sum(s["views"] for s in scenes),
         "scenes_done": sum(s["status"] in final for s in scenes),

@@ -113,6 +113,9 @@ class SceneProgress(BaseModel):
 
 
 class Progress(BaseModel):
+    state: Literal["running", "finished", "lost"] | None = Field(
+        None, description="The job's own summary: running, finished, or lost (a running snapshot whose driver is gone)."
+    )
     views_done: int = 0
     views_total: int = 0
     scenes_done: int = 0
@@ -184,11 +187,22 @@ class FieldRef(BaseModel):
     scene_id: str
 
 
+class FieldTraining(BaseModel):
+    """A run training a field, from the progress it stages beside the field."""
+
+    scene_id: str
+    phase: Literal["prepare", "train"] = Field(description="prepare: computing contributions; train: optimiser steps.")
+    step: int = Field(description="Optimiser steps done.")
+    total_steps: int = Field(description="Steps the run trains in all.")
+    epoch: float = Field(description="Passes over the (view, text) pairs done.")
+
+
 class DatasetInfo(BaseModel):
     name: str
     uri: str
     scenes: list[str]
-    fields: list[FieldRef]
+    fields: list[FieldRef] = Field(description="Published fields (queryable).")
+    training: list[FieldTraining] = Field(description="Fields a live run is training (published or not yet).")
 
 
 class DatasetList(BaseModel):
@@ -242,6 +256,11 @@ class FieldInfo(BaseModel):
     dataset: str
     scene_id: str
     uri: str
+    status: Literal["published", "training"] = Field(
+        description="published: queryable; training: a run trains it and no earlier field is published."
+    )
+    steps: int | None = Field(None, description="Optimiser steps of the published field (from its manifest).")
+    training: FieldTraining | None = Field(None, description="The run training this field now, if any.")
 
 
 class FieldList(BaseModel):

@@ -135,6 +135,7 @@ class Runner:
                     only_if=[SUBMITTED, RUNNING],
                     state=FAILED,
                     finished_at=now(),
+                    progress=_lost(job.progress),
                     error="Ray no longer knows this job (was the Ray cluster restarted?); "
                     "submit it again: finished views are taken from the cache",
                 )
@@ -216,3 +217,11 @@ def _settled(progress: dict | None, state: str) -> dict | None:
     ended = "cancelled" if state == CANCELLED else "failed"
     scenes = [s | {"status": ended} if s.get("status") in ("pending", "running") else s for s in progress.get("scenes", [])]
     return {**progress, "scenes": scenes}
+
+
+def _lost(progress: dict | None) -> dict | None:
+    """The progress of a job whose driver is gone with Ray itself: its unfinished scenes are ``lost``."""
+    if not progress:
+        return progress
+    scenes = [s | {"status": "lost"} if s.get("status") in ("pending", "running") else s for s in progress.get("scenes", [])]
+    return {**progress, "state": "lost", "scenes": scenes}

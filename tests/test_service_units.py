@@ -201,3 +201,50 @@ def test_jobs_run_with_the_configured_python(tmp_path):
     store = Store(f"sqlite:///{tmp_path}/db.sqlite")
     runner = Runner(store, ServiceSettings(database_url=f"sqlite:///{tmp_path}/db.sqlite", job_python="/opt/conda/bin/python"))
     assert entrypoint(_label_job(), runner.python).startswith("/opt/conda/bin/python -m trackref3d.cli label-bulk ")
+
+
+def test_a_train_snapshot_whose_driver_died_shows_its_unfinished_fields_lost():
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    snapshot = {
+        "state": "running",
+        "driver": {"host": __import__("socket").gethostname(), "pid": int(gone.stdout), "heartbeat_at": 0.0},
+        "fields": [
+            {"dataset_uri": "/d/a", "scene_id": "a", "status": "published", "error": None},
+            {"dataset_uri": "/d/b", "scene_id": "b", "status": "running", "error": None},
+        ],
+    }
+    p = progress_of(snapshot)
+    assert p["state"] == "lost" and [s["status"] for s in p["scenes"]] == ["trained", "lost"] and p["scenes_done"] == 2
+    alive = progress_of({**snapshot, "driver": {**snapshot["driver"], "pid": __import__("os").getpid()}})
+    assert alive["state"] == "running" and [s["status"] for s in alive["scenes"]] == ["trained", "running"]
+
+
+def test_fields_are_listed_only_once_published_and_a_run_in_training_shows_its_step(tmp_path):
+    from services.routes.datasets import dataset_info
+    from services.routes.fields import list_fields
+    from trackref3d import storage
+    from trackref3d.field.publish import FieldPaths, write_progress
+
+    ds = tmp_path / "ds"
+    for sid in ("a", "b", "c"):
+        storage.write_json(str(ds / sid / "_SUCCESS"), {})  # published scenes (all that listing reads of them)
+    store = Store(f"sqlite:///{tmp_path / 'state.db'}")
+    store.register_dataset("ds", str(ds), "tok_1")
+    who = Caller(Token("tok_1", "t", (Grant(str(tmp_path), False),), now()))
+    a, b = FieldPaths.of(str(ds / "_fields" / "a" / "field.pt")), FieldPaths.of(str(ds / "_fields" / "b" / "field.pt"))
+    storage.write_bytes(a.field, b"checkpoint")
+    storage.write_json(a.manifest, {"steps": 84})  # a checkpoint and its manifest, no marker yet
+    write_progress(b.field, "train", 28, 84, 2.0, 0.5)  # a live run (this process) training b
+    storage.write_bytes(b.staged, b"staged")
+    assert [(f["scene_id"], f["status"]) for f in list_fields(who, store)["fields"]] == [("b", "training")]
+    info = dataset_info("ds", str(ds))
+    assert info["fields"] == [] and info["training"] == [
+        {"scene_id": "b", "phase": "train", "step": 28, "total_steps": 84, "epoch": 2.0}
+    ]
+    storage.write_json(a.marker, {"sha256": "x", "steps": 84})  # a published
+    fields = {f["scene_id"]: f for f in list_fields(who, store)["fields"]}
+    assert fields["a"]["status"] == "published" and fields["a"]["steps"] == 84 and fields["a"]["training"] is None
+    assert fields["b"]["training"]["step"] == 28 and [f["scene_id"] for f in dataset_info("ds", str(ds))["fields"]] == ["a"]

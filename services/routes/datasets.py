@@ -11,10 +11,11 @@ from services import models
 from services.auth import ApiError, Caller
 from services.deps import StoreDep, Who
 from services.errors import ERRORS
-from services.fields import field_id, trained_scenes
+from services.fields import field_id, field_states, trained_scenes, training_of
 from services.scenes import scene_detail
 from services.store import DatasetNameTaken, Store
 from trackref3d import storage
+from trackref3d.field.publish import PUBLISHED
 
 router = APIRouter(tags=["datasets"])
 
@@ -35,13 +36,15 @@ def published_scenes(uri: str) -> list[str]:
 
 
 def dataset_info(name: str, uri: str) -> dict:
-    """The API's ``DatasetInfo``: the dataset's published scenes and its trained fields."""
+    """The API's ``DatasetInfo``: the dataset's published scenes, its published fields and those in training."""
     scenes = published_scenes(uri)
+    states = field_states(uri, scenes)
     return {
         "name": name,
         "uri": uri,
         "scenes": scenes,
-        "fields": [{"id": field_id(name, s), "scene_id": s} for s in trained_scenes(uri, scenes)],
+        "fields": [{"id": field_id(name, s), "scene_id": s} for s, st in states.items() if st.status == PUBLISHED],
+        "training": [t for s, st in states.items() if (t := training_of(s, st)) is not None],
     }
 
 

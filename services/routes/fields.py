@@ -7,21 +7,35 @@ from fastapi import APIRouter
 from services import models
 from services.deps import QueriesDep, StoreDep, Who
 from services.errors import ERRORS
-from services.fields import field_id, parse_field_id, trained_scenes
+from services.fields import field_id, field_states, parse_field_id, training_of
 from services.routes.datasets import dataset_uri, published_scenes
 from trackref3d.dataset.store import field_uri
+from trackref3d.field.publish import PUBLISHED
 
 router = APIRouter(tags=["fields"])
 
 
 @router.get("/v1/fields", response_model=models.FieldList, responses=ERRORS)
 def list_fields(who: Who, store: StoreDep):
-    """Trained fields the token may read (id ``<dataset>:<scene id>``)."""
+    """Published fields the token may read (id ``<dataset>:<scene id>``), and those a run is training
+    (``status`` ``training`` until the first one is published; ``training`` gives the run's step)."""
     out = []
     for name, uri in store.datasets().items():
         if who.can(uri):
-            for s in trained_scenes(uri, published_scenes(uri)):
-                out.append({"id": field_id(name, s), "dataset": name, "scene_id": s, "uri": field_uri(uri, s)})
+            for s, state in field_states(uri, published_scenes(uri)).items():
+                published = state.status == PUBLISHED
+                steps = (state.manifest or {}).get("steps") if published else None
+                out.append(
+                    {
+                        "id": field_id(name, s),
+                        "dataset": name,
+                        "scene_id": s,
+                        "uri": field_uri(uri, s),
+                        "status": "published" if published else "training",
+                        "steps": steps,
+                        "training": training_of(s, state),
+                    }
+                )
     return {"fields": out}
 
 

@@ -528,8 +528,12 @@
       $("#datasets-count").textContent = `${list.length} dataset${list.length === 1 ? "" : "s"}`;
       const rows = list.map((ds) => {
         const fieldScenes = new Set((ds.fields || []).map((f) => f.scene_id));
-        const scenes = (ds.scenes || []).map((sc) =>
-          h(
+        // Fields a run is training: shown with the run's step, queryable only once published.
+        const training = new Map((ds.training || []).map((t) => [t.scene_id, t]));
+        const scenes = (ds.scenes || []).map((sc) => {
+          const run = training.get(sc);
+          const title = fieldScenes.has(sc) ? "has a trained field (text queries)" : "no trained field";
+          return h(
             "a",
             {
               class: "chip chip-link mono",
@@ -537,12 +541,15 @@
               "data-testid": "scene-link",
               "data-dataset": ds.name,
               "data-scene": sc,
-              title: fieldScenes.has(sc) ? "has a trained field (text queries)" : "no trained field",
+              title: run ? `${title}; a field is training (step ${run.step} of ${run.total_steps})` : title,
             },
             sc,
             fieldScenes.has(sc) ? h("span", { class: "field-mark" }, "field") : null,
-          ),
-        );
+            run
+              ? h("span", { class: "field-mark training", "data-testid": "field-training" }, `training ${run.step}/${run.total_steps}`)
+              : null,
+          );
+        });
         return h(
           "tr",
           { "data-testid": "dataset-row", "data-dataset": ds.name },
