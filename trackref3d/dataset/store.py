@@ -8,7 +8,9 @@ beside them folders whose names start with ``_``, which no scene id may (:func:`
       <scene_id>/                   a published scene (below)
       _cache/<stage>/...            the per-view stage cache (:mod:`trackref3d.pipeline.cache`)
       _jobs/<job id>.json           label jobs' summaries
-      _fields/<scene_id>/field.pt   referring fields trained by train jobs (:func:`field_uri`)
+      _fields/<scene_id>/field.pt   referring fields published by train jobs (:func:`field_uri`), with
+                                    field.pt.manifest.json, field.pt._SUCCESS and, while one trains,
+                                    .staging-field.pt/ beside it (:mod:`trackref3d.field.publish`)
       _fields/_jobs/<job id>.json   train jobs' summaries
 
 A scene's folder is published atomically by :func:`trackref3d.storage.publish`, so ``_SUCCESS`` is
@@ -230,7 +232,7 @@ def scene_uri(root: str, dataset: str, scene_id: str) -> str:
 
 
 def field_uri(dataset_uri: str, scene_id: str) -> str:
-    """``<dataset_uri>/_fields/<scene_id>/field.pt``: where a train job writes a scene's field by default."""
+    """``<dataset_uri>/_fields/<scene_id>/field.pt``: where a train job publishes a scene's field by default."""
     return storage.join(dataset_uri, FIELDS_DIR, scene_id, FIELD_FILE)
 
 
