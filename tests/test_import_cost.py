@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "ray")
-LAZY_PACKAGES = ("trackref3d.tracking", "trackref3d.synth")
+LAZY_PACKAGES = ("trackref3d.tracking", "trackref3d.synth", "trackref3d.field")
 
 # Run in the fresh interpreter: a finder first on sys.meta_path that notes, for the first import of
 # each heavy package, the chain of the tree's files that led to it (and finds nothing itself).
@@ -63,7 +63,7 @@ def heavy_imports(statement: str, heavy=HEAVY, path: tuple[Path, ...] = (), root
         # The registries' names (job options, request models) run the plugins, SynthRef's included.
         "from trackref3d.tracking import trackers; assert 'oracle' in trackers()",
         "from trackref3d.perception import registry; assert 'simulated' in registry.known('detector')",
-        "import trackref3d.tracking, trackref3d.synth",
+        "import trackref3d.tracking, trackref3d.synth, trackref3d.field",
     ],
 )
 def test_the_entry_points_import_neither_torch_nor_ray(statement):

@@ -30,7 +30,7 @@ MAY_IMPORT_SYNTH = ("trackref3d.synth", "trackref3d.eval", "trackref3d.cli", "tr
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors",),
     ("trackref3d",),
-    ("storage", "rle", "versions", "plugins", "language"),
+    ("storage", "rle", "versions", "plugins", "liveness", "language"),
     ("scene",),
     ("perception", "render"),
     ("tracking",),
@@ -302,7 +302,8 @@ def _layered(tmp_path: Path, extra: dict[str, str]) -> Path:
 def test_the_layer_order_fails_on_a_tree_that_breaks_it(tmp_path, extra, words):
     found = order_problems(_layered(tmp_path, extra), packages=("trackref3d",))
     assert any(words in p for p in found), found
-    assert all("(the layer order: errors; trackref3d; storage, rle, versions, plugins, language;" in p for p in found)
+    order = "; ".join(", ".join(names) for names in LAYERS)
+    assert all(f"(the layer order: {order})" in p for p in found), found
 
 
 def test_a_tree_in_layer_order_passes(tmp_path):

@@ -5,16 +5,65 @@ any camera and select Gaussians in 3D.
 - :class:`ReferringField` (:mod:`.model`), the losses (:mod:`.losses`), the training texts
   (:mod:`.texts`), :class:`TrainConfig`, :class:`Trainer` and :func:`train_field`,
   checkpoints (:mod:`.checkpoint`), publishing (:mod:`.publish`), :class:`FieldPredictor` and :func:`load_predictor`.
+
+Importing this package imports none of its modules: each name is imported from its module the first
+time it is asked for, so reading a field's publication state (:mod:`.publish`) loads no torch.
 """
 
-from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
-from trackref3d.field.config import TrainConfig
-from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
-from trackref3d.field.model import ReferringField
-from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
-from trackref3d.field.publish import FieldNotPublishedError, field_state, load_published
-from trackref3d.field.texts import OBJECTIVES, TrainingTexts, mask_texts, training_texts
-from trackref3d.field.trainer import Trainer, train_field, train_view_ids
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
+    from trackref3d.field.config import TrainConfig
+    from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
+    from trackref3d.field.model import ReferringField
+    from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
+    from trackref3d.field.publish import FieldNotPublishedError, field_state, load_published
+    from trackref3d.field.texts import OBJECTIVES, TrainingTexts, mask_texts, training_texts
+    from trackref3d.field.trainer import Trainer, train_field, train_view_ids
+
+#: Where each public name lives.
+_WHERE = {
+    "load_checkpoint": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "TrainConfig": "config",
+    "contrastive_loss": "losses",
+    "positive_pairs": "losses",
+    "segmentation_loss": "losses",
+    "select_top": "losses",
+    "top_ratio": "losses",
+    "ReferringField": "model",
+    "FieldPredictor": "predict",
+    "load_field": "predict",
+    "load_predictor": "predict",
+    "FieldNotPublishedError": "publish",
+    "field_state": "publish",
+    "load_published": "publish",
+    "OBJECTIVES": "texts",
+    "TrainingTexts": "texts",
+    "mask_texts": "texts",
+    "training_texts": "texts",
+    "Trainer": "trainer",
+    "train_field": "trainer",
+    "train_view_ids": "trainer",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_WHERE})
+
 
 __all__ = [
     "OBJECTIVES",
