@@ -191,10 +191,6 @@ class Camera:
         return -self.world_to_camera[1, :3]
 
     @property
-    def is_distorted(self) -> bool:
-        return any(abs(d) > 0 for d in self.distortion)
-
-    @property
     def distortion_dict(self) -> dict[str, float]:
         return dict(zip(DISTORTION_PARAMS[self.model], self.distortion))
 

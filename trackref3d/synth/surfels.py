@@ -55,9 +55,6 @@ class Surfels:
             return Surfels(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int8))
         return Surfels(*(np.concatenate([getattr(s, f) for s in items]) for f in ("points", "normals", "spacing", "part")))
 
-    def with_part(self, part: int) -> Surfels:
-        return Surfels(self.points, self.normals, self.spacing, np.full(len(self), part, np.int8))
-
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> Surfels:
         """Rotated by the (3, 3) ``rotation`` then moved by ``translation`` (3,)."""
         return Surfels(self.points @ rotation.T + translation, self.normals @ rotation.T, self.spacing, self.part)
