@@ -197,49 +197,27 @@ def run_consensus(
     dets = dict(detections)
     masks = _collect(tracks, dets)
     all_labels = [lab for d in dets.values() for lab in d.labels]
-    counts: dict[str, int] = {}
-    for lab in all_labels:
-        n = normalize_label(lab)
-        counts[n] = counts.get(n, 0) + 1
     need_embeddings = config.clustering or config.aliases or lexicon is not None
     embeddings = embed_labels(all_labels, encoder) if need_embeddings and all_labels else {}
-    if config.clustering:
-        phi = synonym_clusters(all_labels, tau_sem=config.tau_sem, counts=counts, embeddings=embeddings)
-    else:
-        phi = identity_clusters(all_labels)
+    phi = _clusters(all_labels, embeddings, config)
     by_track: dict[int, list[_Mask]] = {}
     for m in masks:
         by_track.setdefault(m.track_id, []).append(m)
     votes = {tid: vote([m.label for m in ms], [m.score for m in ms], phi) for tid, ms in sorted(by_track.items())}
-    keyframes: dict[int, _Mask] = {}
-    for tid, ms in by_track.items():
-        rng = track_rng(config.seed, tid) if config.keyframe == "random" else None
-        keyframes[tid] = ms[select_keyframe([m.area for m in ms], config.keyframe, sigma=config.sigma, rng=rng)]
+    keyframes = _keyframes(by_track, config)
     least = 1 if tracks.tracker == "none" else config.describe_min_views
+    confirmed = {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}
     senses: dict[int, Sense] = {}
     if lexicon is not None:  # confirmed tracks only, as for descriptions: a false detection's words are false texts
-        senses = _senses(lexicon, {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}, encoder)
+        senses = _senses(lexicon, confirmed, encoder)
     aliases: dict[int, tuple[str, ...]] = {tid: () for tid in votes}
     if config.aliases:
-        relation_lexicon = lexicon if lexicon is not None and lexicon.config.aliases == "relation" else None
-        aliases = scene_aliases(
-            {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()},
-            phi,
-            embeddings,
-            min_views=config.alias_min_views,
-            min_share=config.alias_min_share,
-            min_similarity=config.alias_min_similarity,
-            relation=(lambda tid, label: relation_lexicon.relation(label, senses[tid].offset))
-            if relation_lexicon is not None
-            else None,
-            sensed=set(senses),
-        )
+        aliases = _aliases(votes, phi, embeddings, senses, lexicon, config)
     descriptions: Mapping[int, tuple[str, ...]] = {tid: () for tid in votes}
     describer_name = None
     if config.descriptions and votes:
         describer = describer if describer is not None else GeometryDescriber()
         describer_name = getattr(describer, "name", type(describer).__name__)
-        confirmed = {tid: v for tid, v in votes.items() if len(by_track[tid]) >= least}
         subjects = _subjects(tracks, dets, confirmed, keyframes, aliases, images, senses)
         descriptions = describe_tracks(describer, subjects) if subjects else {}
     out_tracks = {
@@ -258,11 +236,6 @@ def run_consensus(
         )
         for tid, v in votes.items()
     }
-    mask_labels = []
-    for m in masks:
-        cluster = phi.get(m.label, normalize_label(m.label))
-        final = votes[m.track_id].winner if config.voting else cluster
-        mask_labels.append(MaskLabel(m.view_id, m.det_id, m.track_id, m.label, cluster, final))
     meta = {
         **config.to_dict(),
         "tracker": tracks.tracker,
@@ -271,7 +244,70 @@ def run_consensus(
     }
     if lexicon is not None:  # absent without a lexicon, so such a consensus records what it did before
         meta["lexicon"] = {"source": lexicon.source, **lexicon.config.to_dict()}
+    mask_labels = _mask_labels(masks, phi, votes, config.voting)
     return Consensus(tracks=out_tracks, clusters=dict(sorted(phi.items())), masks=mask_labels, config=meta)
+
+
+def _clusters(all_labels: list[str], embeddings: Mapping[str, np.ndarray], config: ConsensusConfig) -> dict[str, str]:
+    """Step 1: phi, raw label -> cluster name, over ``all_labels`` (every raw label of the scene, repeats
+    included: they break ties between names of a cluster). ``embeddings``: each label's text embedding
+    (read only with ``config.clustering``; switched off, phi is the normalisation)."""
+    if not config.clustering:
+        return identity_clusters(all_labels)
+    counts: dict[str, int] = {}
+    for lab in all_labels:
+        n = normalize_label(lab)
+        counts[n] = counts.get(n, 0) + 1
+    return synonym_clusters(all_labels, tau_sem=config.tau_sem, counts=counts, embeddings=embeddings)
+
+
+def _keyframes(by_track: Mapping[int, list[_Mask]], config: ConsensusConfig) -> dict[int, _Mask]:
+    """Step 3: per track id, the mask of its keyframe, chosen from its masks' areas (``by_track``: each
+    track's masks in capture order) by ``config.keyframe`` (``random`` seeded per ``(seed, track_id)``)."""
+    keyframes: dict[int, _Mask] = {}
+    for tid, ms in by_track.items():
+        rng = track_rng(config.seed, tid) if config.keyframe == "random" else None
+        keyframes[tid] = ms[select_keyframe([m.area for m in ms], config.keyframe, sigma=config.sigma, rng=rng)]
+    return keyframes
+
+
+def _aliases(
+    votes: Mapping[int, Vote],
+    phi: Mapping[str, str],
+    embeddings: Mapping[str, np.ndarray],
+    senses: Mapping[int, Sense],
+    lexicon: Lexicon | None,
+    config: ConsensusConfig,
+) -> dict[int, tuple[str, ...]]:
+    """Step 4: per track id (every key of ``votes``), its aliases by the rules of
+    :func:`~trackref3d.consensus.aliases.scene_aliases` with ``config``'s thresholds; with a lexicon
+    whose ``aliases`` rule is ``relation``, a sensed track's candidates are also judged by their lexical
+    relation to its sense (``senses``: track id -> sense)."""
+    relation_lexicon = lexicon if lexicon is not None and lexicon.config.aliases == "relation" else None
+    return scene_aliases(
+        {tid: TrackLabels(v.label_histogram, v.winner) for tid, v in votes.items()},
+        phi,
+        embeddings,
+        min_views=config.alias_min_views,
+        min_share=config.alias_min_share,
+        min_similarity=config.alias_min_similarity,
+        relation=(lambda tid, label: relation_lexicon.relation(label, senses[tid].offset))
+        if relation_lexicon is not None
+        else None,
+        sensed=set(senses),
+    )
+
+
+def _mask_labels(masks: list[_Mask], phi: Mapping[str, str], votes: Mapping[int, Vote], voting: bool) -> list[MaskLabel]:
+    """One :class:`MaskLabel` per tracked mask, in the order of ``masks``: its raw label, its cluster
+    (``phi``, or the normalised label for one phi lacks) and its final label (the track's winner with
+    ``voting``, else its own cluster)."""
+    out = []
+    for m in masks:
+        cluster = phi.get(m.label, normalize_label(m.label))
+        final = votes[m.track_id].winner if voting else cluster
+        out.append(MaskLabel(m.view_id, m.det_id, m.track_id, m.label, cluster, final))
+    return out
 
 
 def _subjects(
