@@ -324,10 +324,33 @@ def build_dataset(
     if set(consensus.tracks) != set(tracks.tracks):
         only_c, only_t = sorted(set(consensus.tracks) - set(tracks.tracks)), sorted(set(tracks.tracks) - set(consensus.tracks))
         raise ValueError(f"consensus and tracks disagree: tracks only in the consensus {only_c}, only in the TrackSet {only_t}")
+    views = tuple(ViewRecord.of_camera(vid, scene.view(vid).image_uri, scene.view(vid).camera) for vid in tracks.view_ids)
+    masks = _mask_records(dets, tracks, consensus)
+    track_records = _track_records(tracks, consensus)
+    return ConsensusDataset(  # the records are checked before the content hash reads every image
+        name=name,
+        scene_id=scene.scene_id,
+        scene_hash=scene_hash or scene.content_hash(),
+        views=views,
+        masks=masks,
+        tracks=track_records,
+        scene_uri=scene.uri,
+        backends=dict(backends or {}),
+        consensus=dict(consensus.config),
+        tracking={"tracker": tracks.tracker, "stats": tracks.stats},
+        timings=dict(timings or {}),
+        quarantined=dict(quarantined or {}),
+    )
+
+
+def _mask_records(dets: Mapping[str, Any], tracks, consensus) -> tuple[MaskRecord, ...]:
+    """Every detection of ``dets`` (view id -> ViewDetections) as a :class:`MaskRecord`, in the
+    capture order of ``tracks`` (a TrackSet) then detection index, with its track and the labels the
+    ``consensus`` gave it (an untracked one: its raw label's cluster, no canonical label).
+
+    Raises ValueError where the consensus and the TrackSet disagree about a detection's track.
+    """
     labels = {(m.view_id, m.det_id): m for m in consensus.masks}
-    views = []
-    for vid in tracks.view_ids:
-        views.append(ViewRecord.of_camera(vid, scene.view(vid).image_uri, scene.view(vid).camera))
     masks = []
     for vid in tracks.view_ids:
         det = dets.get(vid)
@@ -356,6 +379,12 @@ def build_dataset(
                     rle,
                 )
             )
+    return tuple(masks)
+
+
+def _track_records(tracks, consensus) -> tuple[TrackRecord, ...]:
+    """One :class:`TrackRecord` per track of ``consensus`` (by ascending id): its consensus, with the
+    centroid, extent and support size of the same track in ``tracks`` (a TrackSet)."""
     recs = []
     for tid, tc in sorted(consensus.tracks.items()):
         t = tracks.tracks[tid]
@@ -377,17 +406,4 @@ def build_dataset(
                 tc.sense,
             )
         )
-    return ConsensusDataset(
-        name=name,
-        scene_id=scene.scene_id,
-        scene_hash=scene_hash or scene.content_hash(),
-        views=tuple(views),
-        masks=tuple(masks),
-        tracks=tuple(recs),
-        scene_uri=scene.uri,
-        backends=dict(backends or {}),
-        consensus=dict(consensus.config),
-        tracking={"tracker": tracks.tracker, "stats": tracks.stats},
-        timings=dict(timings or {}),
-        quarantined=dict(quarantined or {}),
-    )
+    return tuple(recs)
