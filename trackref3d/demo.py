@@ -25,11 +25,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError, TrackRef3DError
+
+if TYPE_CHECKING:
+    from trackref3d.eval.referring import Evaluation
+    from trackref3d.field.config import TrainConfig
 
 #: ``progress(stage, done, total)``; stages: scene, label, contributions, train, queries, eval.
 Progress = Callable[[str, int, int], None]
@@ -133,11 +138,9 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
 
     Returns a :class:`DemoResult`; the report's location is ``result.report_html``.
     """
-    from trackref3d.dataset import read_dataset, write_dataset
+    from trackref3d.dataset import read_dataset
     from trackref3d.demo_report import write_demo_report
-    from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
-    from trackref3d.field import TrainConfig, load_predictor, train_field
-    from trackref3d.pipeline.local import label_scene
+    from trackref3d.field import load_predictor
     from trackref3d.synth import SceneParams, load_synthref, make_scene
 
     if config.profile not in ("clean", "paper-like", "hard"):
@@ -154,55 +157,13 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     timings["scene"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    spec = f"simulated:{scene_uri}?profile={config.profile}&seed={config.seed}"
-    if config.in_process:
-        result = label_scene(
-            synth.scene,
-            detector=spec,
-            segmenter=f"simulated:{scene_uri}",
-            device=config.device,
-            progress=lambda stage, d, n: report("label", d, n) if stage == "detect" else None,
-        )
-        dataset_uri = write_dataset(result.to_dataset("demo"), storage.join(out, "datasets"), overwrite=True)
-    else:
-        from trackref3d.pipeline import LabelJobConfig, run_label_job
-
-        job = LabelJobConfig(
-            out=storage.join(out, "datasets"),
-            dataset="demo",
-            detector=spec,
-            segmenter=f"simulated:{scene_uri}",
-            device=config.device,
-            workers=config.workers,
-            overwrite=True,
-        )
-        summary = run_label_job(
-            [scene_uri],
-            job,
-            ray_address=config.ray_address,
-            progress=lambda stage, d, n: report("label", d, n) if stage == "views" else None,
-        )
-        labelled = summary.scenes[0]
-        if labelled.status != "published":
-            raise TrackRef3DError(scene_uri, f"labelling failed: {labelled.error}")
-        assert labelled.dataset_uri is not None  # a published scene names its dataset
-        dataset_uri = labelled.dataset_uri
+    dataset_uri = _label(synth, scene_uri, storage.join(out, "datasets"), config, report)
     dataset = read_dataset(dataset_uri)
     timings["label"] = time.perf_counter() - t
 
     t = time.perf_counter()
     field_uri = storage.join(out, "field", "field.pt")
-    train_config = TrainConfig(seed=config.seed) if config.epochs is None else TrainConfig(seed=config.seed, epochs=config.epochs)
-    if storage.exists(field_uri):
-        storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
-    train_field(
-        dataset_uri,
-        field_uri,
-        train_config,
-        scene_uri=scene_uri,
-        device=config.device,
-        progress=lambda stage, d, n, _rec: report(stage, d, n),
-    )
+    train_config = _train(dataset_uri, field_uri, scene_uri, config, report)
     timings["train"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -218,10 +179,7 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
 
     t = time.perf_counter()
     eval_uri = storage.join(out, "eval")
-    opts = EvalOptions(out=eval_uri, overwrite=True, views=test_views)
-    ev, _ = run_eval(
-        predictor, plan_eval(opts, synth.scene, synth), opts, synth=synth, progress=lambda d, n: report("eval", d, n)
-    )
+    ev = _evaluate(predictor, synth, eval_uri, test_views, report)
     timings["eval"] = time.perf_counter() - t
     miou = {"all": ev.miou(), **{g: ev.miou(g) for g in ev.groups}}
 
@@ -241,3 +199,78 @@ def run_demo(out: str, config: DemoConfig = DemoConfig(), *, progress: Progress 
     timings["report"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return DemoResult(out, scene_uri, dataset_uri, field_uri, eval_uri, html, md, miou, timings)
+
+
+def _label(synth, scene_uri: str, datasets_uri: str, config: DemoConfig, report: Progress) -> str:
+    """Step 2: label the scene at ``scene_uri`` (``synth``, loaded) with the simulated detector and
+    segmenter into the dataset ``demo`` under ``datasets_uri``, as a Ray job or, with
+    ``config.in_process``, in this process; returns the published dataset's URI.
+
+    Raises TrackRef3DError naming the scene when the job did not publish it.
+    """
+    spec = f"simulated:{scene_uri}?profile={config.profile}&seed={config.seed}"
+    if config.in_process:
+        from trackref3d.dataset import write_dataset
+        from trackref3d.pipeline.local import label_scene
+
+        result = label_scene(
+            synth.scene,
+            detector=spec,
+            segmenter=f"simulated:{scene_uri}",
+            device=config.device,
+            progress=lambda stage, d, n: report("label", d, n) if stage == "detect" else None,
+        )
+        return write_dataset(result.to_dataset("demo"), datasets_uri, overwrite=True)
+    from trackref3d.pipeline import LabelJobConfig, run_label_job
+
+    job = LabelJobConfig(
+        out=datasets_uri,
+        dataset="demo",
+        detector=spec,
+        segmenter=f"simulated:{scene_uri}",
+        device=config.device,
+        workers=config.workers,
+        overwrite=True,
+    )
+    summary = run_label_job(
+        [scene_uri],
+        job,
+        ray_address=config.ray_address,
+        progress=lambda stage, d, n: report("label", d, n) if stage == "views" else None,
+    )
+    labelled = summary.scenes[0]
+    if labelled.status != "published":
+        raise TrackRef3DError(scene_uri, f"labelling failed: {labelled.error}")
+    assert labelled.dataset_uri is not None  # a published scene names its dataset
+    return labelled.dataset_uri
+
+
+def _train(dataset_uri: str, field_uri: str, scene_uri: str, config: DemoConfig, report: Progress) -> TrainConfig:
+    """Step 3: train a referring field on the dataset at ``dataset_uri`` into ``field_uri`` on the
+    training views; returns the ``TrainConfig`` it was trained with (``config``'s seed and epochs)."""
+    from trackref3d.field import TrainConfig, train_field
+
+    train_config = TrainConfig(seed=config.seed) if config.epochs is None else TrainConfig(seed=config.seed, epochs=config.epochs)
+    if storage.exists(field_uri):
+        storage.remove(field_uri)  # a re-run trains afresh, it does not resume an older field
+    train_field(
+        dataset_uri,
+        field_uri,
+        train_config,
+        scene_uri=scene_uri,
+        device=config.device,
+        progress=lambda stage, d, n, _rec: report(stage, d, n),
+    )
+    return train_config
+
+
+def _evaluate(predictor, synth, eval_uri: str, test_views: list[str], report: Progress) -> Evaluation:
+    """Step 5: the referring protocol's evaluation of ``predictor`` on ``test_views`` of ``synth``,
+    written under ``eval_uri`` (replacing an older one); returns the evaluation (its mIoU by group)."""
+    from trackref3d.eval.plan import EvalOptions, plan_eval, run_eval
+
+    opts = EvalOptions(out=eval_uri, overwrite=True, views=test_views)
+    ev, _ = run_eval(
+        predictor, plan_eval(opts, synth.scene, synth), opts, synth=synth, progress=lambda d, n: report("eval", d, n)
+    )
+    return ev
