@@ -169,8 +169,9 @@ def _silhouette_ious(cams, masks, hull, voxel_px=13) -> np.ndarray:
 
 
 def test_ethiopian_head_visual_hull_is_consistent_with_masks():
-    """Carving the masks with the loaded poses gives a hull whose silhouette matches every
-    mask (README: IoU >= 0.95 at 96^3); a misread axis convention does not."""
+    """Carving every third mask with the loaded poses (a 40^3 grid) gives a hull whose silhouette
+    matches each of those masks with IoU > 0.9; poses with the LLFF columns misread (down taken as
+    right, right as up) give a median IoU below 0.75."""
     scene = load_scene(DATA / "ethiopian_head")
     idx = list(range(0, 66, 3))
     cams = [scene.cameras[i] for i in idx]

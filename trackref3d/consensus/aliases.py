@@ -8,8 +8,8 @@ of the two when a string is both). A candidate is kept when all of these hold:
 
 1. support >= ``min_views`` (default 2) and support >= ``min_share`` (default 0.05) of the track's masks;
 2. cosine similarity to the canonical label >= ``min_similarity`` (default 0.6, with the scene's text
-   encoder; MiniLM gives cup/mug 0.71, bowl/food 0.46, mug/container 0.34), so hypernyms and
-   confusions with unrelated things drop out;
+   encoder), so hypernyms and confusions with unrelated things drop out (the MiniLM cosines of such
+   pairs: ``docs/benchmarks.md#lexicon``);
 3. neither the candidate nor its cluster name is the canonical label of another track of the scene
    whose canonical label differs from this one's (a mug track does not take "cup" when the scene
    has a cup track; two mug tracks may share "coffee mug");
@@ -20,18 +20,19 @@ Aliases are returned by decreasing support, then similarity, then alphabetically
 
 **By lexical relation** (``related`` given, :func:`scene_aliases` ``related``): for a track whose
 canonical label has a lexicon sense, rule 2 becomes "the lexicon relates the candidate to the track's
-sense (synonym, hypernym or hyponym)", whatever its cosine, and rule 3 spares a hypernym (a
-"container" track of a false detection does not take the word from the bottle) (MiniLM puts "container" at 0.34 from
-"mug", "food" at 0.46 from "bowl"; a confusion such as "vase" for a bottle is no relation of it and
-drops out). Rule 4 then drops an alias only where the lexicon does not relate it to every track of
-the scene that kept it (a hypernym may name several objects), and a hypernym alias is given to every
-track whose sense it is a hypernym of, so its target is the union of the objects it names. Tracks
-without a sense keep the cosine rule. ``LexiconConfig(aliases="relation")`` selects it; the default stays the
-cosine rule, which measured better on ``benchmarks/field_bench.py`` (README, "Lexical knowledge").
+sense (synonym, hypernym or hyponym)", whatever its cosine, so hypernyms the cosine rule misses are
+kept and a confusion such as "vase" for a bottle, no relation of it, drops out; rule 3 spares a
+hypernym (a "container" track of a false detection does not take the word from the bottle). Rule 4
+then drops an alias only where the lexicon does not relate it to every track of the scene that kept
+it (a hypernym may name several objects), and a hypernym alias is given to every track whose sense it
+is a hypernym of, so its target is the union of the objects it names. Tracks without a sense keep
+the cosine rule. ``LexiconConfig(aliases="relation")`` selects it; the default stays the cosine rule,
+which measured better with ``benchmarks/field_bench.py --seeds 0,1,2,3,4 --variants
+hts,hts-no-lexicon,hts-relation-aliases`` (``docs/benchmarks.md#lexicon``).
 
-The defaults were chosen on ``benchmarks/consensus_bench.py`` (5 SynthRef ``paper-like`` scenes, oracle
-tracks): 1.2 aliases per object track, 92% of them the category's synonyms or variants in the
-simulated vocabulary (with 0.1 / 0.5: 0.6 per track, 84%).
+The thresholds' defaults were chosen with ``benchmarks/consensus_bench.py --seeds 5`` against
+``--alias-min-share 0.1 --alias-min-similarity 0.5`` (not recorded exactly;
+``docs/benchmarks.md#consensus``, "Keyframes, aliases, descriptions, time").
 """
 
 from __future__ import annotations

@@ -127,9 +127,9 @@ class GeometryDescriber:
         thresholds: the engine's predicate thresholds (default :class:`~trackref3d.language.predicates.Thresholds`).
         max_references: the engine's number of nearest neighbours a relation may name.
         color_modifiers: say the namer's "light" / "dark" modifier ("the dark yellow banana"); off by
-            default, the basic term is said ("the yellow banana"): measured with ``field_bench`` (seeds
-            0-1, HTS), training texts with modifiers scored held-out paraphrases 0.755 / 0.476 against
-            0.769 / 0.555 without, as people name objects by the basic term.
+            default, the basic term is said ("the yellow banana"), as people name objects by it: training
+            texts with modifiers scored held-out paraphrases lower (``benchmarks/field_bench.py --seeds 0,1
+            --variants hts``, not recorded exactly; ``docs/benchmarks.md#consensus``, "Colour modifiers").
         per_head: descriptions per subject and other head noun (module docstring; 0: none).
     """
 

@@ -38,9 +38,8 @@ from trackref3d.language.lexicon import Lexicon
 #: At most this many texts answer one query.
 MAX_VARIANTS = 8
 #: Least cosine similarity of sentence embeddings at which a query is answered by its nearest training
-#: text. Measured on the 3-epoch fields of SynthRef seeds 0 and 1 (``paper-like``, their held-out
-#: paraphrases): 0.5 and 0.6 gave 0.860 / 0.729 mIoU, 0.7 0.854 / 0.729, 0.8 0.837 / 0.677 (fewer
-#: rephrasings reach it).
+#: text; a higher one lets fewer rephrasings reach it. Chosen on the held-out paraphrases of SynthRef
+#: seeds 0 and 1 (``docs/benchmarks.md#lexicon``, "Nearest-text threshold"; command not recorded).
 MIN_SIMILARITY = 0.6
 #: Queries whose nearest training text a :class:`NearestTexts` remembers (a service answers many).
 NEAREST_CACHE = 4096

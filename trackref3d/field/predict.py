@@ -21,10 +21,8 @@ fifth object (object borders, and pixels its noisy training masks only sometimes
 predictor subtracts :data:`CALIBRATION` (half) of ``log(pos_weight)`` from rendered logits
 (:attr:`FieldPredictor.logit_offset`): the whole of it is right only where a field reached the BCE's
 optimum, and a field that fits its scene loosely (few steps, a tiny scene) has compressed logits that
-the whole correction empties. Measured: a 12-view 96x72 scene's largest track on its keyframe, IoU
-0.57 as read, 0.72 with half, 0 with the whole; SynthRef seeds 0-4 (6 epochs) paraphrases / descriptions
-/ categories / lexical 0.841 / 0.895 / 0.966 / 0.785 with half, 0.843 / 0.898 / 0.962 / 0.774 with the
-whole; the 1.12M-Gaussian room's categories on its 25 test views 0.904 with half, 0.917 with the whole.
+the whole correction empties. The measurements that chose half are in ``docs/benchmarks.md#field``
+("Calibration of the logits": ``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
 
 Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
 Gaussians' (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
@@ -55,10 +53,10 @@ from trackref3d.perception.base import select_device
 from trackref3d.scene.camera import Camera
 from trackref3d.scene.scene import Scene
 
-#: The query-time back-off's default lexicon (``load_predictor``, ``query``, ``eval``, the service's query):
-#: ``wordnet``, as measured with ``benchmarks/field_bench.py`` (SynthRef ``paper-like``, README "Lexical
-#: knowledge"): on every labelling it raised held-out paraphrases and, on a field trained without the
-#: lexicon, the lexical queries from 0.30 to 0.74 mIoU.
+#: The query-time back-off's default lexicon (``load_predictor``, ``query``, ``eval``, the service's query).
+#: ``wordnet`` raised held-out paraphrases and lexical queries on every labelling of
+#: ``benchmarks/field_bench.py --seeds 0,1,2,3,4 --variants hts,hts-no-lexicon,hts-relation-aliases``
+#: (``docs/benchmarks.md#lexicon``).
 DEFAULT_BACKOFF = "wordnet"
 #: The share of ``log(pos_weight)`` subtracted from rendered logits (:attr:`FieldPredictor.logit_offset`;
 #: the module docstring says why half).

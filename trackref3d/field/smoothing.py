@@ -2,14 +2,14 @@
 Gaussians (itself included), so an isolated Gaussian that responds unlike its neighbours is outvoted.
 
 A field trained at a working resolution fits a few hundred pixels per object and view; at a query's full
-resolution single small Gaussians whose features were fitted badly show as speckles on other objects.
-Measured on a 1.12M-Gaussian SynthRef room queried at 960x720 (5 test views), the 9-neighbour median
-raised category mIoU from 0.883 to 0.928; on SynthRef's 30k-Gaussian scenes (seeds 0-4, 6-epoch fields) it
-raised the mean of each query group by 0.002-0.004 (per seed -0.005 to +0.006; README "Lexical knowledge"). An odd count makes the median one
+resolution single small Gaussians whose features were fitted badly show as speckles on other objects,
+which the median removes. Its effect on the 1.12M-Gaussian SynthRef room and on SynthRef's small scenes
+is in ``docs/benchmarks.md#field`` ("Spatial median": ``benchmarks/field_bench.py`` against
+``FieldPredictor(neighbours=1)``, the exact command not recorded). An odd count makes the median one
 of the values (torch's median of an even count is the lower middle one, a bias towards "no").
 
-Neighbours are by distance between centres (scipy's k-d tree), computed once per cloud:
-about 2 s and ``N x k`` int64 indices (72 MB for a million Gaussians, k = 9).
+Neighbours are by distance between centres (scipy's k-d tree), computed once per cloud: ``N x k`` int64
+indices (72 MB for a million Gaussians, k = 9; the time they take: the same entry).
 """
 
 from __future__ import annotations

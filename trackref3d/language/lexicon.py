@@ -15,10 +15,11 @@ multi-word label without one takes its last word's (``wine glass`` -> ``glass``)
 
 with gloss'(s) the gloss's first clause (before ``;``, examples dropped) without the label's own word
 (a gloss that says the word, "a main course served on a plate", is otherwise near it whatever it
-means); the best wins (ties: WordNet's order). Measured on the 80 COCO names
-(``benchmarks/lexicon_senses.py``), the rank term is what keeps WordNet's common senses (a cup is a
-container, not a trophy) and the gloss term what skips its rare first ones. A label with no physical
-sense has no sense: it gets no lexical texts and its aliases fall back to the cosine rule.
+means); the best wins (ties: WordNet's order). The rank term keeps WordNet's common senses (a cup is a
+container, not a trophy) and the gloss term skips its rare first ones; the picks for SynthRef's and
+the 80 COCO names are in ``docs/benchmarks.md#lexicon`` (``benchmarks/lexicon_senses.py --markdown``).
+A label with no physical sense has no sense: it gets no lexical texts and its aliases fall back to the
+cosine rule.
 
 **The words of a sense** (:class:`Sense`):
 
@@ -71,10 +72,9 @@ class LexiconConfig:
     """Options of the lexicon.
 
     Attributes:
-        aliases: ``cosine`` (the consensus's cosine rule; the default: measured with
-            ``benchmarks/field_bench.py``, SynthRef seeds 0-4, it beat ``relation`` on every query group) or
-            ``relation`` (a detector label joins a track's aliases when the lexicon relates it to the track's
-            sense, whatever its cosine; :mod:`trackref3d.consensus.aliases`).
+        aliases: ``cosine`` (the consensus's cosine rule, the default) or ``relation`` (a detector label
+            joins a track's aliases when the lexicon relates it to the track's sense, whatever its cosine;
+            :mod:`trackref3d.consensus.aliases`, which says how the default was chosen).
         hypernym_levels: hypernym levels given per sense (0: none).
         split: ``all``, ``train-half`` or ``test-half`` (the module docstring).
     """

@@ -23,15 +23,15 @@ as a float64 cumulative sum of ``log(1 - alpha)``, continued from the chunks bef
 only falls along a pixel's list, the stopping rule keeps exactly the candidates whose
 transmittance after them stays above ``1e-4``: a prefix of each list. A pixel the rule has ended
 takes no more candidates, and a Gaussian whose box holds only ended pixels is never evaluated:
-behind the first surfaces that is most of the work (measured on a 1.1M-Gaussian SynthRef room at
-320x240: 11.1M candidates of a single sort become 5.6M, 1.8x less time per view).
+behind the first surfaces that is most of the work (the candidates and time it saves on a room-size
+scene: ``docs/benchmarks.md#rendering``, "Depth-chunked compositing"; command not recorded).
 
 Precision: sigma, falloff and alpha are computed in the cloud's dtype with the same float
 operations as a per-pixel loop would, so the set of candidates is that of the 3DGS rule
 evaluated in that dtype; the transmittances are float64 whatever the dtype. On a float32
 projection the weights differ from a float64 composite of the same projection by at most
-``WEIGHT_ERROR_BOUND`` (measured: 1.0e-7 on a dense 64x48 test view and on a SynthRef
-160x120 view; transmittances 4e-8; the tests hold the bound), and a pixel's list can differ
+``WEIGHT_ERROR_BOUND``, which the render tests hold (``tests/test_render.py``; the measured errors:
+``docs/benchmarks.md#rendering``, "Weight error of the torch compositor"), and a pixel's list can differ
 from the float64 one only where a float32 sigma, alpha or transmittance lies within rounding
 of a threshold (``sigma = 0``, ``alpha_min``, ``1e-4``). Against a per-pixel float32
 product of ``1 - alpha`` (a tile rasterizer's) the sets differ only at such

@@ -102,10 +102,11 @@ class SceneParams:
         return replace(cls(**PROFILES[name]), **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: Named scene sizes. ``small`` is the default benchmark scene (about 31k Gaussians, 160x120).
+#: Named scene sizes. ``small`` is the default benchmark scene (6 objects, 48 views at 160x120).
 #: ``large`` is the size of a room-scale capture a user brings (LERF / Ref-LERF: 1-6M Gaussians,
 #: 150-300 views near 1000x730): twelve objects at 0.9 mm surfel spacing and a background four
-#: times finer, 1.0-1.1M Gaussians (seeds 0-2), 200 views at 960x720.
+#: times finer, 200 views at 960x720. Their Gaussian counts and generation times are in
+#: ``docs/benchmarks.md#synthref`` and ``docs/benchmarks.md#scale``.
 PROFILES: dict[str, dict] = {
     "small": {},
     "large": {"objects": 12, "views": 200, "width": 960, "height": 720, "spacing": 0.0009, "background_spacing_scale": 0.25},
