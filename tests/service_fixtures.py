@@ -206,7 +206,7 @@ def labelled_service(ray_head, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("service-data")
     scene_dir = root / "scenes" / "kitchen"
-    make_scene(str(scene_dir), SceneParams(seed=0, objects=4, views=12, width=96, height=72))
+    make_scene(str(scene_dir), SceneParams.profile("tiny", seed=0, objects=4, views=12, width=96, height=72))
     service = Service(root / "state", ray_head.dashboard).start()
     try:
         token = service.token(str(root), name="tests")

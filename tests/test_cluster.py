@@ -220,7 +220,7 @@ def scenes(bucket) -> str:
     """Six small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
     prefix = f"{bucket}/scenes"
     for i in range(N_SCENES):
-        make_scene(f"{prefix}/s{i}", SceneParams(seed=20 + i, objects=3, views=N_VIEWS, width=64, height=48))
+        make_scene(f"{prefix}/s{i}", SceneParams.profile("tiny", seed=20 + i, objects=3, views=N_VIEWS, width=64, height=48))
     return prefix
 
 
@@ -298,7 +298,7 @@ def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scene
     assert rc != 0 and "--out" in text and "not reachable from the cluster's workers: use s3:// or a shared filesystem" in text
     assert "Traceback" not in text and not os.path.exists(local_out)
     local_scene = tmp_path / "scenes" / "local"
-    make_scene(str(local_scene), SceneParams(seed=1, objects=2, views=4, width=48, height=36))
+    make_scene(str(local_scene), SceneParams.profile("tiny", seed=1, objects=2, views=4, width=48, height=36))
     rc, text = finish(
         start_cli(
             cluster, tmp_path, "label-bulk", "--scenes", str(local_scene), "--out", f"{bucket}/refused", "--detector", "simulated"
@@ -495,7 +495,7 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
 
     prefix = f"{bucket}/soak-scenes"
     for i in range(SOAK_SCENES):
-        make_scene(f"{prefix}/s{i:02d}", SceneParams(seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
+        make_scene(f"{prefix}/s{i:02d}", SceneParams.profile("tiny", seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
     out = f"{bucket}/soak"
     proc = label(cluster, tmp_path, prefix, out, "--actor-restarts", str(SOAK_KILLS + 2))
     rng = random.Random(0)

@@ -37,7 +37,7 @@ SIZE = (72, 96)  # (height, width) of the scene's views
 @pytest.fixture(scope="module")
 def scene_uri(tmp_path_factory) -> str:
     out = str(tmp_path_factory.mktemp("pipeline-scenes") / "s0")
-    make_scene(out, SceneParams(seed=0, objects=4, views=N_VIEWS, width=SIZE[1], height=SIZE[0]))
+    make_scene(out, SceneParams.profile("tiny", seed=0, objects=4, views=N_VIEWS, width=SIZE[1], height=SIZE[0]))
     return out
 
 

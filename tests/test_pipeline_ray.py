@@ -62,7 +62,7 @@ def job_summary(root: str, dataset: str = "default") -> dict:
 def slow_scene(tmp_path_factory) -> dict:
     """A 24-view SynthRef scene and the clean in-process dataset for the slow simulated specs."""
     scene = str(tmp_path_factory.mktemp("ray-scenes") / "slow")
-    make_scene(scene, SceneParams(seed=3, objects=4, views=N_VIEWS, width=96, height=72))
+    make_scene(scene, SceneParams.profile("tiny", seed=3, objects=4, views=N_VIEWS, width=96, height=72))
     det, seg = f"simulated:{scene}?{SLOW}", f"simulated:{scene}?{SLOW}"
     return {"scene": scene, "detector": det, "segmenter": seg, "clean": clean_dataset(scene, det, seg)}
 
@@ -70,7 +70,7 @@ def slow_scene(tmp_path_factory) -> dict:
 @pytest.mark.s3
 def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, tmp_path):
     scenes = f"{s3_bucket}/scenes"
-    make_scene(f"{scenes}/s0", SceneParams(seed=0, objects=4, views=16, width=96, height=72))
+    make_scene(f"{scenes}/s0", SceneParams.profile("tiny", seed=0, objects=4, views=16, width=96, height=72))
     out = f"{s3_bucket}/datasets"
     job = submit(
         ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated", "--workers", "2"
@@ -171,7 +171,7 @@ def bulk(ray_head, tmp_path_factory) -> dict:
     unreadable pose file."""
     base = tmp_path_factory.mktemp("bulk")
     scenes = base / "scenes"
-    make_scene(str(scenes / "good"), SceneParams(seed=4, objects=4, views=16, width=96, height=72))
+    make_scene(str(scenes / "good"), SceneParams.profile("tiny", seed=4, objects=4, views=16, width=96, height=72))
     shutil.copytree(scenes / "good", scenes / "corrupt-image")
     (scenes / "corrupt-image" / "images" / "0005.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     shutil.copytree(scenes / "good", scenes / "bad-poses")
@@ -281,7 +281,7 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
     from perception_models import build_florence2
 
     scene = str(tmp_path / "s")
-    make_scene(scene, SceneParams(seed=5, objects=3, views=12, width=96, height=72))
+    make_scene(scene, SceneParams.profile("tiny", seed=5, objects=3, views=12, width=96, height=72))
     captioner = f"florence2:{build_florence2(tmp_path / 'florence2', seed=2)}?max_new_tokens=8"
     # Not even the loopback variable: the command sets it itself, before Ray is imported.
     env = {k: v for k, v in ENV.items() if k not in ("RAY_ADDRESS", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
@@ -300,7 +300,7 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
             "--captioner",
             captioner,
             "--workers",
-            "2",
+            "1",  # one actor per pool: the pools, not their width, are under test
         ],
         capture_output=True,
         text=True,

@@ -235,7 +235,7 @@ def test_a_team_on_s3_labels_and_browses_through_the_service(labelled_service, s
 
     s = labelled_service.service
     team = f"{s3_bucket}/team-a"
-    make_scene(f"{team}/scenes/s3scene", SceneParams(seed=2, objects=3, views=6, width=64, height=48))
+    make_scene(f"{team}/scenes/s3scene", SceneParams.profile("tiny", seed=2, objects=3, views=6, width=64, height=48))
     token = s.token(f"{team}/")
     body = {
         "kind": "label",

@@ -279,24 +279,33 @@ def test_reader_names_the_broken_file(tmp_path):
         load_synthref(str(root))
 
 
-def test_cli_synth_make(tmp_path):
-    """As a user runs it: a subprocess, one line on success, one line and exit code 2 on bad input."""
+def test_cli_synth_make(tmp_path, capsys):
+    """As a user runs it: a subprocess, one line on success, one line and exit code 2 on bad input
+    (the other refusals through the same entry point in this process: each subprocess costs an
+    interpreter and torch)."""
+    from trackref3d.cli import main
+
     cli = Path(sys.executable).with_name("trackref3d")
     out = tmp_path / "cli"
-    base = [str(cli), "synth", "make", "--seed", "2", "--objects", "2", "--views", "3", "--size", "48x32", "--out", str(out)]
-    done = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    args = ["synth", "make", "--seed", "2", "--objects", "2", "--views", "3", "--size", "48x32", "--out", str(out)]
+    done = subprocess.run([str(cli), *args], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "wrote 2 objects, 3 views" in done.stderr
     assert len(load_synthref(str(out)).scene.views) == 3
-    for args, message in (
+    bad = subprocess.run([str(cli), *args], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "already holds a published scene" in bad.stderr, bad.stderr
+    assert "Traceback" not in bad.stderr
+    for extra, message in (
         (["--size", "48by32"], "expected WIDTHxHEIGHT"),
         (["--objects", "99"], "--objects must be 1-40"),
-        (["--profile", "huge"], "unknown profile 'huge'; choose one of small, large"),
-        ([], "already holds a published scene"),
+        (["--profile", "huge"], "unknown profile 'huge'; choose one of small, tiny, large"),
     ):
-        bad = subprocess.run(base + args, capture_output=True, text=True, timeout=120)
-        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
-        assert "Traceback" not in bad.stderr
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exited:
+            main([*args, *extra])
+        err = capsys.readouterr().err
+        assert exited.value.code == 2 and message in err, err
+        assert "Traceback" not in err
 
 
 @pytest.mark.s3

@@ -21,7 +21,8 @@ def synth_make(
         str,
         typer.Option(
             "--profile",
-            help="small: 6 objects, 48 views at 160x120, ~31k Gaussians. large: 12 objects, "
+            help="small: 6 objects, 48 views at 160x120, ~31k Gaussians. tiny: small with coarser surfels, "
+            "about a quarter of its Gaussians (quick trials and tests, not quality figures). large: 12 objects, "
             "200 views at 960x720, 1.0-1.1M Gaussians (a room-scale capture). Options below override it.",
         ),
     ] = "small",

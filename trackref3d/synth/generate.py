@@ -106,9 +106,13 @@ class SceneParams:
 #: ``large`` is the size of a room-scale capture a user brings (LERF / Ref-LERF: 1-6M Gaussians,
 #: 150-300 views near 1000x730): twelve objects at 0.9 mm surfel spacing and a background four
 #: times finer, 200 views at 960x720. Their Gaussian counts and generation times are in
-#: ``docs/benchmarks.md#synthref`` and ``docs/benchmarks.md#scale``.
+#: ``docs/benchmarks.md#synthref`` and ``docs/benchmarks.md#scale``. ``tiny`` is ``small`` with
+#: surfels twice as far apart on the objects and a background twice as coarse, about a quarter of
+#: the Gaussians: for trying jobs and services at thumbnail sizes (the tests do), where ``small``'s
+#: surfels would be several per pixel; not for quality figures.
 PROFILES: dict[str, dict] = {
     "small": {},
+    "tiny": {"spacing": 0.01, "background_spacing_scale": 2.0},
     "large": {"objects": 12, "views": 200, "width": 960, "height": 720, "spacing": 0.0009, "background_spacing_scale": 0.25},
 }
 
