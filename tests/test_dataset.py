@@ -351,3 +351,104 @@ def test_dataset_show_lists_the_scenes_of_a_dataset(tmp_path, labelled):
     assert all(s["counts"]["tracks"] == len(ds.tracks) for s in listed)
     r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1")], capture_output=True, text=True)
     assert r.returncode == 0 and "2 scenes" in r.stdout and "kitchen" in r.stdout and "ramen" not in r.stdout
+
+
+def _export(*args: str) -> tuple[int, str, str]:
+    """``trackref3d dataset export ...`` in this process, as the command line's entry point runs it."""
+    import contextlib
+
+    from trackref3d.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(["dataset", "export", *args])
+            code = 0
+        except SystemExit as exc:
+            code = int(exc.code or 0)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_dataset_export_command_publishes_both_formats(tmp_path, labelled):
+    from export_readers import check_coco, check_ref_lerf
+
+    *_, ds = labelled
+    scene = write_dataset(ds, str(tmp_path / "datasets"))
+    coco = tmp_path / "exports" / "scene.json"
+    cli = Path(sys.executable).with_name("trackref3d")
+    r = subprocess.run(
+        [str(cli), "dataset", "export", scene, "--format", "coco", "--out", str(coco)], capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr
+    counts = check_coco(coco, ds)
+    assert (
+        f"to {coco}: {counts['images']} images, {counts['annotations']} annotations, {counts['categories']} categories"
+        in r.stdout
+    )
+    assert not [p for p in coco.parent.iterdir() if p.name != coco.name]  # no temporary file left beside it
+
+    ref, summary = tmp_path / "exports" / "ref", tmp_path / "exports" / "summary.json"
+    # A dataset folder with one scene names that scene.
+    code, out, err = _export(
+        str(tmp_path / "datasets" / "v1"), "--format", "ref-lerf", "--out", str(ref), "--summary", str(summary)
+    )
+    assert code == 0, err
+    counts = check_ref_lerf(ref, ds)
+    assert f"{counts['frames']} frames, {counts['objects']} object masks, {counts['categories']} categories" in out
+    assert json.loads(summary.read_text()) == {
+        "kind": "export",
+        "format": "ref-lerf",
+        "uri": str(ref),
+        "dataset_uri": scene,
+        "scene_id": ds.scene_id,
+        "counts": counts,
+    }
+    assert list_scenes(str(tmp_path / "datasets" / "v1")) == [ds.scene_id]
+    # An export kept inside the dataset folder is not taken for a scene of it.
+    assert _export(scene, "--format", "ref-lerf", "--out", str(tmp_path / "datasets" / "v1" / "ref"))[0] == 0
+    assert list_scenes(str(tmp_path / "datasets" / "v1")) == [ds.scene_id]
+
+    # Taken outputs need --overwrite; then the export is replaced as a whole.
+    before = coco.read_bytes()
+    code, _, err = _export(scene, "--format", "coco", "--out", str(coco))
+    assert code == 2 and f"error: {coco}: already exists (pass --overwrite" in err and coco.read_bytes() == before
+    code, _, err = _export(scene, "--format", "ref-lerf", "--out", str(ref))
+    assert code == 2 and "already exists" in err
+    stale = ref / "gt_mask" / "frame_99999"
+    stale.mkdir()
+    assert _export(scene, "--format", "ref-lerf", "--out", str(ref), "--overwrite")[0] == 0
+    assert not stale.exists() and check_ref_lerf(ref, ds) == counts
+    assert _export(scene, "--format", "coco", "--out", str(coco), "--overwrite")[0] == 0
+
+
+def test_dataset_export_command_refuses_with_one_line(tmp_path, labelled):
+    *_, ds = labelled
+    scene = write_dataset(ds, str(tmp_path / "datasets"))
+    two = write_dataset(dataclasses.replace(ds, scene_id="other"), str(tmp_path / "datasets"))
+    mine = tmp_path / "my-folder"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    unpublished = tmp_path / "unpublished"
+    write_dataset(ds, str(unpublished))
+    (unpublished / "v1" / ds.scene_id / "_SUCCESS").unlink()
+    out = str(tmp_path / "x.json")
+    cases = [
+        ((scene, "--format", "voc", "--out", out), "--format: unknown export format 'voc' (known: coco, ref-lerf)"),
+        ((str(tmp_path / "nowhere"), "--format", "coco", "--out", out), f"{tmp_path / 'nowhere'}: does not exist"),
+        ((str(unpublished / "v1" / ds.scene_id), "--format", "coco", "--out", out), "is not a published dataset"),
+        (
+            (str(tmp_path / "datasets" / "v1"), "--format", "coco", "--out", out),
+            f"holds 2 scenes ({', '.join(sorted([ds.scene_id, 'other']))})",
+        ),
+        ((scene, "--format", "coco", "--out", str(mine)), "is a folder; the output of a COCO export is the JSON file"),
+        ((scene, "--format", "ref-lerf", "--out", str(mine), "--overwrite"), "holds notes.txt: not an earlier Ref-LERF export"),
+        (
+            (scene, "--format", "ref-lerf", "--out", str(mine / "notes.txt")),
+            "is a file; the output of a Ref-LERF export is a folder",
+        ),
+    ]
+    for args, words in cases:
+        code, _, err = _export(*args)
+        assert code == 2 and words in err and err.startswith("error:") and err.count("\n") == 1, (args, err)
+    assert (mine / "notes.txt").read_text() == "keep me" and sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    assert not (tmp_path / "x.json").exists() and storage.is_published(two)

@@ -1,9 +1,9 @@
-"""``trackref3d dataset show``: inspect consensus datasets."""
+"""``trackref3d dataset show`` and ``dataset export``: inspect consensus datasets, export them for other tools."""
 
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.markup import escape
@@ -54,6 +54,41 @@ def show(
         print(json.dumps(summary, indent=2))
         return
     _print(summary, descriptions)
+
+
+@dataset_app.command("export")
+def export(
+    uri: Annotated[
+        str, typer.Argument(help="A published scene (<root>/<dataset>/<scene>) or a dataset folder with one; local or s3://.")
+    ],
+    fmt: Annotated[str, typer.Option("--format", help="coco (one JSON file) or ref-lerf (a folder).")],
+    destination: Annotated[
+        str, typer.Option("--out", help="Where to publish it: the JSON file (coco) or the folder (ref-lerf).")
+    ],
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing output (a ref-lerf folder only if it holds an export).")
+    ] = False,
+    summary: Annotated[
+        Optional[str], typer.Option("--summary", help="Also write what was exported (format, where, counts) as JSON here.")
+    ] = None,
+) -> None:
+    """Export a consensus dataset's scene as COCO instances or in the Ref-LERF layout, published atomically."""
+    from trackref3d import storage
+    from trackref3d.dataset.export import export_dataset
+
+    result = export_dataset(uri, fmt, destination, overwrite=overwrite)
+    c = result.counts
+    what = (
+        f"{c['images']} images, {c['annotations']} annotations, {c['categories']} categories"
+        if result.format == "coco"
+        else f"{c['frames']} frames, {c['objects']} object masks, {c['categories']} categories"
+    )
+    line = f"exported {escape(result.scene_id)} as {result.format} to {escape(result.uri)}: {what}"
+    if summary is not None:
+        summary_uri = storage.normalize(summary)
+        storage.write_json(summary_uri, result.to_dict())
+        line += f"; summary: {escape(summary_uri)}"
+    out.print(line, highlight=False)
 
 
 def _show_scenes(uri: str, scenes: list[str], as_json: bool) -> None:

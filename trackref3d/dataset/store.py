@@ -278,9 +278,10 @@ def write_dataset(ds: ConsensusDataset, root: str, *, overwrite: bool = False) -
 
 
 def list_scenes(dataset_uri: str) -> list[str]:
-    """Ids of the published scenes under ``<root>/<dataset>`` (unpublished and staging folders are ignored)."""
+    """Ids of the published scenes under ``<root>/<dataset>``: unpublished and staging folders are
+    ignored, and so are other published outputs kept there (a Ref-LERF export has no manifest)."""
     names = storage.list_dir(dataset_uri)
-    return [n for n in names if not n.startswith((".", "_")) and storage.is_published(storage.join(dataset_uri, n))]
+    return [n for n in names if not n.startswith((".", "_")) and is_dataset_scene(storage.join(dataset_uri, n))]
 
 
 def is_dataset_scene(uri: str) -> bool:
