@@ -1,9 +1,11 @@
 """From an API request to a job record, and from a job record to the Ray job's command line.
 
 :func:`plan_job` checks every URI against the caller's grants, every backend spec against the
-registry, and decides the job's outputs (the dataset, the summary the job writes while it runs).
-:func:`entrypoint` is the shell command Ray runs: ``python -m trackref3d.cli label-bulk ...`` or
-``train-bulk ...``, every argument quoted. :func:`progress_of` reads a job's summary snapshot.
+registry, and decides the job's outputs (the dataset, the summary the job writes while it runs);
+:func:`plan_export` does the same for an export of a published scene.
+:func:`entrypoint` is the shell command Ray runs: ``python -m trackref3d.cli label-bulk ...``,
+``train-bulk ...`` or ``dataset export ...``, every argument quoted. :func:`progress_of` reads a
+job's summary snapshot.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 from dataclasses import dataclass
 
 from services.auth import ApiError, Caller
-from services.models import LabelJobRequest, TrainJobRequest
+from services.models import ExportRequest, LabelJobRequest, TrainJobRequest
 from services.store import QUEUED, JobRecord, now
 from trackref3d import storage
 from trackref3d.dataset.store import FIELDS_DIR, JOBS_DIR
@@ -30,7 +32,7 @@ def new_job_id() -> str:
     return f"job-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{secrets.token_hex(4)}"
 
 
-def request_hash(request: LabelJobRequest | TrainJobRequest) -> str:
+def request_hash(request: LabelJobRequest | TrainJobRequest | ExportRequest) -> str:
     """What an idempotency key is bound to: the request without its key, canonical JSON."""
     body = request.model_dump(mode="json", exclude={"idempotency_key"})
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
@@ -129,6 +131,40 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
     return Plan(job, datasets)
 
 
+def plan_export(request: ExportRequest, caller: Caller, scene_uri: str) -> JobRecord:
+    """Check an export of the published scene at ``scene_uri`` (already checked for reading) for
+    ``caller`` and build its record (state ``queued``).
+
+    ``out`` must be writable by the token, and so must its folder: the job writes its summary to
+    ``<out's folder>/_jobs/<job id>.json``. An ``out`` that exists without ``overwrite``, or that
+    the export may not replace, is refused here (409 / 422) rather than by a failed job.
+    """
+    from trackref3d.dataset.export import OutputExistsError, check_output
+
+    job_id, stamp = new_job_id(), now()
+    out = caller.require(request.out, "out", write=True)
+    folder = caller.require(storage.parent(out), "out's folder (where the job writes its summary)", write=True)
+    summary_uri = storage.join(folder, JOBS_DIR, f"{job_id}.json")
+    try:
+        check_output(out, request.format, overwrite=request.overwrite)
+    except OutputExistsError as exc:
+        raise ApiError(409, "export_exists", f"out: {exc.where} already exists (send overwrite: true to replace it)") from None
+    return JobRecord(
+        id=job_id,
+        token_id=caller.token.id,
+        kind="export",
+        state=QUEUED,
+        inputs=[scene_uri],
+        config={"format": request.format, "out": out, "overwrite": request.overwrite},
+        outputs={"dataset": None, "summary_uri": summary_uri, "fields_uri": None, "export_uri": out},
+        created_at=stamp,
+        updated_at=stamp,
+        idempotency_key=None,
+        request_sha256=request_hash(request),
+        progress={"views_done": 0, "views_total": 0, "scenes_done": 0, "scenes_total": 1, "scenes": []},
+    )
+
+
 def _exist(uris: list[str], what: str) -> None:
     for i, uri in enumerate(uris):
         try:
@@ -160,6 +196,12 @@ def entrypoint(job: JobRecord, python: str = "python") -> str:
     record as the command line writes it (:func:`trackref3d.pipeline.options.to_argv`)."""
     from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, from_dict, to_argv
 
+    if job.kind == "export":
+        c = job.config
+        args = ["dataset", "export", *job.inputs, "--format", c["format"], "--out", c["out"]]
+        args += ["--overwrite"] if c["overwrite"] else []
+        args += ["--summary", job.outputs["summary_uri"]]
+        return " ".join(shlex.quote(a) for a in [python, "-m", "trackref3d.cli", *args])
     command, record, repeat = {
         "label": ("label-bulk", LabelJobConfig, "--scenes"),
         "train": ("train-bulk", TrainJobConfig, "--datasets"),
@@ -174,7 +216,19 @@ def entrypoint(job: JobRecord, python: str = "python") -> str:
 def progress_of(summary: dict) -> dict:
     """The API's ``progress`` from a job's summary (a running snapshot or the final one)."""
     scenes = []
-    if "fields" in summary:  # a train job
+    if summary.get("kind") == "export":  # written once, when the export is published
+        views = int(summary["counts"].get("images", summary["counts"].get("frames", 0)))
+        scenes.append(
+            {
+                "uri": summary["dataset_uri"],
+                "scene_id": summary["scene_id"],
+                "status": "published",
+                "views": views,
+                "done": views,
+                "error": None,
+            }
+        )
+    elif "fields" in summary:  # a train job
         for f in summary["fields"]:
             status = {"published": "trained"}.get(f["status"], f["status"])
             scenes.append(

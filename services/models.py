@@ -129,11 +129,12 @@ class Outputs(BaseModel):
     dataset: DatasetRef | None = None
     summary_uri: str | None = None
     fields_uri: str | None = None
+    export_uri: str | None = Field(None, description="An export job's output: the COCO file or the Ref-LERF folder.")
 
 
 class Job(BaseModel):
     id: str
-    kind: Literal["label", "train"]
+    kind: Literal["label", "train", "export"]
     state: JobState
     created_at: str
     updated_at: str
@@ -198,6 +199,18 @@ class DatasetList(BaseModel):
 class RegisterDataset(Strict):
     name: Name
     uri: Uri
+
+
+class ExportRequest(Strict):
+    """An export of a published scene (``trackref3d dataset export``), written by a job to ``out``."""
+
+    format: Literal["coco", "ref-lerf"] = Field(
+        description="coco: one COCO instances JSON file; ref-lerf: a folder, json/frame_NNNNN.json and gt_mask/ PNGs."
+    )
+    out: Uri = Field(
+        description="Where to publish it: the JSON file (coco) or the folder (ref-lerf); the token must write there."
+    )
+    overwrite: bool = Field(False, description="Replace an existing output (a ref-lerf folder only if it holds an export).")
 
 
 class ViewInfo(BaseModel):

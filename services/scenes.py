@@ -37,9 +37,8 @@ def hex_color(track_id: int) -> str:
     return "#{:02x}{:02x}{:02x}".format(*track_color(track_id))
 
 
-def load_scene_dataset(dataset_uri: str, scene_id: str):
-    """The ConsensusDataset of ``<dataset_uri>/<scene_id>`` (cached); ApiError 404 if not published."""
-    from trackref3d.dataset import read_dataset
+def published_scene(dataset_uri: str, scene_id: str) -> tuple[str, bytes]:
+    """``<dataset_uri>/<scene_id>`` and its ``_SUCCESS`` marker; ApiError 404 unless a published scene."""
     from trackref3d.dataset.store import check_name
 
     try:
@@ -48,10 +47,17 @@ def load_scene_dataset(dataset_uri: str, scene_id: str):
         raise ApiError(404, "not_found", f"no scene {scene_id!r} in this dataset") from None
     uri = storage.join(dataset_uri, scene_id)
     try:
-        marker = storage.read_bytes(storage.join(uri, storage.SUCCESS_MARKER))
+        return uri, storage.read_bytes(storage.join(uri, storage.SUCCESS_MARKER))
     except TrackRef3DError:
         raise ApiError(404, "not_found", f"{uri} is not a published scene") from None
-    key = (uri, marker)
+
+
+def load_scene_dataset(dataset_uri: str, scene_id: str):
+    """The ConsensusDataset of ``<dataset_uri>/<scene_id>`` (cached); ApiError 404 if not published."""
+    from trackref3d.dataset import read_dataset
+
+    key = published_scene(dataset_uri, scene_id)
+    uri = key[0]
     with _CACHE_LOCK:
         if key in _CACHE:
             _CACHE.move_to_end(key)

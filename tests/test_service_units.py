@@ -133,6 +133,51 @@ def test_the_ray_command_quotes_every_argument():
     assert ctx.params["overwrite"] is True and ctx.params["cache"] is False and ctx.params["segmenter"] is None
 
 
+def test_the_export_command_quotes_every_argument_and_parses_as_dataset_export():
+    from typing import get_args
+
+    from typer.main import get_command
+
+    from services.models import ExportRequest
+    from trackref3d.cli import app
+    from trackref3d.dataset.export import FORMATS
+
+    assert get_args(ExportRequest.model_fields["format"].annotation) == FORMATS
+    job = JobRecord(
+        id="job-2",
+        token_id="t",
+        kind="export",
+        state="queued",
+        inputs=["/d/ds/scene $(x)"],
+        config={"format": "ref-lerf", "out": "/d/out/ref;rm", "overwrite": True},
+        outputs={"summary_uri": "/d/out/_jobs/job-2.json", "export_uri": "/d/out/ref;rm"},
+        created_at=now(),
+        updated_at=now(),
+    )
+    args = shlex.split(entrypoint(job, "/venv/bin/python"))
+    assert args[:5] == ["/venv/bin/python", "-m", "trackref3d.cli", "dataset", "export"]
+    group = get_command(app).commands["dataset"]
+    ctx = group.commands["export"].make_context("export", args[5:], resilient_parsing=True)
+    assert ctx.params == {
+        "uri": "/d/ds/scene $(x)",
+        "fmt": "ref-lerf",
+        "destination": "/d/out/ref;rm",
+        "overwrite": True,
+        "summary": "/d/out/_jobs/job-2.json",
+    }
+    summary = {
+        "kind": "export",
+        "format": "coco",
+        "uri": "/d/out/c.json",
+        "dataset_uri": "/d/ds/scene",
+        "scene_id": "scene",
+        "counts": {"images": 12, "annotations": 40, "categories": 4},
+    }
+    p = progress_of(summary)
+    assert (p["views_done"], p["views_total"], p["scenes_done"], p["scenes_total"]) == (12, 12, 1, 1)
+    assert p["scenes"][0]["uri"] == "/d/ds/scene" and failure_of(summary) is None
+
+
 def test_progress_from_running_and_final_summaries():
     running = {
         "state": "running",

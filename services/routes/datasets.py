@@ -1,4 +1,4 @@
-"""``/v1/datasets``: the registered datasets (list, register) and a published scene's detail.
+"""``/v1/datasets``: the registered datasets (list, register), a published scene's detail and its exports.
 
 A dataset is a name for a dataset folder (``<root>/<dataset>``); a token sees those under its prefixes.
 """
@@ -12,7 +12,9 @@ from services.auth import ApiError, Caller
 from services.deps import StoreDep, Who
 from services.errors import ERRORS
 from services.fields import field_id, trained_scenes
-from services.scenes import scene_detail
+from services.jobs import plan_export
+from services.routes.jobs import job_out
+from services.scenes import published_scene, scene_detail
 from services.store import DatasetNameTaken, Store
 from trackref3d import storage
 
@@ -81,3 +83,28 @@ def get_scene(who: Who, store: StoreDep, name: str, scene: str):
         fid = field_id(name, scene)
         detail["field"] = {"id": fid, "query_url": f"/v1/fields/{fid}/query"}
     return detail
+
+
+@router.post(
+    "/v1/datasets/{name}/{scene}/export",
+    response_model=models.Job,
+    status_code=201,
+    responses={409: {"model": models.ErrorBody}, **ERRORS},
+)
+def export_scene(who: Who, store: StoreDep, name: str, scene: str, body: models.ExportRequest):
+    """Export a published scene as COCO instances or in the Ref-LERF layout: a job (kind ``export``,
+    followed at ``/v1/jobs/{id}``) that runs ``trackref3d dataset export`` on the Ray cluster and
+    publishes atomically to ``out``.
+
+    A job rather than a download: a scene of a big capture has thousands of masks (a COCO file of
+    tens of MB, a Ref-LERF folder of one PNG per mask), which belong beside the data in storage
+    (S3 for a team), not in one long HTTP response a proxy may cut, and not in the service's own
+    threads, which answer every other request. The job survives a client that goes away, can be
+    cancelled, keeps its log, and writes the counts to ``outputs.summary_uri``. Reading the
+    dataset needs read access; ``out`` and its folder (where the summary goes) need write access.
+    An existing ``out`` is a 409 unless ``overwrite``.
+    """
+    uri = dataset_uri(store, who, name)
+    scene_uri, _marker = published_scene(uri, scene)
+    job, _created = store.create_job(plan_export(body, who, scene_uri))
+    return job_out(job)

@@ -1,7 +1,8 @@
 """``/v1/jobs``: submit label and train jobs, list and read them, their logs, cancel them.
 
 A job is visible to a token that may read its primary output (the label job's dataset, the train
-job's fields); cancelling needs write access there.
+job's fields, the export job's output); cancelling needs write access there. Export jobs are made
+by ``POST /v1/datasets/{name}/{scene}/export``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ router = APIRouter(tags=["jobs"])
 
 
 def primary_uri(job: JobRecord) -> str:
-    """The output that decides who sees the job: a label job's dataset, a train job's fields."""
+    """The output that decides who sees the job: a label job's dataset, a train job's fields, an export's output."""
+    if job.kind == "export":
+        return job.outputs["export_uri"]
     return job.outputs["dataset"]["uri"] if job.kind == "label" else job.outputs["fields_uri"]
 
 

@@ -491,6 +491,7 @@
       ],
       ["summary", out.summary_uri ? h("span", { class: "mono" }, out.summary_uri) : null],
       ["fields", out.fields_uri ? h("span", { class: "mono" }, out.fields_uri) : null],
+      ["export", out.export_uri ? h("span", { class: "mono" }, out.export_uri) : null],
     ]);
     if (!$("#job-outputs").children.length) $("#job-outputs").replaceChildren(h("dd", { class: "muted" }, isActive(job.state) ? "not yet" : "none"));
     $("#job-config").textContent = JSON.stringify({ inputs: job.inputs, config: job.config }, null, 2);
