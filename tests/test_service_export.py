@@ -23,14 +23,17 @@ def _export(ls, body: dict, *, token: str | None = None, scene: str | None = Non
     return ls.service.api(path, "POST", token=ls.token if token is None else (token or None), body=body)
 
 
-def test_export_jobs_publish_coco_and_ref_lerf(labelled_service):
-    ls = labelled_service
+def test_export_jobs_publish_coco_and_ref_lerf(labelled_service, tmp_path):
+    ls, s = labelled_service, labelled_service.service
     ds = read_dataset(str(ls.root / "datasets" / ls.dataset / ls.scene))
-    exports = ls.root / "exports"
+    # A token that reads the datasets and writes only its own exports folder, outside the fixture's
+    # root: its jobs are not the fixture token's to see.
+    exports = tmp_path / "exports"
+    exporter = s.token(str(exports), read_only=(str(ls.root / "datasets"),), name="exporter")
     targets = {"coco": exports / "kitchen.json", "ref-lerf": exports / "kitchen-ref"}
     jobs = {}
     for fmt, out in targets.items():
-        r = _export(ls, {"format": fmt, "out": str(out)})
+        r = _export(ls, {"format": fmt, "out": str(out)}, token=exporter)
         assert r.status == 201, r.body
         job = r.json()
         assert job["kind"] == "export" and job["state"] == "queued" and job["outputs"]["export_uri"] == str(out)
@@ -38,17 +41,21 @@ def test_export_jobs_publish_coco_and_ref_lerf(labelled_service):
         jobs[fmt] = job
     counts = {}
     for fmt, job in jobs.items():
-        done = ls.service.wait(ls.token, job["id"])
-        assert done["state"] == "succeeded", (done, ls.service.api(f"/v1/jobs/{job['id']}/logs", token=ls.token).body)
+        done = s.wait(exporter, job["id"])
+        assert done["state"] == "succeeded", (done, s.api(f"/v1/jobs/{job['id']}/logs", token=exporter).body)
         assert done["progress"]["scenes"][0]["status"] == "published"
         assert done["progress"]["views_done"] == done["progress"]["views_total"] == len(ds.views)
         summary = json.loads(open(done["outputs"]["summary_uri"]).read())
         assert summary["uri"] == str(targets[fmt]) and summary["format"] == fmt
         assert os.path.dirname(done["outputs"]["summary_uri"]) == str(exports / "_jobs")
         counts[fmt] = summary["counts"]
+        # Visible to the tokens that may read the output, and to no other.
+        assert s.api(f"/v1/jobs/{job['id']}", token=ls.token).status == 404
     assert check_coco(targets["coco"], ds) == counts["coco"]
     assert check_ref_lerf(targets["ref-lerf"], ds) == counts["ref-lerf"]
-    assert {j["id"] for j in ls.service.api("/v1/jobs", token=ls.token).json()["jobs"]} >= {j["id"] for j in jobs.values()}
+    ids = {j["id"] for j in jobs.values()}
+    assert ids <= {j["id"] for j in s.api("/v1/jobs", token=exporter).json()["jobs"]}
+    assert not ids & {j["id"] for j in s.api("/v1/jobs", token=ls.token).json()["jobs"]}
 
 
 def test_export_refusals_are_clear_and_write_nothing(labelled_service):
@@ -93,10 +100,3 @@ def test_export_refusals_are_clear_and_write_nothing(labelled_service):
     assert s.api(f"/v1/datasets/{ls.dataset}/{ls.scene}/export", token=ls.token).status == 405
     assert _tree(ls.root / "datasets") | _tree(exports) == before
     assert s.api("/v1/jobs", token=ls.token).json()["total"] == jobs_before
-    # An export job is visible to the tokens that may read its output, and to no other.
-    r = _export(ls, {"format": "coco", "out": str(exports / "seen.json")})
-    assert r.status == 201, r.body
-    job_id = r.json()["id"]
-    assert s.api(f"/v1/jobs/{job_id}", token=reader).status == 200
-    assert s.api(f"/v1/jobs/{job_id}", token=outsider).status == 404
-    assert s.wait(ls.token, job_id)["state"] == "succeeded"
