@@ -1,7 +1,7 @@
 """From an API request to a job record, and from a job record to the Ray job's command line.
 
 :func:`plan_job` checks every URI against the caller's grants, every backend spec against the
-registry, and decides the job's outputs (the dataset, the summary the job writes while it runs).
+registry, a train job's options against its record, and decides the job's outputs (the dataset, the summary the job writes while it runs).
 :func:`entrypoint` is the shell command Ray runs: ``python -m trackref3d.cli label-bulk ...`` or
 ``train-bulk ...``, every argument quoted. :func:`progress_of` reads a job's summary snapshot.
 """
@@ -21,6 +21,8 @@ from services.store import QUEUED, JobRecord, now
 from trackref3d import storage
 from trackref3d.dataset.store import FIELDS_DIR, JOBS_DIR
 from trackref3d.errors import ConfigError, TrackRef3DError
+from trackref3d.options import as_dict, from_dict
+from trackref3d.pipeline.options import TrainJobConfig
 from trackref3d.pipeline.summary import LOST, observed_state
 
 #: Backends whose spec path is the caller's data (checked against its grants), not a model folder.
@@ -59,6 +61,15 @@ def _check_spec(spec: str | None, kind: str, where: str, caller: Caller) -> None
         raise ApiError(400, "bad_spec", f"{where}: unknown {kind} {parsed.name!r} (known: {', '.join(names)})")
     if parsed.name in DATA_BACKENDS and parsed.path:
         caller.require(parsed.path, f"{where} path")
+
+
+def _settled(record: type, config: dict) -> dict:
+    """``config`` as the job's record holds it (a bound given as 0 is null); a 400 for what the
+    record refuses beyond the request's schema (``ratio_floor`` above ``ratio_start``)."""
+    try:
+        return as_dict(from_dict(record, config))
+    except ConfigError as exc:
+        raise ApiError(400, "bad_request", f"config: {exc}") from None
 
 
 def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registered: dict[str, str], key: str | None) -> Plan:
@@ -102,6 +113,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
             _name_free(name, canonical, registered)
             datasets[name] = canonical
         _exist(inputs, "a dataset folder <root>/<dataset>")
+        _check_spec(request.config.text_encoder, "text_encoder", "config.text_encoder", caller)
         config = request.config.model_dump(mode="json")
         if request.config.out is not None:
             if len(inputs) > 1:
@@ -111,6 +123,7 @@ def plan_job(request: LabelJobRequest | TrainJobRequest, caller: Caller, registe
                     "config.out is for one dataset; with several, each dataset's fields go to <dataset>/_fields",
                 )
             config["out"] = caller.require(request.config.out, "config.out", write=True)
+        config = _settled(TrainJobConfig, config)
         fields_uri = config["out"] or storage.join(inputs[0], FIELDS_DIR)
         outputs = {"dataset": None, "summary_uri": storage.join(fields_uri, JOBS_DIR, f"{job_id}.json"), "fields_uri": fields_uri}
     job = JobRecord(
@@ -159,7 +172,8 @@ def _name_free(name: str, uri: str, registered: dict[str, str]) -> None:
 def entrypoint(job: JobRecord, python: str = "python") -> str:
     """The shell command of ``job``'s Ray job (every argument quoted): its inputs, then its options
     record as the command line writes it (:func:`trackref3d.pipeline.options.to_argv`)."""
-    from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, from_dict, to_argv
+    from trackref3d.options import to_argv
+    from trackref3d.pipeline.options import LabelJobConfig
 
     command, record, repeat = {
         "label": ("label-bulk", LabelJobConfig, "--scenes"),

@@ -6,7 +6,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig, option_fields
+from trackref3d.options import option_fields
+from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig
 
 #: What every URI field must look like (the finer rules, e.g. no '..' segments, are checked by services.auth).
 URI_PATTERN = r"^(/|file:///|s3://)[^\x00-\x1f\x7f]+$"
@@ -46,17 +47,22 @@ class OverlayQuery(Strict):
 
 
 def options_model(name: str, record: type, doc: str) -> type[Strict]:
-    """The request model of a job's options: one field per field of ``record`` (a job's options
-    record, :mod:`trackref3d.pipeline.options`), with its default, bounds, choices and help."""
+    """The request model of a job's options: one field per option of ``record`` (a job's options
+    record, :mod:`trackref3d.pipeline.options`; an embedded record's options too, by their names), with
+    its default, bounds, choices and help. An option whose bound 0 lifts takes 0 (or null) for that."""
     kinds = {"uri": Uri, "spec": Spec, "name": Name}
     # Any: create_model takes the fields as keyword arguments beside its own (__base__, __doc__, ...).
     fields: dict[str, Any] = {}
     for f in option_fields(record):
         info = f.info
         limits: dict = {"description": info.help}
-        if f.base in (int, float):
-            limits.update(ge=info.minimum, le=info.maximum)
         annotation: Any = kinds.get(info.kind, f.base)
+        if f.base in (int, float):
+            bounds: dict[str, Any] = {"ge": info.minimum, "le": info.maximum, "gt": info.greater_than, "lt": info.less_than}
+            annotation = Annotated[f.base, Field(**bounds)]
+            if info.unbounded is not None:
+                annotation = annotation | Literal[0]
+                limits["description"] += f" 0 or null: {info.unbounded}."
         allowed = info.allowed()
         if allowed is not None:
             annotation = Literal[allowed]

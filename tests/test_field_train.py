@@ -137,8 +137,36 @@ def test_train_views_skip_test_views(tiny):
     assert trainer.steps_per_epoch == sum(-(-len(v.text_ids) // 6) for v in trainer.data.views)
     with pytest.raises(ConfigError, match="0099"):
         Trainer(ds, load_scene(tiny["scene"]), TrainConfig(**FAST), views=["0099"], encoder=tiny["encoder"])
-    with pytest.raises(ConfigError, match="mlp_lr"):
+    with pytest.raises(ConfigError, match="--mlp-lr"):
         TrainConfig(mlp_lr=0)
+
+
+@pytest.mark.parametrize(
+    ("options", "flag"),
+    [
+        ({"epochs": "6"}, "--epochs"),
+        ({"seed": True}, "--seed"),
+        ({"aliases": 1}, "--aliases"),
+        ({"feature_dim": 0}, "--feature-dim"),
+        ({"tau": 0.0}, "--tau"),
+        ({"word_dropout": 1.0}, "--word-dropout"),
+        ({"weight_share": 0.0}, "--weight-share"),
+        ({"ratio_start": 0.01, "ratio_floor": 0.02}, "--ratio-floor"),
+        ({"objective": "clip"}, "--objective"),
+        ({"max_views": -1}, "--max-views"),
+    ],
+)
+def test_train_config_refuses_what_its_options_do_not_take(options, flag):
+    with pytest.raises(ConfigError) as exc:
+        TrainConfig(**options)
+    assert exc.value.where == flag
+
+
+def test_train_config_reads_back_what_a_checkpoint_records():
+    config = TrainConfig(epochs=2, max_views=0, train_size=48, weight_share=1.0, aliases=False)
+    assert config.max_views is None and TrainConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ConfigError, match="field.pt: unknown training option"):
+        TrainConfig.from_dict({**config.to_dict(), "lr": 1.0}, where="field.pt")
 
 
 def test_resume_gives_identical_weights(tiny, tmp_path):
@@ -294,8 +322,9 @@ def test_max_steps_bounds_training_and_a_resume_may_extend_it(tiny, tmp_path):
         tiny["dataset"], out, TrainConfig(**{**cfg.to_dict(), "max_steps": 6}), encoder=tiny["encoder"], resume=True
     )
     assert longer.step == 6
-    with pytest.raises(ConfigError, match="max_steps"):
-        TrainConfig(max_steps=0)
+    assert TrainConfig(max_steps=0).max_steps is None  # 0 lifts the bound
+    with pytest.raises(ConfigError, match="--max-steps"):
+        TrainConfig(max_steps=-1)
 
 
 def test_responses_are_the_median_over_each_gaussians_neighbours(tiny, trained):

@@ -64,6 +64,8 @@ def heavy_imports(statement: str, heavy=HEAVY, path: tuple[Path, ...] = (), root
         "from trackref3d.tracking import trackers; assert 'oracle' in trackers()",
         "from trackref3d.perception import registry; assert 'simulated' in registry.known('detector')",
         "import trackref3d.tracking, trackref3d.synth, trackref3d.field",
+        # The training settings, which the command line and the service's request models are made of.
+        "from trackref3d.field import TrainConfig; TrainConfig(max_steps=0)",
     ],
 )
 def test_the_entry_points_import_neither_torch_nor_ray(statement):

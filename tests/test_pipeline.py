@@ -667,6 +667,7 @@ def test_trained_line_with_and_without_a_final_loss():
 
 
 def test_the_train_plan_trains_resumes_and_skips_without_ray():
+    from trackref3d.field.config import TrainConfig
     from trackref3d.pipeline.options import TrainJobConfig
     from trackref3d.pipeline.train_job import RESUME, SKIP, TRAIN, FieldSeen, plan_train_job
 
@@ -684,11 +685,11 @@ def test_the_train_plan_trains_resumes_and_skips_without_ray():
         return seen[uri.split("/")[-2]]
 
     found = [("/d", sid) for sid in seen]
-    plan = plan_train_job(["/d"], TrainJobConfig(epochs=6), found, look, job_id="j")
+    plan = plan_train_job(["/d"], TrainJobConfig(training=TrainConfig(epochs=6)), found, look, job_id="j")
     assert [f.action for f in plan.fields] == [TRAIN, SKIP, RESUME, RESUME, SKIP, RESUME]
     assert plan.summary_uri == "/d/_fields/_jobs/j.json" and [f.scene_id for f in plan.todo] == ["a", "c", "e", "g"]
     assert plan.fields[0].dataset_uri == "/d/a" and plan.config.epochs == 6
-    over = plan_train_job(["/d"], TrainJobConfig(epochs=6, overwrite=True), found, look, job_id="j")
+    over = plan_train_job(["/d"], TrainJobConfig(training=TrainConfig(epochs=6), overwrite=True), found, look, job_id="j")
     assert [f.action for f in over.fields] == [TRAIN, TRAIN, TRAIN, TRAIN, SKIP, TRAIN]
     assert "stays until the new one replaces it" in over.fields[1].reason
     elsewhere = plan_train_job(["/d"], TrainJobConfig(out="/o"), found[:1], lambda uri: FieldSeen(), job_id="k")

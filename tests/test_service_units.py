@@ -248,3 +248,40 @@ def test_fields_are_listed_only_once_published_and_a_run_in_training_shows_its_s
     fields = {f["scene_id"]: f for f in list_fields(who, store)["fields"]}
     assert fields["a"]["status"] == "published" and fields["a"]["steps"] == 84 and fields["a"]["training"] is None
     assert fields["b"]["training"]["step"] == 28 and [f["scene_id"] for f in dataset_info("ds", str(ds))["fields"]] == ["a"]
+
+
+def test_a_train_request_takes_every_training_setting_and_is_checked_against_the_record(tmp_path):
+    from typer.main import get_command
+
+    from services.jobs import plan_job
+    from services.models import TrainJobRequest
+    from trackref3d.cli import app
+    from trackref3d.cli._options import option_values
+    from trackref3d.options import from_dict, option_fields
+    from trackref3d.pipeline.options import TrainJobConfig
+
+    dataset = tmp_path / "datasets" / "ds"
+    dataset.mkdir(parents=True)
+    caller = Caller(Token("tok_1", "t", (Grant(canonical_prefix(str(tmp_path)), True),), now()))
+
+    def plan(**config):
+        request = TrainJobRequest(kind="train", inputs=[str(dataset)], config=config)
+        return plan_job(request, caller, {}, None).job
+
+    job = plan(max_views=0, epochs=3, pixels_per_step=500, aliases=False)
+    assert job.config["max_views"] is None and job.config["epochs"] == 3  # 0 lifted the bound: stored as null
+    args = shlex.split(entrypoint(job, "python"))
+    assert args[args.index("--max-views") + 1] == "0" and args[args.index("--pixels") + 1] == "500" and "--no-aliases" in args
+    ctx = get_command(app).commands["train-bulk"].make_context("train-bulk", args[4:])
+    fields = option_fields(TrainJobConfig)
+    parsed = from_dict(TrainJobConfig, option_values(fields, {f.name: ctx.params[f.name] for f in fields}))
+    assert parsed == from_dict(TrainJobConfig, job.config)
+    assert parsed.training.max_views is None and parsed.training.pixels_per_step == 500 and not parsed.training.aliases
+    # what the schema cannot say (one setting against another) is the record's 400
+    with pytest.raises(ApiError) as err:
+        plan(ratio_start=0.01, ratio_floor=0.02)
+    assert err.value.status == 400 and "--ratio-floor" in err.value.message
+    # the text encoder is a backend spec, checked like a label job's
+    with pytest.raises(ApiError) as err:
+        plan(text_encoder="nope")
+    assert err.value.status == 400 and err.value.code == "bad_spec" and "config.text_encoder" in err.value.message

@@ -1,7 +1,8 @@
-"""Command-line options derived from a job's options record (:mod:`trackref3d.pipeline.options`).
+"""Command-line options derived from an options record (:mod:`trackref3d.options`: the jobs' records
+of :mod:`trackref3d.pipeline.options`, :class:`~trackref3d.field.config.TrainConfig`).
 
 :func:`options_command` builds a typer command whose options are the record's fields: the flag,
-help, default and bounds come from the field's :class:`~trackref3d.pipeline.options.Option`, so
+help, default and bounds come from the field's :class:`~trackref3d.options.Option`, so
 ``label-bulk --help`` and the service's request model cannot disagree.
 """
 
@@ -14,7 +15,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from trackref3d.cli._ui import comma_list, optional_spec
-from trackref3d.pipeline.options import OptionField, option_fields
+from trackref3d.options import OptionField, option_fields
 
 
 def keyword(name: str, annotation: Any, default: Any = inspect.Parameter.empty) -> inspect.Parameter:
@@ -36,7 +37,15 @@ def typer_parameter(f: OptionField) -> inspect.Parameter:
     allowed = info.choices if isinstance(info.choices, tuple) else None
     if allowed and not any(c in help_text for c in allowed):
         help_text += f" One of: {', '.join(allowed)}."
-    opt = typer.Option(f.flag, help=help_text, min=info.minimum if numeric else None, max=info.maximum if numeric else None)
+    low = info.minimum if numeric else None
+    if numeric and info.greater_than is not None:  # typer's bounds are inclusive: the help says it
+        help_text += f" Above {info.greater_than:g}."
+    if numeric and info.less_than is not None:
+        help_text += f" Below {info.less_than:g}."
+    if info.unbounded is not None:
+        help_text += f" 0: {info.unbounded}."
+        low = 0 if low is not None and low <= 1 else None  # 0, then the bound (the record checks a gap)
+    opt = typer.Option(f.flag, help=help_text, min=low, max=info.maximum if numeric else None)
     if f.required:
         return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[base, opt])
     default = f.default
@@ -69,10 +78,14 @@ def options_command(
 ) -> Callable[..., Any]:
     """A typer command: the ``extra`` parameters, then one option per field of ``record`` (or those
     named in ``only``, in the record's order). Calls ``run(values, **extra_values)`` with ``values``
-    the record's keyword arguments."""
+    the record's options by name (flat, an embedded record's too: :func:`~trackref3d.options.from_dict`
+    makes the record of them)."""
     fields = [f for f in option_fields(record) if only is None or f.name in only]
     params = [*extra, *(typer_parameter(f) for f in fields)]
     names = {f.name for f in fields}
+    clash = sorted(names & {p.name for p in extra})
+    if clash:
+        raise TypeError(f"{name}: parameter(s) {', '.join(clash)} are both extra and options of {record.__name__}")
 
     def command(**kwargs: Any) -> Any:
         given = {k: kwargs.pop(k) for k in list(kwargs) if k in names}

@@ -1,5 +1,7 @@
 """``trackref3d train``, ``train-bulk``, ``query`` and ``select``: the referring field.
 
+``train``'s and ``train-bulk``'s training options are :class:`~trackref3d.field.config.TrainConfig`'s,
+derived from its declaration (:mod:`trackref3d.cli._options`): none is written here.
 ``train-bulk`` trains one field per published scene of a dataset as Ray tasks (``jobs/train_fields.py``).
 """
 
@@ -17,74 +19,23 @@ from trackref3d.cli._ui import LexiconOption, NearestTextOption, RayAddressOptio
 from trackref3d.errors import ConfigError, FormatError, StorageError
 
 
-def train(
-    dataset: Annotated[str, typer.Option("--dataset", help="A published consensus dataset scene (<root>/<dataset>/<scene>).")],
-    out_uri: Annotated[str, typer.Option("--out", help="Checkpoint to write (e.g. field.pt; local or s3://).")],
-    scene: Annotated[Optional[str], typer.Option("--scene", help="The scene (default: where the dataset says it is).")] = None,
-    objective: Annotated[
-        str, typer.Option("--objective", help="hts or descriptions-only (the ReferSplat-style baseline).")
-    ] = "hts",
-    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Passes over the (view, text) pairs.")] = None,
-    texts_per_step: Annotated[Optional[int], typer.Option("--texts-per-step", min=1, help="Texts of one view per step.")] = None,
-    mlp_lr: Annotated[Optional[float], typer.Option("--mlp-lr", help="Learning rate of the MLPs and attention.")] = None,
-    feature_lr: Annotated[Optional[float], typer.Option("--feature-lr", help="Learning rate of the Gaussian features.")] = None,
-    pixels: Annotated[
-        Optional[int], typer.Option("--pixels", min=1, help="Pixels sampled per step (default: every pixel).")
-    ] = None,
-    train_size: Annotated[
-        Optional[int],
-        typer.Option(
-            "--train-size",
-            min=0,
-            help="Long side (px) of the training views' working resolution (default 320; 0: full resolution).",
-        ),
-    ] = None,
-    max_views: Annotated[
-        Optional[int],
-        typer.Option(
-            "--max-views", min=0, help="Train on at most this many evenly spaced views (default 64; 0: every training view)."
-        ),
-    ] = None,
-    max_steps: Annotated[
-        Optional[int],
-        typer.Option(
-            "--max-steps", min=0, help="At most this many optimiser steps in all (default 720; 0: every step of --epochs)."
-        ),
-    ] = None,
-    word_dropout: Annotated[
-        Optional[float], typer.Option("--word-dropout", help="Share of words left out per text in training (default 0: none).")
-    ] = None,
-    no_aliases: Annotated[
-        bool, typer.Option("--no-aliases", help="Leave the tracks' aliases out of the training texts.")
-    ] = False,
-    text_encoder: Annotated[
-        Optional[str], typer.Option("--text-encoder", help="Frozen text encoder spec (default minilm).")
-    ] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seeds initialisation, data order and pixel sampling.")] = 0,
-    views: Annotated[
-        Optional[str], typer.Option("--views", help="Comma-separated training views (default: non-test views).")
-    ] = None,
-    cache: Annotated[
-        Optional[str], typer.Option("--cache", help="Folder to keep per-view contribution lists across runs.")
-    ] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
-    resume: Annotated[
-        bool,
-        typer.Option(
-            "--resume", help="Continue the interrupted run staged beside --out, else the field at --out (same settings)."
-        ),
-    ] = False,
-    overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Train afresh and replace the field at --out once the new one is published.")
-    ] = False,
+def _train(
+    values: dict[str, Any],
+    *,
+    dataset: str,
+    out_uri: str,
+    scene: str | None,
+    views: str | None,
+    cache: str | None,
+    device: str | None,
+    resume: bool,
+    overwrite: bool,
 ) -> None:
-    """Train a referring field on a consensus dataset (HTS by default) and publish it at --out.
-
-    Checkpoints go to a staging folder beside --out after every epoch; the finished field is
-    published at --out with its manifest and _SUCCESS marker."""
     from trackref3d import storage
-    from trackref3d.field import TrainConfig, train_field
+    from trackref3d.field import train_field
+    from trackref3d.field.config import TrainConfig
     from trackref3d.field.publish import FieldPaths
+    from trackref3d.options import from_dict
 
     if resume and overwrite:
         raise ConfigError("--resume", "and --overwrite exclude each other (continue the run, or start over)")
@@ -97,20 +48,7 @@ def train(
                 paths.staging,
                 "an interrupted run of this field is staged here (pass --resume to continue it or --overwrite to start over)",
             )
-    options: dict[str, Any] = {  # TrainConfig's keyword arguments, of their fields' types
-        "objective": objective,
-        "epochs": epochs,
-        "texts_per_step": texts_per_step,
-        "mlp_lr": mlp_lr,
-        "feature_lr": feature_lr,
-        "pixels_per_step": pixels,
-        "word_dropout": word_dropout,
-        "text_encoder": text_encoder,
-        "seed": seed,
-    }
-    given = (("train_size", train_size), ("max_views", max_views), ("max_steps", max_steps))
-    bounds: dict[str, Any] = {name: value or None for name, value in given if value is not None}  # 0 lifts the bound
-    config = TrainConfig(**{k: v for k, v in options.items() if v is not None}, **bounds, aliases=not no_aliases)
+    config = from_dict(TrainConfig, values)
     chosen = comma_list(views) if views else None
     t0 = time.perf_counter()
     with training_progress() as report:
@@ -131,6 +69,67 @@ def train(
         f"({trainer.data.num_pairs} pairs/epoch): {trainer.step} steps, final loss {last.get('loss', float('nan')):.4f} "
         f"in {time.perf_counter() - t0:.1f} s; published {escape(out_uri)}",
         highlight=False,
+    )
+
+
+def _train_command():
+    """``trackref3d train``: where to read and write, then every option of :class:`TrainConfig`."""
+    from trackref3d.field.config import TrainConfig
+
+    extra = [
+        keyword(
+            "dataset",
+            Annotated[str, typer.Option("--dataset", help="A published consensus dataset scene (<root>/<dataset>/<scene>).")],
+        ),
+        keyword("out_uri", Annotated[str, typer.Option("--out", help="Checkpoint to write (e.g. field.pt; local or s3://).")]),
+        keyword(
+            "scene",
+            Annotated[Optional[str], typer.Option("--scene", help="The scene (default: where the dataset says it is).")],
+            None,
+        ),
+        keyword(
+            "views",
+            Annotated[Optional[str], typer.Option("--views", help="Comma-separated training views (default: non-test views).")],
+            None,
+        ),
+        keyword(
+            "cache",
+            Annotated[Optional[str], typer.Option("--cache", help="Folder to keep per-view contribution lists across runs.")],
+            None,
+        ),
+        keyword(
+            "device",
+            Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")],
+            None,
+        ),
+        keyword(
+            "resume",
+            Annotated[
+                bool,
+                typer.Option(
+                    "--resume",
+                    help="Continue the interrupted run staged beside --out, else the field at --out (same settings).",
+                ),
+            ],
+            False,
+        ),
+        keyword(
+            "overwrite",
+            Annotated[
+                bool,
+                typer.Option("--overwrite", help="Train afresh and replace the field at --out once the new one is published."),
+            ],
+            False,
+        ),
+    ]
+    return options_command(
+        TrainConfig,
+        _train,
+        name="train",
+        extra=extra,
+        doc="Train a referring field on a consensus dataset (HTS by default) and publish it at --out.\n\n"
+        "Checkpoints go to a staging folder beside --out after every epoch; the finished field is "
+        "published at --out with its manifest and _SUCCESS marker.",
     )
 
 
@@ -251,10 +250,13 @@ def select(
 
 
 def _train_bulk(values: dict, *, datasets: list[str], ray_address: str | None, summary_uri: str | None) -> None:
+    from trackref3d.options import from_dict
     from trackref3d.pipeline.options import TrainJobConfig
     from trackref3d.pipeline.train_job import run_train_job
 
-    summary = run_train_job(datasets, TrainJobConfig(**values), ray_address=ray_address, summary_uri=summary_uri, log=say)
+    summary = run_train_job(
+        datasets, from_dict(TrainJobConfig, values), ray_address=ray_address, summary_uri=summary_uri, log=say
+    )
     totals = summary.to_dict()["totals"]
     assert summary.summary_uri is not None  # run_train_job always sets where it wrote the summary
     err.print(
@@ -288,7 +290,7 @@ def _train_bulk_command():
 
 
 def register(app: typer.Typer) -> None:
-    app.command("train")(train)
+    app.command("train")(_train_command())
     app.command("train-bulk")(_train_bulk_command())
     app.command("query")(query)
     app.command("select")(select)

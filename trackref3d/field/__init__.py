@@ -17,12 +17,12 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
-    from trackref3d.field.config import TrainConfig
+    from trackref3d.field.config import OBJECTIVES, TrainConfig
     from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
     from trackref3d.field.model import ReferringField
     from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
     from trackref3d.field.publish import FieldNotPublishedError, field_state, load_published
-    from trackref3d.field.texts import OBJECTIVES, TrainingTexts, mask_texts, training_texts
+    from trackref3d.field.texts import TrainingTexts, mask_texts, training_texts
     from trackref3d.field.trainer import Trainer, train_field, train_view_ids
 
 #: Where each public name lives.
@@ -42,7 +42,7 @@ _WHERE = {
     "FieldNotPublishedError": "publish",
     "field_state": "publish",
     "load_published": "publish",
-    "OBJECTIVES": "texts",
+    "OBJECTIVES": "config",
     "TrainingTexts": "texts",
     "mask_texts": "texts",
     "training_texts": "texts",

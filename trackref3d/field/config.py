@@ -1,4 +1,10 @@
-"""``TrainConfig``: every hyper-parameter of field training, with the defaults used and why."""
+"""``TrainConfig``: every hyper-parameter of field training, with the defaults used and why.
+
+Each setting is declared once, with :func:`~trackref3d.options.option`: ``trackref3d train``,
+``train-bulk`` and the service's train jobs offer them all from there (:mod:`trackref3d.options`).
+This module imports no torch, so the command line and the service read it cheaply; the constants
+the losses and the model default to live here for that reason.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +12,23 @@ import dataclasses
 from dataclasses import dataclass
 
 from trackref3d.errors import ConfigError
-from trackref3d.field.losses import LAMBDA_CON, RATIO_DECAY, RATIO_EVERY, RATIO_FLOOR, RATIO_START, TAU
-from trackref3d.field.model import FEATURE_DIM, WIDTH
-from trackref3d.field.texts import check_objective
+from trackref3d.options import check, option
 
 WHERE = "train"
+#: The training objectives: HTS, and the ReferSplat-style baseline.
+OBJECTIVES = ("hts", "descriptions-only")
+#: The contrastive loss's weight and temperature (the paper's).
+LAMBDA_CON = 0.1
+TAU = 0.1
+#: The share of Gaussians (by response) averaged into the contrastive query: 0.1, times 0.6 every
+#: 2000 steps, at least 0.005 (the paper's schedule).
+RATIO_START = 0.1
+RATIO_DECAY = 0.6
+RATIO_EVERY = 2000
+RATIO_FLOOR = 0.005
+#: The field's sizes: 16-d features per Gaussian, shared width 128.
+FEATURE_DIM = 16
+WIDTH = 128
 
 
 @dataclass(frozen=True)
@@ -82,72 +100,78 @@ class TrainConfig:
         seed: seeds the initialisation, the order of (view, text) pairs and pixel sampling.
     """
 
-    objective: str = "hts"
-    epochs: int = 6
-    max_steps: int | None = 720
-    texts_per_step: int = 64
-    feature_lr: float = 1e-2
-    mlp_lr: float = 3e-3
-    lambda_con: float = LAMBDA_CON
-    tau: float = TAU
-    pos_weight: float = 4.0
-    ratio_start: float = RATIO_START
-    ratio_decay: float = RATIO_DECAY
-    ratio_every: int = RATIO_EVERY
-    ratio_floor: float = RATIO_FLOOR
-    pixels_per_step: int | None = None
-    max_pixels_per_step: int | None = 65536
-    max_gaussians_per_step: int | None = 65536
-    patch_size: int = 16
-    train_size: int | None = 320
-    max_views: int | None = 64
-    weight_share: float = 0.999
-    max_contributors: int | None = None
-    aliases: bool = True
-    sentence_token: bool = False
-    word_dropout: float = 0.0
-    feature_dim: int = FEATURE_DIM
-    width: int = WIDTH
-    hidden: int = WIDTH
-    attn_dim: int | None = 32
-    text_encoder: str = "minilm"
-    seed: int = 0
+    objective: str = option(
+        "hts", "hts (labels, aliases and descriptions) or descriptions-only (the ReferSplat-style baseline).", choices=OBJECTIVES
+    )
+    epochs: int = option(6, "Passes over the (view, text) pairs.", minimum=1, maximum=1000)
+    max_steps: int | None = option(
+        720, "At most this many optimiser steps in all.", minimum=1, unbounded="every step of the epochs"
+    )
+    texts_per_step: int = option(64, "Texts of one view per optimiser step (the contrastive pool).", minimum=1)
+    feature_lr: float = option(1e-2, "Adam learning rate of the per-Gaussian features.", greater_than=0)
+    mlp_lr: float = option(3e-3, "Adam learning rate of the MLPs and the attention.", greater_than=0)
+    lambda_con: float = option(LAMBDA_CON, "Weight of the contrastive loss.", minimum=0)
+    tau: float = option(TAU, "Temperature of the contrastive loss.", greater_than=0)
+    pos_weight: float = option(4.0, "Weight of the mask pixels in the BCE (1: the plain BCE).", greater_than=0)
+    ratio_start: float = option(
+        RATIO_START,
+        "Share of the Gaussians (by response) whose mean is the contrastive query, at first.",
+        greater_than=0,
+        maximum=1,
+    )
+    ratio_decay: float = option(
+        RATIO_DECAY, "The share is multiplied by this every --ratio-every steps.", greater_than=0, maximum=1
+    )
+    ratio_every: int = option(RATIO_EVERY, "Steps between two decays of the share.", minimum=1)
+    ratio_floor: float = option(RATIO_FLOOR, "The share's least value (at most --ratio-start).", greater_than=0, maximum=1)
+    pixels_per_step: int | None = option(
+        None,
+        "Pixels sampled per step, shared by the step's texts.",
+        flag="--pixels",
+        minimum=1,
+        unbounded="every pixel of the view (up to --max-pixels-per-step)",
+    )
+    max_pixels_per_step: int | None = option(
+        65536,
+        "Training on every pixel, a view with more pixels samples this many per step.",
+        minimum=1,
+        unbounded="always the whole image",
+    )
+    max_gaussians_per_step: int | None = option(
+        65536,
+        "Training on every pixel, a view whose kept Gaussians outnumber this trains on patches of pixels.",
+        minimum=1,
+        unbounded="never patches",
+    )
+    patch_size: int = option(16, "Side of those patches, in pixels of the training view.", minimum=1)
+    train_size: int | None = option(
+        320, "Long side (px) of the training views' working resolution.", minimum=1, unbounded="full resolution"
+    )
+    max_views: int | None = option(
+        64, "Train on at most this many evenly spaced views.", minimum=1, unbounded="every training view"
+    )
+    weight_share: float = option(
+        0.999, "Each view keeps the Gaussians holding this share of its blend weight (1: all visible).", greater_than=0, maximum=1
+    )
+    max_contributors: int | None = option(
+        None, "Keep only each pixel's this many largest weights in the lists.", minimum=1, unbounded="the complete lists"
+    )
+    aliases: bool = option(True, "Train on the tracks' aliases (--no-aliases leaves them out of the texts).")
+    sentence_token: bool = option(False, "Give every text one more token: the encoder's mean-pooled sentence feature.")
+    word_dropout: float = option(
+        0.0, "Probability that a word of a training text is left out (one word always stays).", minimum=0, less_than=1
+    )
+    feature_dim: int = option(FEATURE_DIM, "Size of each Gaussian's learned feature.", minimum=1)
+    width: int = option(WIDTH, "The field's shared width.", minimum=1)
+    hidden: int = option(WIDTH, "Hidden width of the MLPs.", minimum=1)
+    attn_dim: int | None = option(32, "Width of the attention's queries and keys.", minimum=1, unbounded="the shared width")
+    text_encoder: str = option("minilm", "Frozen text encoder spec.", kind="spec")
+    seed: int = option(0, "Seeds initialisation, data order and pixel sampling.", minimum=0, maximum=2**31 - 1)
 
     def __post_init__(self) -> None:
-        check_objective(self.objective, f"{WHERE}.objective")
-        for name in ("epochs", "texts_per_step", "ratio_every", "feature_dim", "width", "hidden", "patch_size"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1, got {v!r}")
-        for name in (
-            "attn_dim",
-            "max_steps",
-            "pixels_per_step",
-            "max_pixels_per_step",
-            "max_gaussians_per_step",
-            "train_size",
-            "max_views",
-            "max_contributors",
-        ):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ConfigError(f"{WHERE}.{name}", f"must be a whole number >= 1 or None, got {v!r}")
-        for name in ("feature_lr", "mlp_lr", "tau", "pos_weight"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{WHERE}.{name}", f"must be > 0, got {getattr(self, name)!r}")
-        if not 0 <= self.word_dropout < 1:
-            raise ConfigError(f"{WHERE}.word_dropout", f"must be in [0, 1), got {self.word_dropout!r}")
-        if not 0 < self.weight_share <= 1:
-            raise ConfigError(f"{WHERE}.weight_share", f"must be in (0, 1], got {self.weight_share!r}")
-        if not self.lambda_con >= 0:
-            raise ConfigError(f"{WHERE}.lambda_con", f"must be >= 0, got {self.lambda_con!r}")
-        if not (0 < self.ratio_floor <= self.ratio_start <= 1 and 0 < self.ratio_decay <= 1):
-            raise ConfigError(f"{WHERE}.ratio", "need 0 < ratio_floor <= ratio_start <= 1 and 0 < ratio_decay <= 1")
-        for name in ("aliases", "sentence_token"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ConfigError(f"{WHERE}.seed", f"must be a whole number, got {self.seed!r}")
+        check(self)
+        if not self.ratio_floor <= self.ratio_start:
+            raise ConfigError("--ratio-floor", f"must be at most --ratio-start ({self.ratio_start:g}), got {self.ratio_floor:g}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

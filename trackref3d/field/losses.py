@@ -14,13 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-#: METHOD.md defaults.
-LAMBDA_CON = 0.1
-TAU = 0.1
-RATIO_START = 0.1
-RATIO_DECAY = 0.6
-RATIO_EVERY = 2000
-RATIO_FLOOR = 0.005
+# METHOD.md's defaults, declared with the training options (importable without torch).
+from trackref3d.field.config import RATIO_DECAY, RATIO_EVERY, RATIO_FLOOR, RATIO_START, TAU
 
 
 def segmentation_loss(logits: Tensor, targets: Tensor, pos_weight: float = 1.0) -> Tensor:

@@ -23,8 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-FEATURE_DIM = 16
-WIDTH = 128
+from trackref3d.field.config import FEATURE_DIM, WIDTH
 
 
 def mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:

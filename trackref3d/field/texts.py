@@ -33,9 +33,8 @@ from torch import Tensor
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord
 from trackref3d.dataset.store import mask_array
 from trackref3d.errors import ConfigError
+from trackref3d.field.config import OBJECTIVES
 from trackref3d.scene.resample import area_resample
-
-OBJECTIVES = ("hts", "descriptions-only")
 
 
 def check_objective(objective: str, where: str = "objective") -> str:

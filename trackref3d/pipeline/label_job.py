@@ -36,7 +36,8 @@ from typing import Any
 
 from trackref3d import storage
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.options import LabelJobConfig, as_dict
+from trackref3d.options import as_dict
+from trackref3d.pipeline.options import LabelJobConfig
 from trackref3d.pipeline.summary import JobSummary, LiveSummary, Log, Progress, SceneReport
 
 #: Seconds between the progress snapshots written to the summary URI while a job runs.

@@ -1,193 +1,23 @@
-"""Job options: one typed record per job kind, and what each edge derives from it.
+"""Job options: one typed record per job kind (:mod:`trackref3d.options` says what each edge
+derives from a record).
 
-A job's options are declared once, as the fields of a frozen dataclass whose metadata
-(:class:`Option`) says how the option is named on the command line, what it means and which values
-it takes. Everything else is derived, never written again:
+- :class:`LabelJobConfig`: ``trackref3d label-bulk``, ``label`` and the service's label jobs;
+- :class:`TrainJobConfig`: ``trackref3d train-bulk`` and the service's train jobs; it embeds its
+  fields' :class:`~trackref3d.field.config.TrainConfig`, whose options are the job's too.
 
-- the command line's options (``trackref3d label-bulk``, ``train-bulk``, ``label``):
-  :mod:`trackref3d.cli._options`;
-- the job service's request models (``LabelOptions``, ``TrainOptions``): :mod:`services.models`;
-- the argv of the Ray job the service submits: :func:`to_argv`, which the command line parses back
-  into an equal record;
-- the summary a job writes: :func:`as_dict` (``options`` in ``_jobs/<job id>.json``).
-
-Records check their own values on creation (:func:`check`), so a Python caller, the command line and
-the service refuse the same values with the same message.
+The records check their own values on creation, so a Python caller, the command line and the
+service refuse the same values with the same message.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import re
-from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any
 
 from trackref3d.errors import ConfigError
-
-#: What an option's value is, beyond its Python type: it decides the service's validation (a URI
-#: must be an absolute path or ``s3://``, inside the caller's grants; a name a folder name).
-Kind = Literal["value", "uri", "spec", "name"]
-
-
-@dataclass(frozen=True)
-class Option:
-    """How one field of a job's options record is offered.
-
-    Attributes:
-        help: one line for ``--help`` and the OpenAPI description.
-        kind: ``value`` (a number, a flag, a word), ``uri`` (storage location), ``spec`` (a backend
-            spec ``NAME[:PATH][?K=V]``), ``name`` (a dataset or scene name).
-        minimum, maximum: bounds of a number (inclusive; None: unbounded).
-        choices: the allowed words, or a callable giving them (read when a record is checked, so a
-            registry's plugins are included).
-        pattern: a regular expression the whole text must match (``max_failed_views``).
-        pattern_help: what the pattern means, for the error message.
-        flag: the command-line flag (default ``--`` + the field name with dashes).
-        many: a list of words, comma-separated on the command line.
-    """
-
-    help: str
-    kind: Kind = "value"
-    minimum: float | None = None
-    maximum: float | None = None
-    choices: tuple[str, ...] | Callable[[], Sequence[str]] | None = None
-    pattern: str | None = None
-    pattern_help: str | None = None
-    flag: str | None = None
-    many: bool = False
-
-    def allowed(self) -> tuple[str, ...] | None:
-        if self.choices is None:
-            return None
-        return tuple(self.choices() if callable(self.choices) else self.choices)
-
-
-def option(default: Any = dataclasses.MISSING, help: str = "", **info: Any) -> Any:
-    """A dataclass field of an options record: its default and its :class:`Option`."""
-    meta = {"option": Option(help, **info)}
-    if default is dataclasses.MISSING:
-        return dataclasses.field(metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
-
-
-@dataclass(frozen=True)
-class OptionField:
-    """One option of a record as the edges need it."""
-
-    name: str
-    type: Any  # the field's annotation, resolved
-    default: Any  # dataclasses.MISSING when required
-    info: Option
-
-    @property
-    def flag(self) -> str:
-        return self.info.flag or "--" + self.name.replace("_", "-")
-
-    @property
-    def required(self) -> bool:
-        return self.default is dataclasses.MISSING
-
-    @property
-    def base(self) -> type:
-        """The value's type without ``None`` (``str | None`` -> ``str``; ``int | str`` -> ``str``;
-        ``list[str] | None`` -> ``str`` with ``many``)."""
-        args = [a for a in get_args(self.type) if a is not type(None)] or [self.type]
-        args = [get_args(a)[0] if get_origin(a) in (list, tuple) else a for a in args]
-        if str in args:
-            return str
-        return args[0]
-
-    @property
-    def optional(self) -> bool:
-        return type(None) in get_args(self.type)
-
-
-def option_fields(record: type) -> list[OptionField]:
-    """The options of a record class, in field order."""
-    hints = get_type_hints(record)
-    out = []
-    for f in dataclasses.fields(record):
-        info = f.metadata.get("option")
-        if info is None:
-            raise TypeError(f"{record.__name__}.{f.name} is not declared with option()")
-        out.append(OptionField(f.name, hints[f.name], f.default, info))
-    return out
-
-
-def check(record: Any) -> None:
-    """ConfigError naming the flag of the first field whose value its :class:`Option` refuses."""
-    for s in option_fields(type(record)):
-        value = getattr(record, s.name)
-        if value is None:
-            if s.optional or s.required:
-                continue
-            raise ConfigError(s.flag, "must be given")
-        values = list(value) if s.info.many else [value]
-        for v in values:
-            _check_value(s, v)
-
-
-def _check_value(s: OptionField, v: Any) -> None:
-    if s.base in (int, float) and not isinstance(v, bool) and isinstance(v, (int, float)):
-        if not math.isfinite(v):
-            raise ConfigError(s.flag, f"must be a finite number, got {v}")
-        if s.info.minimum is not None and v < s.info.minimum:
-            raise ConfigError(s.flag, f"must be at least {s.info.minimum:g}, got {v:g}")
-        if s.info.maximum is not None and v > s.info.maximum:
-            raise ConfigError(s.flag, f"must be at most {s.info.maximum:g}, got {v:g}")
-    allowed = s.info.allowed()
-    if allowed is not None and v not in allowed:
-        raise ConfigError(s.flag, f"unknown {s.name.replace('_', ' ')} {v!r} (choose from {', '.join(allowed)})")
-    if s.info.pattern is not None and not re.fullmatch(s.info.pattern, str(v)):
-        raise ConfigError(s.flag, f"expected {s.info.pattern_help or s.info.pattern}, got {v!r}")
-
-
-def as_dict(record: Any) -> dict[str, Any]:
-    """The record as JSON-ready values (lists for ``many`` options), in field order."""
-    out = {}
-    for s in option_fields(type(record)):
-        v = getattr(record, s.name)
-        out[s.name] = list(v) if s.info.many and v is not None else v
-    return out
-
-
-def from_dict(record: type, values: Mapping[str, Any]) -> Any:
-    """A record from :func:`as_dict`'s output (unknown keys are a ConfigError)."""
-    names = {s.name: s for s in option_fields(record)}
-    unknown = sorted(set(values) - set(names))
-    if unknown:
-        raise ConfigError(record.__name__, f"unknown option(s) {', '.join(unknown)}")
-    kwargs = {k: (tuple(v) if names[k].info.many and v is not None else v) for k, v in values.items()}
-    return record(**kwargs)
-
-
-def to_argv(record: Any) -> list[str]:
-    """The command-line arguments that give ``record``: every option that is set (``None`` options are
-    left out), flags only when they differ from their default. ``main([command, *to_argv(r)])`` runs
-    the job with an equal record."""
-    argv: list[str] = []
-    for s in option_fields(type(record)):
-        v = getattr(record, s.name)
-        if v is None:
-            continue
-        if s.base is bool:
-            if v != s.default:
-                argv.append(s.flag if v else "--no-" + s.flag[2:])
-            continue
-        if s.info.many:
-            argv += [s.flag, ",".join(str(x) for x in v)]
-            continue
-        argv += [s.flag, _text(v)]
-    return argv
-
-
-def _text(v: Any) -> str:
-    if isinstance(v, float) and v.is_integer():
-        return repr(v)  # "1.0": parses back as the same float
-    return str(v)
-
+from trackref3d.field.config import TrainConfig
+from trackref3d.options import check, embed, option
 
 # --------------------------------------------------------------------------- the records
 
@@ -356,8 +186,8 @@ class TrainJobConfig:
         out: where fields go, ``<out>/<scene id>/field.pt`` (one dataset only; default
             ``<dataset>/_fields``).
         scenes: the scene ids to train (default: every published scene).
-        objective, epochs, seed: of each field's :class:`~trackref3d.field.TrainConfig` (``epochs``
-            None: its default).
+        training: each field's :class:`~trackref3d.field.config.TrainConfig`; its options are
+            offered as the job's own (``--epochs``, ``epochs``).
         cpus_per_task, gpus_per_task: each training task's Ray resource request.
         device: ``cpu`` or ``cuda`` (default: CUDA if the task has one).
         retries: re-runs of a task whose worker died.
@@ -367,9 +197,7 @@ class TrainJobConfig:
 
     out: str | None = option(None, "Where fields go: <out>/<scene id>/field.pt (default <datasets>/_fields).", kind="uri")
     scenes: tuple[str, ...] | None = option(None, "Comma-separated scene ids (default: all published).", kind="name", many=True)
-    objective: str = option("hts", "hts or descriptions-only.", choices=("hts", "descriptions-only"))
-    epochs: int | None = option(None, "Passes over the (view, text) pairs (default: the trainer's).", minimum=1, maximum=1000)
-    seed: int = option(0, "Seeds initialisation, data order and pixel sampling.", minimum=0, maximum=2**31 - 1)
+    training: TrainConfig = embed(TrainConfig)
     cpus_per_task: float = option(1.0, "CPUs each training task requests.", minimum=0, maximum=256)
     gpus_per_task: float = option(0.0, "GPUs each training task requests.", minimum=0, maximum=16)
     device: str | None = option(
@@ -388,10 +216,3 @@ class TrainJobConfig:
         if self.scenes is not None:
             object.__setattr__(self, "scenes", tuple(self.scenes))
         check(self)
-
-    def train_config(self):
-        """Each field's :class:`~trackref3d.field.TrainConfig` (the trainer's defaults for the rest)."""
-        from trackref3d.field import TrainConfig
-
-        given = {"objective": self.objective, "epochs": self.epochs, "seed": self.seed}
-        return TrainConfig(**{k: v for k, v in given.items() if v is not None})

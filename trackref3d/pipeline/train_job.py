@@ -27,7 +27,8 @@ from typing import Any
 from trackref3d import storage
 from trackref3d.dataset.store import FIELD_FILE, FIELDS_DIR, JOBS_DIR
 from trackref3d.errors import ConfigError
-from trackref3d.pipeline.options import TrainJobConfig, as_dict
+from trackref3d.options import as_dict
+from trackref3d.pipeline.options import TrainJobConfig
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, RUNNING, SKIPPED, LiveSummary, Log, error_message
 
 
@@ -206,7 +207,7 @@ def plan_train_job(
     """The :class:`TrainPlan` for the published scenes ``found`` (``(dataset URI, scene id)``) of
     ``datasets`` (normalised URIs), with ``seen(field URI)`` telling what is at each field's URI."""
     out = storage.normalize(options.out) if options.out else storage.join(datasets[0], FIELDS_DIR)
-    config = options.train_config()
+    config = options.training
     fields = []
     for dataset_uri, sid in found:
         fields_root = out if options.out else storage.join(dataset_uri, FIELDS_DIR)
@@ -277,7 +278,7 @@ def run_train_job(
     one URI or several), with ``options`` (a :class:`~trackref3d.pipeline.options.TrainJobConfig`;
     None: the defaults).
 
-    ``options.scenes`` limits it to those scene ids; each field trains with ``options.train_config()``.
+    ``options.scenes`` limits it to those scene ids; each field trains with ``options.training``.
     Fields are published at ``<dataset>/_fields/<scene id>/field.pt``, or ``<options.out>/<scene
     id>/field.pt`` (one dataset only); what is done with each is :func:`plan_train_job`'s plan. The
     summary goes to ``summary_uri`` (default ``<out or first dataset's _fields>/_jobs/<job id>.json``),
