@@ -19,8 +19,6 @@ from trackref3d.errors import ConfigError
 from trackref3d.field.config import TrainConfig
 from trackref3d.options import check, embed, option
 
-# --------------------------------------------------------------------------- the records
-
 
 def _trackers() -> tuple[str, ...]:
     from trackref3d.tracking import trackers
