@@ -3,7 +3,9 @@
 A field's id is ``<dataset name>:<scene id>``; its checkpoint is ``<dataset>/_fields/<scene id>/field.pt``
 (where ``train`` jobs publish it, :mod:`trackref3d.field.publish`): only a published one (its
 ``_SUCCESS`` marker beside it) is listed or queried. Loaded predictors are kept (least recently used first out), keyed
-by the checkpoint's URI, size and modification time (a retrained field is loaded afresh); queries run one at a time, since each uses every core.
+by the checkpoint's URI, size and modification time (a retrained field is loaded afresh), one per field
+whatever back-off a query asks for (each query passes its own); queries run one at a time, since each uses
+every core.
 """
 
 from __future__ import annotations
@@ -67,18 +69,19 @@ class FieldQueries:
         self._loaded: OrderedDict[tuple, object] = OrderedDict()
         self._lock = threading.Lock()  # one load or query at a time: each takes every core
 
-    def _predictor(self, uri: str, lexicon: str | None = None, nearest_text: bool = True):
+    def _predictor(self, uri: str):
+        """The predictor of the field at ``uri``, loaded once for every back-off setting (queries choose theirs)."""
         from trackref3d.field import load_predictor
 
         try:
-            key = (uri, lexicon, nearest_text, *storage.version(uri))
+            key = (uri, *storage.version(uri))
         except TrackRef3DError:
             raise ApiError(404, "not_found", f"no trained field at {uri}") from None
         if key in self._loaded:
             self._loaded.move_to_end(key)
             return self._loaded[key]
         try:
-            predictor = load_predictor(uri, device="cpu", nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {}))
+            predictor = load_predictor(uri, device="cpu")
         except TrackRef3DError as exc:
             raise ApiError(422, "unusable_field", str(exc)) from None
         self._loaded[key] = predictor
@@ -103,7 +106,7 @@ class FieldQueries:
         if not trained_scenes(dataset_uri, [scene_id]):
             raise ApiError(404, "not_found", f"no published field {fid!r} (GET /v1/fields lists them)")
         with self._lock:
-            predictor = self._predictor(field_uri(dataset_uri, scene_id), lexicon, nearest_text)
+            predictor = self._predictor(field_uri(dataset_uri, scene_id))
             cameras = {v.view_id: v.camera for v in predictor.scene.views}
             if view not in cameras:
                 ids = sorted(cameras)
@@ -112,7 +115,8 @@ class FieldQueries:
                     "not_found",
                     f"scene {scene_id!r} has no view {view!r} ({len(ids)} views: {', '.join(ids[:3])} ... {ids[-1]})",
                 )
-            prob = predictor.predict(cameras[view], [text])[0]
+            use_lexicon = None if lexicon is None else lexicon != "none"
+            prob = predictor.predict(cameras[view], [text], lexicon=use_lexicon, nearest_text=nearest_text)[0]
         mask = prob >= threshold
         try:
             base = view_image(ds, view)

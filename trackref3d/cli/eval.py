@@ -27,10 +27,10 @@ def load_field_predictor(
 ):
     """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``;
     ``lexicon``: its query-time lexical back-off, None for the default; ``nearest_text``: its nearest-text back-off)."""
-    from trackref3d.field import load_predictor
+    from trackref3d.field.predict import DEFAULT_BACKOFF, load_predictor
 
     return load_predictor(
-        field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {})
+        field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text, lexicon=lexicon or DEFAULT_BACKOFF
     )
 
 
