@@ -223,8 +223,9 @@ def test_backoff_answers_an_untrained_word_through_the_trained_ones(tiny, traine
     plain = load_predictor(out, encoder=tiny["encoder"], lexicon="none", nearest_text=False)  # queries as they are
     backed = load_predictor(out, encoder=tiny["encoder"], lexicon=Lexicon(db=require_wordnet()), nearest_text=False)
     default = load_predictor(out, encoder=tiny["encoder"])
-    assert default.backoff is not None and default.nearest is not None  # both on by default
-    assert plain.backoff is None and plain.nearest is None and backed.backoff is not None
+    assert default.lexicon and default.nearest_text  # both on by default
+    assert not plain.lexicon and not plain.nearest_text and backed.lexicon and not backed.nearest_text
+    assert backed.backoff is not None and backed.backoff.lexicon is not None
     assert backed.backoff.variants("the red vessel") == ["the red vessel", "the red mug"]  # a mug is a vessel
     assert backed.backoff.variants("the red mug") == ["the red mug"]
     camera = plain.scene.view("0007").camera
