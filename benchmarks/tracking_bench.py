@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/tracking_bench.py [--seeds 5] [--objects 6] [--views 48] [--size 160x120]
                                                   [--workdir DIR] [--scale 250,500,1000] [--skip-scenes | --skip-scale]
-                                                  [--support-size 80,120]
+                                                  [--support-size 80,120 | --long 200,1000 | --versus]
 
 1. **Quality.** One SynthRef scene per seed (generated into a temporary folder, or ``--workdir``,
    where published scenes are reused; about 25-45 s each), ``simulated`` detections with the
@@ -18,6 +18,20 @@
    and the supervision label accuracy of the full consensus on those tracks (clustering + voting, no
    descriptions; as ``benchmarks/consensus_bench.py`` computes it). Target: IDF1 and accuracy within
    0.01 of full resolution on average; exit code 1 if not.
+   With ``--versus`` it compares the tracker as it was before its long-capture rules (``part_threshold=None,
+   merge_overlap=0``: :data:`BEFORE`) with today's defaults on the same supports: per seed IDF1,
+   fragmentation and the supervision label accuracy of the full consensus (as with ``--support-size``).
+   Target: the accuracy not below the former tracker's by more than 0.005 on average; exit code 1 if not.
+   With ``--long N[,N...]`` it measures long captures instead (:func:`long_captures`): per seed one
+   SynthRef room of ``--objects`` objects (12 for the target) with as many views as the largest ``N``;
+   ``N`` views are every ``max / N``-th view of it, which are the cameras an ``N``-view scene has (the
+   orbit places view ``i`` at ``i / views`` of the turn), with the detections and supports of those
+   views. The tracker before its long-capture rules and today's, side by side: IDF1, purity,
+   fragmentation, ID switches and tracks per object (:mod:`trackref3d.tracking.metrics`), and the
+   tracker's seconds per view. Targets at every ``N``: fragmentation <= 1.2, IDF1 >= 0.95, purity
+   >= 0.98, and tracks per object not growing from the smallest ``N`` to the largest (by more than
+   0.05); exit code 1 if not. The detections and supports of each scene are kept in ``--workdir``
+   (``inputs-*.pkl``) and reused by later runs.
 2. **Scale.** :func:`~trackref3d.tracking.synthetic.synthetic_supports` with 20 objects and 20
    masks per view for each ``--scale`` view count; times ``GaussianIdTracker.track`` alone on one
    core (the supports are inputs) and prints the time ratios between consecutive sizes (about 2
@@ -33,6 +47,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before numpy and torc
 
 import argparse  # noqa: E402
 import math  # noqa: E402
+import pickle  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -45,9 +60,15 @@ from synthref_scenes import add_scene_arguments, image_size, published_scene, sc
 from trackref3d.synth import SimulatedDetector, load_synthref  # noqa: E402
 from trackref3d.synth.oracle import oracle_tracks, synthref_ground_truth  # noqa: E402
 from trackref3d.tracking import FlowTracker, GaussianIdTracker, tracking_metrics  # noqa: E402
+from trackref3d.tracking.supports import scene_supports  # noqa: E402
 from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
 IDF1_TARGET = 0.9
+#: The Gaussian-ID tracker's options before its long-capture rules (the part rule, shared views in a merge).
+BEFORE = {"part_threshold": None, "merge_overlap": 0}
+ACCURACY_TOLERANCE = 0.005
+LONG_TARGETS = {"fragmentation": 1.2, "idf1": 0.95, "purity": 0.98}
+LONG_GROWTH_TOLERANCE = 0.05
 SUPPORT_SIZE_TOLERANCE = 0.01
 SCALE_AIM_S = 20.0
 COLUMNS = (
@@ -185,6 +206,130 @@ def compare_support_sizes(args, root: Path) -> bool:
     return ok
 
 
+def _supported_inputs(root: Path, seed: int, args) -> dict:
+    """One seed's scene inputs with every view's supports (full resolution, ``csr`` on the CPU):
+    ``view_ids``, ``detections``, ``gt`` and ``supports``, kept in ``root`` and reused."""
+    width, height = image_size(args)
+    cache = root / f"inputs-s{seed}-o{args.objects}-v{args.views}-{width}x{height}.pkl"
+    if cache.exists():
+        return pickle.loads(cache.read_bytes())
+    sr, dets, gt = _seed_inputs(root, seed, args)
+    t = time.perf_counter()
+    sups = scene_supports(sr.scene, dets, method="csr")
+    print(f"supports of seed {seed}: {time.perf_counter() - t:.1f} s", flush=True)
+    out = {"view_ids": list(sr.view_ids), "detections": dets, "gt": gt, "supports": sups}
+    cache.write_bytes(pickle.dumps(out))
+    return out
+
+
+def _tracked(options: dict, inputs: dict, view_ids: list[str]) -> tuple[dict, float]:
+    """``(metrics, seconds)`` of the Gaussian tracker with ``options`` on the views ``view_ids`` of ``inputs``."""
+    sub = lambda d: {v: d[v] for v in view_ids if v in d}  # noqa: E731
+    t = time.perf_counter()
+    ts = GaussianIdTracker(**options).track(view_ids, sub(inputs["detections"]), sub(inputs["supports"]))
+    return tracking_metrics(ts, sub(inputs["gt"])), time.perf_counter() - t
+
+
+LONG_COLUMNS = (("idf1", "IDF1", ".3f"), ("purity", "purity", ".3f"), ("fragmentation", "frag", ".2f"))
+LONG_COLUMNS += (("id_switches", "IDsw", ".1f"), ("tracks_per_object", "trk/obj", ".2f"), ("tracks", "tracks", ".1f"))
+
+
+def long_captures(args, root: Path) -> bool:
+    """The tracker before its long-capture rules and today's on long captures (module docstring)."""
+    counts = sorted(int(v) for v in args.long.split(",") if v.strip())
+    args.views = counts[-1]
+    if any(counts[-1] % n for n in counts):
+        raise SystemExit(f"--long: every view count must divide the largest ({counts[-1]})")
+    width, height = image_size(args)
+    print(
+        f"long captures: {args.seeds} SynthRef rooms of {args.objects} objects, {counts[-1]} views at {width}x{height}, "
+        f"paper-like detections; N views = every {counts[-1]}/N-th; 'before': {BEFORE}"
+    )
+    head = "  ".join(f"{h:>7}" for _, h, _ in LONG_COLUMNS)
+    print(f"{'seed':>4}  {'views':>5}  {'tracker':>7}  {head}  {'ms/view':>7}")
+    rows: dict[tuple[int, str], list[dict]] = {}
+    for seed in range(args.seeds):
+        inputs = _supported_inputs(root, seed, args)
+        for n in counts:
+            view_ids = inputs["view_ids"][:: counts[-1] // n]
+            for name, options in (("before", BEFORE), ("now", {})):
+                m, secs = _tracked(options, inputs, view_ids)
+                m["ms_per_view"] = 1000 * secs / len(view_ids)
+                rows.setdefault((n, name), []).append(m)
+                cells = "  ".join(f"{m[k]:>7{f}}" for k, _, f in LONG_COLUMNS)
+                print(f"{seed:>4}  {n:>5}  {name:>7}  {cells}  {m['ms_per_view']:>7.1f}", flush=True)
+    mean = {
+        key: {k: float(np.mean([r[k] for r in v])) for k in (*(c for c, _, _ in LONG_COLUMNS), "ms_per_view")}
+        for key, v in rows.items()
+    }
+    print(f"\nmeans over seeds 0-{args.seeds - 1}")
+    print(f"{'views':>5}  {'tracker':>7}  {head}  {'ms/view':>7}")
+    for n in counts:
+        for name in ("before", "now"):
+            m = mean[(n, name)]
+            print(f"{n:>5}  {name:>7}  " + "  ".join(f"{m[k]:>7{f}}" for k, _, f in LONG_COLUMNS) + f"  {m['ms_per_view']:>7.1f}")
+    ok = True
+    for n in counts:
+        m = mean[(n, "now")]
+        met = m["fragmentation"] <= LONG_TARGETS["fragmentation"] and all(m[k] >= LONG_TARGETS[k] for k in ("idf1", "purity"))
+        ok &= met
+        print(
+            f"{n} views: fragmentation {m['fragmentation']:.2f} (<= 1.2), IDF1 {m['idf1']:.3f} (>= 0.95), purity "
+            f"{m['purity']:.3f} (>= 0.98): {'met' if met else 'NOT met'}"
+        )
+    grow = mean[(counts[-1], "now")]["tracks_per_object"] - mean[(counts[0], "now")]["tracks_per_object"]
+    ok &= grow <= LONG_GROWTH_TOLERANCE
+    print(
+        f"tracks per object from {counts[0]} to {counts[-1]} views: {grow:+.2f} (not growing: "
+        f"{'met' if grow <= LONG_GROWTH_TOLERANCE else 'NOT met'})"
+    )
+    if args.seeds < 5:
+        print(f"note: the targets are stated over seeds 0-4; this run has {args.seeds}")
+    return ok
+
+
+def versus(args, root: Path) -> bool:
+    """IDF1, fragmentation and supervision label accuracy before and after the long-capture rules (module docstring)."""
+    from consensus_bench import accuracy
+    from consensus_bench import oracle_tracks as object_of_detections
+
+    from trackref3d.consensus import ConsensusConfig, normalize_label, run_consensus
+    from trackref3d.perception import load_text_encoder
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    encoder = load_text_encoder("minilm")
+    width, height = image_size(args)
+    print(
+        f"before vs now: {args.seeds} SynthRef scenes of {args.objects} objects, {args.views} views, {width}x{height}, "
+        f"paper-like detections; 'before': {BEFORE}"
+    )
+    print(
+        f"{'seed':>6}  {'IDF1 before':>11}  {'IDF1 now':>8}  {'frag before':>11}  {'frag now':>8}  {'acc before':>10}  {'acc now':>7}"
+    )
+    got: dict[str, list[tuple[float, float, float]]] = {"before": [], "now": []}
+    cfg = ConsensusConfig(descriptions=False, aliases=False)
+    for seed in range(args.seeds):
+        sr = load_synthref(published_scene(root, seed, args)[0])
+        inputs = _supported_inputs(root, seed, args)
+        dets = inputs["detections"]
+        _, obj_of = object_of_detections(sr, dets)
+        raw_labels = {normalize_label(lab) for d in dets.values() for lab in d.labels}
+        for name, options in (("before", BEFORE), ("now", {})):
+            ts = GaussianIdTracker(**options).track(inputs["view_ids"], dets, inputs["supports"])
+            m = tracking_metrics(ts, inputs["gt"])
+            acc = accuracy(run_consensus(ts, dets, encoder=encoder, config=cfg), sr, obj_of, raw_labels)
+            got[name].append((m["idf1"], m["fragmentation"], acc))
+        (ib, fb, ab), (i_n, fn, an) = got["before"][-1], got["now"][-1]
+        print(f"{seed:>6}  {ib:>11.3f}  {i_n:>8.3f}  {fb:>11.2f}  {fn:>8.2f}  {ab:>10.3f}  {an:>7.3f}", flush=True)
+    (ib, fb, ab), (i_n, fn, an) = (tuple(np.mean(got[k], axis=0)) for k in ("before", "now"))
+    print(f"{'mean':>6}  {ib:>11.3f}  {i_n:>8.3f}  {fb:>11.2f}  {fn:>8.2f}  {ab:>10.4f}  {an:>7.4f}")
+    ok = an >= ab - ACCURACY_TOLERANCE
+    print(
+        f"supervision label accuracy {an:.4f} now vs {ab:.4f} before (within {ACCURACY_TOLERANCE}): {'met' if ok else 'NOT met'}"
+    )
+    return ok
+
+
 def scale(args) -> None:
     torch.set_num_threads(1)
     sizes = [int(v) for v in args.scale.split(",") if v.strip()]
@@ -230,10 +375,12 @@ def main() -> int:
         help="comma-separated long sides (px): compare the Gaussian tracker at these "
         "working resolutions with full resolution instead of the quality part",
     )
+    ap.add_argument("--long", help="comma-separated view counts: the long-capture comparison instead of the quality part")
+    ap.add_argument("--versus", action="store_true", help="the tracker before its long-capture rules vs now, with consensus")
     args = ap.parse_args()
     root = scene_root(args, "tracking-bench-")
     try:
-        part = compare_support_sizes if args.support_size else quality
+        part = compare_support_sizes if args.support_size else long_captures if args.long else versus if args.versus else quality
         ok = True if args.skip_scenes else part(args, root)
         if not args.skip_scale:
             scale(args)

@@ -32,6 +32,7 @@ from trackref3d.tracking import (
     track_scene,
     trackers,
     tracking_metrics,
+    tracks_per_object,
     view_supports,
 )
 from trackref3d.tracking.synthetic import synthetic_supports
@@ -164,6 +165,39 @@ def test_reentry_keeps_identity():
     assert ts.stats["merged"] == 0
 
 
+def test_an_object_back_after_many_views_from_its_other_side_keeps_its_identity():
+    # A (Gaussians 0-99) is seen from one side (0-59) in views 0-4, then is out of the frame for 40 views
+    # (C is seen meanwhile), and comes back showing its other side (50-99): too little of the mask lies on
+    # Gaussians A's track has seen (10 of 50 < min_common), so it opens a second track. From view 50 on, A
+    # is seen whole; in view 52 the detector also boxes the side it came back with (50-99), and that
+    # mask takes the second track while A's whole mask takes the first: the fragments co-occur once.
+    spec = {}
+    for t in range(60):
+        masks, visible = [(B, 1.0)], B + BACKGROUND
+        if t < 5:
+            masks.append((A[:60], 0.9))
+            visible = visible + A[:60]
+        elif t < 45:
+            masks.append((C, 0.9))
+            visible = visible + C
+        elif t < 50:
+            masks.append((A[50:], 0.9))
+            visible = visible + A[50:]
+        else:
+            masks += [(A, 0.9)] + ([(A[50:], 0.9)] if t == 52 else [])
+            visible = visible + A
+        spec[f"{t:02d}"] = (masks, sorted(visible))
+    dets, sups = _views(spec)
+    of_a = [(v, d) for v, (masks, _) in spec.items() for d, (ids, _) in enumerate(masks) if ids[0] < 100]
+    ts = GaussianIdTracker().track(list(spec), dets, sups)
+    ts.check(dets)
+    tracks_of_a = [_track_of(ts, v, d) for v, d in of_a]
+    assert len({k for k in tracks_of_a if k != UNTRACKED}) == 1 and tracks_of_a.count(UNTRACKED) <= 1
+    assert _track_of(ts, "00", 1) == _track_of(ts, "47", 1) == _track_of(ts, "59", 1)
+    assert len(ts) == 3  # A, B, C
+    assert ts.stats["opened"] == 4 and ts.stats["merged"] == 1 and ts.stats["merge_dropped"] == 1  # A's second track
+
+
 def test_one_mask_per_track_per_view_and_no_merge_of_cooccurring_tracks():
     # view 1 holds A twice (a duplicate, e.g. two boxes on one object); view 2 holds A and B merged
     spec = {
@@ -173,7 +207,8 @@ def test_one_mask_per_track_per_view_and_no_merge_of_cooccurring_tracks():
         "3": ([(A, 1.0), (B, 1.0)], A + B),
     }
     dets, sups = _views(spec)
-    ts = GaussianIdTracker().track(list(spec), dets, sups)
+    # without the part rule and with no shared view allowed in a merge
+    ts = GaussianIdTracker(part_threshold=None, merge_overlap=0).track(list(spec), dets, sups)
     ts.check(dets)  # members in capture order, at most one per view
     a = _track_of(ts, "0", 0)
     assert _track_of(ts, "1", 0) == a and _track_of(ts, "1", 1) != a  # the better match wins, the other opens a track
@@ -184,6 +219,10 @@ def test_one_mask_per_track_per_view_and_no_merge_of_cooccurring_tracks():
     assert len(ts) == 3
     for t in ts.tracks.values():
         assert len(set(t.view_ids)) == len(t)
+    # by default the second mask of A lies within A's track (a part): left untracked, no second track
+    default = GaussianIdTracker().track(list(spec), dets, sups)
+    default.check(dets)
+    assert _track_of(default, "1", 1) == UNTRACKED and default.stats["parts"] == 1 and len(default) == 2
 
 
 def test_duplicate_masks_of_one_view_stay_untracked():
@@ -200,9 +239,10 @@ def test_duplicate_masks_of_one_view_stay_untracked():
     a = _track_of(ts, "0", 0)
     assert _track_of(ts, "1", 1) == a and _track_of(ts, "1", 0) == UNTRACKED  # J = 0.95: the 0.4 one is the twin
     assert len(ts) == 2 and ts.stats["duplicates"] == 1
-    kept = GaussianIdTracker(duplicate_threshold=None).track(list(spec), dets, sups)
+    old = dict(part_threshold=None, merge_overlap=0)  # nothing else leaves the twin out
+    kept = GaussianIdTracker(duplicate_threshold=None, **old).track(list(spec), dets, sups)
     assert _track_of(kept, "1", 0) not in (UNTRACKED, a) and kept.stats["duplicates"] == 0
-    assert GaussianIdTracker(duplicate_threshold=0.99).track(list(spec), dets, sups).stats["duplicates"] == 0
+    assert GaussianIdTracker(duplicate_threshold=0.99, **old).track(list(spec), dets, sups).stats["duplicates"] == 0
     with pytest.raises(ValueError, match="duplicate_threshold"):
         GaussianIdTracker(duplicate_threshold=0)
 
@@ -222,12 +262,31 @@ def test_merge_pass_joins_tracks_that_share_gaussians_and_never_cooccur():
     assert _track_of(merged, "3", 0) == _track_of(merged, "0", 0)
     assert np.allclose(merged.tracks[_track_of(merged, "0", 0)].support.weights, 0.8)  # mean over the six views
     assert len(GaussianIdTracker(match_threshold=0.95, merge_threshold=0.7).track(ids, dets, sups)) == 3
-    # a later view where both kinds of masks of A co-occur: the two A tracks stay apart
+    # a later view where both kinds of masks of A co-occur: with no shared view allowed the two A tracks stay apart
     spec["6"] = ([(A, 1.0), (A, 0.6)], A + B)
     dets, sups = _views(spec)
-    both = GaussianIdTracker(**strict).track(list(spec), dets, sups)
+    both = GaussianIdTracker(merge_overlap=0, **strict).track(list(spec), dets, sups)
     both.check(dets)
     assert _track_of(both, "6", 0) != _track_of(both, "6", 1) and len(both) == 3
+    # by default one shared view does not block the merge: the shorter (here: the later) track's mask there is dropped
+    one = GaussianIdTracker(**strict).track(list(spec), dets, sups)
+    one.check(dets)
+    assert len(one) == 2 and one.stats["merge_dropped"] == 1
+    assert _track_of(one, "6", 0) == _track_of(one, "3", 0) == _track_of(one, "0", 0) and _track_of(one, "6", 1) == UNTRACKED
+
+
+def test_a_part_mask_beside_the_whole_object_leaves_one_track():
+    # A is masked whole in every view; in view 4 the detector also boxes its upper half (Gaussians 0-49,
+    # a lower score). The part is no duplicate (J = 0.5 < 0.9) and matches A's track (J = 0.5), but A's
+    # whole mask takes the track; on its own it would open a second track of A that co-occurs with A's
+    # main track in view 4 and so could never be merged into it.
+    spec = {f"{t:02d}": ([(A, 0.9), (B, 0.9)] + ([(A[:50], 0.9)] if t == 4 else []), A + B + BACKGROUND) for t in range(10)}
+    dets, sups = _views(spec)
+    dets["04"] = ViewDetections("04", (4, 4), np.zeros((3, 4)), ("thing",) * 3, np.array([0.8, 0.8, 0.3]))
+    ts = GaussianIdTracker().track(list(spec), dets, sups)
+    ts.check(dets)
+    assert len(ts) == 2 and _track_of(ts, "04", 2) == UNTRACKED and ts.stats["parts"] == 1
+    assert _track_of(ts, "04", 0) == _track_of(ts, "00", 0) == _track_of(ts, "09", 0)
 
 
 def test_empty_masks_and_views_without_detections():
@@ -376,6 +435,9 @@ def test_metrics_against_hand_computed_values():
     assert purity(ts, gt) == pytest.approx(5 / 6)
     assert fragmentation(ts, gt) == 2.0
     assert tracking_metrics(ts, gt)["untracked"] == 1
+    # only t0 holds 2 detections of object 1, only t2 of object 2
+    assert tracks_per_object(ts, gt, min_detections=2) == 1.0 and np.isnan(tracks_per_object(ts, gt))
+    assert tracks_per_object(ts, gt, min_detections=1) == 2.0  # object 1: t0, t1; object 2: t1, t2
     with pytest.raises(ValueError, match="view 'v1': 3 assigned detections but 2 ground-truth ids"):
         idf1(ts, {**gt, "v1": np.array([1, 2])})
     with pytest.raises(ValueError, match="ground truth for views the TrackSet lacks"):

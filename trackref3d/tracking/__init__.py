@@ -5,7 +5,7 @@
 - :class:`GaussianIdTracker`: masks of any two views compared through their Gaussian supports
   (:func:`mask_supports`, :func:`camera_supports` for one view, :func:`scene_supports`).
 - :class:`FlowTracker`: DEVA-style optical-flow propagation and IoU matching.
-- :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation) against ground-truth object ids.
+- :func:`tracking_metrics` (IDF1, ID switches, purity, fragmentation, tracks per object) against ground-truth object ids.
 
 Importing this package imports none of its modules: each name is imported from its module the first
 time it is asked for (``from trackref3d.tracking import trackers`` loads only the registry, not torch
@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from trackref3d.tracking.api import check_tracker, register_tracker, track_scene, trackers
     from trackref3d.tracking.flow import FlowTracker
     from trackref3d.tracking.gaussian import GaussianIdTracker
-    from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics
+    from trackref3d.tracking.metrics import fragmentation, id_switches, idf1, purity, tracking_metrics, tracks_per_object
     from trackref3d.tracking.records import UNTRACKED, GaussianSupport, Track, TrackSet
     from trackref3d.tracking.supports import (
         ViewSupports,
@@ -46,6 +46,7 @@ _WHERE = {
     "idf1": "metrics",
     "purity": "metrics",
     "tracking_metrics": "metrics",
+    "tracks_per_object": "metrics",
     "UNTRACKED": "records",
     "GaussianSupport": "records",
     "Track": "records",
@@ -94,6 +95,7 @@ __all__ = [
     "track_scene",
     "trackers",
     "tracking_metrics",
+    "tracks_per_object",
     "view_supports",
     "visible_gaussians",
 ]

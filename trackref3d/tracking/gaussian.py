@@ -22,16 +22,25 @@ over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t
    second track of the object that then co-occurs with the first, so rule 4 could never join them).
    Then each view's masks are matched against every open track (not only the previous view's)
    by the Hungarian algorithm (:func:`scipy.optimize.linear_sum_assignment`) on ``J``, pairs with
-   ``J >= match_threshold`` kept: at most one mask per track per view. Unmatched masks open
-   tracks; masks with an empty support (empty masks, or masks over pixels no Gaussian renders)
-   stay :data:`UNTRACKED`.
+   ``J >= match_threshold`` kept: at most one mask per track per view. An unmatched mask that lies
+   **within** a track matched in the same view, ``sum_D min(s_m, b_k) / sum_D s_m >= part_threshold``
+   (the share of the mask's own mass the track explains; a part of the object, or a second box on
+   it, scores near 1 however small it is, where ``J`` is small), stays :data:`UNTRACKED` as well:
+   opened, it would become a second track of the object that co-occurs with the first. Other
+   unmatched masks open tracks; masks with an empty support (empty masks, or masks over pixels no
+   Gaussian renders) stay :data:`UNTRACKED`.
    Only tracks a mask shares Gaussians with can score ``J > 0``: candidates come from an inverted
    index (Gaussian -> tracks), those the bound ``J <= shared / (min_common * mask mass)`` rules
    out are skipped, and at most ``max_candidates`` (those sharing the most weight) are compared.
-4. **Merging.** Tracks that never co-occur in a view and whose accumulated supports agree
-   (the same ``J`` between ``b_k`` and ``b_l`` on the Gaussians both have seen,
+4. **Merging.** Tracks that co-occur in at most ``merge_overlap`` views and whose accumulated
+   supports agree (the same ``J`` between ``b_k`` and ``b_l`` on the Gaussians both have seen,
    ``>= merge_threshold``, with at least ``min_common`` of each support's mass in that common
-   domain) are merged, most similar pairs first, repeated until nothing merges.
+   domain) are merged, most similar pairs first, repeated until nothing merges. In a view both
+   held, the longer track's mask stays and the shorter one's becomes :data:`UNTRACKED` (one mask
+   per track per view). One shared view, a second mask of the object that took the other track,
+   would otherwise keep two fragments of one object apart for good, and the longer the capture
+   the likelier such a view is; two different objects' supports do not agree, however rarely
+   they share a view.
 
 Each track reports its support (Gaussian ids and ``b_k`` above ``min_support``), its centroid
 (support-weighted mean of the Gaussian means) and its extent (weighted 5th to 95th percentile
@@ -49,30 +58,11 @@ from scipy import sparse
 from scipy.optimize import linear_sum_assignment
 
 from trackref3d.perception.records import ViewDetections
-from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet
+from trackref3d.tracking.records import UNTRACKED, GaussianSupport, TrackSet, support_geometry
 from trackref3d.tracking.store import SupportStore, locate, sorted_unique
 from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, iter_scene_supports
 
 _INFEASIBLE = 1e6
-
-
-def weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
-    """The ``q``-quantile (0..1) of ``values`` under non-negative ``weights`` (inverted CDF)."""
-    order = np.argsort(values, kind="stable")
-    cdf = np.cumsum(weights[order])
-    return float(values[order][min(int(np.searchsorted(cdf, q * cdf[-1])), len(values) - 1)])
-
-
-def support_geometry(means: np.ndarray, support: GaussianSupport) -> tuple[tuple, tuple] | tuple[None, None]:
-    """``(centroid, extent)`` of a support over Gaussian ``means`` (N, 3): the weighted mean and the
-    weighted 5th-95th percentile span per axis; ``(None, None)`` for an empty support."""
-    if len(support) == 0 or float(support.weights.sum()) <= 0:
-        return None, None
-    pts = np.asarray(means, dtype=np.float64)[support.ids]
-    w = support.weights.astype(np.float64)
-    centroid = tuple(float(v) for v in (pts * w[:, None]).sum(0) / w.sum())
-    extent = tuple(weighted_percentile(pts[:, a], w, 0.95) - weighted_percentile(pts[:, a], w, 0.05) for a in range(3))
-    return centroid, extent
 
 
 class GaussianIdTracker:
@@ -89,6 +79,10 @@ class GaussianIdTracker:
         merge: run the merge pass (rule 4).
         duplicate_threshold: least ``J`` between two masks of one view for the lower-scored one to be
             a duplicate (rule 3); None keeps every mask.
+        part_threshold: least share of an unmatched mask's mass within a track matched in the same
+            view for the mask to be a part of that object, left untracked (rule 3); None: no part rule.
+        merge_overlap: most views two tracks may both hold and still merge (rule 4); 0: only tracks
+            that never co-occur.
         max_candidates: each mask is compared with at most this many tracks: those it shares the most
             weight with (a bound on the work per mask when many tracks, e.g. of false positives,
             overlap; the true track shares the most in practice).
@@ -107,6 +101,8 @@ class GaussianIdTracker:
         max_candidates: int = 8,
         prune_below: float = 0.05,
         duplicate_threshold: float | None = 0.9,
+        part_threshold: float | None = 0.8,
+        merge_overlap: int = 2,
     ):
         for name, value in (
             ("match_threshold", match_threshold),
@@ -133,6 +129,16 @@ class GaussianIdTracker:
         ):
             raise ValueError(f"GaussianIdTracker: duplicate_threshold must be in (0, 1] or None, got {duplicate_threshold!r}")
         self.duplicate_threshold = None if duplicate_threshold is None else float(duplicate_threshold)
+        if part_threshold is not None and (
+            isinstance(part_threshold, bool)
+            or not isinstance(part_threshold, (int, float))
+            or not 0.0 < float(part_threshold) <= 1.0
+        ):
+            raise ValueError(f"GaussianIdTracker: part_threshold must be in (0, 1] or None, got {part_threshold!r}")
+        self.part_threshold = None if part_threshold is None else float(part_threshold)
+        if isinstance(merge_overlap, bool) or not isinstance(merge_overlap, int) or merge_overlap < 0:
+            raise ValueError(f"GaussianIdTracker: merge_overlap must be a non-negative integer, got {merge_overlap!r}")
+        self.merge_overlap = merge_overlap
 
     def params(self) -> dict:
         return {
@@ -144,6 +150,8 @@ class GaussianIdTracker:
             "max_candidates": self.max_candidates,
             "prune_below": self.prune_below,
             "duplicate_threshold": self.duplicate_threshold,
+            "part_threshold": self.part_threshold,
+            "merge_overlap": self.merge_overlap,
         }
 
     # ---- entry points
@@ -231,7 +239,7 @@ class GaussianIdTracker:
         t0 = time.perf_counter()
         store = SupportStore(len(compact), len(view_ids), prune_below=self.prune_below)
         assignment = {vid: np.full(len(detections[vid]) if vid in detections else 0, UNTRACKED, np.int64) for vid in view_ids}
-        empty = duplicates = 0
+        empty = duplicates = parts = 0
         for t, (vid, masks, visible) in enumerate(views):
             if not masks:
                 continue
@@ -244,22 +252,40 @@ class GaussianIdTracker:
                 duplicates += len(live) - len(kept)
                 live = kept
             rows = [(np.searchsorted(compact, masks[i][0]), masks[i][1].astype(np.float64)) for i in live]
-            matched = dict(self._match(store, rows)) if store.n else {}
+            pairs, part_rows = self._match(store, rows) if store.n else ([], set())
+            matched = dict(pairs)
+            parts += len(part_rows)
             for r, (ids, w) in enumerate(rows):
+                if r in part_rows:
+                    continue
                 k = matched[r] if r in matched else store.new()
                 store.add(k, ids, w)
                 assignment[vid][live[r]] = k
         opened = store.n
-        groups = self._merge(store) if self.merge and store.n > 1 else list(range(store.n))
-        stats = {"opened": opened, "merged": opened - len(set(groups)), "empty_supports": empty, "duplicates": duplicates}
+        groups, dropped = self._merge(store) if self.merge and store.n > 1 else (list(range(store.n)), [])
+        for t, k in dropped:  # the weaker side's mask of a view two merged tracks both held
+            a = assignment[view_ids[t]]
+            a[a == k] = UNTRACKED
+        stats = {
+            "opened": opened,
+            "merged": opened - len(set(groups)),
+            "empty_supports": empty,
+            "duplicates": duplicates,
+            "parts": parts,
+            "merge_dropped": len(dropped),
+        }
         out = self._finish(view_ids, assignment, store, groups, compact, means)
         out.stats.update(stats, seconds=time.perf_counter() - t0, params=self.params())
         return out
 
     # ---- rules 2-3
-    def _similarity(self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-        """``(sim, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares; current view)
-        against the C tracks that share a Gaussian with any of them (0 where they share none)."""
+    def _similarity(
+        self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(sim, within, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares; current
+        view) against the C tracks that share a Gaussian with any of them (0 where they share none), and
+        (M, C) the share of the mask's mass on the common domain that lies within the track's support,
+        ``sum_D min(s_m, b_k) / sum_D s_m`` (1 for a mask of a part of the track's object)."""
         # J <= shared / mass_a and mass_a >= min_common * total_a is required: tracks on which the mask
         # puts less than match_threshold * min_common of its weight cannot match and are not compared;
         # of the others, the max_candidates with the most shared weight are.
@@ -271,8 +297,9 @@ class GaussianIdTracker:
             cands.append(np.sort(ks[ok]))
         tracks = sorted_unique(np.concatenate(cands + [np.zeros(0, np.int64)]))
         sim = np.zeros((len(rows), len(tracks)))
+        within = np.zeros((len(rows), len(tracks)))
         if not len(tracks):
-            return sim, tracks
+            return sim, within, tracks
         # the candidate tracks' mean supports and seen bits on the view's masked Gaussians, densely
         union = sorted_unique(np.concatenate([ids for ids, _ in rows]))
         parts = [store.mean(k) for k in tracks.tolist()]
@@ -294,33 +321,57 @@ class GaussianIdTracker:
             den = mass_a + mass_b[j] - num
             ok = (num > 0) & (den > 0) & (mass_a >= self.min_common * a.sum())
             sim[r, j] = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
-        return sim, tracks
+            within[r, j] = np.where(ok, num / np.where(mass_a > 0, mass_a, 1.0), 0.0)
+        return sim, within, tracks
 
-    def _match(self, store: SupportStore, rows) -> list[tuple[int, int]]:
-        sim, tracks = self._similarity(store, rows)
+    def _match(self, store: SupportStore, rows) -> tuple[list[tuple[int, int]], set[int]]:
+        """``(pairs, parts)``: the (mask row, track) pairs of rule 3 and the unmatched rows that are
+        parts of an object matched in this view (rule 3's part rule; empty without ``part_threshold``)."""
+        sim, within, tracks = self._similarity(store, rows)
         if not len(tracks):
-            return []
+            return [], set()
         ok = (sim >= self.match_threshold) & (sim > 0)
         r, c = linear_sum_assignment(np.where(ok, 1.0 - sim, _INFEASIBLE))
-        return [(int(i), int(tracks[j])) for i, j in zip(r, c) if ok[i, j]]
+        pairs = [(int(i), int(j)) for i, j in zip(r, c) if ok[i, j]]
+        parts: set[int] = set()
+        if self.part_threshold is not None and pairs:
+            taken = np.zeros(len(tracks), bool)
+            taken[[j for _, j in pairs]] = True
+            rows_matched = {i for i, _ in pairs}
+            parts = {i for i in range(len(rows)) if i not in rows_matched and (within[i, taken] >= self.part_threshold).any()}
+        return [(i, int(tracks[j])) for i, j in pairs], parts
 
     # ---- rule 4
-    def _merge(self, store: SupportStore) -> list[int]:
-        """Group of each track (the index of the track it was merged into, or its own) after merging."""
+    def _merge(self, store: SupportStore) -> tuple[list[int], list[tuple[int, int]]]:
+        """``(groups, dropped)``: the group of each track (the index of the track it was merged into, or
+        its own) after merging, and the ``(view index, track)`` members left out: where two merged tracks
+        both held a mask of a view, the shorter track's (it was the worse match there; rule 4)."""
         group = np.arange(store.n)
+        # per group, the original track holding its mask in each view
+        holder: dict[int, dict[int, int]] = {k: dict.fromkeys(store.views[k], k) for k in range(store.n)}
+        dropped: list[tuple[int, int]] = []
         while True:
             merged_now: set[int] = set()
             for _, k, other in self._merge_candidates(store):
-                if k in merged_now or other in merged_now or not _disjoint(store.views[k], store.views[other]):
+                if k in merged_now or other in merged_now or not self._may_merge(store.views[k], store.views[other]):
                     continue
+                if len(store.views[other]) > len(store.views[k]):
+                    k, other = other, k
+                for t in set(store.views[k]).intersection(store.views[other]):
+                    dropped.append((t, holder[other].pop(t)))
                 store.absorb(k, other)
+                holder[k].update(holder.pop(other))
                 group[group == other] = k
                 merged_now.update((k, other))
             if not merged_now:
-                return group.tolist()
+                return group.tolist(), sorted(dropped)
+
+    def _may_merge(self, a: list[int], b: list[int]) -> bool:
+        """Whether two tracks' view lists share at most ``merge_overlap`` views."""
+        return len(set(a).intersection(b)) <= self.merge_overlap
 
     def _merge_candidates(self, store: SupportStore) -> list[tuple[float, int, int]]:
-        """Pairs of never co-occurring tracks with ``J >= merge_threshold``, most similar first."""
+        """Pairs of tracks sharing at most ``merge_overlap`` views with ``J >= merge_threshold``, most similar first."""
         alive = [k for k in range(store.n) if len(store.ids[k])]
         if len(alive) < 2:
             return []
@@ -338,7 +389,9 @@ class GaussianIdTracker:
             k, other = alive[i], alive[j]
             # sum_min <= shared count (shares <= 1), and J >= tau with both common masses >= mc * total needs
             # sum_min >= tau * mc * (total_k + total_other) / (1 + tau): skip pairs that cannot reach it
-            if n_shared < tau * mc * (total[k] + total[other]) / (1 + tau) or not _disjoint(store.views[k], store.views[other]):
+            if n_shared < tau * mc * (total[k] + total[other]) / (1 + tau) or not self._may_merge(
+                store.views[k], store.views[other]
+            ):
                 continue
             sim = self._pair_similarity(store, k, other, means[k], means[other])
             if sim >= tau and sim > 0:
@@ -376,10 +429,6 @@ class GaussianIdTracker:
             centroid, extent = support_geometry(means, support) if means is not None else (None, None)
             fields[tid] = {"support": support, "centroid": centroid, "extent": extent}
         return TrackSet.from_assignment(view_ids, final, "gaussian", fields)
-
-
-def _disjoint(a: list[int], b: list[int]) -> bool:
-    return not set(a).intersection(b)
 
 
 def _check_views(view_ids: Sequence[str], detections: Mapping[str, ViewDetections]) -> None:

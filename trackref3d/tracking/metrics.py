@@ -17,6 +17,9 @@ Definitions:
   belong to its majority object; the mean over tracks weighted by their object detections.
 - **Fragmentation**: per object with at least one tracked detection, the number of distinct
   tracks holding its detections; the mean over those objects (1 is perfect).
+- **Tracks per object**: the same count over the tracks holding at least ``min_detections`` (3)
+  of the object's detections (a stray detection in another object's track is left out, so it
+  counts lasting fragments); the mean over the objects with at least one such track.
 """
 
 from __future__ import annotations
@@ -109,15 +112,30 @@ def fragmentation(tracks: TrackSet, gt: Mapping[str, np.ndarray]) -> float:
     return float(np.mean([len(np.unique(tr[sel][ob[sel] == o])) for o in objs]))
 
 
+def tracks_per_object(tracks: TrackSet, gt: Mapping[str, np.ndarray], *, min_detections: int = 3) -> float:
+    """Mean over objects of the number of tracks holding at least ``min_detections`` of their
+    detections, over the objects with one such track; NaN if none."""
+    tr, ob = _pairs(tracks, gt)
+    sel = (tr != UNTRACKED) & (ob > 0)
+    per_object: dict[int, int] = {}
+    for o in np.unique(ob[sel]):
+        _, counts = np.unique(tr[sel][ob[sel] == o], return_counts=True)
+        if (counts >= min_detections).any():
+            per_object[int(o)] = int((counts >= min_detections).sum())
+    return float(np.mean(list(per_object.values()))) if per_object else float("nan")
+
+
 def tracking_metrics(tracks: TrackSet, gt: Mapping[str, np.ndarray]) -> dict:
     """Every metric of the module docstring in one dict: the :func:`idf1` keys plus ``id_switches``,
-    ``purity``, ``fragmentation``, ``tracks`` and ``untracked`` (object detections left untracked)."""
+    ``purity``, ``fragmentation``, ``tracks_per_object``, ``tracks`` and ``untracked`` (object
+    detections left untracked)."""
     tr, ob = _pairs(tracks, gt)
     out = idf1(tracks, gt)
     out.update(
         id_switches=id_switches(tracks, gt),
         purity=purity(tracks, gt),
         fragmentation=fragmentation(tracks, gt),
+        tracks_per_object=tracks_per_object(tracks, gt),
         tracks=len(tracks),
         untracked=int(((tr == UNTRACKED) & (ob > 0)).sum()),
     )

@@ -48,6 +48,25 @@ class GaussianSupport:
         return int(self.ids.size)
 
 
+def weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The ``q``-quantile (0..1) of ``values`` under non-negative ``weights`` (inverted CDF)."""
+    order = np.argsort(values, kind="stable")
+    cdf = np.cumsum(weights[order])
+    return float(values[order][min(int(np.searchsorted(cdf, q * cdf[-1])), len(values) - 1)])
+
+
+def support_geometry(means: np.ndarray, support: GaussianSupport) -> tuple[tuple, tuple] | tuple[None, None]:
+    """``(centroid, extent)`` of a support over Gaussian ``means`` (N, 3): the weighted mean and the
+    weighted 5th-95th percentile span per axis; ``(None, None)`` for an empty support."""
+    if len(support) == 0 or float(support.weights.sum()) <= 0:
+        return None, None
+    pts = np.asarray(means, dtype=np.float64)[support.ids]
+    w = support.weights.astype(np.float64)
+    centroid = tuple(float(v) for v in (pts * w[:, None]).sum(0) / w.sum())
+    extent = tuple(weighted_percentile(pts[:, a], w, 0.95) - weighted_percentile(pts[:, a], w, 0.05) for a in range(3))
+    return centroid, extent
+
+
 @dataclass(eq=False)
 class Track:
     """One object followed across views.

@@ -119,9 +119,13 @@ class SupportStore:
         return bits(self.seen[k], ids)
 
     def absorb(self, k: int, other: int) -> None:
-        """Merge track ``other`` into ``k`` (their views must be disjoint); ``other`` is emptied."""
+        """Merge track ``other`` into ``k``; ``other`` is emptied. In the views both hold (the caller keeps
+        ``k``'s mask there and drops ``other``'s), ``n(g)`` counts the view once; ``other``'s shares of those
+        views stay in the sums (the store does not keep single masks), a bias of at most one mask per
+        shared view."""
         ka, kb = self.ids[k], self.ids[other]
         va, vb = self.views[k], self.views[other]
+        shared = sorted(set(va).intersection(vb))
         pos, hit = locate(ka, kb)
         only_a = np.ones(len(ka), bool)
         only_a[pos[hit]] = False
@@ -131,8 +135,10 @@ class SupportStore:
         self.sums[k][pos[hit]] += self.sums[other][hit]
         extra = count_bits(self.view_bits, va, kb[~hit])
         self._insert(k, kb[~hit], self.sums[other][~hit], self.counts[other][~hit] + extra)
+        if shared:  # both sides counted the shared views
+            self.counts[k] = self.counts[k] - count_bits(self.view_bits, shared, self.ids[k])
         self.seen[k] |= self.seen[other]
-        self.views[k] = sorted(va + vb)
+        self.views[k] = sorted(set(va).union(vb))
         self.ids[other], self.sums[other], self.counts[other] = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         self.views[other] = []
         self.seen[other] = 0
