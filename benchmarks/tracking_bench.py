@@ -65,7 +65,7 @@ from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
 IDF1_TARGET = 0.9
 #: The Gaussian-ID tracker's options before its long-capture rules (the part rule, shared views in a merge).
-BEFORE = {"part_threshold": None, "merge_overlap": 0}
+BEFORE = {"part_threshold": None, "merge_overlap": 0, "merged_share": None}
 ACCURACY_TOLERANCE = 0.005
 LONG_TARGETS = {"fragmentation": 1.2, "idf1": 0.95, "purity": 0.98}
 LONG_GROWTH_TOLERANCE = 0.05

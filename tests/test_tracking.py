@@ -289,6 +289,22 @@ def test_a_part_mask_beside_the_whole_object_leaves_one_track():
     assert _track_of(ts, "04", 0) == _track_of(ts, "00", 0) == _track_of(ts, "09", 0)
 
 
+def test_a_mask_of_two_tracked_objects_joins_neither():
+    # A and B are masked apart in views 0-5; in view 6 one mask covers both (the detector merged them,
+    # and the ground truth gives it to one of them). Matched to either track it would put a detection of
+    # one object into the other's track (and the other's Gaussians into its support), a fragment of the
+    # first object however long the capture; left untracked it is neither. A mask grazing B (A plus 10
+    # of B's Gaussians) is still A's.
+    spec = {f"{t}": ([(A, 0.9), (B, 0.9)], A + B + BACKGROUND) for t in range(6)}
+    spec["6"] = ([(A + B, 0.9)], A + B + BACKGROUND)
+    spec["7"] = ([(A + B[:10], 0.9), (B[10:], 0.9)], A + B + BACKGROUND)
+    dets, sups = _views(spec)
+    ts = GaussianIdTracker().track(list(spec), dets, sups)
+    ts.check(dets)
+    assert _track_of(ts, "6", 0) == UNTRACKED and ts.stats["merged_masks"] == 1 and len(ts) == 2
+    assert _track_of(ts, "7", 0) == _track_of(ts, "0", 0) and _track_of(ts, "7", 1) == _track_of(ts, "0", 1)
+
+
 def test_empty_masks_and_views_without_detections():
     spec = {"0": ([(A, 1.0), ([], 1.0)], A + B), "1": ([], A + B), "3": ([(A, 1.0)], A + B)}
     dets, sups = _views(spec)

@@ -26,8 +26,14 @@ over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t
    **within** a track matched in the same view, ``sum_D min(s_m, b_k) / sum_D s_m >= part_threshold``
    (the share of the mask's own mass the track explains; a part of the object, or a second box on
    it, scores near 1 however small it is, where ``J`` is small), stays :data:`UNTRACKED` as well:
-   opened, it would become a second track of the object that co-occurs with the first. Other
-   unmatched masks open tracks; masks with an empty support (empty masks, or masks over pixels no
+   opened, it would become a second track of the object that co-occurs with the first. A mask
+   that **spans two tracks** (the second of the two tracks explaining most of its mass adds at
+   least ``merged_share`` of it that the first does not, ``sum min(s_m, b_k) / sum s_m`` over the
+   mask's Gaussians, and the two were seen together in more than ``merge_overlap`` views, so they
+   are two objects, not two fragments of one that rule 4 may still merge) is not matched and stays :data:`UNTRACKED`: it is a detector's merge of two
+   objects, and in whichever track it went it would be a detection of one object in the other's
+   track (the longer the capture, the more objects have one) and put the other's Gaussians into
+   the track's support. Other unmatched masks open tracks; masks with an empty support (empty masks, or masks over pixels no
    Gaussian renders) stay :data:`UNTRACKED`.
    Only tracks a mask shares Gaussians with can score ``J > 0``: candidates come from an inverted
    index (Gaussian -> tracks), those the bound ``J <= shared / (min_common * mask mass)`` rules
@@ -83,6 +89,8 @@ class GaussianIdTracker:
             view for the mask to be a part of that object, left untracked (rule 3); None: no part rule.
         merge_overlap: most views two tracks may both hold and still merge (rule 4); 0: only tracks
             that never co-occur.
+        merged_share: least share of a mask's mass that a second track must explain beyond the first
+            for the mask to span two tracks, left untracked (rule 3); None: no such rule.
         max_candidates: each mask is compared with at most this many tracks: those it shares the most
             weight with (a bound on the work per mask when many tracks, e.g. of false positives,
             overlap; the true track shares the most in practice).
@@ -103,6 +111,7 @@ class GaussianIdTracker:
         duplicate_threshold: float | None = 0.9,
         part_threshold: float | None = 0.8,
         merge_overlap: int = 2,
+        merged_share: float | None = 0.2,
     ):
         for name, value in (
             ("match_threshold", match_threshold),
@@ -139,6 +148,11 @@ class GaussianIdTracker:
         if isinstance(merge_overlap, bool) or not isinstance(merge_overlap, int) or merge_overlap < 0:
             raise ValueError(f"GaussianIdTracker: merge_overlap must be a non-negative integer, got {merge_overlap!r}")
         self.merge_overlap = merge_overlap
+        if merged_share is not None and (
+            isinstance(merged_share, bool) or not isinstance(merged_share, (int, float)) or not 0.0 < float(merged_share) <= 0.5
+        ):
+            raise ValueError(f"GaussianIdTracker: merged_share must be in (0, 0.5] or None, got {merged_share!r}")
+        self.merged_share = None if merged_share is None else float(merged_share)
 
     def params(self) -> dict:
         return {
@@ -152,6 +166,7 @@ class GaussianIdTracker:
             "duplicate_threshold": self.duplicate_threshold,
             "part_threshold": self.part_threshold,
             "merge_overlap": self.merge_overlap,
+            "merged_share": self.merged_share,
         }
 
     # ---- entry points
@@ -239,7 +254,7 @@ class GaussianIdTracker:
         t0 = time.perf_counter()
         store = SupportStore(len(compact), len(view_ids), prune_below=self.prune_below)
         assignment = {vid: np.full(len(detections[vid]) if vid in detections else 0, UNTRACKED, np.int64) for vid in view_ids}
-        empty = duplicates = parts = 0
+        empty = duplicates = parts = merged_masks = 0
         for t, (vid, masks, visible) in enumerate(views):
             if not masks:
                 continue
@@ -252,11 +267,12 @@ class GaussianIdTracker:
                 duplicates += len(live) - len(kept)
                 live = kept
             rows = [(np.searchsorted(compact, masks[i][0]), masks[i][1].astype(np.float64)) for i in live]
-            pairs, part_rows = self._match(store, rows) if store.n else ([], set())
+            pairs, part_rows, spanning = self._match(store, rows) if store.n else ([], set(), set())
             matched = dict(pairs)
             parts += len(part_rows)
+            merged_masks += len(spanning)
             for r, (ids, w) in enumerate(rows):
-                if r in part_rows:
+                if r in part_rows or r in spanning:
                     continue
                 k = matched[r] if r in matched else store.new()
                 store.add(k, ids, w)
@@ -272,6 +288,7 @@ class GaussianIdTracker:
             "empty_supports": empty,
             "duplicates": duplicates,
             "parts": parts,
+            "merged_masks": merged_masks,
             "merge_dropped": len(dropped),
         }
         out = self._finish(view_ids, assignment, store, groups, compact, means)
@@ -281,11 +298,12 @@ class GaussianIdTracker:
     # ---- rules 2-3
     def _similarity(
         self, store: SupportStore, rows: list[tuple[np.ndarray, np.ndarray]]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(sim, within, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares; current
-        view) against the C tracks that share a Gaussian with any of them (0 where they share none), and
-        (M, C) the share of the mask's mass on the common domain that lies within the track's support,
-        ``sum_D min(s_m, b_k) / sum_D s_m`` (1 for a mask of a part of the track's object)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(sim, within, spanning, tracks)``: (M, C) weighted Jaccard of each mask (compact ids, shares;
+        current view) against the C tracks that share a Gaussian with any of them (0 where they share
+        none); (M, C) the share of the mask's mass on the common domain that lies within the track's
+        support, ``sum_D min(s_m, b_k) / sum_D s_m`` (1 for a mask of a part of the track's object); and
+        bool (M,), whether the mask spans two tracks (rule 3's merged masks)."""
         # J <= shared / mass_a and mass_a >= min_common * total_a is required: tracks on which the mask
         # puts less than match_threshold * min_common of its weight cannot match and are not compared;
         # of the others, the max_candidates with the most shared weight are.
@@ -298,8 +316,9 @@ class GaussianIdTracker:
         tracks = sorted_unique(np.concatenate(cands + [np.zeros(0, np.int64)]))
         sim = np.zeros((len(rows), len(tracks)))
         within = np.zeros((len(rows), len(tracks)))
+        spanning = np.zeros(len(rows), bool)
         if not len(tracks):
-            return sim, within, tracks
+            return sim, within, spanning, tracks
         # the candidate tracks' mean supports and seen bits on the view's masked Gaussians, densely
         union = sorted_unique(np.concatenate([ids for ids, _ in rows]))
         parts = [store.mean(k) for k in tracks.tolist()]
@@ -322,15 +341,29 @@ class GaussianIdTracker:
             ok = (num > 0) & (den > 0) & (mass_a >= self.min_common * a.sum())
             sim[r, j] = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
             within[r, j] = np.where(ok, num / np.where(mass_a > 0, mass_a, 1.0), 0.0)
-        return sim, within, tracks
+            if self.merged_share is not None and len(j) > 1:
+                # the two tracks holding most of the mask: does the second explain mass the first does not?
+                inside = num / a.sum()
+                first, second = np.argsort(-inside, kind="stable")[:2]
+                if inside[second] >= self.merged_share and self._distinct(store, int(ks[first]), int(ks[second])):
+                    both = np.minimum(a, np.maximum(b[j[first], p], b[j[second], p])).sum() / a.sum()
+                    spanning[r] = both - inside[first] >= self.merged_share
+        return sim, within, spanning, tracks
 
-    def _match(self, store: SupportStore, rows) -> tuple[list[tuple[int, int]], set[int]]:
-        """``(pairs, parts)``: the (mask row, track) pairs of rule 3 and the unmatched rows that are
-        parts of an object matched in this view (rule 3's part rule; empty without ``part_threshold``)."""
-        sim, within, tracks = self._similarity(store, rows)
+    def _distinct(self, store: SupportStore, k: int, other: int) -> bool:
+        """Whether tracks ``k`` and ``other`` are two objects: seen together in more views than a merge
+        allows (two fragments of one object, which could still merge, are not)."""
+        return len(set(store.views[k]).intersection(store.views[other])) > self.merge_overlap
+
+    def _match(self, store: SupportStore, rows) -> tuple[list[tuple[int, int]], set[int], set[int]]:
+        """``(pairs, parts, spanning)``: the (mask row, track) pairs of rule 3, the unmatched rows that are
+        parts of an object matched in this view (empty without ``part_threshold``) and the rows of masks
+        spanning two tracks (empty without ``merged_share``), neither matched."""
+        sim, within, spans, tracks = self._similarity(store, rows)
         if not len(tracks):
-            return [], set()
-        ok = (sim >= self.match_threshold) & (sim > 0)
+            return [], set(), set()
+        spanning = set(np.flatnonzero(spans).tolist())
+        ok = (sim >= self.match_threshold) & (sim > 0) & ~spans[:, None]
         r, c = linear_sum_assignment(np.where(ok, 1.0 - sim, _INFEASIBLE))
         pairs = [(int(i), int(j)) for i, j in zip(r, c) if ok[i, j]]
         parts: set[int] = set()
@@ -338,8 +371,12 @@ class GaussianIdTracker:
             taken = np.zeros(len(tracks), bool)
             taken[[j for _, j in pairs]] = True
             rows_matched = {i for i, _ in pairs}
-            parts = {i for i in range(len(rows)) if i not in rows_matched and (within[i, taken] >= self.part_threshold).any()}
-        return [(i, int(tracks[j])) for i, j in pairs], parts
+            parts = {
+                i
+                for i in range(len(rows))
+                if i not in rows_matched and i not in spanning and (within[i, taken] >= self.part_threshold).any()
+            }
+        return [(i, int(tracks[j])) for i, j in pairs], parts, spanning
 
     # ---- rule 4
     def _merge(self, store: SupportStore) -> tuple[list[int], list[tuple[int, int]]]:
