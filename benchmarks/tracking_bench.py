@@ -52,6 +52,7 @@ import shutil  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -65,7 +66,7 @@ from trackref3d.tracking.synthetic import synthetic_supports  # noqa: E402
 
 IDF1_TARGET = 0.9
 #: The Gaussian-ID tracker's options before its long-capture rules (the part rule, shared views in a merge).
-BEFORE = {"part_threshold": None, "merge_overlap": 0, "merged_share": None}
+BEFORE: dict[str, Any] = {"part_threshold": None, "merge_overlap": 0, "merged_share": None}
 ACCURACY_TOLERANCE = 0.005
 LONG_TARGETS = {"fragmentation": 1.2, "idf1": 0.95, "purity": 0.98}
 LONG_GROWTH_TOLERANCE = 0.05
@@ -230,8 +231,14 @@ def _tracked(options: dict, inputs: dict, view_ids: list[str]) -> tuple[dict, fl
     return tracking_metrics(ts, sub(inputs["gt"])), time.perf_counter() - t
 
 
-LONG_COLUMNS = (("idf1", "IDF1", ".3f"), ("purity", "purity", ".3f"), ("fragmentation", "frag", ".2f"))
-LONG_COLUMNS += (("id_switches", "IDsw", ".1f"), ("tracks_per_object", "trk/obj", ".2f"), ("tracks", "tracks", ".1f"))
+LONG_COLUMNS = (
+    ("idf1", "IDF1", ".3f"),
+    ("purity", "purity", ".3f"),
+    ("fragmentation", "frag", ".2f"),
+    ("id_switches", "IDsw", ".1f"),
+    ("tracks_per_object", "trk/obj", ".2f"),
+    ("tracks", "tracks", ".1f"),
+)
 
 
 def long_captures(args, root: Path) -> bool:
