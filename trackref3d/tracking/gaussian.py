@@ -27,14 +27,15 @@ over the view's visible Gaussians) and ``V_t`` the Gaussians visible in view ``t
    (the share of the mask's own mass the track explains; a part of the object, or a second box on
    it, scores near 1 however small it is, where ``J`` is small), stays :data:`UNTRACKED` as well:
    opened, it would become a second track of the object that co-occurs with the first. A mask
-   that **spans two tracks** (the second of the two tracks explaining most of its mass adds at
-   least ``merged_share`` of it that the first does not, ``sum min(s_m, b_k) / sum s_m`` over the
-   mask's Gaussians, and the two were seen together in more than ``merge_overlap`` views, so they
-   are two objects, not two fragments of one that rule 4 may still merge) is not matched and stays :data:`UNTRACKED`: it is a detector's merge of two
-   objects, and in whichever track it went it would be a detection of one object in the other's
-   track (the longer the capture, the more objects have one) and put the other's Gaussians into
-   the track's support. Other unmatched masks open tracks; masks with an empty support (empty masks, or masks over pixels no
-   Gaussian renders) stay :data:`UNTRACKED`.
+   that **spans two tracks** is not matched and stays :data:`UNTRACKED` too: the second of the
+   two tracks explaining most of its mass (``sum min(s_m, b_k) / sum s_m`` over the mask's
+   Gaussians) adds at least ``merged_share`` of it that the first does not, and the two were seen
+   together in more than ``merge_overlap`` views (two objects, not two fragments of one that rule
+   4 may still merge). It is a detector's merge of two objects: in whichever track it went it
+   would be a detection of one object in the other's track (the longer the capture, the more
+   objects have one) and put the other's Gaussians into the track's support. Other unmatched
+   masks open tracks; masks with an empty support (empty masks, or masks over pixels no Gaussian
+   renders) stay :data:`UNTRACKED`.
    Only tracks a mask shares Gaussians with can score ``J > 0``: candidates come from an inverted
    index (Gaussian -> tracks), those the bound ``J <= shared / (min_common * mask mass)`` rules
    out are skipped, and at most ``max_candidates`` (those sharing the most weight) are compared.
