@@ -25,7 +25,9 @@ Then one field per variant, trained on the training views and evaluated on the t
 - ``descriptions-only``: the ReferSplat-style baseline on full consensus (descriptions only);
 - ``hts-raw``: HTS on the raw per-view labels (the paper's Table 6 effect);
 - ``hts-word-dropout``, ``descriptions-only-word-dropout`` (only when asked for): both objectives with
-  word dropout 0.2 (``TrainConfig.word_dropout``), the sensitivity of the HTS gap to it.
+  word dropout 0.2 (``TrainConfig.word_dropout``), the sensitivity of the HTS gap to it;
+- ``hts-min-views-1``, ``-2``, ``-3`` (only when asked for): HTS with ``TrainConfig.min_track_views`` 1
+  (every track), 2 and 3 (tracks seen in fewer views left out of training).
 
 Query groups: ``paraphrase`` (held-out phrasings no training text uses: the referring score),
 ``description`` (the scene's ground-truth descriptions), ``category`` (short category names against
@@ -68,6 +70,10 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     # sensitivity, not in the default run: both objectives with word dropout 0.2
     "hts-word-dropout": ("full", {"objective": "hts", "word_dropout": 0.2}),
     "descriptions-only-word-dropout": ("full", {"objective": "descriptions-only", "word_dropout": 0.2}),
+    # sensitivity, not in the default run: HTS leaving out tracks seen in fewer than 1, 2 or 3 views
+    "hts-min-views-1": ("full", {"objective": "hts", "min_track_views": 1}),
+    "hts-min-views-2": ("full", {"objective": "hts", "min_track_views": 2}),
+    "hts-min-views-3": ("full", {"objective": "hts", "min_track_views": 3}),
 }
 DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-relation-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
 GROUPS = ("paraphrase", "description", "category", "lexical")
@@ -295,6 +301,9 @@ def main() -> int:
         "hts-raw": "HTS on per-view labels",
         "hts-word-dropout": "HTS, word dropout 0.2",
         "descriptions-only-word-dropout": "descriptions only, word dropout 0.2",
+        "hts-min-views-1": "HTS, every track (min_track_views 1)",
+        "hts-min-views-2": "HTS, tracks in >= 2 views",
+        "hts-min-views-3": "HTS, tracks in >= 3 views",
     }
     kinds = {
         "full": "full consensus + lexicon (train half)",

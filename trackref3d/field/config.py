@@ -69,6 +69,10 @@ class TrainConfig:
         max_contributors: keep only each pixel's ``k`` largest weights in the lists (None: the
             complete lists); steps then record the mean weight the cap dropped at their pixels.
         aliases: False leaves the aliases out of the hts texts (ablation).
+        min_track_views: tracks seen in fewer views (``TrackRecord.n_views``, train and test views
+            alike) are left out of training: their masks are not targets and their texts not
+            queries (:func:`~trackref3d.field.texts.training_texts`; not applied to a dataset
+            labelled without tracking).
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off by default: it did not change held-out paraphrases; command not recorded).
         word_dropout: during training, each word of a text is left out with this probability (at least
@@ -104,6 +108,7 @@ class TrainConfig:
     weight_share: float = 0.999
     max_contributors: int | None = None
     aliases: bool = True
+    min_track_views: int = 1
     sentence_token: bool = False
     word_dropout: float = 0.0
     feature_dim: int = FEATURE_DIM
@@ -146,6 +151,9 @@ class TrainConfig:
         for name in ("aliases", "sentence_token"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        v = self.min_track_views
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{WHERE}.min_track_views", f"must be a whole number >= 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ConfigError(f"{WHERE}.seed", f"must be a whole number, got {self.seed!r}")
 

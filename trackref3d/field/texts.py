@@ -126,17 +126,22 @@ def training_texts(
     *,
     aliases: bool = True,
     sizes: Mapping[str, tuple[int, int]] | None = None,
+    min_views: int = 1,
 ) -> TrainingTexts:
     """The queries of ``ds`` on the training views ``view_ids`` (see the module docstring).
 
     ``sizes`` maps a view to the ``(height, width)`` it trains at when that is not its masks' size:
     its masks are then area-resampled (:func:`~trackref3d.scene.resample.area_resample`) one at a
     time into float32 coverages, so no view's full-resolution masks are all kept.
-    Masks of untracked detections (track -1) and masks without an RLE are not used. Raises
-    ConfigError when the views hold no usable query.
+    Masks of untracked detections (track -1) and masks without an RLE are not used, nor the masks of
+    tracks seen in fewer than ``min_views`` views (:attr:`~trackref3d.dataset.records.TrackRecord.n_views`;
+    mostly a detector's false positives): like untracked ones, their pixels are negatives of every
+    text. The minimum does not apply to a dataset labelled without tracking (tracker ``"none"``), where
+    every track is one mask. Raises ConfigError when the views hold no usable query.
     """
     check_objective(objective)
-    tracks = {t.track_id: t for t in ds.tracks}
+    least = 1 if ds.tracking.get("tracker") == "none" else min_views
+    tracks = {t.track_id: t for t in ds.tracks if t.n_views >= least}
     index: dict[str, int] = {}
     members: list[set[str]] = []
     views: list[ViewTargets] = []
@@ -180,7 +185,9 @@ def training_texts(
         )
     if not views:
         raise ConfigError(
-            f"{ds.name}/{ds.scene_id}", f"no tracked masks with {objective} texts in the {len(view_ids)} training views"
+            f"{ds.name}/{ds.scene_id}",
+            f"no tracked masks with {objective} texts in the {len(view_ids)} training views"
+            + (f" (tracks seen in at least {least} views)" if least > 1 else ""),
         )
     identities = sorted(set().union(*members))
     col = {name: i for i, name in enumerate(identities)}

@@ -123,7 +123,9 @@ class Trainer:
             self.view_ids = [self.view_ids[i] for i in picks]
         self.cameras = {vid: training_camera(scene.view(vid).camera, config.train_size) for vid in self.view_ids}
         sizes = {vid: (c.height, c.width) for vid, c in self.cameras.items()}
-        self.data: TrainingTexts = training_texts(dataset, self.view_ids, config.objective, aliases=config.aliases, sizes=sizes)
+        self.data: TrainingTexts = training_texts(
+            dataset, self.view_ids, config.objective, aliases=config.aliases, sizes=sizes, min_views=config.min_track_views
+        )
         for v in self.data.views:
             v.masks, v.membership = v.masks.to(self.device), v.membership.to(self.device)
         self.encoder = encoder if encoder is not None else _load_encoder(config.text_encoder, self.device)
