@@ -230,7 +230,13 @@ class TrackInfo(BaseModel):
     agreement: float
     label_histogram: dict[str, int]
     keyframe_view: str | None
-    n_views: int
+    n_views: int = Field(description="Views the track has a mask in.")
+    few_views: bool = Field(
+        description="Seen in fewer views than trackref3d.dataset.FEW_VIEWS: mostly false detections, whatever the agreement."
+    )
+    certainty_rank: int = Field(
+        description="Position in the least-certain-first order (0: least certain; few-view tracks first, then by agreement)."
+    )
     descriptions: list[str]
     thumbnail_url: str | None
 

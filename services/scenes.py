@@ -68,7 +68,10 @@ def load_scene_dataset(dataset_uri: str, scene_id: str):
 
 
 def scene_detail(name: str, dataset_uri: str, scene_id: str) -> dict:
-    """The API's ``SceneDetail`` of a published scene (``field`` None: the caller knows about fields)."""
+    """The API's ``SceneDetail`` of a published scene (``field`` None: the caller knows about fields);
+    tracks by id, each with its place in the least-certain-first order (``certainty_rank``)."""
+    from trackref3d.dataset.certainty import certainty_ranks, few_views
+
     ds = load_scene_dataset(dataset_uri, scene_id)
     base = f"/v1/datasets/{name}/{scene_id}"
     per_view: dict[str, int] = {}
@@ -85,6 +88,7 @@ def scene_detail(name: str, dataset_uri: str, scene_id: str) -> dict:
         }
         for v in ds.views
     ]
+    ranks = certainty_ranks(ds.tracks)
     tracks = [
         {
             "track_id": t.track_id,
@@ -94,6 +98,8 @@ def scene_detail(name: str, dataset_uri: str, scene_id: str) -> dict:
             "label_histogram": {k: int(n) for k, n in t.label_histogram.items()},
             "keyframe_view": t.keyframe_view,
             "n_views": int(t.n_views),
+            "few_views": few_views(t),
+            "certainty_rank": ranks[t.track_id],
             "descriptions": list(t.descriptions),
             "thumbnail_url": f"{base}/tracks/{t.track_id}/thumbnail.png" if t.keyframe_view else None,
         }

@@ -24,9 +24,14 @@ import pytest
 from trackref3d import ConfigError, FormatError, StorageError, storage
 from trackref3d.consensus.records import Consensus, MaskLabel, TrackConsensus
 from trackref3d.dataset import (
+    FEW_VIEWS,
     SCHEMA_VERSION,
     NotPublishedError,
+    TrackRecord,
     build_dataset,
+    certainty_ranks,
+    few_views,
+    least_certain_first,
     list_scenes,
     read_dataset,
     read_manifest,
@@ -35,6 +40,7 @@ from trackref3d.dataset import (
     write_dataset,
     write_ref_lerf,
 )
+from trackref3d.dataset.summary import summarize
 from trackref3d.perception.precomputed import parse_coco, read_precomputed
 from trackref3d.perception.records import ViewDetections
 from trackref3d.rle import RLE
@@ -351,3 +357,40 @@ def test_dataset_show_lists_the_scenes_of_a_dataset(tmp_path, labelled):
     assert all(s["counts"]["tracks"] == len(ds.tracks) for s in listed)
     r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1")], capture_output=True, text=True)
     assert r.returncode == 0 and "2 scenes" in r.stdout and "kitchen" in r.stdout and "ramen" not in r.stdout
+
+
+def test_view_count_column_is_written_and_read_back(tmp_path, labelled):
+    _, _, tracks, _, ds = labelled
+    uri = write_dataset(ds, str(tmp_path / "out"))
+    table = pq.read_table(storage.join(uri, "tracks.parquet"))
+    masks = pq.read_table(storage.join(uri, "masks.parquet")).to_pylist()
+    seen: dict[int, set[str]] = {}
+    for m in masks:
+        if m["track_id"] >= 0:
+            seen.setdefault(m["track_id"], set()).add(m["view_id"])
+    stored = dict(zip(table.column("track_id").to_pylist(), table.column("n_views").to_pylist(), strict=True))
+    assert stored == {tid: len(views) for tid, views in seen.items()} == {tid: len(t) for tid, t in tracks.tracks.items()}
+    assert {t.track_id: t.n_views for t in read_dataset(uri).tracks} == stored
+    # The column is required: a dataset without it is refused by name.
+    _rewrite(uri, "tracks.parquet", table.drop_columns(["n_views"]))
+    with pytest.raises(FormatError, match=r"tracks\.parquet: missing column\(s\) n_views"):
+        read_dataset(uri)
+
+
+def test_least_certain_first_puts_few_view_tracks_first(labelled):
+    *_, ds = labelled
+
+    def track(tid: int, n_views: int, agreement: float) -> TrackRecord:
+        return TrackRecord(tid, f"t{tid}", agreement, {f"t{tid}": n_views}, ds.views[0].view_id, (), (), n_views)
+
+    made = [track(1, 10, 0.5), track(2, 1, 1.0), track(3, 2, 1.0), track(4, 3, 1.0), track(5, 40, 0.9), track(6, 1, 0.5)]
+    order = [t.track_id for t in least_certain_first(made)]
+    # one view (lower agreement first), two views, then the rest by ascending agreement
+    assert order == [6, 2, 3, 1, 5, 4]
+    assert certainty_ranks(made) == {tid: i for i, tid in enumerate(order)}
+    assert [t.track_id for t in made if few_views(t)] == [2, 3, 6] and FEW_VIEWS == 3
+    s = summarize(dataclasses.replace(ds, tracks=tuple(made)), {}, "mem://x")
+    assert [r["track_id"] for r in s["tracks"]] == order
+    assert [r["few_views"] for r in s["tracks"]] == [True, True, True, False, False, False]
+    assert [r["n_views"] for r in s["tracks"]] == [1, 1, 2, 10, 40, 3]
+    assert s["few_view_tracks"] == 3 and s["few_views_below"] == FEW_VIEWS

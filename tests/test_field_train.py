@@ -130,6 +130,63 @@ def test_the_words_of_a_sense_are_training_texts_shared_by_the_tracks_under_them
     assert "object" not in tg  # generic nouns are description heads, not texts of their own
 
 
+def _one_view_and_confirmed(tracker: str):
+    """A one-view dataset: a "mug" seen in 5 views, a "ghost" seen once and a "mug" seen in 2 views
+    (n_views as the consensus counted them over the whole capture)."""
+    from trackref3d.dataset.records import ConsensusDataset, ViewRecord
+    from trackref3d.rle import encode
+
+    def mask(mask_id: int, track_id: int, col: int) -> MaskRecord:
+        m = np.zeros((2, 6), bool)
+        m[:, col : col + 2] = True
+        return MaskRecord("0000", mask_id, track_id, "x", None, None, 0.9, (0.0, 0.0, 1.0, 1.0), None, encode(m))
+
+    tracks = (
+        TrackRecord(1, "mug", 0.6, {"mug": 3, "cup": 2}, "0000", ("the red mug",), ("cup",), 5),
+        TrackRecord(2, "ghost", 1.0, {"ghost": 1}, "0000", (), (), 1),
+        TrackRecord(3, "mug", 1.0, {"mug": 2}, "0000", ("the small mug",), (), 2),
+    )
+    view = ViewRecord(
+        "0000", None, 6, 2, ((1, 0, 0), (0, 1, 0), (0, 0, 1)), tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
+    )
+    masks = (mask(0, 1, 0), mask(1, 2, 2), mask(2, 3, 4))
+    return ConsensusDataset("d", "s", "h", (view,), masks, tracks, tracking={"tracker": tracker})
+
+
+def test_tracks_seen_in_fewer_than_min_views_are_left_out_of_training():
+    ds = _one_view_and_confirmed("gaussian")
+    every = training_texts(ds, ["0000"], min_views=1)
+    assert "ghost" in every.texts and "track:2" in every.identities
+    two = training_texts(ds, ["0000"], min_views=2)
+    assert "ghost" not in two.texts and "track:2" not in two.identities
+    assert two.identities == ["track:1", "track:3"]
+    tg = _targets(two, "0000")
+    # The ghost's pixels are targets of no text: the "mug" of both confirmed mugs covers columns 0-1 and 4-5 only.
+    assert tg["mug"].reshape(2, 6).tolist() == [[True, True, False, False, True, True]] * 2
+    three = training_texts(ds, ["0000"], min_views=3)
+    assert three.identities == ["track:1"] and "the small mug" not in three.texts
+    assert _targets(three, "0000")["mug"].reshape(2, 6)[:, 4:].sum() == 0
+    with pytest.raises(ConfigError, match="at least 6 views"):
+        training_texts(ds, ["0000"], min_views=6)
+    # Without tracking every track is one mask: the minimum does not apply.
+    raw = training_texts(_one_view_and_confirmed("none"), ["0000"], min_views=3)
+    assert raw.identities == ["track:1", "track:2", "track:3"]
+
+
+def test_min_track_views_reaches_the_trainer(tiny):
+    ds = read_dataset(tiny["dataset"])
+    scene = load_scene(tiny["scene"])
+    most = max(t.n_views for t in ds.tracks)
+    assert most > 1
+    kept = Trainer(ds, scene, TrainConfig(text_encoder=tiny["bert"], min_track_views=most, **FAST), encoder=tiny["encoder"])
+    assert kept.data.identities == [f"track:{t.track_id}" for t in ds.tracks if t.n_views >= most]
+    with pytest.raises(ConfigError, match=f"at least {most + 1} views"):
+        Trainer(ds, scene, TrainConfig(text_encoder=tiny["bert"], min_track_views=most + 1, **FAST), encoder=tiny["encoder"])
+    for bad in (0, True, 1.5):
+        with pytest.raises(ConfigError, match="min_track_views"):
+            TrainConfig(min_track_views=bad)
+
+
 def test_train_views_skip_test_views(tiny):
     ds = read_dataset(tiny["dataset"])
     trainer = Trainer(ds, load_scene(tiny["scene"]), TrainConfig(text_encoder=tiny["bert"], **FAST), encoder=tiny["encoder"])

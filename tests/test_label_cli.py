@@ -14,7 +14,7 @@ import pytest
 from wordnet_db import require_wordnet
 
 from trackref3d import storage
-from trackref3d.dataset import read_dataset, read_manifest
+from trackref3d.dataset import FEW_VIEWS, least_certain_first, read_dataset, read_manifest
 from trackref3d.perception import to_table
 from trackref3d.perception.records import ViewDetections
 from trackref3d.synth import SimulatedDetector, load_synthref
@@ -166,8 +166,10 @@ def test_dataset_show(labelled):
     js = run("dataset", "show", storage.join(root, "t6"), "--json")  # a dataset folder with one scene
     assert js.returncode == 0, js.stderr
     s = json.loads(js.stdout)
-    agreements = [t["agreement"] for t in s["tracks"]]
-    assert agreements == sorted(agreements) and len(agreements) == len(ds.tracks)
+    assert [t["track_id"] for t in s["tracks"]] == [t.track_id for t in least_certain_first(ds.tracks)]
+    assert [t["n_views"] for t in s["tracks"]] == [t.n_views for t in least_certain_first(ds.tracks)]
+    assert s["few_view_tracks"] == sum(t["few_views"] for t in s["tracks"]) == sum(t.n_views < FEW_VIEWS for t in ds.tracks)
+    assert "tracks seen in fewer than" in shown.stdout
     assert s["counts"]["tracks"] == len(ds.tracks) and s["backends"]["tracker"] == "gaussian"
     senses = {t.track_id: t.sense for t in ds.tracks if t.sense is not None}
     shown_senses = {r["track_id"]: r["sense"] for r in s["tracks"] if r["sense"]}

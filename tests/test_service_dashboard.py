@@ -1,8 +1,9 @@
 """The web dashboard (services/static) in headless Chromium against the real job service.
 
 A browser loads ``/`` (redirected to ``/dashboard/``), enters a token, sees the job list with the
-finished jobs and a job's detail and logs, opens a scene (overlay image, tracks table sorted by
-agreement ascending, re-sorted by a header click, a track highlighted), and runs a referring query
+finished jobs and a job's detail and logs, opens a scene (overlay image, tracks table sorted least
+certain first in the API's ``certainty_rank`` order, re-sorted by header clicks and back, a track
+highlighted), and runs a referring query
 on a view. What the page shows is checked against what the API itself answers. Screenshots go to
 ``test-artifacts/dashboard/`` (01-jobs.png, 02-scene.png, 03-query.png).
 """
@@ -177,7 +178,8 @@ def _overlay_fingerprint(page) -> list[int]:
 def _track_order(page) -> list[dict]:
     return page.eval_on_selector_all(
         "#tracks-table tbody tr[data-testid=track-row]",
-        "rs => rs.map(r => ({id: Number(r.dataset.trackId), agreement: Number(r.dataset.agreement)}))",
+        "rs => rs.map(r => ({id: Number(r.dataset.trackId), agreement: Number(r.dataset.agreement), "
+        "few: r.dataset.fewViews === 'true'}))",
     )
 
 
@@ -200,11 +202,13 @@ def test_scene_browser_and_query(page, labelled_service):
     order = _track_order(page)
     assert len(order) == len(scene["tracks"])
     assert sorted(t["id"] for t in order) == sorted(t["track_id"] for t in scene["tracks"])
-    agreements = [t["agreement"] for t in order]
-    assert agreements == sorted(agreements), f"default sort is not agreement ascending: {agreements}"
-    assert page.get_attribute("#tracks-table th[data-sort=agreement]", "aria-sort") == "ascending"
-    assert "least certain" in page.text_content("#tracks-sort-note")
     by_id = {t["track_id"]: t for t in scene["tracks"]}
+    served = sorted(scene["tracks"], key=lambda t: t["certainty_rank"])
+    assert [t["id"] for t in order] == [t["track_id"] for t in served], "default sort is not the API's certainty order"
+    assert [t["few"] for t in order] == [t["few_views"] for t in served]
+    assert page.get_attribute("#tracks-table th[data-sort=agreement]", "aria-sort") == "none"
+    assert "least certain" in page.text_content("#tracks-sort-note").lower()
+    assert page.locator("#tracks-sort-certain").is_hidden()
     first = page.locator("#tracks-table tbody tr[data-testid=track-row]").first
     t0 = by_id[order[0]["id"]]
     assert t0["canonical_label"] in first.text_content()
@@ -227,7 +231,11 @@ def test_scene_browser_and_query(page, labelled_service):
     assert page.get_attribute("#scene-overlay", "src").startswith("blob:")
     plain = _overlay_fingerprint(page)
 
-    # re-sort by a header click: agreement descending, then views
+    # re-sort by header clicks: agreement ascending, descending, then views
+    page.click("#tracks-table th[data-sort=agreement]")
+    agreements = [t["agreement"] for t in _track_order(page)]
+    assert agreements == sorted(agreements)
+    assert page.get_attribute("#tracks-table th[data-sort=agreement]", "aria-sort") == "ascending"
     page.click("#tracks-table th[data-sort=agreement]")
     agreements = [t["agreement"] for t in _track_order(page)]
     assert agreements == sorted(agreements, reverse=True)
@@ -235,8 +243,9 @@ def test_scene_browser_and_query(page, labelled_service):
     page.click("#tracks-table th[data-sort=n_views]")
     n_views = [by_id[t["id"]]["n_views"] for t in _track_order(page)]
     assert n_views == sorted(n_views, reverse=True)
-    page.click("#tracks-table th[data-sort=agreement]")  # back to least certain first
-    assert "least certain" in page.text_content("#tracks-sort-note")
+    page.click("#tracks-sort-certain")  # back to least certain first
+    assert [t["id"] for t in _track_order(page)] == [t["track_id"] for t in served]
+    assert "least certain" in page.text_content("#tracks-sort-note").lower()
 
     # a track row highlights that track in the overlay (?track=ID)
     visible = {t["track_id"] for t in scene["tracks"]}

@@ -248,3 +248,32 @@ def test_fields_are_listed_only_once_published_and_a_run_in_training_shows_its_s
     fields = {f["scene_id"]: f for f in list_fields(who, store)["fields"]}
     assert fields["a"]["status"] == "published" and fields["a"]["steps"] == 84 and fields["a"]["training"] is None
     assert fields["b"]["training"]["step"] == 28 and [f["scene_id"] for f in dataset_info("ds", str(ds))["fields"]] == ["a"]
+
+
+def test_scene_detail_ranks_few_view_tracks_least_certain(tmp_path):
+    import numpy as np
+
+    from services.models import SceneDetail
+    from services.scenes import scene_detail
+    from trackref3d.dataset import ConsensusDataset, MaskRecord, TrackRecord, ViewRecord, write_dataset
+    from trackref3d.rle import encode
+
+    views = tuple(ViewRecord(f"{i:04d}", None, 4, 2, ((1, 0, 0), (0, 1, 0), (0, 0, 1)), np.eye(4)) for i in range(4))
+    seen = {1: 4, 2: 1, 3: 2}  # track id -> views it has a mask in
+    masks = tuple(
+        MaskRecord(f"{i:04d}", k, tid, "x", "x", "x", 0.9, (0.0, 0.0, 1.0, 1.0), None, encode(np.ones((2, 4), bool)))
+        for i in range(4)
+        for k, tid in enumerate(t for t, n in seen.items() if i < n)
+    )
+    agreement = {1: 0.5, 2: 1.0, 3: 1.0}
+    tracks = tuple(TrackRecord(t, "x", agreement[t], {"x": n}, "0000", (), (), n) for t, n in seen.items())
+    write_dataset(ConsensusDataset("d", "s", "h", views, masks, tracks), str(tmp_path))
+    detail = scene_detail("d", str(tmp_path / "d"), "s")
+    SceneDetail.model_validate(detail)
+    rows = {t["track_id"]: t for t in detail["tracks"]}
+    assert [t["track_id"] for t in detail["tracks"]] == [1, 2, 3]  # by id; the rank says the order
+    assert {tid: (r["n_views"], r["few_views"], r["certainty_rank"]) for tid, r in rows.items()} == {
+        1: (4, False, 2),
+        2: (1, True, 0),
+        3: (2, True, 1),
+    }

@@ -1,7 +1,7 @@
 """The demo's report: ``<out>/report/report.html`` and ``report.md`` with the images beside them.
 
 Sections: what ran (inputs, timings), the scene's objects, the tracks table (least certain first,
-with keyframe thumbnails), the example queries (prediction against ground truth) and the mIoU table
+:func:`~trackref3d.dataset.certainty.least_certain_first`, with keyframe thumbnails), the example queries (prediction against ground truth) and the mIoU table
 by query group and category. Published atomically (:func:`trackref3d.storage.publish`).
 """
 
@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from trackref3d import storage
+from trackref3d.dataset.certainty import FEW_VIEWS, least_certain_first
 from trackref3d.eval.report import overlay_tile
 from trackref3d.eval.summary import fmt, summary
 
@@ -51,7 +52,7 @@ def keyframe_thumbnail(dataset, track, image: np.ndarray, size: int = THUMB_PX) 
 
 
 def _tracks_rows(dataset) -> list:
-    return sorted(dataset.tracks, key=lambda t: (t.agreement, t.track_id))
+    return least_certain_first(dataset.tracks)
 
 
 def _histogram(h: Mapping[str, int], n: int = 4) -> str:
@@ -120,8 +121,8 @@ def write_demo_report(
         common = [
             str(t.track_id),
             t.canonical_label,
-            f"{t.agreement:.2f}",
             str(t.n_views),
+            f"{t.agreement:.2f}",
             _histogram(t.label_histogram),
             ", ".join(t.aliases) or "-",
             t.sense.line() if t.sense is not None else "-",
@@ -134,8 +135,8 @@ def write_demo_report(
     track_header = [
         "track",
         "canonical label",
-        "agreement",
         "views",
+        "agreement",
         "label histogram",
         "aliases",
         "sense (WordNet)",
@@ -143,6 +144,10 @@ def write_demo_report(
         "descriptions",
     ]
 
+    order_note = (
+        f"Tracks seen in fewer than {FEW_VIEWS} views come first, fewest views first (mostly false detections: "
+        "one view always agrees with itself), then the others by ascending agreement."
+    )
     figures = []
     for i, q in enumerate(examples):
         iou = q.iou
@@ -191,6 +196,8 @@ def write_demo_report(
         "",
         "## Tracks (least certain first)",
         "",
+        order_note,
+        "",
         _md_table(track_header, track_rows_md),
         "",
         "## Scene objects (ground truth)",
@@ -220,7 +227,7 @@ def write_demo_report(
 <p><small>category = short category names (ground truth: every instance); description = the scene's ground-truth
 descriptions; paraphrase = held-out phrasings no training text uses.</small></p>
 <h2>Example queries</h2><p><small>{legend}</small></p><div class="grid">{fig_html}</div>
-<h2>Tracks (least certain first)</h2>{_html_table(["", *track_header], track_rows_html, raw_cols=(0, 9))}
+<h2>Tracks (least certain first)</h2><p><small>{html.escape(order_note)}</small></p>{_html_table(["", *track_header], track_rows_html, raw_cols=(0, 9))}
 <h2>Scene objects (ground truth)</h2>{_html_table(["id", "name", "category"], objects)}
 <h2>Timings</h2>{_html_table(["stage", "time"], run_rows)}
 <h2>Where things are</h2><ul>{"".join(f"<li>{html.escape(k)}: <code>{html.escape(v)}</code></li>" for k, v in links.items())}</ul>

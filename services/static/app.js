@@ -41,7 +41,7 @@
     viewIndex: 0,
     imageMode: "overlay",
     highlight: null, // track id
-    sort: { key: "agreement", dir: 1 },
+    sort: { key: "certainty", dir: 1 }, // the API's certainty_rank: least certain first
     query: null, // last query response
     queryMode: "overlay",
   };
@@ -585,7 +585,7 @@
     state.viewIndex = 0;
     state.highlight = null;
     state.query = null;
-    state.sort = { key: "agreement", dir: 1 };
+    state.sort = { key: "certainty", dir: 1 };
     $("#scene-dataset").textContent = dataset;
     $("#scene-title").textContent = sceneId;
     $("#scene-uri").textContent = "";
@@ -718,6 +718,7 @@
   }
 
   const SORT_LABELS = {
+    certainty: "certainty",
     track_id: "track id",
     canonical_label: "label",
     agreement: "agreement",
@@ -727,6 +728,7 @@
 
   function sortValue(t, key) {
     if (key === "histogram") return Object.keys(t.label_histogram || {}).length;
+    if (key === "certainty") return t.certainty_rank;
     const v = t[key];
     return typeof v === "string" ? v.toLowerCase() : v ?? -Infinity;
   }
@@ -746,7 +748,9 @@
 
   function sortNote() {
     const { key, dir } = state.sort;
-    if (key === "agreement" && dir === 1) return "Sorted by agreement, ascending: least certain tracks first. Click a column header to re-sort.";
+    if (key === "certainty" && dir === 1) {
+      return "Least certain tracks first: those seen in too few views (marked in Views) before the rest, then by ascending agreement. Click a column header to re-sort.";
+    }
     return `Sorted by ${SORT_LABELS[key]}, ${dir === 1 ? "ascending" : "descending"}. Click a column header to re-sort.`;
   }
 
@@ -762,6 +766,7 @@
       th.setAttribute("aria-sort", on ? (state.sort.dir === 1 ? "ascending" : "descending") : "none");
     }
     $("#tracks-sort-note").textContent = sortNote();
+    $("#tracks-sort-certain").hidden = state.sort.key === "certainty";
     const oldImgs = [...table.querySelectorAll("tbody img")];
     for (const img of oldImgs) releaseImage(img);
     const rows = tracks.map((t) => {
@@ -778,6 +783,9 @@
           "data-testid": "track-row",
           "data-track-id": String(t.track_id),
           "data-agreement": String(t.agreement),
+          "data-n-views": String(t.n_views),
+          "data-few-views": String(Boolean(t.few_views)),
+          "data-certainty-rank": String(t.certainty_rank),
           onclick: () => highlightTrack(t.track_id),
         },
         h("td", { class: "nowrap" }, h("span", { class: "swatch", style: `background:${t.color}`, title: t.color }), h("span", { class: "mono" }, String(t.track_id))),
@@ -805,7 +813,13 @@
           ),
         ),
         h("td", { class: "thumb-cell" }, thumb, t.keyframe_view !== null && t.keyframe_view !== undefined ? h("div", { class: "muted small mono" }, `view ${t.keyframe_view}`) : null),
-        h("td", { class: "num" }, String(t.n_views)),
+        h(
+          "td",
+          t.few_views
+            ? { class: "num few-views", title: `seen in only ${t.n_views} view${t.n_views === 1 ? "" : "s"}: most such tracks are false detections, whatever their agreement` }
+            : { class: "num" },
+          String(t.n_views),
+        ),
         h(
           "td",
           { class: "descs" },
@@ -1005,6 +1019,10 @@
       pollJobs();
     });
     $("#datasets-reload").addEventListener("click", loadDatasets);
+    $("#tracks-sort-certain").addEventListener("click", () => {
+      state.sort = { key: "certainty", dir: 1 };
+      renderTracks();
+    });
     for (const th of document.querySelectorAll("#tracks-table th[data-sort]")) {
       th.addEventListener("click", () => sortBy(th.dataset.sort));
       th.tabIndex = 0;

@@ -101,6 +101,7 @@ def _print(s: dict, n_desc: int) -> None:
     )
     if s["mean_agreement"] is not None:
         head.add_row("agreement", f"mean {s['mean_agreement']:.2f}")
+    head.add_row("few views", f"{s['few_view_tracks']} tracks seen in fewer than {s['few_views_below']} views")
     b = s["backends"]
     for key in ("detector", "segmenter", "captioner", "describer", "text_encoder"):
         if key in b:
@@ -112,12 +113,15 @@ def _print(s: dict, n_desc: int) -> None:
     if s["timings"]:
         head.add_row("timings", ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items() if isinstance(v, (int, float))))
     out.print(head)
-    t = Table(title="tracks, least certain first", title_justify="left")
+    few = s["few_views_below"]
+    t = Table(
+        title=f"tracks, least certain first (seen in fewer than {few} views first, then by agreement)", title_justify="left"
+    )
     columns: tuple[tuple[str, JustifyMethod], ...] = (
         ("track", "right"),
         ("label", "left"),
-        ("agreement", "right"),
         ("views", "right"),
+        ("agreement", "right"),
         ("keyframe", "left"),
         ("aliases", "left"),
         ("sense", "left"),
@@ -131,8 +135,8 @@ def _print(s: dict, n_desc: int) -> None:
         t.add_row(
             str(r["track_id"]),
             escape(r["canonical_label"]),
+            f"[yellow]{r['n_views']}[/yellow]" if r["few_views"] else str(r["n_views"]),
             f"{r['agreement']:.2f}",
-            str(r["n_views"]),
             escape(r["keyframe_view"]),
             escape(", ".join(r["aliases"]) or "-"),
             escape(_sense(r["sense"])),

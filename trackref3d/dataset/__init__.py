@@ -5,6 +5,7 @@ Masks are stored as the COCO-compatible run-length encodings of :mod:`trackref3d
 See :mod:`trackref3d.dataset.store` for the layout on disk or S3.
 """
 
+from trackref3d.dataset.certainty import FEW_VIEWS, certainty_ranks, few_views, least_certain_first
 from trackref3d.dataset.export import to_coco, write_coco, write_ref_lerf
 from trackref3d.dataset.records import (
     DEFAULT_DATASET,
@@ -27,6 +28,7 @@ from trackref3d.dataset.store import (
 
 __all__ = [
     "DEFAULT_DATASET",
+    "FEW_VIEWS",
     "SCHEMA_VERSION",
     "ConsensusDataset",
     "MaskRecord",
@@ -34,7 +36,10 @@ __all__ = [
     "TrackRecord",
     "ViewRecord",
     "build_dataset",
+    "certainty_ranks",
     "dataset_tables",
+    "few_views",
+    "least_certain_first",
     "list_scenes",
     "read_dataset",
     "read_manifest",

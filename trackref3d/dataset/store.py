@@ -25,7 +25,8 @@ written last::
                        score (float32), bbox (4 float32: x1 y1 x2 y2 px), area, rle (COCO compressed string,
                        size = the view's height x width; null without a mask)
       tracks.parquet   track_id, canonical_label, agreement, label_histogram (map), cluster_histogram (map),
-                       keyframe_view, descriptions (list), aliases (list), n_views, score,
+                       keyframe_view, descriptions (list), aliases (list), n_views (the views the
+                       track has a mask in, at most one mask per view: its view count), score,
                        centroid (3 float64 | null), extent (3 | null), support_size (int | null);
                        labelled with a lexicon also sense (JSON of :class:`~trackref3d.language.lexicon.Sense`
                        | null: name, offset, lexname, gloss, synonyms, hypernyms, generic, plurals). The

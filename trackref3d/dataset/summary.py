@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from trackref3d.dataset.certainty import FEW_VIEWS, few_views, least_certain_first
 from trackref3d.dataset.records import ConsensusDataset
 
 
 def summarize(ds: ConsensusDataset, manifest: dict, uri: str) -> dict:
     """The scene's identity, counts, backends, consensus settings and timings, and its tracks
-    sorted least certain first (ascending agreement, then fewer views, then track id), each with its
-    lexicon sense (None when labelled without a lexicon or the label has no physical sense)."""
-    tracks = sorted(ds.tracks, key=lambda t: (t.agreement, t.n_views, t.track_id))
+    sorted least certain first (:func:`~trackref3d.dataset.certainty.least_certain_first`: tracks seen
+    in fewer than ``few_views_below`` views first, then ascending agreement), each with its view count,
+    whether it is such a few-view track, and its lexicon sense (None when labelled without a lexicon or
+    the label has no physical sense)."""
+    tracks = least_certain_first(ds.tracks)
     return {
         "uri": uri,
         "dataset": ds.name,
@@ -23,12 +26,15 @@ def summarize(ds: ConsensusDataset, manifest: dict, uri: str) -> dict:
         "tracker": ds.tracking.get("tracker"),
         "timings": ds.timings,
         "mean_agreement": sum(t.agreement for t in ds.tracks) / len(ds.tracks) if ds.tracks else None,
+        "few_views_below": FEW_VIEWS,
+        "few_view_tracks": sum(few_views(t) for t in ds.tracks),
         "tracks": [
             {
                 "track_id": t.track_id,
                 "canonical_label": t.canonical_label,
                 "agreement": t.agreement,
                 "n_views": t.n_views,
+                "few_views": few_views(t),
                 "keyframe_view": t.keyframe_view,
                 "aliases": list(t.aliases),
                 "sense": t.sense.to_dict() if t.sense is not None else None,
