@@ -93,7 +93,10 @@ def _scene(scale: str):
         descriptions = (f"the {o.color} {o.category}", f"a {o.category} that is {o.color}")
         tracks.append(TrackRecord(o.id, label, 1.0, {label: 1}, "0000", descriptions, (), 1))
     records = tuple(ViewRecord.of_camera(v.view_id, None, v.camera) for v in views)
-    ds = ConsensusDataset("bench", "bench", "unchecked", records, tuple(masks), tuple(tracks), scene_uri=scene.uri)
+    # One training view, one mask per object, no tracker: TrainConfig.min_track_views does not apply.
+    ds = ConsensusDataset(
+        "bench", "bench", "unchecked", records, tuple(masks), tuple(tracks), scene_uri=scene.uri, tracking={"tracker": "none"}
+    )
     return scene, ds
 
 

@@ -185,6 +185,9 @@ def test_min_track_views_reaches_the_trainer(tiny):
     for bad in (0, True, 1.5):
         with pytest.raises(ConfigError, match="min_track_views"):
             TrainConfig(min_track_views=bad)
+    # A checkpoint's configuration from before the option trained on every track.
+    saved = {k: v for k, v in TrainConfig().to_dict().items() if k != "min_track_views"}
+    assert TrainConfig().min_track_views == 2 and TrainConfig.from_dict(saved).min_track_views == 1
 
 
 def test_train_views_skip_test_views(tiny):

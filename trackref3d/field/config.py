@@ -69,10 +69,16 @@ class TrainConfig:
         max_contributors: keep only each pixel's ``k`` largest weights in the lists (None: the
             complete lists); steps then record the mean weight the cap dropped at their pixels.
         aliases: False leaves the aliases out of the hts texts (ablation).
-        min_track_views: tracks seen in fewer views (``TrackRecord.n_views``, train and test views
-            alike) are left out of training: their masks are not targets and their texts not
-            queries (:func:`~trackref3d.field.texts.training_texts`; not applied to a dataset
-            labelled without tracking).
+        min_track_views: tracks seen in fewer views (``TrackRecord.n_views``, over every view of the
+            capture) are left out of training: their masks are no text's target and their texts not
+            queries (:func:`~trackref3d.field.texts.training_texts`; not applied to a dataset labelled
+            without tracking). Default 2: a track seen once is mostly a detector's false positive
+            whose label would be a training text (the consensus already leaves it undescribed). On
+            SynthRef leaving those out moved every query group by less than the seeds differ
+            (``benchmarks/field_bench.py --seeds 1 --variants hts-min-views-1,hts-min-views-2``, and
+            seed 0 likewise: docs/benchmarks.md#field, "Few-view tracks"), so the bench does not
+            decide it; there every few-view track is seen once and 3 trains on the same tracks as 2,
+            and 2 keeps an object glimpsed in two views.
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off by default: it did not change held-out paraphrases; command not recorded).
         word_dropout: during training, each word of a text is left out with this probability (at least
@@ -108,7 +114,7 @@ class TrainConfig:
     weight_share: float = 0.999
     max_contributors: int | None = None
     aliases: bool = True
-    min_track_views: int = 1
+    min_track_views: int = 2
     sentence_token: bool = False
     word_dropout: float = 0.0
     feature_dim: int = FEATURE_DIM
@@ -162,8 +168,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = WHERE) -> TrainConfig:
+        """A saved configuration (a checkpoint's); one without ``min_track_views`` was trained on every track."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(where, f"unknown training option(s) {', '.join(unknown)}")
-        return cls(**d)
+        return cls(**{"min_track_views": 1, **d})
