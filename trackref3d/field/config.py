@@ -74,11 +74,11 @@ class TrainConfig:
             queries (:func:`~trackref3d.field.texts.training_texts`; not applied to a dataset labelled
             without tracking). Default 2: a track seen once is mostly a detector's false positive
             whose label would be a training text (the consensus already leaves it undescribed). On
-            SynthRef leaving those out moved every query group by less than the seeds differ
-            (``benchmarks/field_bench.py --seeds 1 --variants hts-min-views-1,hts-min-views-2``, and
-            seed 0 likewise: docs/benchmarks.md#field, "Few-view tracks"), so the bench does not
-            decide it; there every few-view track is seen once and 3 trains on the same tracks as 2,
-            and 2 keeps an object glimpsed in two views.
+            SynthRef leaving those out kept paraphrases, descriptions and categories within the seeds'
+            spread and raised lexical queries on the scene with most one-view tracks
+            (``benchmarks/field_bench.py --seeds 2 --variants hts-min-views-1,hts-min-views-2``, seeds
+            0 and 1 likewise: docs/benchmarks.md#field, "Few-view tracks"). There every few-view track
+            is seen once, so 3 trains on the same tracks as 2; 2 keeps an object glimpsed in two views.
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off by default: it did not change held-out paraphrases; command not recorded).
         word_dropout: during training, each word of a text is left out with this probability (at least
