@@ -87,6 +87,16 @@ class TrainConfig:
         max_contributors: keep only each pixel's ``k`` largest weights in the lists (None: the
             complete lists); steps then record the mean weight the cap dropped at their pixels.
         aliases: False leaves the aliases out of the hts texts (ablation).
+        min_track_views: tracks seen in fewer views (``TrackRecord.n_views``, over every view of the
+            capture) are left out of training: their masks are no text's target and their texts not
+            queries (:func:`~trackref3d.field.texts.training_texts`; not applied to a dataset labelled
+            without tracking). Default 2: a track seen once is mostly a detector's false positive
+            whose label would be a training text (the consensus already leaves it undescribed). On
+            SynthRef leaving those out kept paraphrases, descriptions and categories within the seeds'
+            spread and raised lexical queries on the scene with most one-view tracks
+            (``benchmarks/field_bench.py --seeds 2 --variants hts-min-views-1,hts-min-views-2``, seeds
+            0 and 1 likewise: docs/benchmarks.md#field, "Few-view tracks"). There every few-view track
+            is seen once, so 3 trains on the same tracks as 2; 2 keeps an object glimpsed in two views.
         sentence_token: give every text one more token, the encoder's mean-pooled sentence feature
             (off by default: it did not change held-out paraphrases; command not recorded).
         word_dropout: during training, each word of a text is left out with this probability (at least
@@ -157,6 +167,9 @@ class TrainConfig:
         None, "Keep only each pixel's this many largest weights in the lists.", minimum=1, unbounded="the complete lists"
     )
     aliases: bool = option(True, "Train on the tracks' aliases (--no-aliases leaves them out of the texts).")
+    min_track_views: int = option(
+        2, "Train only on tracks seen in at least this many views (fewer: their masks count as background).", minimum=1
+    )
     sentence_token: bool = option(False, "Give every text one more token: the encoder's mean-pooled sentence feature.")
     word_dropout: float = option(
         0.0, "Probability that a word of a training text is left out (one word always stays).", minimum=0, less_than=1
@@ -178,8 +191,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = WHERE) -> TrainConfig:
+        """A saved configuration (a checkpoint's); one without ``min_track_views`` was trained on every track."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(where, f"unknown training option(s) {', '.join(unknown)}")
-        return cls(**d)
+        return cls(**{"min_track_views": 1, **d})
