@@ -495,7 +495,7 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
 
     prefix = f"{bucket}/soak-scenes"
     for i in range(SOAK_SCENES):
-        make_scene(f"{prefix}/s{i:02d}", SceneParams.profile("tiny", seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
+        make_scene(f"{prefix}/s{i:02d}", SceneParams(seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
     out = f"{bucket}/soak"
     proc = label(cluster, tmp_path, prefix, out, "--actor-restarts", str(SOAK_KILLS + 2))
     rng = random.Random(0)
