@@ -482,7 +482,7 @@ def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_m
 # --------------------------------------------------------------------------- soak
 
 
-SOAK_SCENES, SOAK_KILLS = 20, 6
+SOAK_SCENES, SOAK_KILLS = 10, 6  # the job runs about a minute: room for six kills, 2-4 s apart
 
 
 @pytest.mark.timeout(1200)
