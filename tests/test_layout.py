@@ -30,7 +30,7 @@ MAY_IMPORT_SYNTH = ("trackref3d.synth", "trackref3d.eval", "trackref3d.cli", "tr
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors",),
     ("trackref3d",),
-    ("storage", "rle", "versions", "plugins", "liveness", "language", "options"),
+    ("storage", "rle", "versions", "plugins", "liveness", "lazy", "language", "options"),
     ("scene",),
     ("perception", "render"),
     ("tracking",),

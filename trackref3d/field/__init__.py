@@ -12,8 +12,9 @@ time it is asked for, so reading a field's publication state (:mod:`.publish`) l
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from trackref3d.lazy import lazy_names
 
 if TYPE_CHECKING:
     from trackref3d.field.checkpoint import load_checkpoint, save_checkpoint
@@ -51,18 +52,7 @@ _WHERE = {
     "train_view_ids": "trainer",
 }
 
-
-def __getattr__(name: str) -> Any:
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_WHERE})
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)
 
 
 __all__ = [

@@ -14,8 +14,9 @@ or OpenCV).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from trackref3d.lazy import lazy_names
 
 if TYPE_CHECKING:
     from trackref3d.tracking.api import check_tracker, register_tracker, track_scene, trackers
@@ -60,18 +61,7 @@ _WHERE = {
     "visible_gaussians": "supports",
 }
 
-
-def __getattr__(name: str) -> Any:
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_WHERE})
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)
 
 
 __all__ = [
