@@ -25,9 +25,21 @@ VERSION = 1
 REQUIRED = ("model", "state", "step", "config", "text_encoder", "scene", "dataset")
 
 
+def scene_record(trainer) -> dict:
+    """The scene a :class:`~trackref3d.field.trainer.Trainer` trains on, as checkpoints and manifests
+    record it: id, URI, the dataset's scene hash, the Gaussians' hash and count."""
+    scene, gaussians = trainer.scene, trainer.scene.gaussians
+    return {
+        "id": scene.scene_id,
+        "uri": scene.uri,
+        "content_hash": trainer.dataset.scene_hash,
+        "gaussians_hash": gaussians.content_hash(),
+        "num_gaussians": len(gaussians),
+    }
+
+
 def trainer_state(trainer) -> dict:
     """The checkpoint dictionary of a :class:`~trackref3d.field.trainer.Trainer`."""
-    scene, gaussians = trainer.scene, trainer.scene.gaussians
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -39,13 +51,7 @@ def trainer_state(trainer) -> dict:
         "rng": {"seed": int(trainer.config.seed), "torch": torch.get_rng_state()},
         "config": trainer.config.to_dict(),
         "text_encoder": {"spec": trainer.encoder_spec, "config": jsonable(getattr(trainer.encoder, "config", dict)())},
-        "scene": {
-            "id": scene.scene_id,
-            "uri": scene.uri,
-            "content_hash": trainer.dataset.scene_hash,
-            "gaussians_hash": gaussians.content_hash(),
-            "num_gaussians": len(gaussians),
-        },
+        "scene": scene_record(trainer),
         "dataset": dict(trainer.dataset_version),
         "views": list(trainer.view_ids),
         "texts": list(trainer.data.texts),

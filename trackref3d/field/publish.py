@@ -132,22 +132,16 @@ def discard_staging(uri: str) -> None:
 
 def field_manifest(trainer, timings: dict[str, float], data: bytes) -> dict:
     """The manifest of ``trainer``'s field, whose checkpoint bytes are ``data``."""
+    from trackref3d.field.checkpoint import scene_record  # torch: only where a trainer publishes
     from trackref3d.versions import package_versions
 
     last = trainer.history[-1] if trainer.history else {}
-    scene, gaussians = trainer.scene, trainer.scene.gaussians
     return {
         "format": MANIFEST_FORMAT,
         "version": MANIFEST_VERSION,
         "checkpoint": {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data)},
         "dataset": dict(trainer.dataset_version),
-        "scene": {
-            "id": scene.scene_id,
-            "uri": scene.uri,
-            "content_hash": trainer.dataset.scene_hash,
-            "gaussians_hash": gaussians.content_hash(),
-            "num_gaussians": len(gaussians),
-        },
+        "scene": scene_record(trainer),
         "text_encoder": trainer.encoder_spec,
         "config": trainer.config.to_dict(),
         "steps": int(trainer.step),
