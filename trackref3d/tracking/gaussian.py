@@ -72,6 +72,15 @@ from trackref3d.tracking.supports import MIN_VISIBLE, MIN_WEIGHT, ViewSupports, 
 _INFEASIBLE = 1e6
 
 
+def _optional_share(name: str, value: float | None, high: float) -> float | None:
+    """``value`` as a float in (0, ``high``], or None; ValueError naming the parameter otherwise."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) <= high:
+        raise ValueError(f"GaussianIdTracker: {name} must be in (0, {high:g}] or None, got {value!r}")
+    return float(value)
+
+
 class GaussianIdTracker:
     """Associate masks across views through their Gaussian supports (module docstring).
 
@@ -132,28 +141,12 @@ class GaussianIdTracker:
         if isinstance(max_candidates, bool) or not isinstance(max_candidates, int) or max_candidates < 1:
             raise ValueError(f"GaussianIdTracker: max_candidates must be a positive integer, got {max_candidates!r}")
         self.max_candidates = max_candidates
-        if duplicate_threshold is not None and (
-            isinstance(duplicate_threshold, bool)
-            or not isinstance(duplicate_threshold, (int, float))
-            or not 0.0 < float(duplicate_threshold) <= 1.0
-        ):
-            raise ValueError(f"GaussianIdTracker: duplicate_threshold must be in (0, 1] or None, got {duplicate_threshold!r}")
-        self.duplicate_threshold = None if duplicate_threshold is None else float(duplicate_threshold)
-        if part_threshold is not None and (
-            isinstance(part_threshold, bool)
-            or not isinstance(part_threshold, (int, float))
-            or not 0.0 < float(part_threshold) <= 1.0
-        ):
-            raise ValueError(f"GaussianIdTracker: part_threshold must be in (0, 1] or None, got {part_threshold!r}")
-        self.part_threshold = None if part_threshold is None else float(part_threshold)
+        self.duplicate_threshold = _optional_share("duplicate_threshold", duplicate_threshold, 1.0)
+        self.part_threshold = _optional_share("part_threshold", part_threshold, 1.0)
         if isinstance(merge_overlap, bool) or not isinstance(merge_overlap, int) or merge_overlap < 0:
             raise ValueError(f"GaussianIdTracker: merge_overlap must be a non-negative integer, got {merge_overlap!r}")
         self.merge_overlap = merge_overlap
-        if merged_share is not None and (
-            isinstance(merged_share, bool) or not isinstance(merged_share, (int, float)) or not 0.0 < float(merged_share) <= 0.5
-        ):
-            raise ValueError(f"GaussianIdTracker: merged_share must be in (0, 0.5] or None, got {merged_share!r}")
-        self.merged_share = None if merged_share is None else float(merged_share)
+        self.merged_share = _optional_share("merged_share", merged_share, 0.5)
 
     def params(self) -> dict:
         return {
