@@ -29,6 +29,7 @@ from trackref3d.consensus import (
     vote,
 )
 from trackref3d.consensus.aliases import TrackLabels, scene_aliases
+from trackref3d.consensus.clustering import average_linkage_groups
 from trackref3d.errors import ConfigError
 from trackref3d.language.colors import BASIC_PALETTE as PALETTE
 from trackref3d.language.colors import ColorNamer, basic_term
@@ -108,6 +109,44 @@ def test_clustering_uses_average_linkage():
     enc = FakeEncoder(gram_vectors(["aa", "bb", "cc"], cos))
     phi = synonym_clusters(["aa", "bb", "cc"], enc)
     assert phi == {"aa": "aa", "bb": "aa", "cc": "cc"}
+
+
+def _reference_average_linkage(dist: np.ndarray, threshold: float) -> list[frozenset[int]]:
+    """Textbook average linkage: merge the closest pair of clusters (mean pairwise distance) while it
+    is below ``threshold``; ties go to the pair of lowest indices."""
+    clusters = [frozenset([i]) for i in range(len(dist))]
+    while len(clusters) > 1:
+        best = min(
+            (
+                (float(np.mean([dist[a, b] for a in p for b in q])), i, j)
+                for i, p in enumerate(clusters)
+                for j, q in enumerate(clusters)
+                if i < j
+            )
+        )
+        if best[0] >= threshold:
+            break
+        _, i, j = best
+        clusters = [c for k, c in enumerate(clusters) if k not in (i, j)] + [clusters[i] | clusters[j]]
+    return sorted(clusters, key=min)
+
+
+def test_average_linkage_groups_agree_with_the_textbook_algorithm():
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        n = int(rng.integers(1, 12))
+        e = rng.normal(size=(n, 4))
+        e /= np.linalg.norm(e, axis=1, keepdims=True)
+        dist = np.clip(1.0 - e @ e.T, 0.0, 2.0)
+        np.fill_diagonal(dist, 0.0)
+        threshold = float(rng.choice([0.1, 0.4, 0.8, 1.2]))
+        ids = average_linkage_groups(dist, threshold)
+        got = sorted((frozenset(np.flatnonzero(ids == k).tolist()) for k in set(ids.tolist())), key=min)
+        assert got == _reference_average_linkage(dist, threshold), (trial, n, threshold)
+        assert ids.tolist()[:1] in ([], [0])  # ids by first appearance
+    # at the threshold itself: no merge
+    dist = np.array([[0.0, 0.3], [0.3, 0.0]])
+    assert average_linkage_groups(dist, 0.3).tolist() == [0, 1] and average_linkage_groups(dist, 0.30001).tolist() == [0, 0]
 
 
 def test_clustering_real_minilm_pairs(minilm):

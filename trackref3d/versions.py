@@ -7,7 +7,7 @@ from importlib import metadata
 from trackref3d import __version__
 
 #: Packages whose versions a dataset's manifest records.
-VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scikit-learn", "opencv-python-headless", "pyarrow")
+VERSIONED_PACKAGES = ("numpy", "torch", "transformers", "scipy", "opencv-python-headless", "pyarrow")
 
 
 def package_versions(names: tuple[str, ...] = VERSIONED_PACKAGES) -> dict[str, str]:

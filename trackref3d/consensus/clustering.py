@@ -1,12 +1,11 @@
 """Synonymous clustering (METHOD.md, Stage 2, step 2): phi, raw label -> cluster name.
 
 Every distinct raw label is embedded with the scene's :class:`~trackref3d.perception.base.TextEncoder`
-(``encode_sentences``, L2-normalised); the distance between two labels is ``1 - cos``; scikit-learn's
-``AgglomerativeClustering(metric="precomputed", linkage="average", distance_threshold=1 - tau_sem,
-n_clusters=None)`` groups them. Two clusters merge while their average distance is **below**
-``1 - tau_sem`` (scikit-learn does not merge at or above the threshold), so with the paper's
-``tau_sem = 0.85`` labels with cosine above 0.85 merge: "mug"/"coffee mug" (0.886 with MiniLM) do,
-"cup"/"coffee cup" (0.817) do not.
+(``encode_sentences``, L2-normalised); the distance between two labels is ``1 - cos``; average-linkage
+agglomerative clustering (:func:`average_linkage_groups`, over SciPy's ``linkage``) groups them. Two
+clusters merge while their average distance is **below** ``1 - tau_sem`` (never at or above it), so
+with the paper's ``tau_sem = 0.85`` labels with cosine above 0.85 merge: "mug"/"coffee mug" (0.886
+with MiniLM) do, "cup"/"coffee cup" (0.817) do not.
 
 **Normalisation.** Labels are compared after :func:`normalize_label`: lower case, surrounding
 whitespace stripped, inner runs of whitespace collapsed to one space ("  Coffee   Mug" -> "coffee
@@ -105,8 +104,6 @@ def synonym_clusters(
         ``{raw label: cluster name}``; empty labels map to :data:`ABSTAIN`. Deterministic: labels are
         clustered in alphabetical order of their normalised forms.
     """
-    from sklearn.cluster import AgglomerativeClustering
-
     tau_sem = check_tau(tau_sem)
     raw = list(labels)
     if counts is None:
@@ -131,10 +128,7 @@ def synonym_clusters(
         dist = np.clip(1.0 - emb @ emb.T, 0.0, 2.0)
         dist = (dist + dist.T) / 2.0
         np.fill_diagonal(dist, 0.0)
-        model = AgglomerativeClustering(
-            metric="precomputed", linkage="average", distance_threshold=1.0 - tau_sem, n_clusters=None
-        )
-        ids = model.fit_predict(dist)
+        ids = average_linkage_groups(dist, 1.0 - tau_sem)
         groups: dict[int, list[str]] = {}
         for n, k in zip(names, ids.tolist()):
             groups.setdefault(int(k), []).append(n)
@@ -143,6 +137,42 @@ def synonym_clusters(
             for m in members:
                 name_of[m] = cluster
     return {v: name_of.get(normalize_label(v), ABSTAIN) for v in raw}
+
+
+def average_linkage_groups(dist: np.ndarray, threshold: float) -> np.ndarray:
+    """Flat clusters of average-linkage agglomerative clustering, merging while the distance between
+    two clusters is below ``threshold`` (scikit-learn's ``AgglomerativeClustering(linkage="average",
+    metric="precomputed", distance_threshold=threshold)``, without importing scikit-learn).
+
+    Args:
+        dist: (n, n) symmetric distances with a zero diagonal.
+        threshold: merges at a distance at or above it are not made.
+
+    Returns:
+        (n,) int cluster id of each row, ids numbered by first appearance (0, 1, ...).
+    """
+    from scipy.cluster.hierarchy import linkage
+
+    n = int(dist.shape[0])
+    if n < 2:
+        return np.zeros(n, dtype=np.intp)
+    i, j = np.triu_indices(n, k=1)
+    tree = linkage(np.asarray(dist)[i, j], method="average")
+    # Average linkage never merges at a smaller distance than an earlier merge, so the merges below
+    # the threshold are the tree's first ones: make them, leave the rest.
+    made = int(np.count_nonzero(tree[:, 2] < threshold))
+    parent = np.arange(n + made)
+    for k in range(made):
+        parent[int(tree[k, 0])] = parent[int(tree[k, 1])] = n + k
+    roots = np.empty(n, dtype=np.intp)
+    for leaf in range(n):
+        node = leaf
+        while parent[node] != node:
+            node = parent[node]
+        roots[leaf] = node
+    _, ids = np.unique(roots, return_inverse=True)
+    first = {}
+    return np.array([first.setdefault(int(r), len(first)) for r in ids], dtype=np.intp)
 
 
 def identity_clusters(labels: Iterable[str]) -> dict[str, str]:
