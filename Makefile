@@ -59,15 +59,23 @@ wordnet:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq wordnet-base wordnet-sense-index >/dev/null; \
 	  else echo "note: WordNet is not installed (apt-get install wordnet-base); label with --lexicon none"; fi; }
 
+# uv installs the dependencies (pip took minutes of a fresh clone's test run resolving and unpacking
+# them). uv does not read pip's configuration, so torch comes first, through pip, which finds this
+# machine's CPU wheel where pip's configuration says (a plain `torch` would resolve to a CUDA build of
+# several GB); uv then finds it installed. Neither compiles bytecode ahead (imports do, once).
+TORCH_PIN := $(shell grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"')
+
 $(VENV)/bin/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (trackref3d needs Python 3.11; set PYTHON=...)"; exit 2; }
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(VENV)/.installed: pyproject.toml | $(VENV)/bin/python
-	$(BIN)/python -m pip install --quiet --progress-bar off -e .
+$(BIN)/uv: | $(VENV)/bin/python
+	$(BIN)/python -m pip install --quiet --progress-bar off --no-compile "$(TORCH_PIN)" uv==0.13.15
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/uv
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e .
 	@touch $@
 
-$(VENV)/.installed-test: pyproject.toml | $(VENV)/bin/python
-	$(BIN)/python -m pip install --quiet --progress-bar off -e ".[test,service]"
+$(VENV)/.installed-test: pyproject.toml | $(BIN)/uv
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[test,service]"
 	@touch $@ $(VENV)/.installed
