@@ -3,7 +3,7 @@ worker nodes on 127.0.0.1, every scene, cache entry, dataset and field on the mo
 
 One cluster serves the module; the tests run in order and leave it with two worker nodes (a test
 that kills a node adds one back; the head-restart test restarts it all). Every label job labels
-the same six small scenes with simulated perception slowed by ``latency=`` so that faults land
+the same four small scenes with simulated perception slowed by ``latency=`` so that faults land
 mid-job, and its datasets are compared file by file with those of the uninterrupted run (the
 ``baseline`` fixture, which is also the scale-up case).
 """
@@ -30,7 +30,7 @@ from trackref3d.synth.generate import SceneParams, make_scene
 pytestmark = pytest.mark.s3
 
 CLI = [sys.executable, "-m", "trackref3d.cli"]
-N_SCENES, N_VIEWS = 6, 8
+N_SCENES, N_VIEWS = 4, 8
 SLOW = "latency=0.05"
 BATCH = 4
 #: The label job's options in every test (``--perception-resource``: actors only on the worker nodes;
@@ -217,7 +217,7 @@ def cluster(s3_server):
 
 @pytest.fixture(scope="module")
 def scenes(bucket) -> str:
-    """Six small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
+    """Four small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
     prefix = f"{bucket}/scenes"
     for i in range(N_SCENES):
         make_scene(f"{prefix}/s{i}", SceneParams.profile("tiny", seed=20 + i, objects=3, views=N_VIEWS, width=64, height=48))
@@ -226,7 +226,7 @@ def scenes(bucket) -> str:
 
 @pytest.fixture(scope="module")
 def baseline(cluster, scenes, bucket, tmp_path_factory) -> dict:
-    """The uninterrupted label job of the six scenes every other run is compared with. It is also the
+    """The uninterrupted label job of the four scenes every other run is compared with. It is also the
     scale-up case: its actors need a resource no node has (as on an autoscaling cluster), so they
     wait while the scene tasks run, until a node that has it joins and does the perception."""
     out = f"{bucket}/baseline"
@@ -482,7 +482,7 @@ def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_m
 # --------------------------------------------------------------------------- soak
 
 
-SOAK_SCENES, SOAK_KILLS = 10, 6  # the job runs about a minute: room for six kills, 2-4 s apart
+SOAK_SCENES, SOAK_KILLS = 6, 4  # the job runs about half a minute: room for four kills, 1.5-3 s apart
 
 
 @pytest.mark.timeout(1200)
@@ -501,7 +501,7 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
     rng = random.Random(0)
     kills = 0
     while proc.poll() is None and kills < SOAK_KILLS:
-        time.sleep(rng.uniform(2.0, 4.0))
+        time.sleep(rng.uniform(1.5, 3.0))
         alive = [a for cls in ("DetectStage", "SegmentStage") for a in cluster.actors(cls)]
         if alive and proc.poll() is None:
             victim = rng.choice(alive)

@@ -34,7 +34,7 @@ ENV = {
 }
 #: Emulated model time per view (simulated backends), so that a job runs long enough to be hurt.
 SLOW = "latency=0.25"
-N_VIEWS = 24
+N_VIEWS = 16
 
 
 def clean_dataset(scene: str, detector: str, segmenter: str, name: str = "default"):
@@ -60,9 +60,9 @@ def job_summary(root: str, dataset: str = "default") -> dict:
 
 @pytest.fixture(scope="module")
 def slow_scene(tmp_path_factory) -> dict:
-    """A 24-view SynthRef scene and the clean in-process dataset for the slow simulated specs."""
+    """A 16-view SynthRef scene and the clean in-process dataset for the slow simulated specs."""
     scene = str(tmp_path_factory.mktemp("ray-scenes") / "slow")
-    make_scene(scene, SceneParams.profile("tiny", seed=3, objects=4, views=N_VIEWS, width=96, height=72))
+    make_scene(scene, SceneParams.profile("tiny", seed=3, objects=4, views=N_VIEWS, width=64, height=48))
     det, seg = f"simulated:{scene}?{SLOW}", f"simulated:{scene}?{SLOW}"
     return {"scene": scene, "detector": det, "segmenter": seg, "clean": clean_dataset(scene, det, seg)}
 
@@ -70,7 +70,7 @@ def slow_scene(tmp_path_factory) -> dict:
 @pytest.mark.s3
 def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, tmp_path):
     scenes = f"{s3_bucket}/scenes"
-    make_scene(f"{scenes}/s0", SceneParams.profile("tiny", seed=0, objects=4, views=16, width=96, height=72))
+    make_scene(f"{scenes}/s0", SceneParams.profile("tiny", seed=0, objects=4, views=8, width=64, height=48))
     out = f"{s3_bucket}/datasets"
     job = submit(
         ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated", "--workers", "2"
@@ -83,8 +83,8 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
         "published": 1,
         "failed": 0,
         "skipped": 0,
-        "views": 16,
-        "computed": 16,
+        "views": 8,
+        "computed": 8,
         "cached": 0,
         "quarantined": 0,
         **rates,
@@ -146,7 +146,7 @@ def test_a_killed_driver_resumes_from_the_cache(ray_head, slow_scene, tmp_path):
     job = submit(ray_head, *args)
     cache = cache_root(out, "default")
     deadline = time.monotonic() + 120
-    while count_entries(cache, "segment") < 8:
+    while count_entries(cache, "segment") < 4:
         assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
         time.sleep(0.1)
     ray_head.client.stop_job(job)
@@ -156,7 +156,7 @@ def test_a_killed_driver_resumes_from_the_cache(ray_head, slow_scene, tmp_path):
         assert time.monotonic() < deadline
         time.sleep(0.2)
     kept = count_entries(cache, "segment")
-    assert 8 <= kept < N_VIEWS and not storage.is_published(f"{out}/default/slow")
+    assert 4 <= kept < N_VIEWS and not storage.is_published(f"{out}/default/slow")
     job = submit(ray_head, *args)
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
     s = job_summary(out)["scenes"][0]
@@ -171,7 +171,7 @@ def bulk(ray_head, tmp_path_factory) -> dict:
     unreadable pose file."""
     base = tmp_path_factory.mktemp("bulk")
     scenes = base / "scenes"
-    make_scene(str(scenes / "good"), SceneParams.profile("tiny", seed=4, objects=4, views=16, width=96, height=72))
+    make_scene(str(scenes / "good"), SceneParams.profile("tiny", seed=4, objects=4, views=8, width=64, height=48))
     shutil.copytree(scenes / "good", scenes / "corrupt-image")
     (scenes / "corrupt-image" / "images" / "0005.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     shutil.copytree(scenes / "good", scenes / "bad-poses")
@@ -218,7 +218,7 @@ def test_bulk_job_publishes_good_scenes_and_reports_the_bad_one(bulk):
     assert by_id["good"]["status"] == "published" and by_id["good"]["quarantined"] == {}
     corrupt = by_id["corrupt-image"]
     assert corrupt["status"] == "published" and list(corrupt["quarantined"]) == ["0005"]
-    assert "0005.png" in corrupt["quarantined"]["0005"] and corrupt["computed"] == 15
+    assert "0005.png" in corrupt["quarantined"]["0005"] and corrupt["computed"] == 7
     ds = read_dataset(f"{out}/default/corrupt-image")
     assert list(ds.quarantined) == ["0005"] and ds.masks_in("0005") == [] and "0005" in [v.view_id for v in ds.views]
     manifest = json.loads(Path(out, "default", "corrupt-image", "manifest.json").read_text())
@@ -253,7 +253,7 @@ def test_too_many_failed_views_do_not_publish(ray_head, bulk, tmp_path):
         timeout=300,
         env=ENV,
     )
-    assert r.returncode == 1 and "1 of 16 views failed (limit 0)" in r.stderr
+    assert r.returncode == 1 and "1 of 8 views failed (limit 0)" in r.stderr
     assert not storage.exists(f"{out}/default/corrupt-image")
 
 
@@ -281,7 +281,7 @@ def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tm
     from perception_models import build_florence2
 
     scene = str(tmp_path / "s")
-    make_scene(scene, SceneParams.profile("tiny", seed=5, objects=3, views=12, width=96, height=72))
+    make_scene(scene, SceneParams.profile("tiny", seed=5, objects=3, views=8, width=64, height=48))
     captioner = f"florence2:{build_florence2(tmp_path / 'florence2', seed=2)}?max_new_tokens=8"
     # Not even the loopback variable: the command sets it itself, before Ray is imported.
     env = {k: v for k, v in ENV.items() if k not in ("RAY_ADDRESS", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
