@@ -171,7 +171,7 @@ def average_linkage_groups(dist: np.ndarray, threshold: float) -> np.ndarray:
             node = parent[node]
         roots[leaf] = node
     _, ids = np.unique(roots, return_inverse=True)
-    first = {}
+    first: dict[int, int] = {}
     return np.array([first.setdefault(int(r), len(first)) for r in ids], dtype=np.intp)
 
 
