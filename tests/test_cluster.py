@@ -482,7 +482,9 @@ def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_m
 # --------------------------------------------------------------------------- soak
 
 
-SOAK_SCENES, SOAK_KILLS = 6, 4  # the job runs about half a minute: room for four kills, 1.5-3 s apart
+#: The soak's perception: 0.5 s a view, so that its four scenes keep the actors busy for about 15 s
+#: after their first answer, room for four kills 1.5-3 s apart while they work.
+SOAK_SLOW, SOAK_KILLS = "latency=0.5", 4
 
 
 @pytest.mark.timeout(1200)
@@ -490,14 +492,14 @@ SOAK_SCENES, SOAK_KILLS = 6, 4  # the job runs about half a minute: room for fou
     os.environ.get("CI") != "true" and os.environ.get("TRACKREF3D_SOAK") != "1",
     reason="the soak takes minutes on two cores: it runs in CI (CI=true) or with TRACKREF3D_SOAK=1",
 )
-def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp_path):
+def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, scenes, bucket, tmp_path):
     import signal
 
-    prefix = f"{bucket}/soak-scenes"
-    for i in range(SOAK_SCENES):
-        make_scene(f"{prefix}/s{i:02d}", SceneParams(seed=100 + i, objects=2, views=N_VIEWS, width=48, height=36))
     out = f"{bucket}/soak"
-    proc = label(cluster, tmp_path, prefix, out, "--actor-restarts", str(SOAK_KILLS + 2))
+    slow = ["--detector", f"simulated?{SOAK_SLOW}", "--segmenter", f"simulated?{SOAK_SLOW}"]  # the last value counts
+    proc = label(cluster, tmp_path, scenes, out, *slow, "--actor-restarts", str(SOAK_KILLS + 2))
+    # The kills start once the actors answer (a kill before an actor's first answer shows no restart).
+    wait_for(lambda: count_entries(cache_root(out, "default"), "segment") >= 1, JOB_TIMEOUT_S, "a view in the cache", proc)
     rng = random.Random(0)
     kills = 0
     while proc.poll() is None and kills < SOAK_KILLS:
@@ -514,8 +516,8 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
     assert rc == 0, text[-4000:]
     assert kills >= 3, f"only {kills} actors were killed before the job ended"
     summary = job_summary(out)
-    assert summary["totals"]["published"] == SOAK_SCENES and summary["totals"]["quarantined"] == 0
-    assert [s["status"] for s in summary["scenes"]] == ["published"] * SOAK_SCENES
+    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
+    assert [s["status"] for s in summary["scenes"]] == ["published"] * N_SCENES
     assert all(s["computed"] + s["cached"] == N_VIEWS for s in summary["scenes"])
     from trackref3d.dataset import read_dataset
 
@@ -529,4 +531,4 @@ def test_soak_random_actor_kills_lose_and_duplicate_nothing(cluster, bucket, tmp
         s["scene_id"] for s in summary["scenes"]
     )
     assert any(r["kind"] == "actor restarted" for r in summary["retries"])
-    assert count_entries(cache_root(out, "default"), "segment") == SOAK_SCENES * N_VIEWS
+    assert count_entries(cache_root(out, "default"), "segment") == N_SCENES * N_VIEWS

@@ -77,7 +77,10 @@ def connect(address: str | None = None, *, num_cpus: int | None = None, object_s
                 "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER",
                 "is set to something other than 0, which would make a local Ray listen on the machine's external address",
             )
+        # "local": a Ray of this process's own, even where `ray start` left a cluster whose address
+        # Ray would otherwise pick up (and then refuse num_cpus for).
         ray.init(
+            address="local",
             num_cpus=num_cpus,
             object_store_memory=object_store_memory,
             include_dashboard=False,
