@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from .csr import offsets_from_counts, rows_of
+from .csr import exclusive_transmittance, offsets_from_counts, rows_of
 from .projection import Projection
 
 ALPHA_MIN = 1.0 / 255.0
@@ -446,12 +446,7 @@ def differentiable_weights(entries: Entries, opacities: Tensor, *, alpha_max: fl
     a whole image's running sum loses nothing: ``1 - alpha >= 1 - alpha_max`` keeps it finite).
     """
     alpha = (opacities[entries.ids] * entries.falloffs.to(opacities.dtype)).clamp(max=alpha_max)
-    log_through = torch.log1p(-alpha.double())
-    exclusive = torch.cumsum(log_through, 0) - log_through
-    rows = entries.rows
-    row_start = entries.offsets[:-1][rows]
-    log_t = exclusive - exclusive[row_start]
-    return alpha * torch.exp(log_t).to(alpha.dtype)
+    return alpha * exclusive_transmittance(alpha, entries.offsets)
 
 
 @torch.no_grad()

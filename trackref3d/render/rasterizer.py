@@ -11,7 +11,8 @@ from ..errors import ConfigError
 from ..scene.camera import Camera
 from ..scene.gaussians import GaussianCloud
 from .cached import Contributions, weighted_sum
-from .composite import ALPHA_MAX, Entries, composite, differentiable_weights
+from .composite import ALPHA_MAX, CHUNK_LAYERS, Entries, composite, differentiable_weights
+from .geometry import geometry_weights
 from .gsplat_backend import gsplat_available, rasterize_gsplat
 from .projection import EPS_2D, FAR_PLANE, NEAR_PLANE, Projection, camera_matrices, covariances, project
 from .sh import sh_to_rgb
@@ -31,6 +32,9 @@ class RenderOutput:
         alpha: (H, W) accumulated opacity ``sum w = 1 - T``.
         features: (H, W, D) rendered per-Gaussian features (``(H, W)`` for (N,) input), or None.
         backend: ``"torch"`` or ``"gsplat"``.
+        projection: the torch backend's projection of the cloud (None from gsplat). When the
+            geometry requires grad it is in the autograd graph: its (N, 2) ``means2d`` is the
+            screen-space gradient a densification strategy reads (gsplat's ``info["means2d"]``).
     """
 
     rgb: Tensor
@@ -38,6 +42,7 @@ class RenderOutput:
     alpha: Tensor
     features: Tensor | None
     backend: str
+    projection: Projection | None = None
 
 
 def project_gaussians(
@@ -58,9 +63,37 @@ def project_gaussians(
         )
 
 
-def _entries(gaussians: GaussianCloud, camera: Camera, *, alpha_max: float, **projection) -> tuple[Entries, Projection]:
-    proj = project_gaussians(gaussians, camera, **projection)
-    return composite(proj, gaussians.opacities.detach(), camera.width, camera.height, alpha_max=alpha_max), proj
+def geometry_requires_grad(gaussians: GaussianCloud) -> bool:
+    """True when a render of ``gaussians`` now would build gradients for the means, scales or rotations."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in (gaussians.means, gaussians.quats, gaussians.log_scales))
+
+
+def _differentiable_projection(
+    gaussians: GaussianCloud, camera: Camera, *, eps2d: float, near_plane: float, far_plane: float
+) -> Projection:
+    viewmat, K = camera_matrices(camera, device=gaussians.device, dtype=gaussians.means.dtype)
+    covars = covariances(gaussians.quats, gaussians.scales)
+    return project(
+        gaussians.means, covars, viewmat, K, camera.width, camera.height, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane
+    )
+
+
+def _entries(
+    gaussians: GaussianCloud,
+    camera: Camera,
+    *,
+    alpha_max: float,
+    geometry: bool = False,
+    chunk_layers: float = CHUNK_LAYERS,
+    **projection,
+) -> tuple[Entries, Projection]:
+    """The view's entries and the projection they were composited from (in the graph with ``geometry``)."""
+    if geometry:
+        proj = _differentiable_projection(gaussians, camera, **projection)
+    else:
+        proj = project_gaussians(gaussians, camera, **projection)
+    opacities = gaussians.opacities.detach()
+    return composite(proj, opacities, camera.width, camera.height, alpha_max=alpha_max, chunk_layers=chunk_layers), proj
 
 
 def _pick_backend(backend: str, gaussians: GaussianCloud) -> str:
@@ -88,6 +121,7 @@ def rasterize(
     eps2d: float = EPS_2D,
     alpha_max: float = ALPHA_MAX,
     tile_size: int = TILE_SIZE,
+    chunk_layers: float = CHUNK_LAYERS,
 ) -> RenderOutput:
     """Render a Gaussian cloud from a camera.
 
@@ -103,9 +137,15 @@ def rasterize(
         eps2d: low-pass variance added to projected covariances (px^2).
         alpha_max: clamp of a single Gaussian's alpha (3DGS: 0.99; gsplat's kernels use 0.999).
         tile_size: gsplat's tile edge in pixels (the torch backend does not tile).
+        chunk_layers: the torch compositor's Gaussian-pixel evaluations per pixel in one depth chunk
+            (:func:`.composite.composite`): larger means fewer, larger steps, and less skipping of
+            Gaussians behind pixels already ended (what pays on deep scenes, not on a fit's
+            semi-transparent start).
 
-    Differentiable w.r.t. ``features``, the SH coefficients and the opacities (through the
-    opacity logits); geometry (means, scales, rotations) gets no gradient.
+    Differentiable w.r.t. ``features``, the SH coefficients, the opacities (through the opacity
+    logits) and, when they require grad, the geometry: means, log-scales and rotations, through the
+    projection and each contribution's falloff (:mod:`.geometry`; gsplat's backend differentiates
+    them itself). The torch backend's set and order of contributions is decided without gradients.
     """
     degree = gaussians.sh_degree if sh_degree is None else int(sh_degree)
     if not 0 <= degree <= gaussians.sh_degree:
@@ -135,15 +175,28 @@ def rasterize(
             feats = feats.reshape((camera.height, camera.width) + tuple(features.shape[1:]))
         return RenderOutput(rgb, depth, alpha, feats, "gsplat")
 
-    entries, proj = _entries(gaussians, camera, alpha_max=alpha_max, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
+    geometry = geometry_requires_grad(gaussians)
+    entries, proj = _entries(
+        gaussians,
+        camera,
+        alpha_max=alpha_max,
+        geometry=geometry,
+        chunk_layers=chunk_layers,
+        eps2d=eps2d,
+        near_plane=near_plane,
+        far_plane=far_plane,
+    )
     opacities = gaussians.opacities
-    if opacities.requires_grad and torch.is_grad_enabled():
+    if geometry:
+        weights = geometry_weights(entries, proj, opacities, alpha_max=alpha_max)
+    elif opacities.requires_grad and torch.is_grad_enabled():
         weights = differentiable_weights(entries, opacities, alpha_max=alpha_max)
     else:
         weights = entries.weights
     center = torch.as_tensor(camera.center, dtype=dtype, device=device)
+    means = gaussians.means if geometry else gaussians.means.detach()
     columns = [
-        sh_to_rgb(gaussians.sh, gaussians.means.detach() - center, degree),
+        sh_to_rgb(gaussians.sh, means - center, degree),
         proj.depths[:, None],
         torch.ones_like(proj.depths)[:, None],
     ]
@@ -159,7 +212,7 @@ def rasterize(
     feats = None
     if features is not None:
         feats = out[:, 5:].reshape((h, w) + tuple(features.shape[1:]))
-    return RenderOutput(rgb.reshape(h, w, 3), depth.reshape(h, w), alpha.reshape(h, w), feats, "torch")
+    return RenderOutput(rgb.reshape(h, w, 3), depth.reshape(h, w), alpha.reshape(h, w), feats, "torch", proj)
 
 
 def contributions(
