@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "ray")
-LAZY_PACKAGES = ("trackref3d.tracking", "trackref3d.synth", "trackref3d.field")
+LAZY_PACKAGES = ("trackref3d.tracking", "trackref3d.synth", "trackref3d.field", "trackref3d.fit")
 
 # Run in the fresh interpreter: a finder first on sys.meta_path that notes, for the first import of
 # each heavy package, the chain of the tree's files that led to it (and finds nothing itself).

@@ -33,7 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("storage", "rle", "versions", "plugins", "liveness", "lazy", "language", "options"),
     ("scene",),
     ("perception", "render"),
-    ("tracking",),
+    ("tracking", "fit"),
     ("consensus", "dataset", "eval"),
     ("field",),
     ("pipeline", "synth"),

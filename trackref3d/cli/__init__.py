@@ -17,7 +17,7 @@ import typer
 from rich.markup import escape
 
 from trackref3d import __version__
-from trackref3d.cli import dataset, demo, field, label, scene, service, synth
+from trackref3d.cli import dataset, demo, field, fit, label, scene, service, synth
 from trackref3d.cli import eval as evaluation
 from trackref3d.cli._ui import err
 from trackref3d.errors import TrackRef3DError
@@ -47,7 +47,7 @@ def _main(
     """``--debug`` is read by :func:`main` from the arguments (it must hold before any command runs)."""
 
 
-for _module in (scene, synth, label, field, evaluation, dataset, demo, service):
+for _module in (scene, fit, synth, label, field, evaluation, dataset, demo, service):
     _module.register(app)
 
 
