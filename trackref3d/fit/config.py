@@ -7,7 +7,8 @@ The learning rates, the loss (L1 and D-SSIM, weight 0.2), the initial opacity an
 the densification thresholds are those of gsplat's own trainer (``examples/simple_trainer.py``,
 ``DefaultStrategy``); the step count, the working resolution, the initial Gaussian count and scale
 (0.5 of gsplat's: a quarter of the Gaussian-pixel evaluations of the first steps) and the
-densification schedule are sized for the CPU renderer (``docs/benchmarks.md#fitting``).
+densification schedule are sized for the CPU renderer: they are what ``benchmarks/fit_bench.py`` ran on
+``ethiopian_head`` at half resolution (``docs/benchmarks.md#fitting``).
 """
 
 from __future__ import annotations
@@ -51,13 +52,13 @@ class FitConfig:
         seed: seeds the initial model, the view order and the splits of densification.
     """
 
-    steps: int = option(1500, "Optimiser steps (one training view each).", minimum=1)
-    size: int = option(256, "Working resolution: the long side in pixels (never upscaled).", minimum=8)
+    steps: int = option(600, "Optimiser steps (one training view each).", minimum=1)
+    size: int = option(250, "Working resolution: the long side in pixels (never upscaled).", minimum=8)
     holdout_every: int = option(8, "Hold out every n-th view for the report (0: none, report on training views).", minimum=0)
     init_gaussians: int = option(5000, "Gaussians of the initial model.", minimum=1)
     init_scale: float = option(0.5, "Initial scale: times the mean distance to the 3 nearest neighbours.", greater_than=0)
     sh_degree: int = option(3, "Final SH degree of the colours.", minimum=0, maximum=3)
-    sh_degree_every: int = option(500, "Steps between two SH degrees.", minimum=1)
+    sh_degree_every: int = option(200, "Steps between two SH degrees.", minimum=1)
     masks: str = option("none", "Use of foreground masks: none, loss (foreground pixels only) or background.", choices=MASK_MODES)
     background: str = option("black", "Colour behind the Gaussians.", choices=BACKGROUNDS)
     ssim_lambda: float = option(0.2, "Weight of the D-SSIM term of the loss.", minimum=0, maximum=1)
@@ -69,7 +70,7 @@ class FitConfig:
     shn_lr: float = option(2.5e-3 / 20, "Adam learning rate of the higher SH coefficients.", greater_than=0)
     densify: bool = option(True, "Densify and prune with gsplat's DefaultStrategy.")
     refine_start: int = option(100, "First densification step.", minimum=0)
-    refine_stop: int = option(1200, "Last densification step.", minimum=0)
+    refine_stop: int = option(500, "Last densification step.", minimum=0)
     refine_every: int = option(100, "Steps between two densifications.", minimum=1)
     grow_grad2d: float = option(2e-4, "Screen-space gradient above which Gaussians grow.", greater_than=0)
     prune_opa: float = option(0.005, "Opacity below which Gaussians are pruned.", minimum=0, less_than=1)
