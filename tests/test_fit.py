@@ -112,6 +112,9 @@ def test_bad_input_and_bad_out_are_typed_errors(capture, tmp_path):
         fit_scene(str(ply_only), str(tmp_path / "a"), fast_config())
     with pytest.raises(ConfigError, match="input scene's folder"):
         fit_scene(capture, capture, fast_config())
+    with pytest.raises(ConfigError, match="inside it"):
+        fit_scene(capture, storage.join(capture, "fitted"), fast_config())
+    assert not storage.exists(storage.join(capture, "fitted"))
     with pytest.raises(ConfigError, match="--holdout-every"):
         fit_scene(capture, str(tmp_path / "b"), fast_config(holdout_every=1))
     with pytest.raises(ConfigError, match="--masks"):

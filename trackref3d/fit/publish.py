@@ -41,7 +41,8 @@ def check_destination(out_uri: str, scene: Scene, *, overwrite: bool) -> str:
     """The normalised ``out_uri``, after checking that a fit may be published there.
 
     Raises:
-        ConfigError: ``out_uri`` is the input scene's folder or holds it.
+        ConfigError: ``out_uri`` is the input scene's folder, is inside it (the capture would then
+            hold a second scene), or holds it.
         StorageError: something that is not a published fit is there (it would be replaced), or a
             published fit is there and ``overwrite`` is not set.
     """
@@ -49,8 +50,10 @@ def check_destination(out_uri: str, scene: Scene, *, overwrite: bool) -> str:
     root = storage.normalize(scene.uri).rstrip("/")
     if storage.is_file(root):
         root = storage.parent(root)
-    if out == root or root.startswith(out + "/"):
-        raise ConfigError(out_uri, "--out is the input scene's folder or holds it: choose a new folder")
+    if out == root or root.startswith(out + "/") or out.startswith(root + "/"):
+        raise ConfigError(
+            out_uri, "--out is the input scene's folder, inside it, or holds it: choose a folder outside the capture"
+        )
     if storage.exists(out):
         if not storage.is_published(out) or _marker_format(out) != FORMAT:
             raise StorageError(out_uri, "already exists and is not a published fit: choose a new --out (nothing is replaced)")
