@@ -21,7 +21,8 @@ from trackref3d.render import (
     sh_to_rgb,
 )
 from trackref3d.render.composite import ALPHA_MIN, WEIGHT_ERROR_BOUND, composite, pixel_boxes
-from trackref3d.render.projection import Projection, camera_matrices
+from trackref3d.render.projection import Projection, camera_matrices, may_reach_image
+from trackref3d.render.rasterizer import project_in_view
 from trackref3d.scene.camera import Camera
 
 from render_reference import brute_force_render, random_camera, random_cloud
@@ -127,6 +128,26 @@ def test_empty_and_fully_culled_views():
     assert torch.all(out.rgb == torch.tensor([1.0, 0.0, 0.0]))
     c = contributions(g, behind)
     assert c.num_entries == 0 and torch.all(c.transmittance == 1)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_frustum_culling_projects_fewer_gaussians_and_changes_no_entry(seed):
+    # A camera inside a wide cloud sees part of it: most Gaussians lie outside its frustum.
+    g = random_cloud(2500, seed=seed, spread=4.0, log_scale=(-4.0, -0.5))
+    cam = random_camera(seed, width=40, height=30, distance=(0.5, 1.0))
+    full = project_gaussians(g, cam)
+    viewmat, K = camera_matrices(cam)
+    reach = may_reach_image(g.means, g.scales, viewmat, K, cam.width, cam.height)
+    assert 0 < int(reach.sum()) < 0.6 * len(g)  # a partial frustum
+    assert not (full.visible & ~reach).any()  # nothing the full projection keeps is dropped
+    culled = project_in_view(g, cam)
+    keep = culled.visible
+    assert torch.equal(keep, full.visible) and torch.equal(culled.radii, full.radii)
+    for name in ("means2d", "conics", "depths"):  # the same floats for every Gaussian kept
+        assert torch.equal(getattr(culled, name)[keep], getattr(full, name)[keep]), name
+    assert torch.allclose(culled.depths, full.depths, rtol=1e-5, atol=1e-5)
+    got, want = contributions(g, cam), composite(full, g.opacities, cam.width, cam.height)
+    assert torch.equal(got.offsets, want.offsets) and torch.equal(got.ids, want.ids) and torch.equal(got.weights, want.weights)
 
 
 def test_requires_grad_path_gives_the_same_image():

@@ -13,7 +13,7 @@ from ..scene.gaussians import GaussianCloud
 from .cached import Contributions, weighted_sum
 from .composite import ALPHA_MAX, Entries, composite, differentiable_weights
 from .gsplat_backend import gsplat_available, rasterize_gsplat
-from .projection import EPS_2D, FAR_PLANE, NEAR_PLANE, Projection, camera_matrices, covariances, project
+from .projection import EPS_2D, FAR_PLANE, NEAR_PLANE, Projection, camera_matrices, covariances, may_reach_image, project
 from .sh import sh_to_rgb
 
 BACKENDS = ("auto", "torch", "gsplat")
@@ -58,8 +58,41 @@ def project_gaussians(
         )
 
 
+def project_in_view(
+    gaussians: GaussianCloud,
+    camera: Camera,
+    *,
+    eps2d: float = EPS_2D,
+    near_plane: float = NEAR_PLANE,
+    far_plane: float = FAR_PLANE,
+) -> Projection:
+    """:func:`project_gaussians` for what compositing reads: the Gaussians outside the view's frustum
+    (:func:`~.projection.may_reach_image`) are not projected at all and come back culled (radii 0,
+    zero centres and conics, depths from their centres); the others are projected exactly as
+    :func:`project_gaussians` projects them. A view that sees part of the scene skips the covariances
+    and the projection of the rest."""
+    means = gaussians.means.detach()
+    viewmat, K = camera_matrices(camera, device=means.device, dtype=means.dtype)
+    scales = gaussians.scales.detach()
+    w, h = camera.width, camera.height
+    with torch.no_grad():
+        reach = may_reach_image(means, scales, viewmat, K, w, h, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
+        if bool(reach.all()):
+            return project_gaussians(gaussians, camera, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
+        idx = torch.nonzero(reach).squeeze(1)
+        covars = covariances(gaussians.quats.detach()[idx], scales[idx])
+        sub = project(means[idx], covars, viewmat, K, w, h, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane)
+        n = len(means)
+        means2d = means.new_zeros((n, 2))
+        conics = means.new_zeros((n, 3))
+        radii = torch.zeros((n, 2), dtype=torch.int32, device=means.device)
+        depths = means @ viewmat[2, :3] + viewmat[2, 3]
+        means2d[idx], conics[idx], radii[idx], depths[idx] = sub.means2d, sub.conics, sub.radii, sub.depths
+        return Projection(means2d=means2d, conics=conics, depths=depths, radii=radii)
+
+
 def _entries(gaussians: GaussianCloud, camera: Camera, *, alpha_max: float, **projection) -> tuple[Entries, Projection]:
-    proj = project_gaussians(gaussians, camera, **projection)
+    proj = project_in_view(gaussians, camera, **projection)
     return composite(proj, gaussians.opacities.detach(), camera.width, camera.height, alpha_max=alpha_max), proj
 
 
