@@ -25,7 +25,7 @@ from trackref3d.tracking.records import TrackSet
 Tracker = Callable[..., TrackSet]
 #: A tracker, or a reference ``"package.module:attribute"`` to one, imported when it is first used.
 TrackerRef = Tracker | str
-_GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "support_size", "support_method", "progress")
+_GAUSSIAN_SCENE_OPTIONS = ("min_weight", "min_visible", "support_size", "support_method", "supports", "progress")
 
 
 def _options(name: str, cls, options: dict, extra: Sequence[str] = ()) -> tuple[dict, dict]:
@@ -163,8 +163,9 @@ def track_scene(
             track: the no-tracking ablation), or one of :func:`trackers` added by a plugin (SynthRef's
             ``"oracle"``: the ground truth's tracks).
         **options: the chosen tracker's parameters; ``"gaussian"`` also takes ``min_weight``,
-            ``min_visible``, ``support_size``, ``support_method`` (:mod:`~trackref3d.tracking.supports`)
-            and ``progress``.
+            ``min_visible``, ``support_size``, ``support_method`` (:mod:`~trackref3d.tracking.supports`),
+            ``supports`` (a source of each view's supports computed elsewhere,
+            :meth:`GaussianIdTracker.track_scene`) and ``progress``.
 
     Raises:
         ConfigError: unknown tracker or option, a bad parameter value, or ``"gaussian"`` on a scene

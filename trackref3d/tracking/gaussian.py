@@ -58,7 +58,7 @@ the number of masks and the size of their supports, not with tracks x Gaussians.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 from scipy import sparse
@@ -173,30 +173,39 @@ class GaussianIdTracker:
         min_visible: float = MIN_VISIBLE,
         support_size: int | None = None,
         support_method: str = "auto",
+        supports: Callable[[str], ViewSupports] | None = None,
         progress=None,
     ) -> TrackSet:
         """Compute the supports of every view with detections from ``scene`` (a Scene with Gaussians;
         :func:`~trackref3d.tracking.supports.iter_scene_supports`, at the working resolution ``support_size``,
         the long side in pixels, None: full; ``support_method``: its ``method``) and track them, each
-        view's supports as the tracker reaches the view: memory holds one view's, not the scene's."""
+        view's supports as the tracker reaches the view: memory holds one view's, not the scene's.
+
+        ``supports``, when given, is asked for each such view's supports instead (``supports(view_id)``,
+        in capture order, each view once: e.g. a reader of supports computed elsewhere with the same
+        settings); ``progress(done, total)`` is called after each view either way."""
         view_ids = [v.view_id for v in scene.views]
         _check_views(view_ids, detections)
         needed = [v for v in view_ids if v in detections and len(detections[v])]  # other views hold no masks
-        computed = iter_scene_supports(
-            scene,
-            detections,
-            min_weight=min_weight,
-            min_visible=min_visible,
-            view_ids=needed,
-            support_size=support_size,
-            method=support_method,
-            progress=progress,
-        )
+        if supports is None:
+            computed = iter_scene_supports(
+                scene,
+                detections,
+                min_weight=min_weight,
+                min_visible=min_visible,
+                view_ids=needed,
+                support_size=support_size,
+                method=support_method,
+                progress=progress,
+            )
+        else:
+            given = supports
+            computed = (_reported(vid, given(vid), i + 1, len(needed), progress) for i, vid in enumerate(needed))
         timer = {"supports_s": 0.0}
 
         def streamed() -> Iterator[tuple[str, list, np.ndarray]]:
-            # Each view's supports are computed when the tracker reaches it and dropped after it, so
-            # memory holds the tracker's state and one view, not every view's supports.
+            # Each view's supports are computed (or read) when the tracker reaches it and dropped
+            # after it, so memory holds the tracker's state and one view, not every view's supports.
             for vid in view_ids:
                 sup = None
                 if vid in needed:
@@ -497,6 +506,15 @@ def _without_duplicates(masks, live: list[int], scores, threshold: float) -> lis
                 continue
         kept.append(r)
     return sorted(live[r] for r in kept)
+
+
+def _reported(vid: str, sup: ViewSupports, done: int, total: int, progress) -> ViewSupports:
+    """``sup``, given for view ``vid``, after telling ``progress``; ValueError when it is another view's."""
+    if sup.view_id != vid:
+        raise ValueError(f"view {vid!r}: the supports given are those of view {sup.view_id!r}")
+    if progress is not None:
+        progress(done, total)
+    return sup
 
 
 def _view_input(vid: str, det: ViewDetections | None, sup: ViewSupports | None) -> tuple[str, list, np.ndarray]:
