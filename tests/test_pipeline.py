@@ -581,6 +581,8 @@ def test_job_summary_totals():
         "computed": 18,
         "cached": 6,
         "quarantined": 3,
+        "supports_computed": 0,
+        "supports_cached": 0,
         "views_per_second": 4.5,
         "perception_seconds": 3.0,
         "perception_views_per_second": 6.0,
@@ -599,6 +601,9 @@ def test_job_summary_totals():
         "views": 16,
         "computed": 10,
         "cached": 6,
+        "supports_computed": 0,
+        "supports_cached": 0,
+        "supports_in_finish": 0,
         "quarantined": {"0003": "detect: boom"},
         "counts": {"tracks": 5},
         "timings": {"total": 2.0},
@@ -622,6 +627,8 @@ def test_job_summary_ok_and_no_time():
         "computed": 0,
         "cached": 0,
         "quarantined": 0,
+        "supports_computed": 0,
+        "supports_cached": 0,
         "views_per_second": 0.0,
         "perception_seconds": 0.0,
         "perception_views_per_second": 0.0,
@@ -805,3 +812,59 @@ def test_dataset_equality_ignores_timings_only(quarantined_dataset):
     ):
         assert dataclasses.replace(ds, tracking={**ds.tracking, "stats": changed}) != ds
     assert dataclasses.replace(ds, tracking={**ds.tracking, "tracker": "gaussian"}) != ds
+
+
+# --------------------------------------------------------------------------- the supports stage
+
+
+def _same_tracks(a, b) -> bool:
+    same = a.assignment.keys() == b.assignment.keys() and a.tracks.keys() == b.tracks.keys()
+    same = same and all(np.array_equal(a.assignment[v], b.assignment[v]) for v in a.assignment)
+    return same and all(
+        np.array_equal(t.support.ids, b.tracks[k].support.ids)
+        and np.array_equal(t.support.weights, b.tracks[k].support.weights)
+        and t.centroid == b.tracks[k].centroid
+        for k, t in a.tracks.items()
+    )
+
+
+def test_the_supports_stage_caches_each_view_and_the_tracker_reads_them_back(scene, detections, tmp_path):
+    from trackref3d.pipeline.cache import read_supports
+    from trackref3d.pipeline.supports import SceneHandle, SupportParams, SupportsReader
+    from trackref3d.tracking import track_scene
+    from trackref3d.tracking.supports import scene_supports
+
+    chunk = detections[1].detections  # one chunk's views (the tracker gets no others)
+    dets = {d.view_id: d for d in chunk}
+    masked = [v for v, d in dets.items() if len(d)]
+    root = str(tmp_path / "_cache")
+    stage = DetectStage("simulated", batch_size=BATCH, cache_root=root, num_cpus=1)
+    handle = SceneHandle(scene.content_hash(), scene)
+    out = stage.supports(chunk, handle, 48)
+    assert (out.computed, out.cached) == (len(masked), 0) and len(masked) >= 3
+    assert sorted(out.entries) == sorted(masked) and count_entries(root, "supports") == len(masked)
+    # The entries hold exactly what the tracker would compute.
+    v = masked[0]
+    want, got = scene_supports(scene, dets, view_ids=[v], support_size=48)[v], read_supports(out.entries[v], v)
+    assert got is not None and len(got) == len(want) and read_supports(out.entries[v], "another view") is None
+    assert np.array_equal(got.visible.ids, want.visible.ids) and np.array_equal(got.visible.weights, want.visible.weights)
+    for a, b in zip(got.supports, want.supports):
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.weights, b.weights) and a.weights.dtype == b.weights.dtype
+    # A second run (a resubmitted job, another worker) finds every view cached and computes none.
+    again = DetectStage("simulated", batch_size=BATCH, cache_root=root, num_cpus=1).supports(chunk, handle, 48)
+    assert (again.computed, again.cached, again.entries) == (0, len(masked), out.entries)
+    # Other settings are other entries.
+    assert stage.supports([dets[v]], handle, 32).computed == 1
+    # The tracker reading them tracks as the tracker computing them.
+    computed = track_scene(scene, dets, tracker="gaussian", support_size=48)
+    reader = SupportsReader(scene, dets, out.entries, SupportParams.of(48))
+    assert _same_tracks(track_scene(scene, dets, tracker="gaussian", support_size=48, supports=reader), computed)
+    assert (reader.read, reader.computed) == (len(masked), 0)
+    # A damaged or missing entry: the reader computes that view itself.
+    storage.write_bytes(out.entries[masked[0]], b"not an npz")
+    os.remove(out.entries[masked[1]])
+    reader = SupportsReader(scene, dets, out.entries, SupportParams.of(48))
+    assert _same_tracks(track_scene(scene, dets, tracker="gaussian", support_size=48, supports=reader), computed)
+    assert (reader.read, reader.computed) == (len(masked) - 2, 2)
+    with pytest.raises(ConfigError, match="stage cache"):
+        DetectStage("simulated", batch_size=BATCH, num_cpus=1).supports(chunk, handle, 48)

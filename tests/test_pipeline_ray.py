@@ -87,8 +87,12 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
         "computed": 16,
         "cached": 0,
         "quarantined": 0,
+        "supports_computed": summary["totals"]["supports_computed"],
+        "supports_cached": 0,
         **rates,
     }
+    # Each view's supports, once, by the segmenter's workers (into the cache on S3): none by the finishing task.
+    assert 0 < summary["totals"]["supports_computed"] <= 16 and summary["scenes"][0]["supports_in_finish"] == 0
     assert summary["totals"]["perception_views_per_second"] > summary["totals"]["views_per_second"] > 0
     got = read_dataset(f"{out}/default/s0")
     assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
@@ -163,6 +167,35 @@ def test_a_killed_driver_resumes_from_the_cache(ray_head, slow_scene, tmp_path):
     assert (s["status"], s["cached"], s["computed"]) == ("published", kept, N_VIEWS - kept)
     assert count_entries(cache, "segment") == N_VIEWS
     assert read_dataset(f"{out}/default/slow") == slow_scene["clean"]
+
+
+def test_a_killed_finishing_task_recomputes_no_support(ray_head, tmp_path):
+    from ray.util.state import list_tasks
+
+    scene = str(tmp_path / "few")
+    make_scene(scene, SceneParams.profile("tiny", seed=5, objects=3, views=6, width=96, height=72))
+    out = str(tmp_path / "out")
+    job = submit(ray_head, "--scenes", scene, "--out", out, "--detector", "simulated", "--segmenter", "simulated")
+    deadline = time.monotonic() + 120
+
+    def finish_tasks(state: str) -> list:
+        return list_tasks(address=ray_head.dashboard, filters=[("name", "=", "finish_scene"), ("state", "=", state)])
+
+    running: list = []
+    while not running:  # the scene's perception and supports are done: its finishing task runs
+        assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
+        running = [t for t in finish_tasks("RUNNING") if t.worker_pid]
+        time.sleep(0.1)
+    os.kill(running[0].worker_pid, signal.SIGKILL)  # mid-scene: before its tracking, consensus and publish
+    assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
+    # Ray ran it again (a second attempt) and that attempt published the scene.
+    assert max(t.attempt_number for t in finish_tasks("FINISHED")) >= 1
+    s = job_summary(out)["scenes"][0]
+    # Every view's supports were computed once, by the segmenter's workers into the cache; the
+    # finishing task that took over computed none of them.
+    assert s["status"] == "published" and s["supports_computed"] == count_entries(cache_root(out, "default"), "supports") > 0
+    assert (s["supports_cached"], s["supports_in_finish"]) == (0, 0), s
+    assert read_dataset(f"{out}/default/few") == clean_dataset(scene, "simulated", "simulated")
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,19 @@ pools (``workers`` actors per stage, each holding at most :data:`CALLS_PER_ACTOR
 submits :func:`~.scene_tasks.finish_scene` once a scene's last chunk is through. Every Ray call in
 flight is tracked by a typed record (:class:`PrepareCall`, :class:`StageCall`, :class:`FinishCall`).
 
+Supports: for the Gaussian tracker with the cache on, each chunk whose masks are made (or were
+cached) goes on to the ``supports`` stage, run by the pool that makes the masks (the segmenter's,
+else the detector's): its actors compute the chunk's Gaussian supports from the scene in the object
+store and write them to the stage cache (:mod:`.supports`); the finishing task gets each view's
+entry and reads them as the tracker reaches the views. Without the cache the finishing task
+computes them itself.
+
 Failures: actors restart (``actor_restarts``) and Ray retries the call that was running; an actor
 whose restarts are used up is replaced. A chunk that raises is split into single views, and a view
-is tried ``retries`` more times before it is quarantined. Each of these is listed in
+is tried ``retries`` more times before it is quarantined. A supports call that raises is tried
+``retries`` more times; then its views are left to the finishing task, which computes any view
+without a cache entry (a deterministic error then fails the scene there, as it fails the
+in-process labeller). Each of these is listed in
 :attr:`LabelDriver.retries` (an actor's restart is seen when its next answer comes from another
 process than its last).
 """
@@ -26,6 +36,7 @@ from trackref3d.errors import ConfigError
 from trackref3d.pipeline.options import LabelJobConfig, failed_view_limit
 from trackref3d.pipeline.scene_tasks import finish_scene, prepare_scene
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, Progress, SceneReport, error_message
+from trackref3d.pipeline.supports import SceneHandle
 
 #: Calls queued per actor: one running, one waiting, so an actor never waits for the driver.
 CALLS_PER_ACTOR = 2
@@ -41,6 +52,7 @@ class _Scene:
     meta: dict | None = None
     pending: set = field(default_factory=set)
     results: dict = field(default_factory=dict)
+    supports: dict = field(default_factory=dict)  # view id -> its supports' cache entry
     started: float = 0.0
     perception_started: float | None = None
     holds_slot: bool = False  # counts towards max_active_scenes (read or in perception)
@@ -48,11 +60,11 @@ class _Scene:
 
 @dataclass
 class _Work:
-    stage: str  # "detect" or "segment"
+    stage: str  # "detect", "segment" or "supports"
     scene: _Scene
     chunk: Any
     attempt: int = 0
-    detections: list | None = None  # the detect stage's output, for "segment"
+    detections: list | None = None  # the detect stage's output, for "segment"; the masks, for "supports"
     counted: bool = False  # holds one of the workers x pipeline_depth perception slots
 
 
@@ -68,7 +80,7 @@ class PrepareCall:
 
 @dataclass(frozen=True)
 class StageCall:
-    """A perception call of ``work`` on the actor at ``actor_index`` of its stage's pool."""
+    """A perception (or supports) call of ``work`` on the actor at ``actor_index`` of its stage's pool."""
 
     work: _Work
     actor_index: int
@@ -154,7 +166,11 @@ class LabelDriver:
         self.config, self.cache_root, self.report, self.say = config, cache_root, report, say
         self.scenes = [_Scene(SceneReport(uri)) for uri in uris]
         self.waiting = collections.deque(self.scenes)  # not yet prepared
-        self.queues: dict[str, collections.deque] = {"detect": collections.deque(), "segment": collections.deque()}
+        self.queues: dict[str, collections.deque] = {
+            "detect": collections.deque(),
+            "segment": collections.deque(),
+            "supports": collections.deque(),
+        }
         self.inflight: dict[Any, InFlight] = {}  # by Ray ref
         self.active = 0
         self.views_total = self.views_done = self.scenes_done = 0
@@ -170,6 +186,14 @@ class LabelDriver:
         self.prepare_task = ray.remote(prepare_scene).options(num_returns=2, **opts)
         self.finish_task = ray.remote(finish_scene).options(**opts)
         self.pools = _pools(config, cache_root)
+        #: The pool that runs the supports stage (the one making the masks), or None: no supports
+        #: stage (another tracker, or no cache for the entries; the finishing task computes them).
+        self.supports_pool: str | None = None
+        if config.tracker == "gaussian" and cache_root is not None:
+            self.supports_pool = "segment" if config.segmenter else "detect"
+
+    def _pool(self, stage: str) -> _Pool | None:
+        return self.pools.get(self.supports_pool or "") if stage == "supports" else self.pools.get(stage)
 
     def _await_ready(self, timeout: float) -> None:
         """Wait until every actor has loaded its model; ConfigError naming the backend otherwise."""
@@ -193,7 +217,7 @@ class LabelDriver:
         s.report.status, s.report.error = status, error
         s.report.timings["total"] = time.perf_counter() - s.started
         self._release(s)
-        s.scene_ref, s.results = None, {}  # let the object store drop the scene
+        s.scene_ref, s.results, s.supports = None, {}, {}  # let the object store drop the scene
         self.scenes_done += 1
         self.report("scenes", self.scenes_done, len(self.scenes))
         if status == FAILED:
@@ -251,6 +275,9 @@ class LabelDriver:
                 # Counted here only when the whole chunk is cached: a chunk that runs counts its
                 # cached views itself (StageOutput.cached), so none is counted twice.
                 r.cached += len(chunk.views)
+                if self.supports_pool is not None:  # its supports may be cached too: the stage reads them
+                    s.pending.add(chunk.index)
+                    self.queues["supports"].append(_Work("supports", s, chunk, detections=[s.results[v] for v in chunk.view_ids]))
                 continue
             s.pending.add(chunk.index)
             self.queues["detect"].append(_Work("detect", s, chunk))
@@ -271,7 +298,8 @@ class LabelDriver:
             )
         captioners = self.pools["caption"].actors if "caption" in self.pools else []
         timings = {"prepare": r.timings.get("prepare", 0.0), "perception": r.timings["perception"]}
-        ref = self.finish_task.remote(s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings)
+        supports = dict(s.supports) if self.supports_pool is not None else None
+        ref = self.finish_task.remote(s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings, supports)
         self._release(s)  # finishing does not hold a perception slot: the next scene may start
         self.inflight[ref] = FinishCall(s)
 
@@ -288,6 +316,8 @@ class LabelDriver:
     def _failed(self, work: _Work, exc: BaseException) -> None:
         s, chunk = work.scene, work.chunk
         retry = {"stage": work.stage, "scene": s.report.uri, "views": chunk.view_ids, "error": error_message(exc)}
+        if work.stage == "supports":
+            return self._supports_failed(work, retry)
         if len(chunk.views) > 1:  # find the bad view(s): retry the chunk's views one by one
             self.retries.append({"kind": "chunk split", **retry})
             self._free_slot(work)
@@ -309,12 +339,32 @@ class LabelDriver:
         self.report("views", self.views_done, self.views_total)
         self._chunk_done(s, chunk)
 
+    def _supports_failed(self, work: _Work, retry: dict) -> None:
+        """Retry a failed supports call ``retries`` times, then leave its views to the finishing task."""
+        if work.attempt < self.config.retries:
+            self.retries.append({"kind": "supports retried", **retry, "attempt": work.attempt + 1})
+            self.queues["supports"].appendleft(replace(work, attempt=work.attempt + 1))
+            return
+        self.retries.append({"kind": "supports left to the finishing task", **retry})
+        self.say(f"supports of views {retry['views']} of {retry['scene']} failed: the finishing task computes them")
+        self._free_slot(work)
+        self._chunk_done(work.scene, work.chunk)
+
+    def _supports_done(self, work: _Work, out) -> None:
+        s, r = work.scene, work.scene.report
+        self._free_slot(work)
+        s.supports.update(out.entries)
+        r.supports_computed += out.computed
+        r.supports_cached += out.cached
+        r.timings["supports"] = r.timings.get("supports", 0.0) + out.seconds  # worker seconds, summed
+        self._chunk_done(s, work.chunk)
+
     # -- dispatch
 
     def _dispatch(self) -> None:
         limit = self.config.workers * self.config.pipeline_depth
         for stage, queue in self.queues.items():
-            pool = self.pools.get(stage)
+            pool = self._pool(stage)
             while queue and pool is not None:
                 if not queue[0].counted and self.in_perception >= limit:
                     break  # enough chunks in flight: the next one waits for a worker
@@ -327,6 +377,9 @@ class LabelDriver:
                 actor = pool.actors[i]
                 if stage == "detect":
                     ref = actor.run.remote(work.chunk, fp)
+                elif stage == "supports":
+                    handle = SceneHandle(work.scene.meta["scene_hash"], work.scene.scene_ref)
+                    ref = actor.supports.remote(work.detections, handle, self.config.support_size)
                 else:
                     ref = actor.run.remote(work.chunk, work.detections, fp)
                 pool.busy[i] += 1
@@ -338,32 +391,38 @@ class LabelDriver:
                     self.perception_span[0] = time.perf_counter()
 
     def _stage_done(self, work: _Work, actor_index: int, ref) -> None:
-        pool = self.pools[work.stage]
+        pool = self._pool(work.stage)
+        assert pool is not None  # a call is only sent to a pool that exists
         pool.busy[actor_index] = max(0, pool.busy[actor_index] - 1)
         try:
             out = self.ray.get(ref)
         except self.ray.exceptions.ActorDiedError as exc:  # restarts used up: a fresh actor takes its place
             pool.replace(actor_index)
-            self._answered_by.pop((work.stage, actor_index), None)
+            self._answered_by.pop((pool.stage, actor_index), None)
             self.retries.append(
-                {"kind": "actor replaced", "stage": work.stage, "actor": actor_index, "error": error_message(exc)}
+                {"kind": "actor replaced", "stage": pool.stage, "actor": actor_index, "error": error_message(exc)}
             )
             return self._failed(work, exc)
         except (self.ray.exceptions.RayError, Exception) as exc:  # noqa: BLE001 - the view's own failure
             return self._failed(work, exc)
-        self._note_worker(work.stage, actor_index, out.worker)
+        self._note_worker(pool.stage, actor_index, out.worker)
         s = work.scene
         self.perception_span[1] = time.perf_counter()
+        if work.stage == "supports":
+            return self._supports_done(work, out)
         if work.stage == "detect" and "segment" in self.pools:
             self.queues["segment"].append(replace(work, stage="segment", attempt=0, detections=out.detections))
             return
-        self._free_slot(work)
         for d in out.detections:
             s.results[d.view_id] = d
         s.report.computed += out.computed
         s.report.cached += out.cached
         self.views_done += len(out.detections)
         self.report("views", self.views_done, self.views_total)
+        if self.supports_pool is not None:  # the chunk keeps its perception slot until its supports are in
+            self.queues["supports"].append(replace(work, stage="supports", attempt=0, detections=list(out.detections)))
+            return
+        self._free_slot(work)
         self._chunk_done(s, work.chunk)
 
     def _note_worker(self, stage: str, actor_index: int, worker: tuple[str, int]) -> None:
@@ -394,6 +453,8 @@ class LabelDriver:
         else:
             s.report.dataset_uri, s.report.counts = done["dataset_uri"], done["counts"]
             s.report.timings["finish"] = done["seconds"]
+            s.report.supports_in_finish = done["supports_computed"]
+            s.report.supports_computed += done["supports_computed"]
             self._end(s, PUBLISHED)
 
     def run(self) -> list[SceneReport]:

@@ -222,6 +222,7 @@ def label_detections(
     quarantined: Mapping[str, str] | None = None,
     start: float | None = None,
     lexicon: str | Lexicon | None = "wordnet",
+    supports: Callable[[str], Any] | None = None,
 ) -> LabelResult:
     """Stages 2 and 3 (tracking, consensus and descriptions) on detections already made.
 
@@ -229,7 +230,9 @@ def label_detections(
     view is detected. ``describer`` None describes from the scene's geometry; ``backends`` names
     the perception backends for the manifest; ``timings`` are earlier stages' seconds, extended
     here; ``quarantined`` lists views left out (by id, with the error); ``start`` is when the
-    whole labelling began (for ``timings["total"]``); ``lexicon`` as for :func:`label_scene`.
+    whole labelling began (for ``timings["total"]``); ``lexicon`` as for :func:`label_scene`;
+    ``supports``: for the ``gaussian`` tracker, a source of each view's supports made elsewhere with
+    the settings of ``tracker_options`` (the Ray job's stage cache; None: computed here).
     """
     report: Progress = progress or (lambda stage, done, total: None)
     start = time.perf_counter() if start is None else start
@@ -256,6 +259,8 @@ def label_detections(
         topts["progress"] = lambda done, total: report("track", done, total)
     else:
         report("track", 0, 1)
+    if tracker == "gaussian" and supports is not None:
+        topts["supports"] = supports  # not a tracker setting: the manifest records tracker_options only
     tracks = track_scene(scene, dets, tracker=tracker, **topts)
     if "progress" not in topts:
         report("track", 1, 1)

@@ -3,8 +3,9 @@
 - :func:`prepare_scene`: read the scene, hash it, fingerprint the backends, read the cache. Its
   Scene stays in the object store for the scene's last task.
 - :func:`finish_scene` (submitted as soon as the scene's last chunk is through perception):
-  tracking, consensus and descriptions (keyframes go to the captioner pool through
-  :class:`PoolDescriber`), then the atomic publish of the dataset.
+  tracking on the supports the perception workers cached (:class:`~.supports.SupportsReader`, read
+  a view at a time in capture order), consensus and descriptions (keyframes go to the captioner
+  pool through :class:`PoolDescriber`), then the atomic publish of the dataset.
 
 Both are plain functions (no Ray import at module level): the driver wraps them with ``ray.remote``.
 """
@@ -88,16 +89,30 @@ class PoolDescriber:
 
 
 def finish_scene(
-    scene, detections: dict, quarantined: dict, config: LabelJobConfig, captioners: Sequence[Any], timings: dict
+    scene,
+    detections: dict,
+    quarantined: dict,
+    config: LabelJobConfig,
+    captioners: Sequence[Any],
+    timings: dict,
+    supports: dict[str, str] | None = None,
 ) -> dict:
     """Tracking, consensus and descriptions on a scene's detections, then the atomic publish.
-    Returns the dataset's URI and counts."""
+
+    ``supports``: view id -> the cache entry of its supports (the supports stage's
+    :attr:`~.supports.SupportsOutput.entries`); the Gaussian tracker reads them as it reaches each
+    view, and computes here any view without a readable entry. None: it computes every view here.
+    Returns the dataset's URI, counts and how many supports were read and computed here."""
     from trackref3d.dataset import write_dataset
     from trackref3d.perception.registry import spec_for_scene
     from trackref3d.pipeline.local import label_detections
+    from trackref3d.pipeline.supports import SupportParams, SupportsReader
 
     t0 = time.perf_counter()
     ordered = {v.view_id: detections[v.view_id] for v in scene.views if v.view_id in detections}
+    reader = None
+    if supports is not None and config.tracker == "gaussian":
+        reader = SupportsReader(scene, ordered, supports, SupportParams.of(config.support_size))
     names = {
         "detector": spec_for_scene(config.detector, scene.uri).text,
         "segmenter": spec_for_scene(config.segmenter, scene.uri).text if config.segmenter else None,
@@ -116,8 +131,19 @@ def finish_scene(
         timings=timings,
         quarantined=quarantined,
         lexicon=config.lexicon,
+        supports=reader,
     )
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
     counts = {**ds.counts(), "captioner_calls": describer.calls if describer is not None else 0}
-    return {"dataset_uri": uri, "counts": counts, "seconds": time.perf_counter() - t0}
+    if reader is not None:
+        read, computed = reader.read, reader.computed
+    else:  # the tracker computed every view with masks (none for the other trackers)
+        read, computed = 0, sum(1 for d in ordered.values() if len(d)) if config.tracker == "gaussian" else 0
+    return {
+        "dataset_uri": uri,
+        "counts": counts,
+        "seconds": time.perf_counter() - t0,
+        "supports_read": read,
+        "supports_computed": computed,
+    }

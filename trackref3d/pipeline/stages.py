@@ -9,6 +9,9 @@ wraps them in actors, tests call them directly.
 The detector and segmenter stages read and write the per-view cache (:mod:`.cache`): a chunk
 whose views are all cached costs no model call; a chunk with some views missing is run whole
 (same batch as an uninterrupted run) and only the missing views are written and counted as computed.
+
+Every stage also answers :meth:`_BackendStage.supports`: the Gaussian supports of a chunk's views
+(:mod:`.supports`), which the driver asks of the pool that made the chunk's masks.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from trackref3d.errors import ConfigError
 from trackref3d.perception.base import segment_views
 from trackref3d.perception.records import ViewDetections
 from trackref3d.pipeline.cache import StageCache
+from trackref3d.pipeline.supports import SceneHandle, SupportParams, SupportsOutput, SupportsWorker
 
 #: Backends kept per actor. Real models have one resolved spec for every scene; the simulated
 #: backends (one per SynthRef scene) are cheap to rebuild.
@@ -104,6 +108,7 @@ class _BackendStage:
         self.cache_root = cache_root
         self.threads = limit_threads(num_cpus)
         self._backends: OrderedDict[str, object] = OrderedDict()
+        self._supports: SupportsWorker | None = None
         self.loads = 0  # model loads of this stage (once per actor for real models)
         if not self.per_scene:  # load now: the pool is ready when its models are, and a bad spec fails here
             self.backend("")
@@ -119,6 +124,18 @@ class _BackendStage:
     def run(self, *args, **kwargs):
         """``self(*args, **kwargs)``: the method a Ray actor of this stage is called through."""
         return self(*args, **kwargs)
+
+    def supports(self, detections: Sequence[ViewDetections], handle: SceneHandle, support_size: int | None) -> SupportsOutput:
+        """The supports stage on this worker: the supports of ``detections``' views with masks at the
+        working resolution ``support_size`` (the tracker's thresholds, :meth:`SupportParams.of`), from
+        the scene of ``handle`` (fetched once per scene), written to the cache (:class:`SupportsWorker`)."""
+        if self.cache_root is None:
+            raise ConfigError("supports", "the supports stage writes to the stage cache, and this worker has none")
+        if self._supports is None:
+            self._supports = SupportsWorker(self.cache_root)
+        out = self._supports(detections, handle, SupportParams.of(support_size))
+        out.worker = worker_identity()
+        return out
 
     def ready(self) -> dict:
         """What this worker holds (models loaded, threads, process id): answers once ``__init__`` is done."""

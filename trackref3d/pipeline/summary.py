@@ -114,6 +114,11 @@ class SceneReport:
         views: views with images.
         computed: views whose perception ran in this job.
         cached: views whose perception came from the cache.
+        supports_computed: views whose Gaussian supports were computed in this job (by the perception
+            workers or the finishing task).
+        supports_cached: views whose supports came from the cache (computed by an earlier run).
+        supports_in_finish: of ``supports_computed``, those the finishing task computed itself (views
+            without a cache entry: every view with ``--no-cache``).
         quarantined: views left out after repeated failures, by id with the error.
         counts: the dataset's counts (masks, tracks, labels, descriptions) when published.
         timings: seconds: ``prepare`` (read + hash), ``perception`` (first view submitted to last view
@@ -128,6 +133,9 @@ class SceneReport:
     views: int = 0
     computed: int = 0
     cached: int = 0
+    supports_computed: int = 0
+    supports_cached: int = 0
+    supports_in_finish: int = 0
     quarantined: dict[str, str] = field(default_factory=dict)
     counts: dict = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
@@ -180,6 +188,8 @@ class JobSummary:
             "computed": computed,
             "cached": sum(s.cached for s in self.scenes),
             "quarantined": sum(len(s.quarantined) for s in self.scenes),
+            "supports_computed": sum(s.supports_computed for s in self.scenes),
+            "supports_cached": sum(s.supports_cached for s in self.scenes),
             "views_per_second": computed / self.seconds if self.seconds > 0 else 0.0,
             "perception_seconds": self.perception_seconds,
             "perception_views_per_second": computed / self.perception_seconds if self.perception_seconds > 0 else 0.0,
