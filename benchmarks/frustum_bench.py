@@ -1,12 +1,14 @@
 """What frustum culling saves per view: the contributions of views that see part of a room, with the
 Gaussians outside the frustum projected (as before) and not projected at all (as now).
 
-    .venv/bin/python benchmarks/frustum_bench.py [--tier 1M] [--size 320x240] [--cameras 0,2,4,6] [--repeats 3]
+    .venv/bin/python benchmarks/frustum_bench.py [--tier 1M] [--size 320x240] [--cameras 0,2,4,6] [--zoom 1,2,3]
+                                                 [--repeats 3]
 
 The room is the 12-object SynthRef room of ``benchmarks/scale_bench.py`` at a density tier (``1M``:
 the ``large`` profile's 1.12M Gaussians; ``33k``, ``250k``), its orbit cameras scaled to ``--size``
 (320x240 is the working resolution ``--support-size 320`` gives a 960x720 view). Each camera looks
-at the room's centre from inside its walls, so part of the room lies behind it or beside its view.
+at the room's centre; ``--zoom Z`` multiplies its focal lengths by Z (a narrower field of view, the
+same image size: the frustum holds a smaller part of the room, as a close-up or handheld view does).
 
 Per camera, in this process with one torch thread, alternating, best of ``--repeats``:
 
@@ -76,10 +78,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tier", default="1M", choices=("33k", "250k", "1M"))
     ap.add_argument("--size", default="320x240", help="WxH of the views")
     ap.add_argument("--cameras", default="0,2,4,6", help="orbit camera indices (of 8)")
+    ap.add_argument("--zoom", default="1,2,3", help="focal length factors")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
 
     import torch
+
+    from trackref3d.scene.camera import Camera
 
     torch.set_num_threads(1)
     width, height = (int(x) for x in args.size.split("x"))
@@ -87,20 +92,23 @@ def main(argv: list[str] | None = None) -> None:
     built, _ = _cloud_and_camera(args.tier, width, height)
     g = built.gaussians
     print(f"{args.tier}: {len(g)} Gaussians, {width}x{height}, built in {time.perf_counter() - t:.1f} s; one thread")
-    print("| camera | reach the frustum | projection: all / culled | contributions: all / culled | speed-up |")
-    print("|---|---:|---:|---:|---:|")
-    totals = [0.0, 0.0]
-    for i in (int(c) for c in args.cameras.split(",")):
-        m = _measure(g, built.cameras[i], args.repeats)
-        if not m["same"]:
-            raise SystemExit(f"camera {i}: the culled contributions differ from the full ones")
-        totals[0] += m["all"]
-        totals[1] += m["culled"]
-        print(
-            f"| {i} | {m['reach']:.0%} | {m['project_all']:.2f} / {m['project_culled']:.2f} s "
-            f"| {m['all']:.2f} / {m['culled']:.2f} s | {m['all'] / m['culled']:.2f}x |"
-        )
-    print(f"all cameras: {totals[0]:.2f} s -> {totals[1]:.2f} s ({totals[0] / totals[1]:.2f}x), the same entries")
+    print("| zoom | camera | reach the frustum | projection: all / culled | contributions: all / culled | speed-up |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for zoom in (float(z) for z in args.zoom.split(",")):
+        totals = [0.0, 0.0]
+        for i in (int(c) for c in args.cameras.split(",")):
+            c = built.cameras[i]
+            cam = Camera(c.fx * zoom, c.fy * zoom, c.cx, c.cy, c.width, c.height, c.world_to_camera)
+            m = _measure(g, cam, args.repeats)
+            if not m["same"]:
+                raise SystemExit(f"zoom {zoom:g}, camera {i}: the culled contributions differ from the full ones")
+            totals[0] += m["all"]
+            totals[1] += m["culled"]
+            print(
+                f"| {zoom:g} | {i} | {m['reach']:.0%} | {m['project_all']:.2f} / {m['project_culled']:.2f} s "
+                f"| {m['all']:.2f} / {m['culled']:.2f} s | {m['all'] / m['culled']:.2f}x |"
+            )
+        print(f"zoom {zoom:g}: {totals[0]:.2f} s -> {totals[1]:.2f} s ({totals[0] / totals[1]:.2f}x), the same entries")
 
 
 if __name__ == "__main__":

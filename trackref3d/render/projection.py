@@ -162,25 +162,25 @@ def may_reach_image(
     ``cov2d_xx = j0 C j0^T + eps2d``, where ``j0 = (fx / z) (1, 0, -u)`` is the Jacobian's first row
     (``u``: the clamped ``x / z``) and ``C`` the camera-space covariance, whose largest eigenvalue
     is the largest squared scale ``s^2``: so ``cov2d_xx <= (fx / z)^2 (1 + u^2) s^2 + eps2d``.
-    The test runs in float64 with a margin of 2 px and 1e-4 relative on the box and the depth
-    bounds, so rounding in :func:`project` (float32) never keeps a Gaussian this drops.
-    ``near_plane <= 0`` keeps every Gaussian (the depth bound alone then keeps none apart).
+    Computed in the means' dtype, with a margin of 2 px plus 1e-3 relative on the box and 1e-3
+    relative on the depth bounds: far above the rounding of either side in float32, so :func:`project`
+    never keeps a Gaussian this drops. ``near_plane <= 0`` keeps every Gaussian.
     """
     n = means.shape[0]
     if near_plane <= 0 or n == 0:
         return torch.ones(n, dtype=torch.bool, device=means.device)
-    v = viewmat.detach().to(torch.float64)
-    k = K.detach().to(torch.float64)
-    tx, ty, tz = (means.detach().to(torch.float64) @ v[:3, :3].T + v[:3, 3]).unbind(-1)
-    in_depth = (tz > near_plane * (1.0 - 1e-4)) & (tz < far_plane * (1.0 + 1e-4))
-    tz = torch.where(in_depth, tz, torch.ones_like(tz))
+    v, k = viewmat.detach().to(means.dtype), K.detach().to(means.dtype)
+    tx, ty, tz = (means.detach() @ v[:3, :3].T + v[:3, 3]).unbind(-1)
+    in_depth = (tz > near_plane * (1.0 - 1e-3)) & (tz < far_plane * (1.0 + 1e-3))
+    inv_z = 1.0 / torch.where(in_depth, tz, torch.ones_like(tz))
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     tan_fovx, tan_fovy = 0.5 * width / fx, 0.5 * height / fy
-    ux = torch.clamp(tx / tz, min=-(cx / fx + 0.3 * tan_fovx), max=(width - cx) / fx + 0.3 * tan_fovx)
-    uy = torch.clamp(ty / tz, min=-(cy / fy + 0.3 * tan_fovy), max=(height - cy) / fy + 0.3 * tan_fovy)
-    s2 = scales.detach().to(torch.float64).amax(dim=-1) ** 2
-    rx = EXTENT_SIGMAS * torch.sqrt((fx / tz) ** 2 * (1 + ux**2) * s2 + eps2d) * (1.0 + 1e-4) + 2.0
-    ry = EXTENT_SIGMAS * torch.sqrt((fy / tz) ** 2 * (1 + uy**2) * s2 + eps2d) * (1.0 + 1e-4) + 2.0
-    mx, my = fx * tx / tz + cx, fy * ty / tz + cy
+    ux = torch.clamp(tx * inv_z, min=-(cx / fx + 0.3 * tan_fovx), max=(width - cx) / fx + 0.3 * tan_fovx)
+    uy = torch.clamp(ty * inv_z, min=-(cy / fy + 0.3 * tan_fovy), max=(height - cy) / fy + 0.3 * tan_fovy)
+    s2 = (scales.detach().amax(dim=-1) * inv_z) ** 2
+    grow = EXTENT_SIGMAS * (1.0 + 1e-3)
+    rx = grow * torch.sqrt(fx * fx * (1 + ux * ux) * s2 + eps2d) + 2.0
+    ry = grow * torch.sqrt(fy * fy * (1 + uy * uy) * s2 + eps2d) + 2.0
+    mx, my = fx * tx * inv_z + cx, fy * ty * inv_z + cy
     # NaN scales compare False: project() culls those too (its comparisons with NaN are False).
     return in_depth & (mx + rx > 0) & (mx - rx < width) & (my + ry > 0) & (my - ry < height)
