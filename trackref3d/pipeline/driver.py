@@ -361,17 +361,26 @@ class LabelDriver:
 
     # -- dispatch
 
+    def _next(self, queue: collections.deque) -> int | None:
+        """The position in ``queue`` of the work to send next: the first one, unless every perception
+        slot is taken; then the first that already holds one (a chunk on to its next stage), if any.
+        Work that holds a slot never waits behind work that needs one (nothing would free it)."""
+        if self.in_perception < self.config.workers * self.config.pipeline_depth:
+            return 0
+        return next((k for k, work in enumerate(queue) if work.counted), None)
+
     def _dispatch(self) -> None:
-        limit = self.config.workers * self.config.pipeline_depth
         for stage, queue in self.queues.items():
             pool = self._pool(stage)
             while queue and pool is not None:
-                if not queue[0].counted and self.in_perception >= limit:
+                k = self._next(queue)
+                if k is None:
                     break  # enough chunks in flight: the next one waits for a worker
                 i = pool.free()
                 if i is None:
                     break
-                work = queue.popleft()
+                work = queue[k]
+                del queue[k]
                 fp = work.scene.meta["fingerprints"].get(stage)
                 fp = fp if self.cache_root else None
                 actor = pool.actors[i]
@@ -383,7 +392,7 @@ class LabelDriver:
                 else:
                     ref = actor.run.remote(work.chunk, work.detections, fp)
                 pool.busy[i] += 1
-                if stage == "detect" and not work.counted:
+                if stage in ("detect", "supports") and not work.counted:  # a chunk entering (a cached one: its supports)
                     work.counted = True  # in perception until its last stage answers (or it is given up)
                     self.in_perception += 1
                 self.inflight[ref] = StageCall(work, i)
@@ -474,6 +483,9 @@ class LabelDriver:
             self._admit()
             self._dispatch()
             if not self.inflight:
+                if any(self.queues.values()):  # a scheduling bug, not a scene's failure: say so, never hang
+                    queued = {stage: len(q) for stage, q in self.queues.items() if q}
+                    raise RuntimeError(f"label driver: work queued ({queued}) but nothing in flight to free a slot")
                 break
             ready, _ = self.ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
             for ref in ready:
