@@ -466,7 +466,7 @@ def test_a_corrupt_image_fails_its_chunk(corrupt_scene, detections, tmp_path):
 
 def test_stage_ready_and_model_loads(scene, scene_uri, tmp_path):
     per_scene = DetectStage("simulated", batch_size=BATCH, num_cpus=1)
-    assert per_scene.per_scene and per_scene.ready() == {"loads": 0, "threads": 1, "pid": os.getpid()}
+    assert per_scene.per_scene and per_scene.ready() == {"loads": 0, "threads": 1, "pid": os.getpid(), "scene_reads": 0}
     per_scene(chunks_of(scene)[0])
     per_scene(chunks_of(scene)[1])
     assert per_scene.ready()["loads"] == 1  # one backend per scene, kept
@@ -477,7 +477,7 @@ def test_stage_ready_and_model_loads(scene, scene_uri, tmp_path):
     assert per_scene.loads == 2  # both kept (two backends per actor)
 
     fixed = SegmentStage(f"simulated:{scene_uri}", batch_size=BATCH, num_cpus=2.7)
-    assert not fixed.per_scene and fixed.ready() == {"loads": 1, "threads": 2, "pid": os.getpid()}
+    assert not fixed.per_scene and fixed.ready() == {"loads": 1, "threads": 2, "pid": os.getpid(), "scene_reads": 0}
     assert os.environ["OMP_NUM_THREADS"] == "2"
     fixed.backend(other)  # a fixed spec is the same backend for every scene
     assert fixed.loads == 1
@@ -853,8 +853,8 @@ def test_the_supports_stage_caches_each_view_and_the_tracker_reads_them_back(sce
     # A second run (a resubmitted job, another worker) finds every view cached and computes none.
     again = DetectStage("simulated", batch_size=BATCH, cache_root=root, num_cpus=1).supports(chunk, handle, 48)
     assert (again.computed, again.cached, again.entries) == (0, len(masked), out.entries)
-    # Other settings are other entries.
-    assert stage.supports([dets[v]], handle, 32).computed == 1
+    # Other settings are other entries; the worker fetched the scene once for both.
+    assert stage.supports([dets[v]], handle, 32).computed == 1 and stage.ready()["scene_reads"] == 1
     # The tracker reading them tracks as the tracker computing them.
     computed = track_scene(scene, dets, tracker="gaussian", support_size=48)
     reader = SupportsReader(scene, dets, out.entries, SupportParams.of(48))

@@ -138,8 +138,10 @@ class _BackendStage:
         return out
 
     def ready(self) -> dict:
-        """What this worker holds (models loaded, threads, process id): answers once ``__init__`` is done."""
-        return {"loads": self.loads, "threads": self.threads, "pid": os.getpid()}
+        """What this worker holds (models loaded, threads, process id, scenes its supports stage fetched:
+        once per scene it keeps): answers once ``__init__`` is done."""
+        scenes = self._supports.scene_reads if self._supports is not None else 0
+        return {"loads": self.loads, "threads": self.threads, "pid": os.getpid(), "scene_reads": scenes}
 
     def backend(self, scene_uri: str):
         from trackref3d.perception.registry import load_captioner, load_detector, load_segmenter, spec_for_scene
