@@ -141,3 +141,46 @@ def project(
     )
     radii = torch.where(keep[:, None], radius, torch.zeros_like(radius)).to(torch.int32)
     return Projection(means2d=means2d, conics=conics, depths=means_c[:, 2], radii=radii)
+
+
+def may_reach_image(
+    means: Tensor,
+    scales: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    *,
+    eps2d: float = EPS_2D,
+    near_plane: float = NEAR_PLANE,
+    far_plane: float = FAR_PLANE,
+) -> Tensor:
+    """(N,) bool: False only for Gaussians that :func:`project` is sure to cull (outside the view's
+    frustum), from their centres and largest scale alone, without their covariances.
+
+    :func:`project`'s screen box has half extent ``3.33 sqrt(cov2d_xx)`` (and ``_yy``) with
+    ``cov2d_xx = j0 C j0^T + eps2d``, where ``j0 = (fx / z) (1, 0, -u)`` is the Jacobian's first row
+    (``u``: the clamped ``x / z``) and ``C`` the camera-space covariance, whose largest eigenvalue
+    is the largest squared scale ``s^2``: so ``cov2d_xx <= (fx / z)^2 (1 + u^2) s^2 + eps2d``.
+    Computed in the means' dtype, with a margin of 2 px plus 1e-3 relative on the box and 1e-3
+    relative on the depth bounds: far above the rounding of either side in float32, so :func:`project`
+    never keeps a Gaussian this drops. ``near_plane <= 0`` keeps every Gaussian.
+    """
+    n = means.shape[0]
+    if near_plane <= 0 or n == 0:
+        return torch.ones(n, dtype=torch.bool, device=means.device)
+    v, k = viewmat.detach().to(means.dtype), K.detach().to(means.dtype)
+    tx, ty, tz = (means.detach() @ v[:3, :3].T + v[:3, 3]).unbind(-1)
+    in_depth = (tz > near_plane * (1.0 - 1e-3)) & (tz < far_plane * (1.0 + 1e-3))
+    inv_z = 1.0 / torch.where(in_depth, tz, torch.ones_like(tz))
+    fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+    tan_fovx, tan_fovy = 0.5 * width / fx, 0.5 * height / fy
+    ux = torch.clamp(tx * inv_z, min=-(cx / fx + 0.3 * tan_fovx), max=(width - cx) / fx + 0.3 * tan_fovx)
+    uy = torch.clamp(ty * inv_z, min=-(cy / fy + 0.3 * tan_fovy), max=(height - cy) / fy + 0.3 * tan_fovy)
+    s2 = (scales.detach().amax(dim=-1) * inv_z) ** 2
+    grow = EXTENT_SIGMAS * (1.0 + 1e-3)
+    rx = grow * torch.sqrt(fx * fx * (1 + ux * ux) * s2 + eps2d) + 2.0
+    ry = grow * torch.sqrt(fy * fy * (1 + uy * uy) * s2 + eps2d) + 2.0
+    mx, my = fx * tx * inv_z + cx, fy * ty * inv_z + cy
+    # NaN scales compare False: project() culls those too (its comparisons with NaN are False).
+    return in_depth & (mx + rx > 0) & (mx - rx < width) & (my + ry > 0) & (my - ry < height)
