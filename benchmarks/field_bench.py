@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
         [--variants hts,hts-no-lexicon,hts-relation-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
+        [--backoffs both,lexical,none,no-rules] [--reuse-only]
 
 Per seed: a SynthRef scene (6 objects, 48 views, 160x120; generated into ``--workdir`` and reused),
 labelled with simulated ``paper-like`` perception (detector seed = scene seed):
@@ -34,14 +35,24 @@ Query groups: ``paraphrase`` (held-out phrasings no training text uses: the refe
 the union of the category's instances), ``lexical`` ("the <word>" for every synonym, hypernym and
 plural of an object's ground-truth category in the lexicon's **test half** that no training text of
 any of the seed's datasets contains; its target is every object whose category the lexicon relates the
-word to as a synonym or hypernym). Every field is evaluated with both query-time back-offs on (the
-default: lexical and nearest training text), with the lexical one only
+word to as a synonym or hypernym), and the two groups of :mod:`trackref3d.eval.heldout`, held out
+from training the same way: ``class`` ("the <word>" for every hypernym, plural of a category with two
+or more instances, or plural of such a hypernym in the test half that names two or more objects and
+that no training text contains; its target is every object it names) and ``relational`` (superlatives
+over every object and relations to one other object with the scene's generic noun, ``object``, for
+head; texts no training text is). Every field is evaluated with both query-time back-offs on (the
+default: lexical and nearest training text, with the rules over the tracks), with the lexical one only
 (``load_predictor(nearest_text=False)``, the rows ``(lexical back-off only)``) and with neither
-(``lexicon="none"``, the rows ``(no back-off)``). Each (seed, variant) runs in its own process
-(``--jobs`` at a time, one thread each), so timings are per-core; train + eval time is printed per run.
+(``lexicon="none"``, the rows ``(no back-off)``); ``--backoffs`` keeps some of them, and ``no-rules``
+adds both back-offs without the class and relation rules over the tracks
+(``load_predictor(track_rules=False)``, the rows ``(no track rules)``: the resolution before them).
+Each (seed, variant) runs in its own process (``--jobs`` at a time, one thread each), so timings are
+per-core; train + eval time is printed per run. With ``--reuse-only`` a field already published in
+``--workdir`` is evaluated as it is and none is trained (a missing one is an error; the train time is
+the one its manifest records).
 
 Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
->= 0.95, description >= 0.85, lexical >= 0.70; ``hts`` beats ``descriptions-only`` on category queries by
+>= 0.95, description >= 0.85, lexical >= 0.70, class >= 0.85, relational >= 0.75; ``hts`` beats ``descriptions-only`` on category queries by
 >= 0.15; ``hts`` beats ``hts-raw`` (mean over the groups); train + eval under 300 s per scene.
 """
 
@@ -76,7 +87,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "hts-min-views-3": ("full", {"objective": "hts", "min_track_views": 3}),
 }
 DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-relation-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
-GROUPS = ("paraphrase", "description", "category", "lexical")
+GROUPS = ("paraphrase", "description", "category", "lexical", "class", "relational")
 SYNTH_GROUPS = ("paraphrase", "description", "category")
 #: The targets are stated on scenes of this shape.
 SCENE = argparse.Namespace(objects=6, views=48, size="160x120")
@@ -85,9 +96,21 @@ TARGETS = {
     "category": 0.95,
     "description": 0.85,
     "lexical": 0.70,
+    "class": 0.85,
+    "relational": 0.75,
     "hts_vs_descriptions_only": 0.15,
     "seconds": 300.0,
 }
+
+
+#: ``--backoffs``: each evaluation's ``(lexicon, nearest_text, track_rules, row suffix)``.
+BACKOFFS = {
+    "both": ("wordnet", True, True, ""),
+    "lexical": ("wordnet", False, True, " (lexical back-off only)"),
+    "none": ("none", False, False, " (no back-off)"),
+    "no-rules": ("wordnet", True, False, " (no track rules)"),
+}
+DEFAULT_BACKOFFS = ("both", "lexical", "none")
 
 
 def _threads() -> None:
@@ -136,40 +159,55 @@ def dataset_for(seed: int, scene_uri: str, labels: str, workdir: Path) -> str:
     return write_dataset(result.to_dataset(f"bench-{labels}"), root, overwrite=True)
 
 
-def _contains(text: str, phrase: str) -> bool:
-    return f" {phrase} " in f" {' '.join(text.lower().split())} "
-
-
-def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, tuple[int, ...]]]:
-    """The ``lexical`` group of one scene: ``(text, object ids)`` per word of the lexicon's test half (the
-    module docstring) that no training text of ``dataset_uris`` contains."""
+def heldout_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, str, tuple[int, ...]]]:
+    """The held-out groups of one scene, ``(text, group, object ids)``: ``lexical`` per word of the
+    lexicon's test half (the module docstring) that no training text of ``dataset_uris`` contains, then
+    ``class`` and ``relational`` (:mod:`trackref3d.eval.heldout`) against the same training texts."""
     from trackref3d.dataset import read_dataset
+    from trackref3d.eval.heldout import category_senses, class_queries, contains, relational_queries
     from trackref3d.field.texts import training_texts
     from trackref3d.language.lexicon import Lexicon, LexiconConfig, encoder_similarity
     from trackref3d.perception.registry import load_text_encoder
     from trackref3d.synth import load_synthref
 
     synth = load_synthref(scene_uri)
-    trained = set()
+    trained: set[str] = set()
     for uri in dataset_uris:
         ds = read_dataset(uri)
         trained |= set(training_texts(ds, [v.view_id for v in ds.views]).texts)
     test = Lexicon(LexiconConfig(split="test-half"))
-    similarity = encoder_similarity(load_text_encoder("minilm"))
-    cats = sorted({o.category for o in synth.objects})
-    senses = {c: test.sense(c, None, similarity, context=[d for d in cats if d != c]) for c in cats}
+    senses = category_senses(test, [o.category for o in synth.objects], encoder_similarity(load_text_encoder("minilm")))
     words = sorted({w for s in senses.values() if s is not None for w in (*s.synonyms, *s.hypernyms, *s.plurals)})
-    out = []
+    out: list[tuple[str, str, tuple[int, ...]]] = []
     for w in words:
-        if any(_contains(t, w) for t in trained):
+        if any(contains(t, w) for t in trained):
             continue
         names = {"synonym", "hypernym"}
         ids = tuple(
             o.id for o in synth.objects if (sense := senses[o.category]) is not None and test.relation(w, sense.offset) in names
         )
         if ids:
-            out.append((f"the {w}", ids))
+            out.append((f"the {w}", "lexical", ids))
+    for q in class_queries(synth, trained, test, senses) + relational_queries(synth, trained, test, senses):
+        out.append((q.text, q.group, q.objects))
     return out
+
+
+def trained_field(field_uri: str, dataset_uri: str, scene_uri: str, config, reuse_only: bool) -> tuple[float, float | None]:
+    """Train the field at ``field_uri``, or with ``reuse_only`` take the one published there as it is;
+    returns ``(train seconds, train CPU seconds or None when reused)``."""
+    from trackref3d.field import field_state, train_field
+
+    if reuse_only:
+        state = field_state(field_uri)
+        if state.status != "published" or state.manifest is None:
+            raise SystemExit(f"{field_uri}: no published field to reuse ({state.status})")
+        return float(state.manifest.get("timings", {}).get("total", float("nan"))), None
+    if os.path.exists(field_uri):
+        os.remove(field_uri)
+    t0, c0 = time.perf_counter(), time.process_time()
+    train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def run_one(
@@ -179,34 +217,28 @@ def run_one(
     dataset_uri: str,
     workdir: str,
     options: dict,
-    lexical: Sequence[tuple[str, tuple[int, ...]]] = (),
+    heldout: Sequence[tuple[str, str, tuple[int, ...]]] = (),
+    backoffs: Sequence[str] = DEFAULT_BACKOFFS,
+    reuse_only: bool = False,
 ) -> list[dict]:
-    """Train one field and evaluate it with both back-offs, the lexical one only and neither; returns per evaluation the
+    """Train (or reuse) one field and evaluate it with each of ``backoffs``; returns per evaluation the
     mIoU per group and the times (seconds, one thread)."""
     _threads()
     from trackref3d.eval import Query, evaluate, synthref_queries
-    from trackref3d.field import TrainConfig, load_predictor, train_field
+    from trackref3d.field import TrainConfig, load_predictor
     from trackref3d.synth import load_synthref
 
     _, overrides = VARIANTS[variant]
     config = TrainConfig(seed=seed, **{**overrides, **options})
     field_uri = str(Path(workdir) / "fields" / f"s{seed}-{variant}.pt")
-    if os.path.exists(field_uri):
-        os.remove(field_uri)
-    t0, c0 = time.perf_counter(), time.process_time()
-    train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
-    train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    train_s, train_cpu = trained_field(field_uri, dataset_uri, scene_uri, config, reuse_only)
     synth = load_synthref(scene_uri)
     queries = synthref_queries(synth, SYNTH_GROUPS)
-    queries += [Query(text, "lexical", ids, target=text, id=f"lexical:{i}") for i, (text, ids) in enumerate(lexical)]
+    queries += [Query(text, group, ids, target=text, id=f"{group}:{i}") for i, (text, group, ids) in enumerate(heldout)]
     rows = []
-    for name, backoff, nearest in (
-        (variant, "wordnet", True),
-        (f"{variant} (lexical back-off only)", "wordnet", False),
-        (f"{variant} (no back-off)", "none", False),
-    ):
+    for name, backoff, nearest, rules in ((variant + BACKOFFS[b][3], *BACKOFFS[b][:3]) for b in backoffs):
         t1, c1 = time.perf_counter(), time.process_time()
-        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest)
+        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest, track_rules=rules)
         ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
         eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
         rows.append(
@@ -218,7 +250,7 @@ def run_one(
                 "train_cpu_s": train_cpu,
                 "eval_s": eval_s,
                 "eval_cpu_s": eval_cpu,
-                "lexical_queries": len(lexical),
+                **{f"{g}_queries": sum(q.group == g for q in queries) for g in GROUPS},
             }
         )
     return rows
@@ -244,6 +276,10 @@ def main() -> int:
         help="a TrainConfig option for every run (JSON value), e.g. --set max_steps=400; repeatable",
     )
     ap.add_argument("--json", default=None, help="also write every run's numbers here")
+    ap.add_argument(
+        "--backoffs", default=",".join(DEFAULT_BACKOFFS), help=f"the evaluations of each field, any of {', '.join(BACKOFFS)}"
+    )
+    ap.add_argument("--reuse-only", action="store_true", help="evaluate the fields published in --workdir; train none")
     args = ap.parse_args()
     _threads()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -251,6 +287,9 @@ def main() -> int:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    backoffs = [b for b in args.backoffs.split(",") if b]
+    if not backoffs or any(b not in BACKOFFS for b in backoffs):
+        ap.error(f"--backoffs takes some of {', '.join(BACKOFFS)}, got {args.backoffs!r}")
     options = {} if args.epochs is None else {"epochs": args.epochs}
     for item in args.set:
         key, sep, value = item.partition("=")
@@ -266,13 +305,15 @@ def main() -> int:
         scene_uri, _ = published_scene(workdir, seed, SCENE)
         labellings = sorted({VARIANTS[v][0] for v in variants})
         datasets = {labels: dataset_for(seed, scene_uri, labels, workdir) for labels in labellings}
-        lexical = lexical_queries(scene_uri, [datasets[k] for k in labellings if k != "raw"])
-        print(
-            f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s; {len(lexical)} lexical queries: "
-            f"{', '.join(q for q, _ in lexical)}",
-            flush=True,
-        )
-        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, lexical) for v in variants]
+        heldout = heldout_queries(scene_uri, [datasets[k] for k in labellings if k != "raw"])
+        print(f"seed {seed}: scene and datasets ready in {time.perf_counter() - t:.0f} s", flush=True)
+        for g in ("lexical", "class", "relational"):
+            said = [q for q, group, _ in heldout if group == g]
+            print(f"  {len(said)} {g} queries: {', '.join(said)}", flush=True)
+        jobs += [
+            (seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, heldout, backoffs, args.reuse_only)
+            for v in variants
+        ]
 
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -287,11 +328,14 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
-    evaluated = [name for v in variants for name in (v, f"{v} (lexical back-off only)", f"{v} (no back-off)")]
+    evaluated = [v + BACKOFFS[b][3] for v in variants for b in backoffs]
     by = {v: [r for r in rows if r["variant"] == v] for v in evaluated}
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
-    print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print(
+        "| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | class | relational "
+        "| train + eval s |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     names = {
         "hts": "TrackRef3D (HTS)",
         "hts-no-lexicon": "HTS without lexicon",
@@ -318,13 +362,14 @@ def main() -> int:
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
         print(
             f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
-            f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |"
+            f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {_mean(rs, 'class'):.3f} | "
+            f"{_mean(rs, 'relational'):.3f} | {secs:.0f} |"
         )
 
     failed = []
     if "hts" in by:
         hts = by["hts"]
-        for g in ("paraphrase", "category", "description", "lexical"):
+        for g in GROUPS:
             if not _mean(hts, g) >= TARGETS[g]:
                 failed.append(f"hts {g} mIoU {_mean(hts, g):.3f} < {TARGETS[g]}")
         worst = max(r["train_s"] + r["eval_s"] for r in hts)

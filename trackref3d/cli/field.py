@@ -195,6 +195,7 @@ def query(
         cameras.append((vid, known[vid].camera))
     cameras += files
     single = len(cameras) == 1 and len(texts) == 1
+    resolved = {r.query: r for r in predictor.resolve(texts)}
     listing = []
     for name, cam in cameras:
         probs = predictor.predict(cam, texts)
@@ -211,11 +212,20 @@ def query(
                     "probability": f"{base}-prob.png",
                     "pixels": int(mask.sum()),
                     "max_probability": float(p.max()),
+                    "resolved": _resolution(resolved[t]),
                 }
             )
-            err.print(f"{escape(name)} {escape(t)!r}: {int(mask.sum())} px -> {escape(base)}.png", highlight=False)
+            how = resolved[t].how + (f": {resolved[t].rule}" if resolved[t].rule else "")
+            err.print(
+                f"{escape(name)} {escape(t)!r} ({escape(how)}): {int(mask.sum())} px -> {escape(base)}.png", highlight=False
+            )
     if not single:
         storage.write_json(f"{stem}.json", listing)
+
+
+def _resolution(r) -> dict:
+    """How a query was resolved (:class:`~trackref3d.field.resolve.Resolution`), as ``mask.json`` lists it."""
+    return {"how": r.how, "answers": list(r.answers), "tracks": list(r.tracks), "rule": r.rule}
 
 
 def select(

@@ -10,8 +10,9 @@
 A query goes through four parts, each its own module:
 
 1. **text resolution** (:mod:`trackref3d.field.resolve`): the texts the field runs for it, its own,
-   its lexical variants (``lexicon``; :data:`DEFAULT_BACKOFF`) or the nearest training text
-   (``nearest_text``). Both back-offs are arguments of each query, defaulting to the predictor's
+   the trained texts of the tracks a class or relational phrase names (with the lexical back-off, over
+   the tracks of the dataset the field was trained on), its lexical variants (``lexicon``;
+   :data:`DEFAULT_BACKOFF`) or the nearest training text (``nearest_text``). Both back-offs are arguments of each query, defaulting to the predictor's
    (:func:`load_predictor`'s ``lexicon`` and ``nearest_text``); a query's logits are the maximum over
    the texts it resolved to, its responses likewise.
 2. **the field** on those texts, whose word features and per-Gaussian responses are kept in one
@@ -59,7 +60,8 @@ from trackref3d.field.rendering import probabilities, render_logits
 from trackref3d.field.resolve import Resolution, TextResolver, lazy_backoff
 from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours
 from trackref3d.field.store import STORE_BYTES, ResponseStore
-from trackref3d.field.texts import encode_words
+from trackref3d.field.texts import encode_words, lazy_track_rules
+from trackref3d.field.tracks import TrackRules
 from trackref3d.field.views import ViewCache
 from trackref3d.language.lexicon import LEXICONS, Lexicon, load_lexicon
 from trackref3d.perception.base import select_device
@@ -143,6 +145,9 @@ class FieldPredictor:
         nearest: the nearest-text back-off of the field's training texts (None: none).
         lexicon, nearest_text: whether a query uses each back-off when it does not say (default:
             whether the predictor has it).
+        tracks: the rules resolving class and relational queries over the field's tracks, or a function
+            building them over the lexicon (:func:`~trackref3d.field.texts.lazy_track_rules`), or None;
+            they run with the lexical back-off (:mod:`trackref3d.field.resolve`).
         logit_offset: added to every rendered logit (default ``-CALIBRATION * log(pos_weight)`` of the
             checkpoint's training configuration: the module docstring). Per-Gaussian responses are left as they are:
             the BCE supervises rendered pixels, not Gaussians.
@@ -167,6 +172,7 @@ class FieldPredictor:
         nearest: NearestTexts | None = None,
         lexicon: bool | None = None,
         nearest_text: bool | None = None,
+        tracks: TrackRules | Callable[[Lexicon], TrackRules | None] | None = None,
         logit_offset: float | None = None,
         neighbours: int = NEIGHBOURS,
         store: ResponseStore | None = None,
@@ -183,7 +189,9 @@ class FieldPredictor:
         self.sentence_token = bool(self.state.get("config", {}).get("sentence_token", False))
         self.store = ResponseStore(store_bytes) if store is None else store
         texts = self.state.get("texts") or (nearest.texts if nearest is not None else [])
-        self.resolver = TextResolver(texts, backoff=backoff, nearest=nearest, lexicon=lexicon, nearest_text=nearest_text)
+        self.resolver = TextResolver(
+            texts, backoff=backoff, nearest=nearest, lexicon=lexicon, nearest_text=nearest_text, tracks=tracks
+        )
         steps: list[Step] = []
         if check_neighbours(neighbours) > 1:
             steps.append(NeighbourMedian(model.means, neighbours))
@@ -417,6 +425,7 @@ def load_predictor(
     lexicon: str | Lexicon | None = DEFAULT_BACKOFF,
     nearest_text: bool = True,
     store_bytes: int = STORE_BYTES,
+    track_rules: bool = True,
 ) -> FieldPredictor:
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
@@ -436,6 +445,9 @@ def load_predictor(
             when a query first needs it; a checkpoint that lists no training texts has no back-off.
         nearest_text: the nearest-text back-off's default (on; :class:`~trackref3d.field.backoff.NearestTexts`).
         store_bytes: the budget of the predictor's :class:`~trackref3d.field.store.ResponseStore`.
+        track_rules: resolve class and relational queries over the field's tracks (with the lexical
+            back-off; :mod:`trackref3d.field.tracks`), read from the dataset the checkpoint records
+            when a query first needs them; False: never.
     """
     from trackref3d.perception.registry import load_text_encoder
 
@@ -472,5 +484,6 @@ def load_predictor(
         nearest=nearest,
         lexicon=lexicon is not None and lexicon != "none",
         nearest_text=nearest_text,
+        tracks=lazy_track_rules(state, store) if texts and track_rules else None,
         store=store,
     )

@@ -2,6 +2,11 @@
 
 A query is answered by one of, in this order of preference:
 
+0. **a class or a relation over the tracks** (with the lexical back-off, when the resolver knows the
+   field's tracks; :class:`~trackref3d.field.tracks.TrackRules`): a class phrase whose noun the lexicon
+   relates to some tracks ("the containers", "the mugs") is answered by every track it covers, and a
+   relational or superlative phrase with a generic head ("the largest object on the table", "the
+   object behind the vase") by the track its relation picks from the tracks' positions and sizes;
 1. **the nearest training text** (``nearest_text``; :class:`~trackref3d.field.backoff.NearestTexts`):
    a query that is not itself a training text is answered by the training text nearest to it, or to
    one of its lexical variants, in the text encoder's sentence space, when their cosine similarity
@@ -12,8 +17,9 @@ A query is answered by one of, in this order of preference:
 3. **the query itself** (a training text, or one no back-off changes).
 
 :class:`TextResolver` works on plain data: the training texts, a lexicon, and for the nearest text the
-training texts' sentence embeddings and a function embedding queries, both as arrays. It imports no
-torch. Each query's outcome is a :class:`Resolution`.
+training texts' sentence embeddings and a function embedding queries, both as arrays, and for the
+track rules the tracks' :class:`~trackref3d.field.tracks.TrackFacts`. It imports no torch. Each
+query's outcome is a :class:`Resolution`.
 """
 
 from __future__ import annotations
@@ -27,10 +33,11 @@ import numpy as np
 from trackref3d.errors import ConfigError
 from trackref3d.field.backoff import MIN_SIMILARITY, LexicalBackoff, NearestTexts, normal_text
 from trackref3d.field.store import ResponseStore
+from trackref3d.field.tracks import TrackRules
 from trackref3d.language.lexicon import Lexicon
 
 #: How a query was resolved (:attr:`Resolution.how`).
-How = Literal["trained", "as-is", "lexical", "nearest"]
+How = Literal["trained", "as-is", "lexical", "nearest", "class", "relation"]
 
 
 @dataclass(frozen=True)
@@ -39,14 +46,20 @@ class Resolution:
 
     Attributes:
         query: the query as given.
-        how: ``trained`` (a training text, case and spacing ignored: run as it is), ``nearest`` (run as
-            the training text :attr:`nearest`), ``lexical`` (run as each of :attr:`answers`, whose
-            maximum answers it) or ``as-is`` (not trained, no back-off changed it).
+        how: ``trained`` (a training text, case and spacing ignored: run as it is), ``class`` (a class
+            phrase: run as :attr:`answers`, trained texts of the tracks :attr:`tracks` it covers),
+            ``relation`` (a relational phrase with a generic head: run as the trained text of the one
+            track :attr:`tracks` its relation picks), ``nearest`` (run as the training text
+            :attr:`nearest`), ``lexical`` (run as each of :attr:`answers`, whose maximum answers it) or
+            ``as-is`` (not trained, no back-off changed it).
         answers: the texts the field runs for it (the query's logits are their maximum).
         variants: its lexical variants, the query first (only the query without the lexical back-off).
         nearest: the nearest training text when ``how`` is ``nearest``, else None.
         similarity: the cosine similarity of the closest training text found (None when nearest-text
             resolution did not run), whether or not it reached the threshold.
+        tracks: the track ids a ``class`` or ``relation`` resolution names (else empty).
+        rule: what matched, in words, for ``class`` and ``relation`` (``hypernym 'container' of tracks
+            2, 5``, ``largest of 6 tracks``, ``behind track 3 ('the vase')``), else None.
     """
 
     query: str
@@ -55,6 +68,8 @@ class Resolution:
     variants: tuple[str, ...]
     nearest: str | None = None
     similarity: float | None = None
+    tracks: tuple[int, ...] = ()
+    rule: str | None = None
 
 
 def lazy_backoff(
@@ -79,6 +94,9 @@ class TextResolver:
         nearest: the nearest-text back-off, or None.
         lexicon, nearest_text: whether a query uses each back-off when it does not say (default:
             whether it is there).
+        tracks: the rules over the field's tracks, or a function building them over the lexical
+            back-off's lexicon when a lexical query first asks (returning None: the tracks are not
+            known), or None; they run with the lexical back-off, before the nearest text.
     """
 
     def __init__(
@@ -89,10 +107,12 @@ class TextResolver:
         nearest: NearestTexts | None = None,
         lexicon: bool | None = None,
         nearest_text: bool | None = None,
+        tracks: TrackRules | Callable[[Lexicon], TrackRules | None] | None = None,
     ) -> None:
         self.texts = list(texts)
         self._trained = {normal_text(t) for t in self.texts}
         self._backoff = backoff
+        self._tracks = tracks
         self.nearest = nearest
         self.lexicon = backoff is not None if lexicon is None else bool(lexicon)
         self.nearest_text = nearest is not None if nearest_text is None else bool(nearest_text)
@@ -109,12 +129,14 @@ class TextResolver:
         memo: ResponseStore | None = None,
         use_lexicon: bool | None = None,
         use_nearest: bool | None = None,
+        tracks: TrackRules | Callable[[Lexicon], TrackRules | None] | None = None,
     ) -> TextResolver:
         """The resolver of a field trained on ``texts`` from plain data: a ``lexicon`` (or a function
         loading it on first use), and for the nearest text the (T, D) ``embeddings`` of the non-empty
         ``texts`` and/or ``embed`` (``texts -> (B, D)`` array; needed for any query that is not a
         training text). ``memo`` holds what the back-offs looked up; ``use_lexicon`` and ``use_nearest``
-        are the defaults of :meth:`resolve` (default: whether each back-off is there)."""
+        are the defaults of :meth:`resolve` (default: whether each back-off is there); ``tracks`` the
+        rules over the field's tracks (:class:`TextResolver`)."""
         texts = list(texts)
         backoff: LexicalBackoff | Callable[[], LexicalBackoff | None] | None = None
         if isinstance(lexicon, Lexicon):
@@ -124,7 +146,7 @@ class TextResolver:
         nearest = None
         if embed is not None or embeddings is not None:
             nearest = NearestTexts(embed, texts, min_similarity, embeddings=embeddings, memo=memo)
-        return cls(texts, backoff=backoff, nearest=nearest, lexicon=use_lexicon, nearest_text=use_nearest)
+        return cls(texts, backoff=backoff, nearest=nearest, lexicon=use_lexicon, nearest_text=use_nearest, tracks=tracks)
 
     @property
     def backoff(self) -> LexicalBackoff | None:
@@ -132,6 +154,18 @@ class TextResolver:
         if self._backoff is not None and not isinstance(self._backoff, LexicalBackoff):
             self._backoff = self._backoff()
         return self._backoff
+
+    def rules(self, lexicon: Lexicon) -> TrackRules | None:
+        """The rules over the field's tracks (built now over ``lexicon`` when they were given as a
+        function), or None."""
+        if self._tracks is not None and not isinstance(self._tracks, TrackRules):
+            self._tracks = self._tracks(lexicon)
+        return self._tracks
+
+    @property
+    def loaded_rules(self) -> TrackRules | None:
+        """The rules over the tracks when they are built (None before their first use or without them)."""
+        return self._tracks if isinstance(self._tracks, TrackRules) else None
 
     @property
     def loaded_backoff(self) -> LexicalBackoff | None:
@@ -161,9 +195,18 @@ class TextResolver:
         nearest = self.nearest if use_nearest and self.texts else None
         if use_nearest and self.texts and nearest is None:
             raise ConfigError("nearest_text", "this predictor has no text encoder for the nearest training text")
-        variants = [tuple(backoff.variants(q)) if backoff is not None else (q,) for q in queries]
+        rules = self.rules(backoff.lexicon) if backoff is not None else None
+        out: list[Resolution | None] = [None] * len(queries)
+        if rules is not None:
+            for i, q in enumerate(queries):
+                if not self.is_trained(q) and (m := rules.match(q)) is not None:
+                    out[i] = Resolution(q, m.how, m.answers, (q,), tracks=m.tracks, rule=m.rule)
+        todo = [i for i, r in enumerate(out) if r is None]
+        variants = [tuple(backoff.variants(queries[i])) if backoff is not None else (queries[i],) for i in todo]
         found = nearest.best_many(variants) if nearest is not None else [(None, None)] * len(variants)
-        return [self._one(q, v, near, sim) for q, v, (near, sim) in zip(queries, variants, found)]
+        for i, v, (near, sim) in zip(todo, variants, found):
+            out[i] = self._one(queries[i], v, near, sim)
+        return [r for r in out if r is not None]
 
     def _one(self, query: str, variants: tuple[str, ...], near: str | None, similarity: float | None) -> Resolution:
         if near is not None:

@@ -19,11 +19,16 @@ Objectives:
 A text that several masks of a view carry (the canonical label ``mug`` of two mugs, the hypernym
 ``container`` of a bottle and a box, the plural ``mugs``) targets the union of those masks; a text
 belongs to every identity that carries it.
+
+A trained field's tracks (:func:`track_facts`, :func:`lazy_track_rules`): each track the training
+took, with the training texts its masks carried, its sense and its geometry, read back from the
+dataset the checkpoint records; the query rules of :mod:`trackref3d.field.tracks` resolve over them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import logging
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,10 +36,15 @@ import torch
 from torch import Tensor
 
 from trackref3d.dataset.records import ConsensusDataset, MaskRecord, TrackRecord
-from trackref3d.dataset.store import mask_array
-from trackref3d.errors import ConfigError
+from trackref3d.dataset.store import mask_array, read_dataset, read_manifest
+from trackref3d.errors import ConfigError, TrackRef3DError
 from trackref3d.field.config import OBJECTIVES
+from trackref3d.field.store import ResponseStore
+from trackref3d.field.tracks import TrackFacts, TrackRules
+from trackref3d.language.lexicon import Lexicon
 from trackref3d.scene.resample import area_resample
+
+log = logging.getLogger(__name__)
 
 
 def check_objective(objective: str, where: str = "objective") -> str:
@@ -194,6 +204,72 @@ def training_texts(
     for row, names in enumerate(members):
         incidence[row, [col[i] for i in names]] = True
     return TrainingTexts(objective, list(index), identities, incidence, views)
+
+
+def track_facts(
+    ds: ConsensusDataset,
+    view_ids: Sequence[str],
+    trained: Sequence[str],
+    objective: str = "hts",
+    *,
+    aliases: bool = True,
+    min_views: int = 1,
+) -> list[TrackFacts]:
+    """The tracks a field trained on ``ds`` (its training views ``view_ids``, objective and settings as
+    :func:`training_texts` took them) knows, as :class:`~trackref3d.field.tracks.TrackFacts`: each with
+    the texts of ``trained`` (the checkpoint's training texts) that its masks in those views carry, its
+    sense's WordNet offset, centroid and extent. Tracks none of whose texts were trained are left out."""
+    check_objective(objective)
+    least = 1 if ds.tracking.get("tracker") == "none" else min_views
+    known = set(trained)
+    views = set(view_ids)
+    carried: dict[int, dict[str, None]] = {}
+    tracks = {t.track_id: t for t in ds.tracks if t.n_views >= least}
+    for m in ds.masks:
+        if m.view_id in views and m.rle is not None and m.track_id in tracks:
+            texts = mask_texts(m, tracks[m.track_id], objective, aliases=aliases)
+            carried.setdefault(m.track_id, {}).update(dict.fromkeys(t for t in texts if t in known))
+    out = []
+    for tid, texts in sorted(carried.items()):
+        if texts:
+            t = tracks[tid]
+            sense = t.sense.offset if t.sense is not None else None
+            out.append(TrackFacts(tid, t.canonical_label, tuple(texts), sense, t.centroid, t.extent))
+    return out
+
+
+def lazy_track_rules(state: dict, memo: ResponseStore | None = None) -> Callable[[Lexicon], TrackRules | None]:
+    """A function building the :class:`~trackref3d.field.tracks.TrackRules` of a checkpoint's field over a
+    lexicon: its tracks are read from the dataset the checkpoint records (its URI; the same content hash),
+    with the texts of each that the field was trained on. None (the rules do not apply; logged) when
+    the checkpoint lists no texts, or the dataset is not there or has changed since training."""
+
+    def build(lexicon: Lexicon) -> TrackRules | None:
+        recorded = state.get("dataset") or {}
+        uri, texts = recorded.get("uri"), list(state.get("texts") or [])
+        if not uri or not texts:
+            return None
+        try:
+            if recorded.get("content_hash") not in (None, read_manifest(uri).get("content_hash")):
+                log.warning("%s: changed since the field was trained; class and relation queries are off", uri)
+                return None
+            ds = read_dataset(uri)
+        except TrackRef3DError as exc:
+            log.warning("%s: class and relation queries are off (%s)", uri, exc)
+            return None
+        # read key by key: a checkpoint may record settings this version does not know
+        config = state.get("config") or {}
+        facts = track_facts(
+            ds,
+            list(state.get("views") or []),
+            texts,
+            str(config.get("objective", "hts")),
+            aliases=bool(config.get("aliases", True)),
+            min_views=int(config.get("min_track_views", 1)),
+        )
+        return TrackRules(facts, lexicon, memo)
+
+    return build
 
 
 @dataclass
