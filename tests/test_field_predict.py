@@ -226,6 +226,21 @@ def test_the_predictor_answers_as_the_one_before_the_split(tiny, lexicon, encode
 # ---- back-off per query: the service loads a field once
 
 
+def test_a_class_query_is_answered_by_every_track_of_the_dataset_the_field_trained_on(tiny, lexicon):
+    predictor = load_predictor(tiny["field"], encoder=tiny["encoder"], lexicon=lexicon)
+    assert predictor.resolver.loaded_rules is None  # the dataset is read when a query first needs it
+    (mugs,) = predictor.resolve(["the mugs"])
+    assert mugs.how == "class" and mugs.tracks == (1, 2) and mugs.answers == ("mug",) and "mugs" in mugs.rule
+    camera = predictor.scene.view("0007").camera
+    np.testing.assert_allclose(predictor.predict(camera, ["the mugs"]), predictor.predict(camera, ["mug"]))
+    # the tiny dataset's tracks have no geometry: a relational phrase goes on to the back-offs
+    assert predictor.resolve(["the object furthest to the left"])[0].how not in ("class", "relation")
+    # without the rules, or without the lexical back-off, the query is resolved as before them
+    assert predictor.resolve(["the mugs"], lexicon=False)[0].how != "class"
+    off = load_predictor(tiny["field"], encoder=tiny["encoder"], lexicon=lexicon, track_rules=False)
+    assert off.resolve(["the mugs"])[0].how != "class" and off.resolver.loaded_rules is None
+
+
 def test_the_service_loads_a_field_once_for_every_backoff(tiny, lexicon, monkeypatch):
     import trackref3d.field
     from services.fields import FieldQueries

@@ -84,7 +84,7 @@ def class_queries(synth, trained: Iterable[str], lexicon: Lexicon, senses: Mappi
             words.update(dict.fromkeys(p for p in lexicon.db.plurals(h) if lexicon.keeps(p)))
         if count[cat] >= 2:
             words.update(dict.fromkeys(sense.plurals))
-    out = []
+    out: list[Query] = []
     for w in sorted(words):
         if any(contains(t, w) for t in trained):
             continue

@@ -227,8 +227,8 @@ def track_facts(
     tracks = {t.track_id: t for t in ds.tracks if t.n_views >= least}
     for m in ds.masks:
         if m.view_id in views and m.rle is not None and m.track_id in tracks:
-            texts = mask_texts(m, tracks[m.track_id], objective, aliases=aliases)
-            carried.setdefault(m.track_id, {}).update(dict.fromkeys(t for t in texts if t in known))
+            said = mask_texts(m, tracks[m.track_id], objective, aliases=aliases)
+            carried.setdefault(m.track_id, {}).update(dict.fromkeys(t for t in said if t in known))
     out = []
     for tid, texts in sorted(carried.items()):
         if texts:

@@ -176,14 +176,16 @@ class TrackRules:
         return min(mine, key=lambda s: (_key(s) != _key(track.label), len(s.split()), len(s), s))
 
     def cover(self, tracks: Iterable[int]) -> list[str]:
-        """Trained texts whose carriers are all among ``tracks``, the fewest and shortest that together
-        carry every one of them (greedy; at most :data:`MAX_ANSWERS`)."""
+        """Trained texts whose carriers are all among ``tracks``, the fewest that together carry every one
+        of them, canonical labels before other texts, then the shortest (greedy; at most
+        :data:`MAX_ANSWERS`)."""
         want = set(tracks)
+        labels = {_key(self.by_id[i].label) for i in want}
         pool = [(k, c) for k, c in self.carriers.items() if c <= want]
         out: list[str] = []
         left = set(want)
         while left and pool and len(out) < MAX_ANSWERS:
-            k, c = min(pool, key=lambda kc: (-len(kc[1] & left), len(kc[0].split()), len(kc[0]), kc[0]))
+            k, c = min(pool, key=lambda kc: (-len(kc[1] & left), kc[0] not in labels, len(kc[0].split()), len(kc[0]), kc[0]))
             if not c & left:
                 break
             out.append(self.text[k])
