@@ -8,7 +8,7 @@ A field's nearest training text names one object; two kinds of query name someth
   handling: "mugs" is a form of "mug"). The query covers every such track, and is answered by trained
   texts that only covered tracks carry ("mug" for both mugs, "bottle" and "box" for "the containers"),
   the fewest and shortest that cover them all;
-- **a relation** (:meth:`TrackRules.relation`): a relational or superlative phrase
+- **a relation** (:meth:`TrackRules.relation_match`): a relational or superlative phrase
   (:func:`~trackref3d.language.parsing.parse_relational`) whose head is a **generic noun**: one with a
   physical WordNet sense at most :data:`~trackref3d.language.lexicon.GENERIC_DEPTH` levels below
   ``entity`` (``object``, ``thing``: the level the lexicon calls generic), which names any object, so
@@ -150,7 +150,7 @@ class TrackRules:
             self._senses[track.track_id] = got
         return got
 
-    def relation(self, term: str, track: TrackFacts) -> str | None:
+    def naming(self, term: str, track: TrackFacts) -> str | None:
         """``label`` when ``term`` is the track's label (or a form of it), else how the lexicon relates
         ``term`` to its sense (``synonym``, ``hypernym``, ``hyponym``, None)."""
         label = _key(track.label)
@@ -200,7 +200,7 @@ class TrackRules:
             c = self.carriers.get(cand)
             if c is not None and len(c) == 1:
                 return next(iter(c))
-        named = [t.track_id for t in self.tracks if self.relation(bare, t) in ("label", "synonym", "hypernym")]
+        named = [t.track_id for t in self.tracks if self.naming(bare, t) in ("label", "synonym", "hypernym")]
         if len(named) == 1:
             return named[0]
         if " " in bare:  # "the red mug": the one track the head names that carries a text saying it all
@@ -208,7 +208,7 @@ class TrackRules:
             named = [
                 t.track_id
                 for t in self.tracks
-                if self.relation(head, t) in ("label", "synonym") and any(f" {bare} " in f" {_key(s)} " for s in t.texts)
+                if self.naming(head, t) in ("label", "synonym") and any(f" {bare} " in f" {_key(s)} " for s in t.texts)
             ]
             if len(named) == 1:
                 return named[0]
@@ -230,7 +230,7 @@ class TrackRules:
         term = class_term(query)
         if term is None or not any(self.lexicon.is_physical(s) for s in self.lexicon.db.synsets(term)):
             return None
-        how = {t.track_id: r for t in self.tracks if (r := self.relation(term, t)) in ("label", "synonym", "hypernym")}
+        how = {t.track_id: r for t in self.tracks if (r := self.naming(term, t)) in ("label", "synonym", "hypernym")}
         if not how:
             return None
         answers = self.cover(how)
