@@ -100,8 +100,9 @@ class FieldQueries:
         lexicon: str | None = None,
         nearest_text: bool = True,
     ) -> dict:
-        """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay) and probability stats (``lexicon``: the
-        query-time lexical back-off, None for the default; ``nearest_text``: the nearest-text back-off)."""
+        """The mask of ``text`` in ``view``: base64 PNGs (mask, overlay), probability stats and how the text
+        was resolved (``lexicon``: the query-time lexical back-off, None for the default; ``nearest_text``:
+        the nearest-text back-off)."""
         ds = load_scene_dataset(dataset_uri, scene_id)
         if not trained_scenes(dataset_uri, [scene_id]):
             raise ApiError(404, "not_found", f"no published field {fid!r} (GET /v1/fields lists them)")
@@ -117,6 +118,7 @@ class FieldQueries:
                 )
             use_lexicon = None if lexicon is None else lexicon != "none"
             prob = predictor.predict(cameras[view], [text], lexicon=use_lexicon, nearest_text=nearest_text)[0]
+            (resolved,) = predictor.resolve([text], lexicon=use_lexicon, nearest_text=nearest_text)
         mask = prob >= threshold
         try:
             base = view_image(ds, view)
@@ -138,6 +140,12 @@ class FieldQueries:
                 "mean": float(prob.mean()),
                 "pixels": int(mask.sum()),
                 "fraction": float(mask.mean()),
+            },
+            "resolved": {
+                "how": resolved.how,
+                "answers": list(resolved.answers),
+                "tracks": list(resolved.tracks),
+                "rule": resolved.rule,
             },
             "mask_png": base64.b64encode(png(mask.astype(np.uint8) * 255)).decode(),
             "overlay_png": base64.b64encode(png(np.clip(shown, 0, 255).astype(np.uint8))).decode(),

@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from trackref3d.field.resolve import How
 from trackref3d.options import option_fields
 from trackref3d.pipeline.options import LabelJobConfig, TrainJobConfig
 
@@ -315,6 +316,17 @@ class QueryStats(BaseModel):
     fraction: float
 
 
+class QueryResolution(BaseModel):
+    how: How = Field(
+        description="trained (a training text), class (every track a class phrase names), relation (the "
+        "track a relational phrase with a generic head picks), nearest (the nearest training text), lexical "
+        "(the lexical variants) or as-is."
+    )
+    answers: list[str] = Field(description="The trained texts the field ran; their maximum answers the query.")
+    tracks: list[int] = Field(description="The tracks a class or relation named (else empty).")
+    rule: str | None = Field(description="What matched a class or relation, in words (else null).")
+
+
 class QueryResult(BaseModel):
     field: str
     text: str
@@ -323,5 +335,6 @@ class QueryResult(BaseModel):
     width: int
     height: int
     stats: QueryStats
+    resolved: QueryResolution
     mask_png: str = Field(description="The binary mask (probability >= threshold) as a base64 PNG.")
     overlay_png: str = Field(description="The mask over the view's image as a base64 PNG.")

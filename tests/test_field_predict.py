@@ -268,6 +268,8 @@ def test_the_service_loads_a_field_once_for_every_backoff(tiny, lexicon, monkeyp
             (prob >= 0.5).sum()
         )
     assert got[None, True] == got["wordnet", True]  # the default is wordnet
+    assert got["none", False]["resolved"] == {"how": "as-is", "answers": ["the red vessel"], "tracks": [], "rule": None}
+    assert got["wordnet", False]["resolved"]["how"] == "lexical"
     plain = predictor.predict_logits(camera, ["the red vessel"], lexicon=False, nearest_text=False)
     backed = predictor.predict_logits(camera, ["the red vessel"], lexicon=True, nearest_text=False)
     assert not torch.allclose(plain, backed)  # the lexicon changed the answer: a vessel is a mug
