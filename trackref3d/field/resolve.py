@@ -53,7 +53,8 @@ class Resolution:
             :attr:`nearest`), ``lexical`` (run as each of :attr:`answers`, whose maximum answers it) or
             ``as-is`` (not trained, no back-off changed it).
         answers: the texts the field runs for it (the query's logits are their maximum).
-        variants: its lexical variants, the query first (only the query without the lexical back-off).
+        variants: its lexical variants, the query first (only the query without the lexical back-off, or
+            when a track rule answered it).
         nearest: the nearest training text when ``how`` is ``nearest``, else None.
         similarity: the cosine similarity of the closest training text found (None when nearest-text
             resolution did not run), whether or not it reached the threshold.
