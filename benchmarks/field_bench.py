@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
         [--variants hts,hts-no-lexicon,hts-relation-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
+        [--backoffs both,lexical,none] [--calibrations field,constant]
 
 Per seed: a SynthRef scene (6 objects, 48 views, 160x120; generated into ``--workdir`` and reused),
 labelled with simulated ``paper-like`` perception (detector seed = scene seed):
@@ -37,8 +38,14 @@ any of the seed's datasets contains; its target is every object whose category t
 word to as a synonym or hypernym). Every field is evaluated with both query-time back-offs on (the
 default: lexical and nearest training text), with the lexical one only
 (``load_predictor(nearest_text=False)``, the rows ``(lexical back-off only)``) and with neither
-(``lexicon="none"``, the rows ``(no back-off)``). Each (seed, variant) runs in its own process
-(``--jobs`` at a time, one thread each), so timings are per-core; train + eval time is printed per run.
+(``lexicon="none"``, the rows ``(no back-off)``); ``--backoffs`` keeps some of the three. Each is
+evaluated with the field's own calibration of the logits (``field``, the default; a field whose
+checkpoint records none, trained before training calibrated, gets it computed from the checkpoint and
+its dataset by :func:`~trackref3d.field.calibrate_published`, as training would have) and, with
+``--calibrations field,constant``, with the constant offset too (rows ``[constant calibration]``).
+Each (seed, variant) runs in its own process (``--jobs`` at a time, one thread each), so timings are
+per-core; train + eval time is printed per run. A field already published in ``--workdir`` with the
+run's training configuration is reused, not retrained (its train time is the one its manifest records).
 
 Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
 >= 0.95, description >= 0.85, lexical >= 0.70; ``hts`` beats ``descriptions-only`` on category queries by
@@ -50,6 +57,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -76,6 +84,14 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "hts-min-views-3": ("full", {"objective": "hts", "min_track_views": 3}),
 }
 DEFAULT_VARIANTS = ("hts", "hts-no-lexicon", "hts-relation-aliases", "hts-no-aliases", "descriptions-only", "hts-raw")
+#: ``--backoffs``: the query-time back-offs of an evaluation, ``(lexicon, nearest_text, row suffix)``.
+BACKOFFS = {
+    "both": ("wordnet", True, ""),
+    "lexical": ("wordnet", False, " (lexical back-off only)"),
+    "none": ("none", False, " (no back-off)"),
+}
+#: ``--calibrations``: the row suffix of each calibration of the logits (``load_predictor(calibration=...)``).
+CALIBRATION_ROWS = {"field": "", "constant": " [constant calibration]"}
 GROUPS = ("paraphrase", "description", "category", "lexical")
 SYNTH_GROUPS = ("paraphrase", "description", "category")
 #: The targets are stated on scenes of this shape.
@@ -172,6 +188,19 @@ def lexical_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
     return out
 
 
+def trained_field(field_uri: str, dataset_uri: str, scene_uri: str, config) -> tuple[float, float | None, bool]:
+    """Train the field at ``field_uri``, or reuse the one published there with ``config``; returns
+    ``(train seconds, train CPU seconds or None when reused, reused)``."""
+    from trackref3d.field import field_state, train_field
+
+    state = field_state(field_uri)
+    if state.status == "published" and state.manifest is not None and state.manifest.get("config") == config.to_dict():
+        return float(state.manifest.get("timings", {}).get("total", float("nan"))), None, True
+    t0, c0 = time.perf_counter(), time.process_time()
+    train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
+    return time.perf_counter() - t0, time.process_time() - c0, False
+
+
 def run_one(
     seed: int,
     variant: str,
@@ -180,47 +209,61 @@ def run_one(
     workdir: str,
     options: dict,
     lexical: Sequence[tuple[str, tuple[int, ...]]] = (),
+    backoffs: Sequence[str] = tuple(BACKOFFS),
+    calibrations: Sequence[str] = ("field",),
 ) -> list[dict]:
-    """Train one field and evaluate it with both back-offs, the lexical one only and neither; returns per evaluation the
-    mIoU per group and the times (seconds, one thread)."""
+    """Train (or reuse) one field and evaluate it with each of ``backoffs`` and ``calibrations``; returns per
+    evaluation the mIoU per group, the logit offset and the times (seconds, one thread)."""
     _threads()
     from trackref3d.eval import Query, evaluate, synthref_queries
-    from trackref3d.field import TrainConfig, load_predictor, train_field
+    from trackref3d.field import TrainConfig, calibrate_published, load_checkpoint, load_predictor
     from trackref3d.synth import load_synthref
 
     _, overrides = VARIANTS[variant]
     config = TrainConfig(seed=seed, **{**overrides, **options})
     field_uri = str(Path(workdir) / "fields" / f"s{seed}-{variant}.pt")
-    if os.path.exists(field_uri):
-        os.remove(field_uri)
-    t0, c0 = time.perf_counter(), time.process_time()
-    train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
-    train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    train_s, train_cpu, reused = trained_field(field_uri, dataset_uri, scene_uri, config)
     synth = load_synthref(scene_uri)
     queries = synthref_queries(synth, SYNTH_GROUPS)
     queries += [Query(text, "lexical", ids, target=text, id=f"lexical:{i}") for i, (text, ids) in enumerate(lexical)]
+    own, calibrate_s = load_checkpoint(field_uri).get("calibration"), 0.0
+    if own is None and "field" in calibrations:  # trained before training calibrated: as training would have
+        t1 = time.perf_counter()
+        own = {**calibrate_published(field_uri, scene_uri=scene_uri), "computed": "at evaluation"}
+        calibrate_s = time.perf_counter() - t1
     rows = []
-    for name, backoff, nearest in (
-        (variant, "wordnet", True),
-        (f"{variant} (lexical back-off only)", "wordnet", False),
-        (f"{variant} (no back-off)", "none", False),
-    ):
-        t1, c1 = time.perf_counter(), time.process_time()
-        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest)
-        ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
-        eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
-        rows.append(
-            {
-                "seed": seed,
-                "variant": name,
-                **{g: ev.miou(g) for g in GROUPS},
-                "train_s": train_s,
-                "train_cpu_s": train_cpu,
-                "eval_s": eval_s,
-                "eval_cpu_s": eval_cpu,
-                "lexical_queries": len(lexical),
-            }
-        )
+    for calibration in calibrations:
+        offset = own["offset"] if calibration == "field" and own is not None else None
+        for backoff in backoffs:
+            lexicon, nearest, suffix = BACKOFFS[backoff]
+            t1, c1 = time.perf_counter(), time.process_time()
+            predictor = load_predictor(
+                field_uri,
+                scene_uri=scene_uri,
+                lexicon=lexicon,
+                nearest_text=nearest,
+                calibration=calibration,
+                logit_offset=offset,
+            )
+            ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
+            eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
+            rows.append(
+                {
+                    "seed": seed,
+                    "variant": f"{variant}{suffix}{CALIBRATION_ROWS[calibration]}",
+                    **{g: ev.miou(g) for g in GROUPS},
+                    "calibration": calibration,
+                    "logit_offset": predictor.logit_offset,
+                    "field_calibration": own,
+                    "calibrate_s": calibrate_s,
+                    "reused": reused,
+                    "train_s": train_s,
+                    "train_cpu_s": train_cpu,
+                    "eval_s": eval_s,
+                    "eval_cpu_s": eval_cpu,
+                    "lexical_queries": len(lexical),
+                }
+            )
     return rows
 
 
@@ -237,6 +280,12 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument(
+        "--backoffs", default=",".join(BACKOFFS), help=f"the query-time back-offs evaluated: any of {', '.join(BACKOFFS)}"
+    )
+    ap.add_argument(
+        "--calibrations", default="field", help=f"the calibrations of the logits evaluated: any of {', '.join(CALIBRATION_ROWS)}"
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -251,6 +300,12 @@ def main() -> int:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    backoffs = [b for b in args.backoffs.split(",") if b]
+    calibrations = [c for c in args.calibrations.split(",") if c]
+    if not backoffs or any(b not in BACKOFFS for b in backoffs):
+        ap.error(f"--backoffs takes some of {', '.join(BACKOFFS)}, got {args.backoffs!r}")
+    if not calibrations or any(c not in CALIBRATION_ROWS for c in calibrations):
+        ap.error(f"--calibrations takes some of {', '.join(CALIBRATION_ROWS)}, got {args.calibrations!r}")
     options = {} if args.epochs is None else {"epochs": args.epochs}
     for item in args.set:
         key, sep, value = item.partition("=")
@@ -272,7 +327,10 @@ def main() -> int:
             f"{', '.join(q for q, _ in lexical)}",
             flush=True,
         )
-        jobs += [(seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, lexical) for v in variants]
+        jobs += [
+            (seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, lexical, backoffs, calibrations)
+            for v in variants
+        ]
 
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -281,17 +339,20 @@ def main() -> int:
                 rows.append(r)
                 cells = "  ".join(f"{g} {r[g]:.3f}" for g in GROUPS if r[g] is not None)
                 print(
-                    f"seed {r['seed']} {r['variant']:<32} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s",
+                    f"seed {r['seed']} {r['variant']:<32} {cells}  offset {r['logit_offset']:+.2f}  "
+                    f"train {r['train_s']:.0f} s{' (reused)' if r['reused'] else ''}, eval {r['eval_s']:.0f} s",
                     flush=True,
                 )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
-    evaluated = [name for v in variants for name in (v, f"{v} (lexical back-off only)", f"{v} (no back-off)")]
+    evaluated = [f"{v}{BACKOFFS[b][2]}{CALIBRATION_ROWS[c]}" for v in variants for c in calibrations for b in backoffs]
     by = {v: [r for r in rows if r["variant"] == v] for v in evaluated}
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
-    print("| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | train + eval s |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print(
+        "| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | offset | train + eval s |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     names = {
         "hts": "TrackRef3D (HTS)",
         "hts-no-lexicon": "HTS without lexicon",
@@ -313,12 +374,12 @@ def main() -> int:
     }
     for name in evaluated:
         rs = by[name]
-        v = name.split(" (")[0]
+        v = re.split(r" [(\[]", name)[0]
         label = names[v] + name[len(v) :]
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
         print(
             f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
-            f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {secs:.0f} |"
+            f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {_mean(rs, 'logit_offset'):+.2f} | {secs:.0f} |"
         )
 
     failed = []

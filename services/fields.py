@@ -117,6 +117,7 @@ class FieldQueries:
                 )
             use_lexicon = None if lexicon is None else lexicon != "none"
             prob = predictor.predict(cameras[view], [text], lexicon=use_lexicon, nearest_text=nearest_text)[0]
+            calibration, offset = predictor.calibration, predictor.logit_offset
         mask = prob >= threshold
         try:
             base = view_image(ds, view)
@@ -139,6 +140,8 @@ class FieldQueries:
                 "pixels": int(mask.sum()),
                 "fraction": float(mask.mean()),
             },
+            "calibration": calibration,
+            "logit_offset": float(offset),
             "mask_png": base64.b64encode(png(mask.astype(np.uint8) * 255)).decode(),
             "overlay_png": base64.b64encode(png(np.clip(shown, 0, 255).astype(np.uint8))).decode(),
         }

@@ -323,5 +323,10 @@ class QueryResult(BaseModel):
     width: int
     height: int
     stats: QueryStats
+    calibration: Literal["field", "constant"] = Field(
+        description="Where the logit offset came from: the field's own calibration, chosen when it was trained, "
+        "or the constant that fields trained before that get."
+    )
+    logit_offset: float = Field(description="The offset added to the field's rendered logits before the threshold.")
     mask_png: str = Field(description="The binary mask (probability >= threshold) as a base64 PNG.")
     overlay_png: str = Field(description="The mask over the view's image as a base64 PNG.")

@@ -138,6 +138,7 @@ def test_query_one_view_one_text(setup, field, capsys, tmp_path):
     assert mask.shape == truth.shape and prob.dtype == np.uint8
     assert (mask & truth).sum() / (mask | truth).sum() > 0.5
     assert np.array_equal(mask, prob >= 128)  # the mask is the probability map at 0.5
+    assert "logit offset" in text and "(the field's calibration)" in text  # which offset the query used
 
 
 def test_query_many_texts_and_views(setup, field, capsys, tmp_path):

@@ -169,7 +169,14 @@ def test_text_resolution_imports_no_torch():
 
 def _old(new: FieldPredictor, tiny, backoff, nearest, neighbours: int = 9) -> OldFieldPredictor:
     return OldFieldPredictor(
-        new.model, tiny["encoder"], new.scene, state=new.state, backoff=backoff, nearest=nearest, neighbours=neighbours
+        new.model,
+        tiny["encoder"],
+        new.scene,
+        state=new.state,
+        backoff=backoff,
+        nearest=nearest,
+        neighbours=neighbours,
+        logit_offset=new.logit_offset,  # the field's own calibration (the reference knew only the constant)
     )
 
 
@@ -354,3 +361,63 @@ def test_memory_stays_flat_over_ten_thousand_distinct_queries(tiny, lexicon):
     # still right after all that: a training text answers as a fresh predictor answers it
     fresh = FieldPredictor(base.model, tiny["encoder"], base.scene, state=base.state, lexicon=False, nearest_text=False)
     torch.testing.assert_close(predictor.predict_logits(camera, ["the red mug"]), fresh.predict_logits(camera, ["the red mug"]))
+
+
+# ---- the calibration of the logits: the field's own, the constant for checkpoints without one
+
+
+def test_training_records_the_fields_calibration_and_queries_use_it(tiny):
+    from trackref3d import storage
+    from trackref3d.field import calibrate_published, load_checkpoint
+    from trackref3d.field.calibrate import OFFSETS
+
+    own = load_checkpoint(tiny["field"])["calibration"]
+    assert own["method"] == "train-iou" and own["views"] == 7 and own["pairs"] > 0
+    assert own["offset"] in (*OFFSETS, own["fallback"])
+    assert own["miou"] >= own["fallback_miou"] and own["fallback"] == pytest.approx(-0.5 * np.log(4.0))
+    assert storage.read_json(tiny["field"] + ".manifest.json")["calibration"] == own
+    # what the bench computes for a field trained before training calibrated: the same
+    assert calibrate_published(tiny["field"], encoder=tiny["encoder"]) == own
+    field = load_predictor(tiny["field"], encoder=tiny["encoder"])
+    constant = load_predictor(tiny["field"], encoder=tiny["encoder"], calibration="constant")
+    given = load_predictor(tiny["field"], encoder=tiny["encoder"], logit_offset=0.25)
+    assert (field.calibration, field.logit_offset) == ("field", own["offset"])
+    assert (constant.calibration, constant.logit_offset) == ("constant", pytest.approx(-0.5 * np.log(4.0)))
+    assert (given.calibration, given.logit_offset) == ("given", 0.25)
+    camera, texts = field.scene.view("0007").camera, ["the green ball", "mug"]
+    torch.testing.assert_close(
+        field.predict_logits(camera, texts) - own["offset"], constant.predict_logits(camera, texts) - constant.logit_offset
+    )
+    with pytest.raises(ConfigError, match="unknown calibration 'nope'"):
+        load_predictor(tiny["field"], encoder=tiny["encoder"], calibration="nope")
+
+
+def test_a_checkpoint_without_a_calibration_gets_the_constant(tiny, tmp_path):
+    from trackref3d.field import load_checkpoint, save_checkpoint
+
+    state = load_checkpoint(tiny["field"])
+    state.pop("calibration")
+    old = str(tmp_path / "old.pt")  # as written before fields were calibrated (and published): finished, no marker
+    save_checkpoint(old, state)
+    for calibration in ("field", "constant"):
+        predictor = load_predictor(old, encoder=tiny["encoder"], calibration=calibration)
+        assert (predictor.calibration, predictor.logit_offset) == ("constant", pytest.approx(-0.5 * np.log(4.0)))
+    state["calibration"] = {"method": "train-iou", "offset": -1.25}
+    mine = str(tmp_path / "mine.pt")
+    save_checkpoint(mine, state)
+    assert load_predictor(mine, encoder=tiny["encoder"]).logit_offset == -1.25
+    assert load_checkpoint(mine)["calibration"] == {"method": "train-iou", "offset": -1.25}
+
+
+def test_a_loosely_fitted_field_keeps_its_masks_with_its_own_calibration(tiny):
+    """The tiny field (4 short epochs of a 32-wide field on 48x36 views) fits its scene loosely: it asks
+    for less correction than the constant, and its masks of the test view stay non-empty."""
+    field = load_predictor(tiny["field"], encoder=tiny["encoder"], lexicon="none", nearest_text=False)
+    own = field.state["calibration"]
+    assert field.calibration == "field" and own["offset"] > own["fallback"] and own["miou"] >= own["fallback_miou"]
+    camera, truth = field.scene.view("0007").camera, tiny["maps"]["0007"]
+    texts = ["the green ball", "the red mug", "the blue mug", "ball", "mug"]
+    masks = field.predict(camera, texts) >= 0.5
+    assert all(m.any() for m in masks)
+    mugs = (truth == 1) | (truth == 2)
+    assert (masks[4] & mugs).sum() / (masks[4] | mugs).sum() > 0.5

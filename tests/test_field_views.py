@@ -258,4 +258,4 @@ def test_iter_predict_equals_predict(tiny, tmp_path):
     logits = predictor.predict_logits(cams[0], texts)
     full = view.render(predictor.responses(texts, view.visible)).reshape(logits.shape)
     torch.testing.assert_close(logits, full + predictor.logit_offset, rtol=1e-5, atol=1e-5)
-    assert predictor.logit_offset == pytest.approx(-0.5 * np.log(4.0))  # half the default pos_weight's correction
+    assert predictor.calibration == "field" and predictor.logit_offset == predictor.state["calibration"]["offset"]

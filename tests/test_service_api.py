@@ -115,6 +115,7 @@ def test_a_field_query_segments_the_object_it_names(labelled_service):
     overlay = png_array(base64.b64decode(got["overlay_png"]))
     assert mask.shape == target.shape and overlay.shape == (*target.shape, 3)
     assert got["stats"]["pixels"] == int(mask.sum()) and 0 < got["stats"]["max"] <= 1
+    assert got["calibration"] == "field" and isinstance(got["logit_offset"], float)  # the field's own, chosen in training
     iou = (mask & target).sum() / max(1, (mask | target).sum())
     assert iou > 0.3, (track.canonical_label, got["stats"], iou)
     r = s.api(f"/v1/fields/{labelled_service.field_id}/query", "POST", token=token, body={"text": "mug", "view": "9999"})

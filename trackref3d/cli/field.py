@@ -183,6 +183,8 @@ def query(
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
     predictor = load_field_predictor(field, scene, device, lexicon, nearest_text)
+    source = "the field's calibration" if predictor.calibration == "field" else "the constant: the field records no calibration"
+    err.print(f"logit offset {predictor.logit_offset:+.3f} ({source})", highlight=False)
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
     for vid in view or []:

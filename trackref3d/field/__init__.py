@@ -4,7 +4,8 @@ any camera and select Gaussians in 3D.
 
 - :class:`ReferringField` (:mod:`.model`), the losses (:mod:`.losses`), the training texts
   (:mod:`.texts`), :class:`TrainConfig`, :class:`Trainer` and :func:`train_field`,
-  checkpoints (:mod:`.checkpoint`), publishing (:mod:`.publish`), :class:`FieldPredictor` and :func:`load_predictor`.
+  checkpoints (:mod:`.checkpoint`), publishing (:mod:`.publish`), :class:`FieldPredictor` and :func:`load_predictor`,
+  the per-field calibration of the logits (:mod:`.calibrate`, :func:`calibrate_published`).
 
 Importing this package imports none of its modules: each name is imported from its module the first
 time it is asked for, so reading a field's publication state (:mod:`.publish`) loads no torch.
@@ -24,7 +25,7 @@ if TYPE_CHECKING:
     from trackref3d.field.predict import FieldPredictor, load_field, load_predictor
     from trackref3d.field.publish import FieldNotPublishedError, field_state, load_published
     from trackref3d.field.texts import TrainingTexts, mask_texts, training_texts
-    from trackref3d.field.trainer import Trainer, train_field, train_view_ids
+    from trackref3d.field.trainer import Trainer, calibrate_published, train_field, train_view_ids
 
 #: Where each public name lives.
 _WHERE = {
@@ -49,6 +50,7 @@ _WHERE = {
     "training_texts": "texts",
     "Trainer": "trainer",
     "train_field": "trainer",
+    "calibrate_published": "trainer",
     "train_view_ids": "trainer",
 }
 
@@ -63,6 +65,7 @@ __all__ = [
     "TrainConfig",
     "Trainer",
     "TrainingTexts",
+    "calibrate_published",
     "contrastive_loss",
     "field_state",
     "load_checkpoint",

@@ -7,7 +7,9 @@ MLP and attention weights, the normalisation box); ``optimizer`` (Adam state); `
 ``text_encoder`` (spec string and configuration); ``scene`` (id, URI, content hash, the
 Gaussians' hash and count); ``dataset`` (URI, name, schema version, content hash); ``views``
 (training view ids); ``texts`` (the training texts); ``seen`` (which Gaussians any training
-view reached) and ``history`` (per-step loss records).
+view reached), ``history`` (per-step loss records) and, once training has finished, ``calibration``
+(the field's logit offset and how it was chosen: :mod:`trackref3d.field.calibrate`; a checkpoint
+without it gets the constant offset).
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ def scene_record(trainer) -> dict:
 
 
 def trainer_state(trainer) -> dict:
-    """The checkpoint dictionary of a :class:`~trackref3d.field.trainer.Trainer`."""
-    return {
+    """The checkpoint dictionary of a :class:`~trackref3d.field.trainer.Trainer` (``calibration`` once it has one)."""
+    state = {
         "format": FORMAT,
         "version": VERSION,
         "model": trainer.model.spec(),
@@ -58,6 +60,9 @@ def trainer_state(trainer) -> dict:
         "seen": trainer.seen().cpu(),
         "history": [dict(r) for r in trainer.history],
     }
+    if trainer.calibration is not None:
+        state["calibration"] = dict(trainer.calibration)
+    return state
 
 
 def _to_cpu(obj):

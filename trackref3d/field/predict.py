@@ -25,12 +25,19 @@ A query goes through four parts, each its own module:
 Logits are calibrated: training weighs a mask's pixels ``pos_weight`` times in the BCE
 (:class:`~trackref3d.field.TrainConfig`), whose optimum is then the log-odds of the object plus
 ``log(pos_weight)``. Read as they are, a field trained with ``pos_weight=4`` marks every pixel that is a
-fifth object (object borders, and pixels its noisy training masks only sometimes covered). The
-predictor subtracts :data:`CALIBRATION` (half) of ``log(pos_weight)`` from rendered logits
-(:attr:`FieldPredictor.logit_offset`): the whole of it is right only where a field reached the BCE's
-optimum, and a field that fits its scene loosely (few steps, a tiny scene) has compressed logits that
-the whole correction empties. The measurements that chose half are in ``docs/benchmarks.md#field``
-("Calibration of the logits": ``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
+fifth object (object borders, and pixels its noisy training masks only sometimes covered). The whole
+of ``log(pos_weight)`` is right only where a field reached the BCE's optimum; a field that fits its
+scene loosely (few steps, a tiny scene) has compressed logits that the whole correction empties. So
+the offset added to rendered logits (:attr:`FieldPredictor.logit_offset`) is, by ``calibration``:
+
+- ``field`` (:data:`DEFAULT_CALIBRATION`): the field's own, chosen at the end of its training on its
+  training texts and views and stored in its checkpoint (:mod:`trackref3d.field.calibrate`); a
+  checkpoint written before fields were calibrated gets the constant;
+- ``constant``: minus :data:`CALIBRATION` (half) of ``log(pos_weight)``, a compromise between fields
+  that fit well and fields that fit loosely.
+
+The measurements are in ``docs/benchmarks.md#field`` ("Calibration of the logits":
+``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
 
 Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
 Gaussians (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
@@ -71,9 +78,12 @@ from trackref3d.scene.scene import Scene
 #: ``benchmarks/field_bench.py --seeds 0,1,2,3,4 --variants hts,hts-no-lexicon,hts-relation-aliases``
 #: (``docs/benchmarks.md#lexicon``).
 DEFAULT_BACKOFF = "wordnet"
-#: The share of ``log(pos_weight)`` subtracted from rendered logits (:attr:`FieldPredictor.logit_offset`;
-#: the module docstring says why half).
+#: The share of ``log(pos_weight)`` subtracted from rendered logits by the ``constant`` calibration, and
+#: of fields whose checkpoint records no calibration of their own (the module docstring says why half).
 CALIBRATION = 0.5
+#: How a predictor chooses its logit offset (the module docstring): the field's own calibration, or the constant.
+CALIBRATIONS = ("field", "constant")
+DEFAULT_CALIBRATION = "field"
 #: Texts per forward pass (bounds memory: Gaussians x texts x words).
 TEXT_CHUNK = 16
 #: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
@@ -95,6 +105,27 @@ def _text_list(texts: Sequence[str]) -> list[str]:
     if empty:
         raise ConfigError("texts", f"query {empty[0]} is empty")
     return texts
+
+
+def constant_offset(pos_weight: float) -> float:
+    """The ``constant`` calibration's offset: ``-CALIBRATION * log(pos_weight)``."""
+    return -CALIBRATION * math.log(float(pos_weight))
+
+
+def check_calibration(calibration: str) -> str:
+    """``calibration`` if it is one of :data:`CALIBRATIONS`, else ConfigError naming them."""
+    if calibration not in CALIBRATIONS:
+        raise ConfigError("calibration", f"unknown calibration {calibration!r} (choose from {', '.join(CALIBRATIONS)})")
+    return calibration
+
+
+def choose_calibration(state: dict, calibration: str = DEFAULT_CALIBRATION) -> tuple[float, str]:
+    """``(offset, source)`` of a checkpoint dictionary's logit offset under ``calibration`` (``field`` or
+    ``constant``): its own (source ``field``) when asked and recorded, else the constant (source ``constant``)."""
+    own = state.get("calibration") if check_calibration(calibration) == "field" else None
+    if isinstance(own, dict) and own.get("offset") is not None:
+        return float(own["offset"]), "field"
+    return constant_offset(float(state.get("config", {}).get("pos_weight", 1.0))), "constant"
 
 
 def build_field(state: dict, gaussians, device: torch.device, where: str) -> ReferringField:
@@ -143,9 +174,10 @@ class FieldPredictor:
         nearest: the nearest-text back-off of the field's training texts (None: none).
         lexicon, nearest_text: whether a query uses each back-off when it does not say (default:
             whether the predictor has it).
-        logit_offset: added to every rendered logit (default ``-CALIBRATION * log(pos_weight)`` of the
-            checkpoint's training configuration: the module docstring). Per-Gaussian responses are left as they are:
-            the BCE supervises rendered pixels, not Gaussians.
+        calibration: where the logit offset comes from (:data:`CALIBRATIONS`; the module docstring):
+            ``field`` takes the checkpoint's ``calibration`` when it records one, else the constant.
+        logit_offset: added to every rendered logit instead (default: from ``calibration``). Per-Gaussian
+            responses are left as they are: the BCE supervises rendered pixels, not Gaussians.
         neighbours: each Gaussian's response is the median over this many nearest Gaussians, itself
             included (odd; default :data:`~trackref3d.field.smoothing.NEIGHBOURS`; 1: as computed).
         store: where word features and per-Gaussian responses are kept (default: a new
@@ -167,6 +199,7 @@ class FieldPredictor:
         nearest: NearestTexts | None = None,
         lexicon: bool | None = None,
         nearest_text: bool | None = None,
+        calibration: str = DEFAULT_CALIBRATION,
         logit_offset: float | None = None,
         neighbours: int = NEIGHBOURS,
         store: ResponseStore | None = None,
@@ -174,8 +207,12 @@ class FieldPredictor:
     ) -> None:
         self.model, self.encoder, self.scene = model, encoder, scene
         self.state = state or {}
-        if logit_offset is None:
-            logit_offset = -CALIBRATION * math.log(float(self.state.get("config", {}).get("pos_weight", 1.0)))
+        offset, source = choose_calibration(self.state, calibration)
+        if logit_offset is not None:
+            offset, source = float(logit_offset), "given"
+        #: Where :attr:`logit_offset` came from: ``field`` (the checkpoint's calibration), ``constant`` or
+        #: ``given`` (the ``logit_offset`` argument).
+        self.calibration = source
         self.device = torch.device(device)
         if scene.gaussians is None:
             raise ConfigError(scene.uri, "the scene has no 3DGS model: the field lives on its Gaussians")
@@ -187,12 +224,12 @@ class FieldPredictor:
         steps: list[Step] = []
         if check_neighbours(neighbours) > 1:
             steps.append(NeighbourMedian(model.means, neighbours))
-        steps.append(Calibration(float(logit_offset)))
+        steps.append(Calibration(offset))
         #: The post-processing, in order: the neighbour median of responses (unless ``neighbours`` is 1),
         #: then the calibration of rendered logits.
         self.steps: list[Step] = steps
         self.neighbours = neighbours
-        self.logit_offset = float(logit_offset)
+        self.logit_offset = offset
 
     # ---- text resolution
     @property
@@ -417,6 +454,8 @@ def load_predictor(
     lexicon: str | Lexicon | None = DEFAULT_BACKOFF,
     nearest_text: bool = True,
     store_bytes: int = STORE_BYTES,
+    calibration: str = DEFAULT_CALIBRATION,
+    logit_offset: float | None = None,
 ) -> FieldPredictor:
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
@@ -436,9 +475,12 @@ def load_predictor(
             when a query first needs it; a checkpoint that lists no training texts has no back-off.
         nearest_text: the nearest-text back-off's default (on; :class:`~trackref3d.field.backoff.NearestTexts`).
         store_bytes: the budget of the predictor's :class:`~trackref3d.field.store.ResponseStore`.
+        calibration, logit_offset: the logit offset (:class:`FieldPredictor`): the field's own calibration
+            by default, the constant for a checkpoint without one.
     """
     from trackref3d.perception.registry import load_text_encoder
 
+    check_calibration(calibration)
     model, state, scene = load_field(field_uri, scene_uri=scene_uri, device=device)
     dev = model.features.device
     if encoder is None:
@@ -473,4 +515,6 @@ def load_predictor(
         lexicon=lexicon is not None and lexicon != "none",
         nearest_text=nearest_text,
         store=store,
+        calibration=calibration,
+        logit_offset=logit_offset,
     )

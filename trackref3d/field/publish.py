@@ -8,7 +8,9 @@ Beside it::
     <dir>/<name>.manifest.json      format, version, the checkpoint's sha256 and size, dataset (URI, name,
                                     schema version, content hash), scene (id, URI, content hash, Gaussians'
                                     hash and count), text encoder, config (TrainConfig), steps, epochs,
-                                    final_loss, views, texts, timings (s: prepare, train, total), published_at,
+                                    final_loss, views, texts, calibration (the logit offset training chose:
+                                    :mod:`trackref3d.field.calibrate`), timings (s: prepare, train,
+                                    calibrate, total), published_at,
                                     versions (trackref3d and the packages of
                                     :data:`~trackref3d.versions.VERSIONED_PACKAGES`)
     <dir>/<name>._SUCCESS           {"sha256", "steps"}: written last; without it the field is not published
@@ -149,6 +151,7 @@ def field_manifest(trainer, timings: dict[str, float], data: bytes) -> dict:
         "final_loss": last.get("loss"),
         "views": len(trainer.view_ids),
         "texts": len(trainer.data.texts),
+        "calibration": None if trainer.calibration is None else dict(trainer.calibration),
         "timings": {k: round(float(v), 3) for k, v in timings.items()},
         "published_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "versions": package_versions(),

@@ -19,11 +19,15 @@ def render_logits(view: VisibleView, responses: Tensor, camera: Camera) -> Tenso
     return view.render(responses).reshape(responses.shape[1], camera.height, camera.width)
 
 
+def covered(view: VisibleView, camera: Camera, min_alpha: float = 0.5) -> Tensor:
+    """(H, W) bool: pixels whose accumulated opacity is at least ``min_alpha`` (the others show mostly background)."""
+    return ((1.0 - view.local.transmittance) >= min_alpha).reshape(camera.height, camera.width)
+
+
 def probabilities(logits: Tensor, view: VisibleView, camera: Camera, min_alpha: float = 0.5) -> np.ndarray:
     """(T, H, W) float32 ``sigmoid(logits)``, 0 where the view's accumulated opacity is below
     ``min_alpha`` (pixels that show mostly background; 0 keeps every pixel)."""
     prob = torch.sigmoid(logits)
     if min_alpha > 0:
-        covered = (1.0 - view.local.transmittance) >= min_alpha
-        prob = prob * covered.reshape(1, camera.height, camera.width).to(prob.dtype)
+        prob = prob * covered(view, camera, min_alpha)[None].to(prob.device, prob.dtype)
     return prob.cpu().numpy().astype(np.float32)

@@ -160,6 +160,8 @@ class Trainer:
         self._epoch_chunks: tuple[int, list] | None = None
         self._seen = torch.zeros(self.model.num_gaussians, dtype=torch.bool, device=self.device)
         self._seen_views: dict[str, int] = {}  # view -> its kept Gaussians
+        #: The field's calibration record (:mod:`trackref3d.field.calibrate`) once :meth:`calibrate` ran.
+        self.calibration: dict | None = None
 
     @property
     def total_steps(self) -> int:
@@ -323,6 +325,30 @@ class Trainer:
                 progress("train", self.step, max(end, self.total_steps), rec)
         return out
 
+    def calibrate(self) -> dict:
+        """Choose the field's logit offset on its training texts and views (:func:`~trackref3d.field.calibrate.fit_field`),
+        keep it as :attr:`calibration` (checkpoints record it) and return it."""
+        from trackref3d.field.calibrate import fit_field
+        from trackref3d.field.predict import constant_offset
+
+        state = {"config": self.config.to_dict(), "texts": list(self.data.texts)}
+        fallback = constant_offset(self.config.pos_weight)
+        # The lists training stored are complete (a weight share only marks which Gaussians it keeps):
+        # the calibration's queries read them instead of rendering the views again.
+        self.calibration = fit_field(
+            self.model,
+            self.encoder,
+            self.scene,
+            state,
+            self.data,
+            self.cameras,
+            self.device,
+            fallback,
+            cache_uri=self.cache.cache_uri,
+            local_dir=self.cache.local_root,
+        )
+        return self.calibration
+
     # ---- checkpoints
     def state_dict(self) -> dict:
         from trackref3d.field.checkpoint import trainer_state
@@ -367,10 +393,10 @@ def train_field(
     that one stays published. With ``resume``, training continues the staged checkpoint of an
     interrupted run, else the field at ``out_uri`` (its configuration wins, except ``epochs`` and
     ``max_steps`` from ``config`` when given); without, a staged run is discarded. ``out_uri`` None
-    saves nothing. Returns the trainer.
+    saves nothing. Once trained, the field's logit offset is chosen (:meth:`Trainer.calibrate`) and
+    published with it. Returns the trainer.
     """
     from trackref3d import storage
-    from trackref3d.dataset.store import read_dataset, read_manifest
     from trackref3d.field.checkpoint import load_checkpoint
     from trackref3d.field.publish import FieldPaths, discard_staging, field_manifest, publish_field, write_progress
     from trackref3d.scene.scene import load_scene
@@ -387,16 +413,7 @@ def train_field(
         saved = TrainConfig.from_dict(state["config"], where=source)
         length = config if config else saved
         config = TrainConfig.from_dict({**saved.to_dict(), "epochs": length.epochs, "max_steps": length.max_steps})
-    dataset_uri = storage.normalize(dataset_uri)
-    ds = read_dataset(dataset_uri)
-    manifest = read_manifest(dataset_uri)
-    version = {
-        "uri": dataset_uri,
-        "name": ds.name,
-        "scene_id": ds.scene_id,
-        "schema_version": manifest["schema_version"],
-        "content_hash": manifest["content_hash"],
-    }
+    ds, version = _read_dataset(dataset_uri)
     scene_uri = scene_uri or ds.scene_uri
     if not scene_uri:
         raise ConfigError(dataset_uri, "the dataset does not record its scene's location: pass the scene URI")
@@ -420,13 +437,62 @@ def train_field(
             trainer.save(paths.staged)
             last = trainer.history[-1]["loss"] if trainer.history else None
             write_progress(paths.field, "train", trainer.step, trainer.total_steps, trainer.epoch, last)
+    t_calibrate = time.perf_counter()
+    trainer.calibrate()
     if paths is not None:
-        if not storage.exists(paths.staged):
-            trainer.save(paths.staged)  # no epoch ran (nothing left to train): publish what the run was given
+        trainer.save(paths.staged)  # the finished field, with its calibration
         t_end = time.perf_counter()
-        timings = {"prepare": t_train - t_prepare, "train": t_end - t_train, "total": t_end - t_start}
+        timings = {
+            "prepare": t_train - t_prepare,
+            "train": t_calibrate - t_train,
+            "calibrate": t_end - t_calibrate,
+            "total": t_end - t_start,
+        }
         publish_field(paths.field, field_manifest(trainer, timings, storage.read_bytes(paths.staged)))
     return trainer
+
+
+def _read_dataset(dataset_uri: str) -> tuple[ConsensusDataset, dict]:
+    """The dataset at ``dataset_uri`` and what a checkpoint records of it (URI, name, schema version, content hash)."""
+    from trackref3d import storage
+    from trackref3d.dataset.store import read_dataset, read_manifest
+
+    dataset_uri = storage.normalize(dataset_uri)
+    ds = read_dataset(dataset_uri)
+    manifest = read_manifest(dataset_uri)
+    version = {
+        "uri": dataset_uri,
+        "name": ds.name,
+        "scene_id": ds.scene_id,
+        "schema_version": manifest["schema_version"],
+        "content_hash": manifest["content_hash"],
+    }
+    return ds, version
+
+
+def calibrate_published(
+    field_uri: str,
+    *,
+    dataset_uri: str | None = None,
+    scene_uri: str | None = None,
+    device: str | None = None,
+    encoder=None,
+) -> dict:
+    """The calibration record (:mod:`trackref3d.field.calibrate`) of the published field at ``field_uri``,
+    computed from its checkpoint and training dataset as training computes it at its end (for a field
+    trained before training did; nothing is written). The dataset and scene default to those the
+    checkpoint records; ConfigError when they are not the ones it was trained on."""
+    from trackref3d.field.publish import load_published
+    from trackref3d.scene.scene import load_scene
+
+    state = load_published(field_uri)
+    ds, version = _read_dataset(dataset_uri or state["dataset"]["uri"])
+    scene = load_scene(scene_uri or state["scene"]["uri"])
+    config = TrainConfig.from_dict(state["config"], where=field_uri)
+    with torch.random.fork_rng(devices=[]):  # loading a checkpoint restores its generator state
+        trainer = Trainer(ds, scene, config, views=state["views"], device=device, encoder=encoder, dataset_version=version)
+        trainer.load_state_dict(state, where=field_uri)
+    return trainer.calibrate()
 
 
 def _recording(uri: str, trainer: Trainer, progress: Progress | None) -> Progress:
