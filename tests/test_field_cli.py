@@ -281,7 +281,8 @@ def test_a_train_killed_mid_epoch_leaves_the_old_field_and_resume_ends_as_an_uni
     assert manifest["steps"] == resumed["step"] and manifest["config"]["epochs"] == 4
     assert manifest["final_loss"] == resumed["history"][-1]["loss"] and manifest["dataset"]["uri"] == setup["dataset"]
     assert manifest["scene"]["content_hash"] == resumed["scene"]["content_hash"] and "torch" in manifest["versions"]
-    assert set(manifest["timings"]) == {"prepare", "train", "total"}
+    assert set(manifest["timings"]) == {"prepare", "train", "calibrate", "total"}
+    assert manifest["calibration"] == resumed["calibration"] == uninterrupted["calibration"]  # the same field, calibrated alike
 
 
 def test_overwrite_whose_training_fails_leaves_the_old_field(setup, field, capsys, tmp_path):
