@@ -45,10 +45,18 @@ METHOD = "train-iou"
 
 
 def _count_at_least(values: Tensor, thresholds: Tensor) -> Tensor:
-    """(T, K) how many of each row's ``values`` (T, P) are ``>= thresholds[k]`` ((K,) any order)."""
-    ordered = values.sort(dim=1).values.contiguous()
-    below = torch.searchsorted(ordered, thresholds.to(values.dtype).expand(len(values), -1).contiguous(), side="left")
-    return values.shape[1] - below
+    """(T, K) how many of each row's ``values`` (T, P) are ``>= thresholds[k]`` ((K,) any order): each value's
+    place among the sorted thresholds, counted per row, then summed from the top."""
+    order = torch.argsort(thresholds)
+    ordered = thresholds[order].to(values.dtype).contiguous()
+    k = len(ordered)
+    place = torch.searchsorted(ordered, values.contiguous(), right=True)  # thresholds <= each value, 0..k
+    rows = torch.arange(len(values), device=values.device).unsqueeze(1) * (k + 1)
+    counts = torch.bincount((rows + place).flatten(), minlength=len(values) * (k + 1)).reshape(len(values), k + 1)
+    above = counts.flip(1).cumsum(1).flip(1)[:, 1:]  # column j: values above sorted threshold j's place
+    out = torch.empty_like(above)
+    out[:, order] = above
+    return out
 
 
 def iou_by_offset(logits: Tensor, targets: Tensor, offsets: Tensor) -> Tensor:
@@ -124,7 +132,11 @@ def training_pairs(
     the logits ``predictor`` renders for the view's training texts at its training camera (``cameras``),
     ``-inf`` where the scene's accumulated opacity is below 0.5, and the texts' targets ``>= 0.5``.
     Each text is queried as it is (no back-off). The predictor's own offset is included: build it with 0."""
-    for targets_of in spaced(data.views, max_views):
+    views = spaced(data.views, max_views)
+    texts_read = list(dict.fromkeys(data.texts[i] for v in views for i in v.text_ids.tolist()))
+    if predictor.model.num_gaussians * len(texts_read) * 4 <= predictor.store.max_bytes // 2:
+        predictor.keep_responses(texts_read)  # one pass per text over every Gaussian, not one per view
+    for targets_of in views:
         camera = cameras[targets_of.view_id]
         texts = [data.texts[i] for i in targets_of.text_ids.tolist()]
         logits = predictor.predict_logits(camera, texts, lexicon=False, nearest_text=False).reshape(len(texts), -1)

@@ -323,6 +323,14 @@ class FieldPredictor:
                 out[g : g + len(part), cols] = self.model.responses(encoded, part).r
         return out
 
+    @torch.no_grad()
+    def keep_responses(self, texts: Sequence[str]) -> None:
+        """Compute every Gaussian's raw responses to ``texts`` into the store (as many as it holds), so that
+        queries of these texts in many views cost one pass per text."""
+        texts = list(dict.fromkeys(texts))
+        for start in range(0, len(texts), TEXT_CHUNK):
+            self._raw_responses(texts[start : start + TEXT_CHUNK])
+
     # ---- queries
     @torch.no_grad()
     def responses(
