@@ -36,8 +36,8 @@ the offset added to rendered logits (:attr:`FieldPredictor.logit_offset`) is, by
 - ``constant``: minus :data:`CALIBRATION` (half) of ``log(pos_weight)``, a compromise between fields
   that fit well and fields that fit loosely.
 
-The measurements are in ``docs/benchmarks.md#field`` ("Calibration of the logits":
-``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
+The measurements are in ``docs/benchmarks.md#field`` ("Calibration of the logits" for the constant,
+"Per-field calibration" for the choice between the two: ``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
 
 Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
 Gaussians (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
