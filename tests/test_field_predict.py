@@ -379,8 +379,8 @@ def test_training_records_the_fields_calibration_and_queries_use_it(tiny):
     # what the bench computes for a field trained before training calibrated: the same
     assert calibrate_published(tiny["field"], encoder=tiny["encoder"]) == own
     field = load_predictor(tiny["field"], encoder=tiny["encoder"])
-    constant = load_predictor(tiny["field"], encoder=tiny["encoder"], calibration="constant")
-    given = load_predictor(tiny["field"], encoder=tiny["encoder"], logit_offset=0.25)
+    constant = FieldPredictor(field.model, tiny["encoder"], field.scene, state=field.state, calibration="constant")
+    given = FieldPredictor(field.model, tiny["encoder"], field.scene, state=field.state, logit_offset=0.25)
     assert (field.calibration, field.logit_offset) == ("field", own["offset"])
     assert (constant.calibration, constant.logit_offset) == ("constant", pytest.approx(-0.5 * np.log(4.0)))
     assert (given.calibration, given.logit_offset) == ("given", 0.25)
