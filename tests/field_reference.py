@@ -17,7 +17,8 @@ from torch import Tensor
 from trackref3d.errors import ConfigError
 from trackref3d.field.backoff import LexicalBackoff
 from trackref3d.field.model import ReferringField
-from trackref3d.field.predict import CALIBRATION, GAUSSIAN_CHUNK, TEXT_CHUNK, VIEW_CACHE_BYTES
+from trackref3d.field.postprocess import CALIBRATION
+from trackref3d.field.predict import GAUSSIAN_CHUNK, TEXT_CHUNK, VIEW_CACHE_BYTES
 from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours, nearest_neighbours, neighbour_median
 from trackref3d.field.texts import encode_words
 from trackref3d.field.views import ViewCache

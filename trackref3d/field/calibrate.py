@@ -31,6 +31,7 @@ from torch import Tensor
 from trackref3d.field.predict import FieldPredictor
 from trackref3d.field.rendering import covered
 from trackref3d.field.texts import TrainingTexts
+from trackref3d.field.views import ViewCache
 from trackref3d.scene.camera import Camera
 
 #: The offsets searched, ascending: -4 to +2 in steps of 0.05 (the constant's ``-0.5 log 4`` = -0.69 and
@@ -155,20 +156,25 @@ def fit_field(
     cameras: Mapping[str, Camera],
     device,
     fallback: float,
-    *,
-    cache_uri: str | None = None,
-    local_dir: str | None = None,
+    lists: ViewCache | None = None,
 ) -> dict:
     """The calibration record (:func:`fit_offset`) of ``model`` trained on ``data``: its training texts on
     its training views ``cameras``, read through a predictor of ``state`` (the checkpoint dictionary, or
     what a trainer has of it: ``config`` and ``texts``) with offset 0; ``views`` in the record counts the
-    views read. ``cache_uri`` and ``local_dir`` are where the views' contribution lists are found (a
+    views read. ``lists``: a cache whose stored contribution lists of the views the predictor reads (a
     trainer's :class:`~trackref3d.field.views.ViewCache` stores complete lists: queries read them as they are)."""
     was_training = model.training
     model.eval()
     try:
         predictor = FieldPredictor(
-            model, encoder, scene, state=state, device=device, cache_uri=cache_uri, local_dir=local_dir, logit_offset=0.0
+            model,
+            encoder,
+            scene,
+            state=state,
+            device=device,
+            cache_uri=None if lists is None else lists.cache_uri,
+            local_dir=None if lists is None else lists.local_root,
+            logit_offset=0.0,
         )
         views = spaced(data.views, CALIBRATION_VIEWS)
         record = fit_offset(training_pairs(predictor, data, cameras), fallback)

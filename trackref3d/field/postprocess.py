@@ -7,13 +7,15 @@ Each step acts at one stage:
   spatial median of :mod:`trackref3d.field.smoothing`). Such a step may read other Gaussians than the
   ones asked (a median reads each one's neighbours): :meth:`ResponseStep.inputs` names them, so a
   view's query computes only its visible Gaussians and what the steps read of them.
-- ``logits``: rendered ``(T, H, W)`` logits (:class:`Calibration`).
+- ``logits``: rendered ``(T, H, W)`` logits (:class:`Calibration`, whose offset
+  :func:`choose_calibration` takes from a checkpoint: :mod:`trackref3d.field.predict` says how).
 
 :func:`run_responses` and :func:`run_logits` apply a list's steps of their stage in the list's order.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol, cast
@@ -21,7 +23,15 @@ from typing import ClassVar, Protocol, cast
 import torch
 from torch import Tensor
 
+from trackref3d.errors import ConfigError
 from trackref3d.field.smoothing import check_neighbours, nearest_neighbours, neighbour_median
+
+#: The share of ``log(pos_weight)`` subtracted from rendered logits by the ``constant`` calibration, and
+#: for fields whose checkpoint records no calibration of their own (:mod:`trackref3d.field.predict` says why half).
+CALIBRATION = 0.5
+#: Where a predictor's logit offset comes from: the field's own calibration, or the constant.
+CALIBRATIONS = ("field", "constant")
+DEFAULT_CALIBRATION = "field"
 
 
 class ResponseStep(Protocol):
@@ -90,14 +100,34 @@ class NeighbourMedian:
 
 @dataclass(frozen=True)
 class Calibration:
-    """Adds ``offset`` to every rendered logit (``-CALIBRATION * log(pos_weight)``:
-    :mod:`trackref3d.field.predict` says why)."""
+    """Adds ``offset`` to every rendered logit (:func:`choose_calibration`: :mod:`trackref3d.field.predict` says why)."""
 
     stage: ClassVar[str] = "logits"
     offset: float
 
     def apply(self, logits: Tensor) -> Tensor:
         return logits + self.offset
+
+
+def constant_offset(pos_weight: float) -> float:
+    """The ``constant`` calibration's offset: ``-CALIBRATION * log(pos_weight)``."""
+    return -CALIBRATION * math.log(float(pos_weight))
+
+
+def check_calibration(calibration: str) -> str:
+    """``calibration`` if it is one of :data:`CALIBRATIONS`, else ConfigError naming them."""
+    if calibration not in CALIBRATIONS:
+        raise ConfigError("calibration", f"unknown calibration {calibration!r} (choose from {', '.join(CALIBRATIONS)})")
+    return calibration
+
+
+def choose_calibration(state: dict, calibration: str = DEFAULT_CALIBRATION) -> tuple[float, str]:
+    """``(offset, source)`` of a checkpoint dictionary's logit offset under ``calibration`` (``field`` or
+    ``constant``): its own (source ``field``) when asked and recorded, else the constant (source ``constant``)."""
+    own = state.get("calibration") if check_calibration(calibration) == "field" else None
+    if isinstance(own, dict) and own.get("offset") is not None:
+        return float(own["offset"]), "field"
+    return constant_offset(float(state.get("config", {}).get("pos_weight", 1.0))), "constant"
 
 
 def run_responses(steps: Sequence[Step], index: Tensor | None, compute: Callable[[Tensor | None], Tensor]) -> Tensor:

@@ -30,10 +30,10 @@ of ``log(pos_weight)`` is right only where a field reached the BCE's optimum; a 
 scene loosely (few steps, a tiny scene) has compressed logits that the whole correction empties. So
 the offset added to rendered logits (:attr:`FieldPredictor.logit_offset`) is, by ``calibration``:
 
-- ``field`` (:data:`DEFAULT_CALIBRATION`): the field's own, chosen at the end of its training on its
+- ``field`` (:data:`~trackref3d.field.postprocess.DEFAULT_CALIBRATION`): the field's own, chosen at the end of its training on its
   training texts and views and stored in its checkpoint (:mod:`trackref3d.field.calibrate`); a
   checkpoint written before fields were calibrated gets the constant;
-- ``constant``: minus :data:`CALIBRATION` (half) of ``log(pos_weight)``, a compromise between fields
+- ``constant``: minus :data:`~trackref3d.field.postprocess.CALIBRATION` (half) of ``log(pos_weight)``, a compromise between fields
   that fit well and fields that fit loosely.
 
 The measurements are in ``docs/benchmarks.md#field`` ("Calibration of the logits" for the constant,
@@ -49,7 +49,6 @@ Rendering has no background term, so a pixel no Gaussian covers has the same log
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 
@@ -61,7 +60,16 @@ from trackref3d.errors import ConfigError
 from trackref3d.field.backoff import LexicalBackoff, NearestTexts
 from trackref3d.field.checkpoint import check_scene
 from trackref3d.field.model import ReferringField, Texts
-from trackref3d.field.postprocess import Calibration, NeighbourMedian, Step, run_logits, run_responses
+from trackref3d.field.postprocess import (
+    DEFAULT_CALIBRATION,
+    Calibration,
+    NeighbourMedian,
+    Step,
+    check_calibration,
+    choose_calibration,
+    run_logits,
+    run_responses,
+)
 from trackref3d.field.rendering import probabilities, render_logits
 from trackref3d.field.resolve import Resolution, TextResolver, lazy_backoff
 from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours
@@ -78,12 +86,6 @@ from trackref3d.scene.scene import Scene
 #: ``benchmarks/field_bench.py --seeds 0,1,2,3,4 --variants hts,hts-no-lexicon,hts-relation-aliases``
 #: (``docs/benchmarks.md#lexicon``).
 DEFAULT_BACKOFF = "wordnet"
-#: The share of ``log(pos_weight)`` subtracted from rendered logits by the ``constant`` calibration, and
-#: of fields whose checkpoint records no calibration of their own (the module docstring says why half).
-CALIBRATION = 0.5
-#: How a predictor chooses its logit offset (the module docstring): the field's own calibration, or the constant.
-CALIBRATIONS = ("field", "constant")
-DEFAULT_CALIBRATION = "field"
 #: Texts per forward pass (bounds memory: Gaussians x texts x words).
 TEXT_CHUNK = 16
 #: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
@@ -105,27 +107,6 @@ def _text_list(texts: Sequence[str]) -> list[str]:
     if empty:
         raise ConfigError("texts", f"query {empty[0]} is empty")
     return texts
-
-
-def constant_offset(pos_weight: float) -> float:
-    """The ``constant`` calibration's offset: ``-CALIBRATION * log(pos_weight)``."""
-    return -CALIBRATION * math.log(float(pos_weight))
-
-
-def check_calibration(calibration: str) -> str:
-    """``calibration`` if it is one of :data:`CALIBRATIONS`, else ConfigError naming them."""
-    if calibration not in CALIBRATIONS:
-        raise ConfigError("calibration", f"unknown calibration {calibration!r} (choose from {', '.join(CALIBRATIONS)})")
-    return calibration
-
-
-def choose_calibration(state: dict, calibration: str = DEFAULT_CALIBRATION) -> tuple[float, str]:
-    """``(offset, source)`` of a checkpoint dictionary's logit offset under ``calibration`` (``field`` or
-    ``constant``): its own (source ``field``) when asked and recorded, else the constant (source ``constant``)."""
-    own = state.get("calibration") if check_calibration(calibration) == "field" else None
-    if isinstance(own, dict) and own.get("offset") is not None:
-        return float(own["offset"]), "field"
-    return constant_offset(float(state.get("config", {}).get("pos_weight", 1.0))), "constant"
 
 
 def build_field(state: dict, gaussians, device: torch.device, where: str) -> ReferringField:
@@ -174,8 +155,8 @@ class FieldPredictor:
         nearest: the nearest-text back-off of the field's training texts (None: none).
         lexicon, nearest_text: whether a query uses each back-off when it does not say (default:
             whether the predictor has it).
-        calibration: where the logit offset comes from (:data:`CALIBRATIONS`; the module docstring):
-            ``field`` takes the checkpoint's ``calibration`` when it records one, else the constant.
+        calibration: where the logit offset comes from (the module docstring): ``field`` takes the
+            checkpoint's ``calibration`` when it records one, else the constant; or ``constant``.
         logit_offset: added to every rendered logit instead (default: from ``calibration``). Per-Gaussian
             responses are left as they are: the BCE supervises rendered pixels, not Gaussians.
         neighbours: each Gaussian's response is the median over this many nearest Gaussians, itself

@@ -329,24 +329,13 @@ class Trainer:
         """Choose the field's logit offset on its training texts and views (:func:`~trackref3d.field.calibrate.fit_field`),
         keep it as :attr:`calibration` (checkpoints record it) and return it."""
         from trackref3d.field.calibrate import fit_field
-        from trackref3d.field.predict import constant_offset
+        from trackref3d.field.postprocess import constant_offset
 
         state = {"config": self.config.to_dict(), "texts": list(self.data.texts)}
         fallback = constant_offset(self.config.pos_weight)
-        # The lists training stored are complete (a weight share only marks which Gaussians it keeps):
-        # the calibration's queries read them instead of rendering the views again.
-        self.calibration = fit_field(
-            self.model,
-            self.encoder,
-            self.scene,
-            state,
-            self.data,
-            self.cameras,
-            self.device,
-            fallback,
-            cache_uri=self.cache.cache_uri,
-            local_dir=self.cache.local_root,
-        )
+        # the lists training stored are complete (a weight share only marks the Gaussians it keeps)
+        args = (self.model, self.encoder, self.scene, state, self.data, self.cameras, self.device, fallback)
+        self.calibration = fit_field(*args, self.cache)
         return self.calibration
 
     # ---- checkpoints
