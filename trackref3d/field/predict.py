@@ -26,12 +26,19 @@ A query goes through four parts, each its own module:
 Logits are calibrated: training weighs a mask's pixels ``pos_weight`` times in the BCE
 (:class:`~trackref3d.field.TrainConfig`), whose optimum is then the log-odds of the object plus
 ``log(pos_weight)``. Read as they are, a field trained with ``pos_weight=4`` marks every pixel that is a
-fifth object (object borders, and pixels its noisy training masks only sometimes covered). The
-predictor subtracts :data:`CALIBRATION` (half) of ``log(pos_weight)`` from rendered logits
-(:attr:`FieldPredictor.logit_offset`): the whole of it is right only where a field reached the BCE's
-optimum, and a field that fits its scene loosely (few steps, a tiny scene) has compressed logits that
-the whole correction empties. The measurements that chose half are in ``docs/benchmarks.md#field``
-("Calibration of the logits": ``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
+fifth object (object borders, and pixels its noisy training masks only sometimes covered). The whole
+of ``log(pos_weight)`` is right only where a field reached the BCE's optimum; a field that fits its
+scene loosely (few steps, a tiny scene) has compressed logits that the whole correction empties. So
+the offset added to rendered logits (:attr:`FieldPredictor.logit_offset`) is, by ``calibration``:
+
+- ``field`` (:data:`~trackref3d.field.postprocess.DEFAULT_CALIBRATION`): the field's own, chosen at the end of its training on its
+  training texts and views and stored in its checkpoint (:mod:`trackref3d.field.calibrate`); a
+  checkpoint written before fields were calibrated gets the constant;
+- ``constant``: minus :data:`~trackref3d.field.postprocess.CALIBRATION` (half) of ``log(pos_weight)``, a compromise between fields
+  that fit well and fields that fit loosely.
+
+The measurements are in ``docs/benchmarks.md#field`` ("Calibration of the logits" for the constant,
+"Per-field calibration" for the choice between the two: ``benchmarks/field_bench.py`` on SynthRef seeds 0-4).
 
 Each Gaussian's response is the median over its :data:`~trackref3d.field.smoothing.NEIGHBOURS` nearest
 Gaussians (``neighbours``; :mod:`trackref3d.field.smoothing`), which removes isolated speckles.
@@ -43,7 +50,6 @@ Rendering has no background term, so a pixel no Gaussian covers has the same log
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 
@@ -55,7 +61,16 @@ from trackref3d.errors import ConfigError
 from trackref3d.field.backoff import LexicalBackoff, NearestTexts
 from trackref3d.field.checkpoint import check_scene
 from trackref3d.field.model import ReferringField, Texts
-from trackref3d.field.postprocess import Calibration, NeighbourMedian, Step, run_logits, run_responses
+from trackref3d.field.postprocess import (
+    DEFAULT_CALIBRATION,
+    Calibration,
+    NeighbourMedian,
+    Step,
+    check_calibration,
+    choose_calibration,
+    run_logits,
+    run_responses,
+)
 from trackref3d.field.rendering import probabilities, render_logits
 from trackref3d.field.resolve import Resolution, TextResolver, lazy_backoff
 from trackref3d.field.smoothing import NEIGHBOURS, check_neighbours
@@ -73,9 +88,6 @@ from trackref3d.scene.scene import Scene
 #: ``benchmarks/field_bench.py --seeds 0,1,2,3,4 --variants hts,hts-no-lexicon,hts-relation-aliases``
 #: (``docs/benchmarks.md#lexicon``).
 DEFAULT_BACKOFF = "wordnet"
-#: The share of ``log(pos_weight)`` subtracted from rendered logits (:attr:`FieldPredictor.logit_offset`;
-#: the module docstring says why half).
-CALIBRATION = 0.5
 #: Texts per forward pass (bounds memory: Gaussians x texts x words).
 TEXT_CHUNK = 16
 #: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
@@ -148,9 +160,10 @@ class FieldPredictor:
         tracks: the rules resolving class and relational queries over the field's tracks, or a function
             building them over the lexicon (:func:`~trackref3d.field.texts.lazy_track_rules`), or None;
             they run with the lexical back-off (:mod:`trackref3d.field.resolve`).
-        logit_offset: added to every rendered logit (default ``-CALIBRATION * log(pos_weight)`` of the
-            checkpoint's training configuration: the module docstring). Per-Gaussian responses are left as they are:
-            the BCE supervises rendered pixels, not Gaussians.
+        calibration: where the logit offset comes from (the module docstring): ``field`` takes the
+            checkpoint's ``calibration`` when it records one, else the constant; or ``constant``.
+        logit_offset: added to every rendered logit instead (default: from ``calibration``). Per-Gaussian
+            responses are left as they are: the BCE supervises rendered pixels, not Gaussians.
         neighbours: each Gaussian's response is the median over this many nearest Gaussians, itself
             included (odd; default :data:`~trackref3d.field.smoothing.NEIGHBOURS`; 1: as computed).
         store: where word features and per-Gaussian responses are kept (default: a new
@@ -173,6 +186,7 @@ class FieldPredictor:
         lexicon: bool | None = None,
         nearest_text: bool | None = None,
         tracks: TrackRules | Callable[[Lexicon], TrackRules | None] | None = None,
+        calibration: str = DEFAULT_CALIBRATION,
         logit_offset: float | None = None,
         neighbours: int = NEIGHBOURS,
         store: ResponseStore | None = None,
@@ -180,8 +194,12 @@ class FieldPredictor:
     ) -> None:
         self.model, self.encoder, self.scene = model, encoder, scene
         self.state = state or {}
-        if logit_offset is None:
-            logit_offset = -CALIBRATION * math.log(float(self.state.get("config", {}).get("pos_weight", 1.0)))
+        offset, source = choose_calibration(self.state, calibration)
+        if logit_offset is not None:
+            offset, source = float(logit_offset), "given"
+        #: Where :attr:`logit_offset` came from: ``field`` (the checkpoint's calibration), ``constant`` or
+        #: ``given`` (the ``logit_offset`` argument).
+        self.calibration = source
         self.device = torch.device(device)
         if scene.gaussians is None:
             raise ConfigError(scene.uri, "the scene has no 3DGS model: the field lives on its Gaussians")
@@ -195,12 +213,12 @@ class FieldPredictor:
         steps: list[Step] = []
         if check_neighbours(neighbours) > 1:
             steps.append(NeighbourMedian(model.means, neighbours))
-        steps.append(Calibration(float(logit_offset)))
+        steps.append(Calibration(offset))
         #: The post-processing, in order: the neighbour median of responses (unless ``neighbours`` is 1),
         #: then the calibration of rendered logits.
         self.steps: list[Step] = steps
         self.neighbours = neighbours
-        self.logit_offset = float(logit_offset)
+        self.logit_offset = offset
 
     # ---- text resolution
     @property
@@ -293,6 +311,14 @@ class FieldPredictor:
                 part = index[g : g + GAUSSIAN_CHUNK]
                 out[g : g + len(part), cols] = self.model.responses(encoded, part).r
         return out
+
+    @torch.no_grad()
+    def keep_responses(self, texts: Sequence[str]) -> None:
+        """Compute every Gaussian's raw responses to ``texts`` into the store (as many as it holds), so that
+        queries of these texts in many views cost one pass per text."""
+        texts = list(dict.fromkeys(texts))
+        for start in range(0, len(texts), TEXT_CHUNK):
+            self._raw_responses(texts[start : start + TEXT_CHUNK])
 
     # ---- queries
     @torch.no_grad()
@@ -426,6 +452,8 @@ def load_predictor(
     nearest_text: bool = True,
     store_bytes: int = STORE_BYTES,
     track_rules: bool = True,
+    calibration: str = DEFAULT_CALIBRATION,
+    logit_offset: float | None = None,
 ) -> FieldPredictor:
     """A :class:`FieldPredictor` for a checkpoint (any storage URI).
 
@@ -448,9 +476,12 @@ def load_predictor(
         track_rules: resolve class and relational queries over the field's tracks (with the lexical
             back-off; :mod:`trackref3d.field.tracks`), read from the dataset the checkpoint records
             when a query first needs them; False: never.
+        calibration, logit_offset: the logit offset (:class:`FieldPredictor`): the field's own calibration
+            by default, the constant for a checkpoint without one.
     """
     from trackref3d.perception.registry import load_text_encoder
 
+    check_calibration(calibration)
     model, state, scene = load_field(field_uri, scene_uri=scene_uri, device=device)
     dev = model.features.device
     if encoder is None:
@@ -486,4 +517,6 @@ def load_predictor(
         nearest_text=nearest_text,
         tracks=lazy_track_rules(state, store) if texts and track_rules else None,
         store=store,
+        calibration=calibration,
+        logit_offset=logit_offset,
     )
