@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/field_bench.py [--seeds 0,1,2] [--workdir DIR]
         [--variants hts,hts-no-lexicon,hts-relation-aliases,hts-no-aliases,descriptions-only,hts-raw] [--epochs N] [--jobs 2]
-        [--backoffs both,lexical,none,no-rules] [--reuse-only]
+        [--backoffs both,lexical,none,no-rules] [--calibrations field,constant] [--reuse-only]
 
 Per seed: a SynthRef scene (6 objects, 48 views, 160x120; generated into ``--workdir`` and reused),
 labelled with simulated ``paper-like`` perception (detector seed = scene seed):
@@ -46,10 +46,17 @@ default: lexical and nearest training text, with the rules over the tracks), wit
 (``lexicon="none"``, the rows ``(no back-off)``); ``--backoffs`` keeps some of them, and ``no-rules``
 adds both back-offs without the class and relation rules over the tracks
 (``load_predictor(track_rules=False)``, the rows ``(no track rules)``: the resolution before them).
-Each (seed, variant) runs in its own process (``--jobs`` at a time, one thread each), so timings are
-per-core; train + eval time is printed per run. With ``--reuse-only`` a field already published in
-``--workdir`` is evaluated as it is and none is trained (a missing one is an error; the train time is
-the one its manifest records).
+Each is evaluated with the field's own calibration of the logits (``field``, the default; a field whose
+checkpoint records none, trained before training calibrated, gets it computed from the checkpoint and
+its dataset by :func:`~trackref3d.field.calibrate_published`, as training would have) and, with
+``--calibrations field,constant``, with the constant offset too (rows ``[constant calibration]``, after
+the back-off's suffix). Each (seed, variant) runs in its own process (``--jobs`` at a time, one thread
+each), so timings are per-core; train + eval time is printed per run. A field already published in
+``--workdir`` whose manifest records the run's training configuration (``TrainConfig.to_dict()``) is
+reused, not retrained (its train time is the one its manifest records); any other field is trained, and
+the new one replaces the published one only once it is published itself. With ``--reuse-only`` none is
+trained: the field published in ``--workdir`` is evaluated as it is, whatever configuration it records
+(a different one is reported; a missing one is an error).
 
 Exits 1 when a target fails (``TARGETS``): for ``hts`` with back-off, paraphrase mIoU >= 0.80, category
 >= 0.95, description >= 0.85, lexical >= 0.70, class >= 0.85, relational >= 0.75; ``hts`` beats ``descriptions-only`` on category queries by
@@ -61,6 +68,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -103,7 +111,7 @@ TARGETS = {
 }
 
 
-#: ``--backoffs``: each evaluation's ``(lexicon, nearest_text, track_rules, row suffix)``.
+#: ``--backoffs``: the query-time back-offs of an evaluation, ``(lexicon, nearest_text, track_rules, row suffix)``.
 BACKOFFS = {
     "both": ("wordnet", True, True, ""),
     "lexical": ("wordnet", False, True, " (lexical back-off only)"),
@@ -111,6 +119,8 @@ BACKOFFS = {
     "no-rules": ("wordnet", True, False, " (no track rules)"),
 }
 DEFAULT_BACKOFFS = ("both", "lexical", "none")
+#: ``--calibrations``: the row suffix of each calibration of the logits (``load_predictor(calibration=...)``).
+CALIBRATION_ROWS = {"field": "", "constant": " [constant calibration]"}
 
 
 def _threads() -> None:
@@ -193,21 +203,25 @@ def heldout_queries(scene_uri: str, dataset_uris: list[str]) -> list[tuple[str, 
     return out
 
 
-def trained_field(field_uri: str, dataset_uri: str, scene_uri: str, config, reuse_only: bool) -> tuple[float, float | None]:
-    """Train the field at ``field_uri``, or with ``reuse_only`` take the one published there as it is;
-    returns ``(train seconds, train CPU seconds or None when reused)``."""
+def trained_field(field_uri: str, dataset_uri: str, scene_uri: str, config, reuse_only: bool) -> tuple[float, float | None, bool]:
+    """Reuse the field published at ``field_uri`` when its manifest records ``config``, else train it
+    (:func:`~trackref3d.field.train_field` replaces a published one only once the new one is published);
+    with ``reuse_only`` take the published one whatever its configuration and never train (SystemExit
+    when none is published). Returns ``(train seconds, train CPU seconds or None when reused, reused)``."""
     from trackref3d.field import field_state, train_field
 
+    state = field_state(field_uri)
+    manifest = state.manifest if state.status == "published" else None
+    same = manifest is not None and manifest.get("config") == config.to_dict()
+    if manifest is not None and (same or reuse_only):
+        if not same:
+            print(f"{field_uri}: reused with the configuration its manifest records, not this run's", flush=True)
+        return float(manifest.get("timings", {}).get("total", float("nan"))), None, True
     if reuse_only:
-        state = field_state(field_uri)
-        if state.status != "published" or state.manifest is None:
-            raise SystemExit(f"{field_uri}: no published field to reuse ({state.status})")
-        return float(state.manifest.get("timings", {}).get("total", float("nan"))), None
-    if os.path.exists(field_uri):
-        os.remove(field_uri)
+        raise SystemExit(f"{field_uri}: no published field to reuse ({state.status})")
     t0, c0 = time.perf_counter(), time.process_time()
     train_field(dataset_uri, field_uri, config, scene_uri=scene_uri)
-    return time.perf_counter() - t0, time.process_time() - c0
+    return time.perf_counter() - t0, time.process_time() - c0, False
 
 
 def run_one(
@@ -219,40 +233,62 @@ def run_one(
     options: dict,
     heldout: Sequence[tuple[str, str, tuple[int, ...]]] = (),
     backoffs: Sequence[str] = DEFAULT_BACKOFFS,
+    calibrations: Sequence[str] = ("field",),
     reuse_only: bool = False,
 ) -> list[dict]:
-    """Train (or reuse) one field and evaluate it with each of ``backoffs``; returns per evaluation the
-    mIoU per group and the times (seconds, one thread)."""
+    """Train (or reuse) one field and evaluate it with each of ``calibrations`` and ``backoffs``; returns per
+    evaluation the mIoU per group, the logit offset and the times (seconds, one thread)."""
     _threads()
     from trackref3d.eval import Query, evaluate, synthref_queries
-    from trackref3d.field import TrainConfig, load_predictor
+    from trackref3d.field import TrainConfig, calibrate_published, load_checkpoint, load_predictor
     from trackref3d.synth import load_synthref
 
     _, overrides = VARIANTS[variant]
     config = TrainConfig(seed=seed, **{**overrides, **options})
     field_uri = str(Path(workdir) / "fields" / f"s{seed}-{variant}.pt")
-    train_s, train_cpu = trained_field(field_uri, dataset_uri, scene_uri, config, reuse_only)
+    train_s, train_cpu, reused = trained_field(field_uri, dataset_uri, scene_uri, config, reuse_only)
     synth = load_synthref(scene_uri)
     queries = synthref_queries(synth, SYNTH_GROUPS)
     queries += [Query(text, group, ids, target=text, id=f"{group}:{i}") for i, (text, group, ids) in enumerate(heldout)]
+    own, calibrate_s = load_checkpoint(field_uri).get("calibration"), 0.0
+    if own is None and "field" in calibrations:  # trained before training calibrated: as training would have
+        t1 = time.perf_counter()
+        own = {**calibrate_published(field_uri, scene_uri=scene_uri), "computed": "at evaluation"}
+        calibrate_s = time.perf_counter() - t1
     rows = []
-    for name, backoff, nearest, rules in ((variant + BACKOFFS[b][3], *BACKOFFS[b][:3]) for b in backoffs):
-        t1, c1 = time.perf_counter(), time.process_time()
-        predictor = load_predictor(field_uri, scene_uri=scene_uri, lexicon=backoff, nearest_text=nearest, track_rules=rules)
-        ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
-        eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
-        rows.append(
-            {
-                "seed": seed,
-                "variant": name,
-                **{g: ev.miou(g) for g in GROUPS},
-                "train_s": train_s,
-                "train_cpu_s": train_cpu,
-                "eval_s": eval_s,
-                "eval_cpu_s": eval_cpu,
-                **{f"{g}_queries": sum(q.group == g for q in queries) for g in GROUPS},
-            }
-        )
+    for calibration in calibrations:
+        offset = own["offset"] if calibration == "field" and own is not None else None
+        for backoff in backoffs:
+            lexicon, nearest, rules, suffix = BACKOFFS[backoff]
+            t1, c1 = time.perf_counter(), time.process_time()
+            predictor = load_predictor(
+                field_uri,
+                scene_uri=scene_uri,
+                lexicon=lexicon,
+                nearest_text=nearest,
+                track_rules=rules,
+                calibration=calibration,
+                logit_offset=offset,
+            )
+            ev = evaluate(predictor, queries, views=list(synth.split["test"]), instances=synth.instance_map)
+            eval_s, eval_cpu = time.perf_counter() - t1, time.process_time() - c1
+            rows.append(
+                {
+                    "seed": seed,
+                    "variant": f"{variant}{suffix}{CALIBRATION_ROWS[calibration]}",
+                    **{g: ev.miou(g) for g in GROUPS},
+                    "calibration": calibration,
+                    "logit_offset": predictor.logit_offset,
+                    "field_calibration": own,
+                    "calibrate_s": calibrate_s,
+                    "reused": reused,
+                    "train_s": train_s,
+                    "train_cpu_s": train_cpu,
+                    "eval_s": eval_s,
+                    "eval_cpu_s": eval_cpu,
+                    **{f"{g}_queries": sum(q.group == g for q in queries) for g in GROUPS},
+                }
+            )
     return rows
 
 
@@ -279,7 +315,14 @@ def main() -> int:
     ap.add_argument(
         "--backoffs", default=",".join(DEFAULT_BACKOFFS), help=f"the evaluations of each field, any of {', '.join(BACKOFFS)}"
     )
-    ap.add_argument("--reuse-only", action="store_true", help="evaluate the fields published in --workdir; train none")
+    ap.add_argument(
+        "--calibrations", default="field", help=f"the calibrations of the logits evaluated: any of {', '.join(CALIBRATION_ROWS)}"
+    )
+    ap.add_argument(
+        "--reuse-only",
+        action="store_true",
+        help="evaluate the fields published in --workdir as they are; train none (a missing one is an error)",
+    )
     args = ap.parse_args()
     _threads()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -290,6 +333,9 @@ def main() -> int:
     backoffs = [b for b in args.backoffs.split(",") if b]
     if not backoffs or any(b not in BACKOFFS for b in backoffs):
         ap.error(f"--backoffs takes some of {', '.join(BACKOFFS)}, got {args.backoffs!r}")
+    calibrations = [c for c in args.calibrations.split(",") if c]
+    if not calibrations or any(c not in CALIBRATION_ROWS for c in calibrations):
+        ap.error(f"--calibrations takes some of {', '.join(CALIBRATION_ROWS)}, got {args.calibrations!r}")
     options = {} if args.epochs is None else {"epochs": args.epochs}
     for item in args.set:
         key, sep, value = item.partition("=")
@@ -311,7 +357,18 @@ def main() -> int:
             said = [q for q, group, _ in heldout if group == g]
             print(f"  {len(said)} {g} queries: {', '.join(said)}", flush=True)
         jobs += [
-            (seed, v, scene_uri, datasets[VARIANTS[v][0]], str(workdir), options, heldout, backoffs, args.reuse_only)
+            (
+                seed,
+                v,
+                scene_uri,
+                datasets[VARIANTS[v][0]],
+                str(workdir),
+                options,
+                heldout,
+                backoffs,
+                calibrations,
+                args.reuse_only,
+            )
             for v in variants
         ]
 
@@ -322,20 +379,21 @@ def main() -> int:
                 rows.append(r)
                 cells = "  ".join(f"{g} {r[g]:.3f}" for g in GROUPS if r[g] is not None)
                 print(
-                    f"seed {r['seed']} {r['variant']:<32} {cells}  train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s",
+                    f"seed {r['seed']} {r['variant']:<32} {cells}  offset {r['logit_offset']:+.2f}  "
+                    f"train {r['train_s']:.0f} s{' (reused)' if r['reused'] else ''}, eval {r['eval_s']:.0f} s",
                     flush=True,
                 )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
-    evaluated = [v + BACKOFFS[b][3] for v in variants for b in backoffs]
+    evaluated = [f"{v}{BACKOFFS[b][3]}{CALIBRATION_ROWS[c]}" for v in variants for c in calibrations for b in backoffs]
     by = {v: [r for r in rows if r["variant"] == v] for v in evaluated}
     print(f"\nmIoU on the test views, mean over seeds {args.seeds} (SynthRef paper-like, 6 objects, 48 views, 160x120)\n")
     print(
         "| method | training labels | held-out paraphrases | GT descriptions | categories | lexical | class | relational "
-        "| train + eval s |"
+        "| offset | train + eval s |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     names = {
         "hts": "TrackRef3D (HTS)",
         "hts-no-lexicon": "HTS without lexicon",
@@ -357,13 +415,13 @@ def main() -> int:
     }
     for name in evaluated:
         rs = by[name]
-        v = name.split(" (")[0]
+        v = re.split(r" [(\[]", name)[0]
         label = names[v] + name[len(v) :]
         secs = _mean([{"s": r["train_s"] + r["eval_s"]} for r in rs], "s")
         print(
             f"| {label} | {kinds[VARIANTS[v][0]]} | {_mean(rs, 'paraphrase'):.3f} | {_mean(rs, 'description'):.3f} | "
             f"{_mean(rs, 'category'):.3f} | {_mean(rs, 'lexical'):.3f} | {_mean(rs, 'class'):.3f} | "
-            f"{_mean(rs, 'relational'):.3f} | {secs:.0f} |"
+            f"{_mean(rs, 'relational'):.3f} | {_mean(rs, 'logit_offset'):+.2f} | {secs:.0f} |"
         )
 
     failed = []
