@@ -87,8 +87,12 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
         "computed": 8,
         "cached": 0,
         "quarantined": 0,
+        "supports_computed": summary["totals"]["supports_computed"],
+        "supports_cached": 0,
         **rates,
     }
+    # Each view's supports, once, by the segmenter's workers (into the cache on S3): none by the finishing task.
+    assert 0 < summary["totals"]["supports_computed"] <= 8 and summary["scenes"][0]["supports_in_finish"] == 0
     assert summary["totals"]["perception_views_per_second"] > summary["totals"]["views_per_second"] > 0
     got = read_dataset(f"{out}/default/s0")
     assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
@@ -131,7 +135,14 @@ def test_a_killed_perception_actor_changes_nothing(ray_head, slow_scene, tmp_pat
     assert s["status"] == "published" and s["quarantined"] == {} and s["computed"] == N_VIEWS
 
 
-def test_a_killed_driver_resumes_from_the_cache(ray_head, slow_scene, tmp_path):
+def finish_tasks(ray_head, state: str) -> list:
+    """The head's ``finish_scene`` tasks (every job's) in ``state``."""
+    from ray.util.state import list_tasks
+
+    return list_tasks(address=ray_head.dashboard, filters=[("name", "=", "finish_scene"), ("state", "=", state)])
+
+
+def test_a_killed_driver_resumes_from_the_cache_and_a_killed_finishing_task_recomputes_no_support(ray_head, slow_scene, tmp_path):
     out = str(tmp_path / "out")
     args = [
         "--scenes",
@@ -157,11 +168,25 @@ def test_a_killed_driver_resumes_from_the_cache(ray_head, slow_scene, tmp_path):
         time.sleep(0.2)
     kept = count_entries(cache, "segment")
     assert 4 <= kept < N_VIEWS and not storage.is_published(f"{out}/default/slow")
+    retried_before = sum(t.attempt_number >= 1 for t in finish_tasks(ray_head, "FINISHED"))
     job = submit(ray_head, *args)
+    # The resubmitted job's finishing task is killed too, once it runs (every view's supports are in
+    # the cache by then): Ray runs it again, and that attempt reads them all back.
+    deadline = time.monotonic() + 120
+    running: list = []
+    while not running:
+        assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
+        running = [t for t in finish_tasks(ray_head, "RUNNING") if t.worker_pid]
+        time.sleep(0.1)
+    os.kill(running[0].worker_pid, signal.SIGKILL)  # mid-scene: before its tracking, consensus and publish
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
+    assert sum(t.attempt_number >= 1 for t in finish_tasks(ray_head, "FINISHED")) == retried_before + 1
     s = job_summary(out)["scenes"][0]
     assert (s["status"], s["cached"], s["computed"]) == ("published", kept, N_VIEWS - kept)
     assert count_entries(cache, "segment") == N_VIEWS
+    # Each view's supports computed once across both jobs, by the mask pool; none by a finishing task.
+    assert s["supports_in_finish"] == 0, s
+    assert s["supports_computed"] + s["supports_cached"] == count_entries(cache, "supports") > 0, s
     assert read_dataset(f"{out}/default/slow") == slow_scene["clean"]
 
 

@@ -183,6 +183,8 @@ def query(
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
     predictor = load_field_predictor(field, scene, device, lexicon, nearest_text)
+    source = "the field's calibration" if predictor.calibration == "field" else "the constant: the field records no calibration"
+    err.print(f"logit offset {predictor.logit_offset:+.3f} ({source})", highlight=False)
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
     for vid in view or []:
@@ -195,6 +197,7 @@ def query(
         cameras.append((vid, known[vid].camera))
     cameras += files
     single = len(cameras) == 1 and len(texts) == 1
+    resolved = {r.query: r for r in predictor.resolve(texts)}
     listing = []
     for name, cam in cameras:
         probs = predictor.predict(cam, texts)
@@ -211,11 +214,20 @@ def query(
                     "probability": f"{base}-prob.png",
                     "pixels": int(mask.sum()),
                     "max_probability": float(p.max()),
+                    "resolved": _resolution(resolved[t]),
                 }
             )
-            err.print(f"{escape(name)} {escape(t)!r}: {int(mask.sum())} px -> {escape(base)}.png", highlight=False)
+            how = resolved[t].how + (f": {resolved[t].rule}" if resolved[t].rule else "")
+            err.print(
+                f"{escape(name)} {escape(t)!r} ({escape(how)}): {int(mask.sum())} px -> {escape(base)}.png", highlight=False
+            )
     if not single:
         storage.write_json(f"{stem}.json", listing)
+
+
+def _resolution(r) -> dict:
+    """How a query was resolved (:class:`~trackref3d.field.resolve.Resolution`), as ``mask.json`` lists it."""
+    return {"how": r.how, "answers": list(r.answers), "tracks": list(r.tracks), "rule": r.rule}
 
 
 def select(
