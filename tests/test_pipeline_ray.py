@@ -72,9 +72,7 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
     scenes = f"{s3_bucket}/scenes"
     make_scene(f"{scenes}/s0", SceneParams.profile("tiny", seed=0, objects=4, views=8, width=64, height=48))
     out = f"{s3_bucket}/datasets"
-    job = submit(
-        ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated", "--workers", "2"
-    )
+    job = submit(ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated")
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
     summary = job_summary(out)
     rates = {"views_per_second": 0, "perception_seconds": 0, "perception_views_per_second": 0}
