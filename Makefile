@@ -62,7 +62,9 @@ wordnet:
 # uv installs the dependencies (pip took minutes of a fresh clone's test run resolving and unpacking
 # them). uv does not read pip's configuration, so torch comes first, through pip, which finds this
 # machine's CPU wheel where pip's configuration says (a plain `torch` would resolve to a CUDA build of
-# several GB); uv then finds it installed. Neither compiles bytecode ahead (imports do, once).
+# several GB); uv then finds it installed. Both compile the bytecode at install: where
+# PYTHONDONTWRITEBYTECODE is set (as on these machines) an import never caches it, and every process
+# would compile torch's sources again (about 14 s against 6 s for `import torch, transformers`).
 TORCH_PIN := $(shell grep -o '"torch==[^"]*"' pyproject.toml | tr -d '"')
 
 $(VENV)/bin/python:
@@ -70,12 +72,12 @@ $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
 $(BIN)/uv: | $(VENV)/bin/python
-	$(BIN)/python -m pip install --quiet --progress-bar off --no-compile "$(TORCH_PIN)" uv==0.13.15
+	$(BIN)/python -m pip install --quiet --progress-bar off "$(TORCH_PIN)" uv==0.13.15
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/uv
-	$(BIN)/uv pip install --quiet --python $(BIN)/python -e .
+	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e .
 	@touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/uv
-	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[test,service]"
+	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e ".[test,service]"
 	@touch $@ $(VENV)/.installed
