@@ -8,23 +8,13 @@ import json
 import numpy as np
 import pytest
 import torch
+from cli_runner import run_main as run
 from field_fixtures import tiny_inputs
 
 from trackref3d import storage
 from trackref3d.cli import main
 from trackref3d.field import load_checkpoint
 from trackref3d.scene import read_ply
-
-
-def run(capsys, *args: str) -> tuple[int, str]:
-    capsys.readouterr()
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    captured = capsys.readouterr()
-    return code, captured.err + captured.out
 
 
 @pytest.fixture(scope="module")

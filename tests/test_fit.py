@@ -7,9 +7,9 @@ import os
 
 import numpy as np
 import pytest
+from cli_runner import run_main as run
 
 from trackref3d import storage
-from trackref3d.cli import main
 from trackref3d.errors import ConfigError, SceneFormatError, StorageError
 from trackref3d.fit import FitConfig, fit_scene, read_report
 from trackref3d.scene import load_scene
@@ -24,17 +24,6 @@ FAST = [
 def fast_config(**overrides) -> FitConfig:
     values = dict(steps=10, size=32, init_gaussians=200, holdout_every=4, sh_degree=0, densify=False)
     return FitConfig(**{**values, **overrides})
-
-
-def run(capsys, *args: str) -> tuple[int, str]:
-    capsys.readouterr()
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    captured = capsys.readouterr()
-    return code, captured.err + captured.out
 
 
 @pytest.fixture(scope="module")

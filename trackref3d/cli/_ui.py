@@ -10,7 +10,7 @@ import contextlib
 import os
 import time
 from collections.abc import Callable, Iterator
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.console import Console
@@ -122,21 +122,22 @@ def job_progress() -> Iterator[Callable[[str, int, int], None]]:
 
 
 @contextlib.contextmanager
-def training_progress() -> Iterator[Callable]:
-    """``report(stage, done, total, record)``: a bar with the loss terms on a terminal, a line every
-    30 s (and at the end) otherwise."""
+def step_progress(
+    describe: Callable[[dict], str], *, logged: str, labels: dict[str, str], default_label: str, every_s: float = 30.0
+) -> Iterator[Callable[[str, int, int, dict], None]]:
+    """``report(stage, done, total, record)`` for a loop of steps: on a terminal a bar per stage
+    (``labels.get(stage, default_label)``) with ``describe(record)`` beside it; otherwise a line
+    ``step done/total: describe(record)`` for the stage ``logged``, at its first step, every
+    ``every_s`` seconds and at its end."""
     if not err.is_terminal:
         state = {"last": 0.0}
 
-        def report(stage, done, total, rec):
-            if stage == "train" and (done == total or time.perf_counter() - state["last"] > 30):
+        def log(stage: str, done: int, total: int, rec: dict) -> None:
+            if stage == logged and (done == total or time.perf_counter() - state["last"] > every_s):
                 state["last"] = time.perf_counter()
-                err.print(
-                    f"step {done}/{total}: loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
-                    highlight=False,
-                )
+                err.print(f"step {done}/{total}: {describe(rec)}", highlight=False)
 
-        yield report
+        yield log
         return
     columns = (
         TextColumn("[cyan]{task.description}"),
@@ -144,19 +145,27 @@ def training_progress() -> Iterator[Callable]:
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
-        TextColumn("{task.fields[losses]}"),
+        TextColumn("{task.fields[info]}"),
     )
     with Progress(*columns, console=err, transient=True) as bar:
-        tasks: dict[str, int] = {}
+        tasks: dict[str, Any] = {}
 
-        def report(stage, done, total, rec):
+        def report(stage: str, done: int, total: int, rec: dict) -> None:
             if stage not in tasks:
-                label = "contribution lists" if stage == "contributions" else "training"
-                tasks[stage] = bar.add_task(label, total=total, losses="")
-            losses = f"loss {rec['loss']:.4f} bce {rec['seg']:.4f} con {rec['con']:.4f}" if rec else ""
-            bar.update(tasks[stage], completed=done, total=total, losses=losses)
+                tasks[stage] = bar.add_task(labels.get(stage, default_label), total=total, info="")
+            bar.update(tasks[stage], completed=done, total=total, info=describe(rec) if rec else "")
 
         yield report
+
+
+def training_progress():
+    """``report(stage, done, total, record)`` of a field's training: the loss terms (:func:`step_progress`)."""
+    return step_progress(
+        lambda rec: f"loss {rec['loss']:.4f} (bce {rec['seg']:.4f}, contrastive {rec['con']:.4f})",
+        logged="train",
+        labels={"contributions": "contribution lists"},
+        default_label="training",
+    )
 
 
 def comma_list(*texts: str | None) -> list[str]:

@@ -6,55 +6,29 @@ The fitting options are :class:`~trackref3d.fit.config.FitConfig`'s, derived fro
 
 from __future__ import annotations
 
-import contextlib
 import json
-import time
-from collections.abc import Callable, Iterator
 from typing import Annotated, Any
 
 import typer
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from trackref3d.cli._options import keyword, options_command
-from trackref3d.cli._ui import err, say
+from trackref3d.cli._ui import err, step_progress
 
 #: Seconds between two progress lines when stderr is not a terminal.
 LOG_EVERY_S = 30.0
 
 
-@contextlib.contextmanager
-def fit_progress() -> Iterator[Callable[[str, int, int, dict], None]]:
-    """``report(stage, done, total, record)``: bars for the images and the steps (loss, Gaussians) on a
-    terminal; otherwise a line every 30 s of fitting and one at the end."""
-    if not err.is_terminal:
-        state = {"last": time.perf_counter()}
-
-        def report(stage: str, done: int, total: int, rec: dict) -> None:
-            if stage == "fit" and (done == total or time.perf_counter() - state["last"] > LOG_EVERY_S):
-                state["last"] = time.perf_counter()
-                say(f"step {done}/{total}: loss {rec['loss']:.4f}, {rec['gaussians']} Gaussians")
-
-        yield report
-        return
-    columns = (
-        TextColumn("[cyan]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[info]}"),
+def fit_progress():
+    """``report(stage, done, total, record)`` of a fit: the images read, then the steps with their loss
+    and Gaussians (:func:`~trackref3d.cli._ui.step_progress`)."""
+    return step_progress(
+        lambda rec: f"loss {rec['loss']:.4f}, {rec['gaussians']} Gaussians",
+        logged="fit",
+        labels={"images": "reading images"},
+        default_label="fitting",
+        every_s=LOG_EVERY_S,
     )
-    with Progress(*columns, console=err, transient=True) as bar:
-        tasks: dict[str, Any] = {}
-
-        def report(stage: str, done: int, total: int, rec: dict) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task("reading images" if stage == "images" else "fitting", total=total, info="")
-            info = f"loss {rec['loss']:.4f}, {rec['gaussians']} Gaussians" if rec else ""
-            bar.update(tasks[stage], completed=done, total=total, info=info)
-
-        yield report
 
 
 def _fit(values: dict[str, Any], *, scene: str, out_uri: str, overwrite: bool, as_json: bool) -> None:
