@@ -27,6 +27,7 @@ import torch
 
 from trackref3d.dataset.records import ConsensusDataset
 from trackref3d.errors import ConfigError
+from trackref3d.field.calibrate import spaced
 from trackref3d.field.config import TrainConfig
 from trackref3d.field.losses import contrastive_loss, positive_pairs, segmentation_loss, select_top, top_ratio
 from trackref3d.field.model import ReferringField
@@ -119,8 +120,7 @@ class Trainer:
         self.dataset_version = dict(dataset_version or {"name": dataset.name, "scene_id": dataset.scene_id})
         self.view_ids = train_view_ids(scene, dataset, views)
         if views is None and config.max_views is not None and len(self.view_ids) > config.max_views:
-            picks = np.round(np.linspace(0, len(self.view_ids) - 1, config.max_views)).astype(int)
-            self.view_ids = [self.view_ids[i] for i in picks]
+            self.view_ids = spaced(self.view_ids, config.max_views)
         self.cameras = {vid: training_camera(scene.view(vid).camera, config.train_size) for vid in self.view_ids}
         sizes = {vid: (c.height, c.width) for vid, c in self.cameras.items()}
         self.data: TrainingTexts = training_texts(
