@@ -164,15 +164,14 @@ def average_linkage_groups(dist: np.ndarray, threshold: float) -> np.ndarray:
     parent = np.arange(n + made)
     for k in range(made):
         parent[int(tree[k, 0])] = parent[int(tree[k, 1])] = n + k
-    roots = np.empty(n, dtype=np.intp)
+    first: dict[int, int] = {}  # each root's cluster id, by the first leaf under it
+    ids = np.empty(n, dtype=np.intp)
     for leaf in range(n):
         node = leaf
         while parent[node] != node:
             node = parent[node]
-        roots[leaf] = node
-    _, ids = np.unique(roots, return_inverse=True)
-    first: dict[int, int] = {}
-    return np.array([first.setdefault(int(r), len(first)) for r in ids], dtype=np.intp)
+        ids[leaf] = first.setdefault(int(node), len(first))
+    return ids
 
 
 def identity_clusters(labels: Iterable[str]) -> dict[str, str]:
