@@ -77,11 +77,13 @@ class LocalCluster:
         self._nodes_started = 0
         self._pids: set[int] = set()
         self.address = self.dashboard = ""
+        self._address_file: Path | None = None
 
     # -- starting and stopping
 
     def start(self) -> LocalCluster:
         from ray._private import ray_constants
+        from ray._private.utils import get_ray_address_file
         from ray.cluster_utils import Cluster
 
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # read by every node's processes at start
@@ -103,6 +105,11 @@ class LocalCluster:
             "temp_dir": str(self.base / "ray"),
             "_system_config": SYSTEM_CONFIG,
         }
+        # Ray's Cluster records the head's address in the default temp dir (/tmp/ray/ray_current_cluster)
+        # whatever ``temp_dir`` says, and fails where that folder does not exist (a machine that has not
+        # run Ray yet).
+        self._address_file = Path(get_ray_address_file(None))
+        self._address_file.parent.mkdir(parents=True, exist_ok=True)
         self.cluster = Cluster(initialize_head=True, head_node_args=head, enable_token_auth=False)
         self._remember(self.cluster.head_node)
         self.address, self.dashboard = self.cluster.address, f"http://{HOST}:{dash}"
@@ -162,6 +169,10 @@ class LocalCluster:
         with contextlib.suppress(Exception):
             self.cluster.shutdown()
         self.cluster = None
+        # A stopped cluster's address left there would be what a later ``ray.init()`` connects to.
+        with contextlib.suppress(OSError):
+            if self._address_file is not None and self._address_file.read_text() == self.address:
+                self._address_file.unlink()
 
     def close(self) -> None:
         """Stop every node and remove the folders (call :meth:`leftovers` before, to check)."""
