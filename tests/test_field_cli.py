@@ -131,6 +131,20 @@ def test_query_one_view_one_text(setup, field, capsys, tmp_path):
     assert "logit offset" in text and "(the field's calibration)" in text  # which offset the query used
 
 
+def test_query_with_the_constant_calibration(setup, field, capsys, tmp_path):
+    from trackref3d.field.postprocess import choose_calibration
+
+    state = load_checkpoint(field)
+    own, constant = choose_calibration(state, "field")[0], choose_calibration(state, "constant")[0]
+    assert own != constant  # the test field records an offset of its own
+    args = ["query", "--field", field, "--view", "0007", "--text", "the green ball", "--out", str(tmp_path / "b.png")]
+    code, text = run(capsys, *args, "--calibration", "constant")
+    assert code == 0, text
+    assert f"logit offset {constant:+.3f} (the constant)" in text
+    code, text = run(capsys, *args, "--calibration", "median")
+    assert code != 0 and "unknown calibration 'median' (choose from field, constant)" in text and "Traceback" not in text
+
+
 def test_query_many_texts_and_views(setup, field, capsys, tmp_path):
     cam = tmp_path / "cam.json"
     from trackref3d.scene import load_scene

@@ -35,6 +35,15 @@ RayAddressOption = Annotated[
 LexiconOption = Annotated[
     Optional[str], typer.Option("--lexicon", help="Query-time lexical back-off: wordnet (default) or none.")
 ]
+#: A field's calibration of its logits (``load_predictor(calibration=...)``; None: the default).
+CalibrationOption = Annotated[
+    Optional[str],
+    typer.Option(
+        "--calibration",
+        help="The logits' offset: field (default: the field's own, chosen at the end of its training; the "
+        "constant for a field that records none) or constant.",
+    ),
+]
 #: A field query's nearest-text back-off (``load_predictor(nearest_text=...)``).
 NearestTextOption = Annotated[
     bool,

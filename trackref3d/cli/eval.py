@@ -15,7 +15,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from trackref3d.cli._ui import LexiconOption, NearestTextOption, comma_list, err, out, progress
+from trackref3d.cli._ui import CalibrationOption, LexiconOption, NearestTextOption, comma_list, err, out, progress
 from trackref3d.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -23,14 +23,26 @@ if TYPE_CHECKING:
 
 
 def load_field_predictor(
-    field_uri: str, scene_uri: str | None = None, device: str | None = None, lexicon: str | None = None, nearest_text: bool = True
+    field_uri: str,
+    scene_uri: str | None = None,
+    device: str | None = None,
+    lexicon: str | None = None,
+    nearest_text: bool = True,
+    calibration: str | None = None,
 ):
     """The trained referring field at ``field_uri`` as a MaskPredictor (``trackref3d.field.load_predictor``;
-    ``lexicon``: its query-time lexical back-off, None for the default; ``nearest_text``: its nearest-text back-off)."""
+    ``lexicon``: its query-time lexical back-off, None for the default; ``nearest_text``: its nearest-text
+    back-off; ``calibration``: its logits' calibration, None for the default)."""
+    from trackref3d.field.postprocess import DEFAULT_CALIBRATION
     from trackref3d.field.predict import DEFAULT_BACKOFF, load_predictor
 
     return load_predictor(
-        field_uri, scene_uri=scene_uri, device=device, nearest_text=nearest_text, lexicon=lexicon or DEFAULT_BACKOFF
+        field_uri,
+        scene_uri=scene_uri,
+        device=device,
+        nearest_text=nearest_text,
+        lexicon=lexicon or DEFAULT_BACKOFF,
+        calibration=calibration or DEFAULT_CALIBRATION,
     )
 
 
@@ -96,6 +108,7 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a report already written there.")] = False,
     lexicon: LexiconOption = None,
     nearest_text: NearestTextOption = True,
+    calibration: CalibrationOption = None,
 ) -> None:
     """Evaluate referring segmentation: SynthRef test views and their ground-truth texts by default."""
     from trackref3d.eval import GaussianLabelPredictor, summary
@@ -129,7 +142,7 @@ def evaluate(
     else:
         assert field is not None  # exactly one of --field and --oracle, checked above
         predictor = load_field_predictor(
-            field, scene, device, nearest_text=nearest_text, **({"lexicon": lexicon} if lexicon else {})
+            field, scene, device, nearest_text=nearest_text, calibration=calibration, **({"lexicon": lexicon} if lexicon else {})
         )
         uri = scene or predictor.scene.uri
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None

@@ -15,7 +15,16 @@ import typer
 from rich.markup import escape
 
 from trackref3d.cli._options import keyword, options_command
-from trackref3d.cli._ui import LexiconOption, NearestTextOption, RayAddressOption, comma_list, err, say, training_progress
+from trackref3d.cli._ui import (
+    CalibrationOption,
+    LexiconOption,
+    NearestTextOption,
+    RayAddressOption,
+    comma_list,
+    err,
+    say,
+    training_progress,
+)
 from trackref3d.errors import ConfigError, FormatError, StorageError
 
 
@@ -168,6 +177,7 @@ def query(
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:N (default: CUDA if available).")] = None,
     lexicon: LexiconOption = None,
     nearest_text: NearestTextOption = True,
+    calibration: CalibrationOption = None,
 ) -> None:
     """Render the probability map and binary mask (probability >= 0.5) of each text in each view or camera."""
     import numpy as np
@@ -182,8 +192,11 @@ def query(
         raise ConfigError("query", "pass --view ID or --camera camera.json (repeatable)")
     stem = _stem(out_uri)
     files = [(posixpath.splitext(posixpath.basename(c))[0], _camera(c)) for c in camera or []]
-    predictor = load_field_predictor(field, scene, device, lexicon, nearest_text)
-    source = "the field's calibration" if predictor.calibration == "field" else "the constant: the field records no calibration"
+    predictor = load_field_predictor(field, scene, device, lexicon, nearest_text, calibration)
+    if predictor.calibration == "field":
+        source = "the field's calibration"
+    else:
+        source = "the constant" if calibration == "constant" else "the constant: the field records no calibration"
     err.print(f"logit offset {predictor.logit_offset:+.3f} ({source})", highlight=False)
     known = {v.view_id: v for v in predictor.scene.views}
     cameras = []
