@@ -12,7 +12,8 @@ is derived, never written again:
 
 A record may hold another whole record (:func:`embed`): its options are offered as the outer
 record's own, under their own names (a train job's options are its fields' :class:`TrainConfig`'s
-and the job's), so the edges see one flat list of options.
+and the job's) or under a prefix (a label job's fit settings are ``fit_steps``, ``--fit-steps``),
+so the edges see one flat list of options.
 
 An option declared with ``unbounded`` takes 0 for "no bound": the record stores None for it, the
 command line's help and the API's schema say what 0 means, and :func:`to_argv` writes None as 0.
@@ -85,10 +86,11 @@ def option(default: Any = dataclasses.MISSING, help: str = "", **info: Any) -> A
     return dataclasses.field(default=default, metadata=meta)
 
 
-def embed(record: type) -> Any:
+def embed(record: type, prefix: str = "") -> Any:
     """A dataclass field holding a whole options record (default: that record's defaults), whose
-    options the edges offer as the outer record's own."""
-    return dataclasses.field(default_factory=record, metadata={"embed": record})
+    options the edges offer as the outer record's own, each name after ``prefix`` (``"fit_"``:
+    ``steps`` is offered as ``fit_steps``, ``--fit-steps``)."""
+    return dataclasses.field(default_factory=record, metadata={"embed": record, "prefix": prefix})
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,7 @@ class OptionField:
     default: Any  # dataclasses.MISSING when required
     info: Option
     path: tuple[str, ...] = ()  # the embedding fields that hold it (``("training",)``); () for the record's own
+    attr: str = ""  # its attribute in the record that declares it, where an embedding prefix renames it
 
     @property
     def flag(self) -> str:
@@ -134,7 +137,19 @@ def option_fields(record: type) -> list[OptionField]:
     for f in dataclasses.fields(record):
         inner = f.metadata.get("embed")
         if inner is not None:
-            out += [dataclasses.replace(s, path=(f.name, *s.path)) for s in option_fields(inner)]
+            prefix = f.metadata.get("prefix", "")
+            out += [
+                dataclasses.replace(
+                    s,
+                    name=prefix + s.name,
+                    path=(f.name, *s.path),
+                    attr=s.attr or s.name,
+                    info=dataclasses.replace(s.info, flag=_prefixed_flag(prefix, s.info.flag))
+                    if prefix and s.info.flag
+                    else s.info,
+                )
+                for s in option_fields(inner)
+            ]
             continue
         info = f.metadata.get("option")
         if info is None:
@@ -152,7 +167,7 @@ def value_of(record: Any, s: OptionField) -> Any:
     """The value of option ``s`` in ``record`` (through the embedding fields)."""
     for name in s.path:
         record = getattr(record, name)
-    return getattr(record, s.name)
+    return getattr(record, s.attr or s.name)
 
 
 def check(record: Any) -> None:
@@ -245,16 +260,25 @@ def from_dict(record: type, values: Mapping[str, Any]) -> Any:
     return _build(record, values)
 
 
-def _build(record: type, values: Mapping[str, Any]) -> Any:
+def _build(record: type, values: Mapping[str, Any], prefix: str = "") -> Any:
     kwargs: dict[str, Any] = {}
     for f in dataclasses.fields(record):
         inner = f.metadata.get("embed")
         if inner is not None:
-            kwargs[f.name] = _build(inner, values)
-        elif f.name in values:
-            v = values[f.name]
+            kwargs[f.name] = _build(inner, values, prefix + f.metadata.get("prefix", ""))
+        elif prefix + f.name in values:
+            v = values[prefix + f.name]
             kwargs[f.name] = tuple(v) if f.metadata["option"].many and v is not None else v
-    return record(**kwargs)
+    try:
+        return record(**kwargs)
+    except ConfigError as exc:  # an embedded record names its own flags: name them as the edges offer them
+        if prefix and exc.where in {s.flag for s in option_fields(record) if not s.path}:
+            raise ConfigError(_prefixed_flag(prefix, exc.where), exc.problem) from None
+        raise
+
+
+def _prefixed_flag(prefix: str, flag: str) -> str:
+    return "--" + prefix.replace("_", "-") + flag[2:]
 
 
 def to_argv(record: Any) -> list[str]:

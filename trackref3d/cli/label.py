@@ -89,30 +89,53 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
     quiet_downloads_off_terminal()
     from trackref3d import storage
     from trackref3d.dataset import scene_uri, write_dataset
+    from trackref3d.options import from_dict
+    from trackref3d.perception.registry import spec_for_scene
     from trackref3d.pipeline import LabelJobConfig
+    from trackref3d.pipeline.cache import cache_root
+    from trackref3d.pipeline.fitting import check_model, fit_stage
     from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
     from trackref3d.tracking import check_tracker
 
-    config = LabelJobConfig(**values)
+    config = from_dict(LabelJobConfig, values)
     if in_process and (ray_address is not None or config.workers != 1):
         raise TrackRef3DError("--in-process", "runs without Ray: --ray-address and --workers do not apply")
     # Gaussians are loaded for every tracker: the scene's content hash (in the manifest) covers them.
     s = load_scene(scene)
-    check_tracker(config.tracker, s)  # before Ray starts: bad input costs no cluster
+    if not config.fit:  # before Ray starts: bad input costs no cluster
+        check_model(s, config)
+    check_tracker(config.tracker, s if s.gaussians is not None or not config.fit else None)
     dest = scene_uri(config.out, config.dataset, s.scene_id)
     if storage.is_published(dest) and not config.overwrite:
         raise TrackRef3DError(dest, "a dataset is already published here (pass --overwrite to replace it)")
     if not in_process:
         run_label([scene], config, ray_address=ray_address, summary_uri=None, single=True)
         return
+    fit = None
+    if config.fit:
+        if s.gaussians is not None:
+            say(f"{s.uri} has a 3DGS model: labelled with it (no fit)")
+        else:
+            err.print(f"fitting a 3DGS model to {escape(s.uri)} ({config.fitting.steps} steps)", highlight=False)
+            stage = fit_stage(s.uri, config, cache_root(config.out, config.dataset))
+            fit = stage["fit"]
+            s = load_scene(stage["uri"], scene_id=stage["scene_id"])
+            check_tracker(config.tracker, s)
+            err.print(_fit_line(fit), highlight=False)
+    # A simulated backend reads the capture's ground truth, not the fitted scene's folder.
+    source = fit["source_uri"] if fit is not None else s.uri
+    detector, segmenter, captioner = (
+        spec_for_scene(spec, source) if spec is not None else None
+        for spec in (config.detector, config.segmenter, config.captioner)
+    )
     stages = {"detect": "detecting", "track": f"tracking ({config.tracker})", "consensus": "consensus + descriptions"}
     with stage_progress(stages) as report:
         result = label_scene(
             s,
-            detector=config.detector,
-            segmenter=config.segmenter,
-            captioner=config.captioner,
+            detector=detector,
+            segmenter=segmenter,
+            captioner=captioner,
             tracker=config.tracker,
             text_encoder=config.text_encoder,
             tracker_options=config.tracker_options(),
@@ -121,6 +144,8 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
             progress=report,
             lexicon=config.lexicon,
         )
+    if fit is not None:
+        result.backends["fit"] = fit
     ds = result.to_dataset(config.dataset)
     uri = write_dataset(ds, config.out, overwrite=config.overwrite)
     c = ds.counts()
@@ -133,6 +158,15 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
     )
 
 
+def _fit_line(fit: dict) -> str:
+    if fit["cached"]:
+        return f"reused the fit cached at {escape(fit['model_uri'])} ({fit['gaussians']} Gaussians, PSNR {fit['psnr']:.2f} dB)"
+    return (
+        f"fitted {fit['gaussians']} Gaussians in {fit['steps']} steps ({fit['seconds']['total']:.1f} s): "
+        f"PSNR {fit['psnr']:.2f} dB; cached at {escape(fit['model_uri'])}"
+    )
+
+
 def run_label(scenes: list[str], config, *, ray_address: str | None, summary_uri: str | None, single: bool = False):
     """Run a label job, print its summary line, exit 1 when a scene failed (``single``: raise the one
     scene's error, exit code 2 as for any bad input); returns the :class:`~trackref3d.pipeline.JobSummary`."""
@@ -142,8 +176,9 @@ def run_label(scenes: list[str], config, *, ray_address: str | None, summary_uri
         summary = run_label_job(scenes, config, ray_address=ray_address, summary_uri=summary_uri, progress=report, log=say)
     t = summary.totals()
     assert summary.summary_uri is not None  # run_label_job always sets where it wrote the summary
+    fits = f"{t['fitted']} fitted, {t['fit_cached']} fits from the cache; " if config.fit else ""
     err.print(
-        f"{t['published']} published, {t['skipped']} skipped, {t['failed']} failed of {t['scenes']} scenes; "
+        f"{t['published']} published, {t['skipped']} skipped, {t['failed']} failed of {t['scenes']} scenes; {fits}"
         f"{t['computed']} views computed, {t['cached']} from the cache, {t['quarantined']} quarantined "
         f"({t['views_per_second']:.2f} views/s) in {summary.seconds:.1f} s; summary: {escape(summary.summary_uri)}",
         highlight=False,
@@ -158,10 +193,11 @@ def run_label(scenes: list[str], config, *, ray_address: str | None, summary_uri
 
 
 def _label_bulk(values: dict, *, scenes: list[str], ray_address: str | None, summary_uri: str | None) -> None:
+    from trackref3d.options import from_dict
     from trackref3d.pipeline import LabelJobConfig, resolve_scenes
 
     quiet_downloads_off_terminal()
-    config = LabelJobConfig(**values)
+    config = from_dict(LabelJobConfig, values)
     uris: list[str] = []
     for source in scenes:
         for uri in resolve_scenes(source):
@@ -172,6 +208,7 @@ def _label_bulk(values: dict, *, scenes: list[str], ray_address: str | None, sum
 
 
 def _commands():
+    from trackref3d.options import option_fields
     from trackref3d.pipeline.options import LabelJobConfig
 
     scene = keyword(
@@ -180,7 +217,11 @@ def _commands():
     in_process = keyword(
         "in_process",
         Annotated[
-            bool, typer.Option("--in-process", help="Run every stage in this process, without Ray (and without the cache).")
+            bool,
+            typer.Option(
+                "--in-process",
+                help="Run every stage in this process, without Ray (and without the per-view cache; a --fit model is cached).",
+            ),
         ],
         False,
     )
@@ -203,11 +244,14 @@ def _commands():
             "workers",
             "overwrite",
             "lexicon",
+            "fit",
+            *(f.name for f in option_fields(LabelJobConfig) if f.path == ("fitting",)),
         ),
         doc="""Label a scene: discovery, tracking, consensus and descriptions, published as a consensus dataset.
 
     Runs as a Ray job (per-view perception in actor pools, the per-view cache under <out>/<dataset>/_cache)
-    unless --in-process.""",
+    unless --in-process. With --fit, a scene without a 3DGS model (posed images only) is fitted first
+    (the --fit-* settings; cached by the scene's hash under <out>/<dataset>/_cache/fit).""",
     )
     scenes = keyword(
         "scenes",

@@ -1,7 +1,7 @@
 """The scheduling loop of a label job, on the job's driver: :class:`LabelDriver`.
 
-It admits at most ``max_active_scenes`` scenes at a time (a :func:`~.scene_tasks.prepare_scene`
-task each), cuts each scene's uncached views into chunks and streams them through the perception
+It admits at most ``max_active_scenes`` scenes at a time (with ``--fit`` a
+:func:`~.fitting.fit_stage` task each first, then a :func:`~.scene_tasks.prepare_scene` task each), cuts each scene's uncached views into chunks and streams them through the perception
 pools (``workers`` actors per stage, each holding at most :data:`CALLS_PER_ACTOR` calls), and
 submits :func:`~.scene_tasks.finish_scene` once a scene's last chunk is through. Every Ray call in
 flight is tracked by a typed record (:class:`PrepareCall`, :class:`StageCall`, :class:`FinishCall`).
@@ -33,6 +33,8 @@ from dataclasses import dataclass, field, replace
 from typing import Any, cast
 
 from trackref3d.errors import ConfigError
+from trackref3d.pipeline.cache import cache_root as job_cache_root
+from trackref3d.pipeline.fitting import fit_stage
 from trackref3d.pipeline.options import LabelJobConfig, failed_view_limit
 from trackref3d.pipeline.scene_tasks import finish_scene, prepare_scene
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, Progress, SceneReport, error_message
@@ -79,6 +81,13 @@ class PrepareCall:
 
 
 @dataclass(frozen=True)
+class FitCall:
+    """A scene's :func:`~.fitting.fit_stage` task (its ref: the scene to label and the fit's record)."""
+
+    scene: _Scene
+
+
+@dataclass(frozen=True)
 class StageCall:
     """A perception (or supports) call of ``work`` on the actor at ``actor_index`` of its stage's pool."""
 
@@ -93,7 +102,7 @@ class FinishCall:
     scene: _Scene
 
 
-InFlight = PrepareCall | StageCall | FinishCall
+InFlight = FitCall | PrepareCall | StageCall | FinishCall
 
 
 # --------------------------------------------------------------------------- the perception pools
@@ -185,6 +194,11 @@ class LabelDriver:
         opts = {"num_cpus": config.scene_cpus, "max_retries": config.retries}
         self.prepare_task = ray.remote(prepare_scene).options(num_returns=2, **opts)
         self.finish_task = ray.remote(finish_scene).options(**opts)
+        # The fit takes a perception worker's GPU share when the job gives its workers GPUs.
+        self.fit_task = ray.remote(fit_stage).options(num_gpus=config.gpus_per_worker, **opts)
+        #: Where fitted scenes are cached: the job's cache, also with --no-cache (which refits and
+        #: replaces), since the scene's later tasks read the fitted scene from there.
+        self.fit_root = job_cache_root(config.out, config.dataset)
         self.pools = _pools(config, cache_root)
         #: The pool that runs the supports stage (the one making the masks), or None: no supports
         #: stage (another tracker, or no cache for the entries; the finishing task computes them).
@@ -243,10 +257,17 @@ class LabelDriver:
             s.started = time.perf_counter()
             s.holds_slot = True
             self.active += 1
-            # num_returns=2: a list of two refs, where Ray's stubs say one ObjectRef of the tuple.
-            meta_ref, scene_ref = cast("list[Any]", self.prepare_task.remote(s.report.uri, self.config))
-            s.scene_ref = scene_ref
-            self.inflight[meta_ref] = PrepareCall(s)
+            if self.config.fit:
+                self.inflight[self.fit_task.remote(s.report.uri, self.config, self.fit_root)] = FitCall(s)
+                continue
+            self._prepare(s, s.report.uri)
+
+    def _prepare(self, s: _Scene, uri: str, scene_id: str | None = None, fit: dict | None = None) -> None:
+        """Submit the scene's prepare task on ``uri`` (the capture, or its fitted scene)."""
+        # num_returns=2: a list of two refs, where Ray's stubs say one ObjectRef of the tuple.
+        meta_ref, scene_ref = cast("list[Any]", self.prepare_task.remote(uri, self.config, scene_id, fit))
+        s.scene_ref = scene_ref
+        self.inflight[meta_ref] = PrepareCall(s)
 
     def _prepared(self, s: _Scene, meta: dict) -> None:
         from trackref3d.pipeline.stages import Chunk
@@ -299,7 +320,10 @@ class LabelDriver:
         captioners = self.pools["caption"].actors if "caption" in self.pools else []
         timings = {"prepare": r.timings.get("prepare", 0.0), "perception": r.timings["perception"]}
         supports = dict(s.supports) if self.supports_pool is not None else None
-        ref = self.finish_task.remote(s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings, supports)
+        fit = r.fit if r.fit and r.fit.get("fitted") else None
+        ref = self.finish_task.remote(
+            s.scene_ref, s.results, dict(r.quarantined), self.config, captioners, timings, supports, fit
+        )
         self._release(s)  # finishing does not hold a perception slot: the next scene may start
         self.inflight[ref] = FinishCall(s)
 
@@ -446,6 +470,29 @@ class LabelDriver:
             )
             self.say(f"{stage} actor {actor_index} was restarted (node {before[0][:8]} -> {worker[0][:8]})")
 
+    def _fit_done(self, s: _Scene, ref) -> None:
+        try:
+            stage = self.ray.get(ref)
+        except Exception as exc:  # noqa: BLE001 - the scene's own failure
+            return self._end(s, FAILED, f"fit: {error_message(exc)}")
+        fit = stage["fit"]
+        if not stage.get("published"):
+            s.report.fit = fit or {"fitted": False}
+        if stage.get("published"):
+            pass  # the prepare task skips it
+        elif fit is None:
+            self.say(f"{s.report.uri} has a 3DGS model: labelled with it (no fit)")
+        elif fit["cached"]:
+            self.say(f"{s.report.uri}: reused the fit cached at {fit['model_uri']} ({fit['gaussians']} Gaussians)")
+        else:
+            self.say(
+                f"fitted {s.report.uri}: {fit['gaussians']} Gaussians in {fit['steps']} steps, "
+                f"PSNR {fit['psnr']:.2f} dB ({fit['seconds']['total']:.1f} s)"
+            )
+        if fit is not None and not fit["cached"]:
+            s.report.timings["fit"] = fit["seconds"]["total"]
+        self._prepare(s, stage["uri"], stage["scene_id"], fit)
+
     def _prepare_done(self, s: _Scene, ref) -> None:
         try:
             self._prepared(s, self.ray.get(ref))
@@ -492,6 +539,8 @@ class LabelDriver:
                 match self.inflight.pop(ref):
                     case StageCall(work=work, actor_index=actor_index):
                         self._stage_done(work, actor_index, ref)
+                    case FitCall(scene=s):
+                        self._fit_done(s, ref)
                     case PrepareCall(scene=s):
                         self._prepare_done(s, ref)
                     case FinishCall(scene=s):

@@ -228,7 +228,8 @@ def label_detections(
 
     The second half of :func:`label_scene`, and what the Ray pipeline runs per scene once every
     view is detected. ``describer`` None describes from the scene's geometry; ``backends`` names
-    the perception backends for the manifest; ``timings`` are earlier stages' seconds, extended
+    the perception backends for the manifest (``fit``: the record of the fit that made the scene's
+    model, :func:`~trackref3d.pipeline.fitting.fit_record`); ``timings`` are earlier stages' seconds, extended
     here; ``quarantined`` lists views left out (by id, with the error); ``start`` is when the
     whole labelling began (for ``timings["total"]``); ``lexicon`` as for :func:`label_scene`;
     ``supports``: for the ``gaussian`` tracker, a source of each view's supports made elsewhere with
@@ -290,6 +291,7 @@ def label_detections(
         "text_encoder": getattr(encoder, "config", lambda: None)() or _describe_backend(encoder),
         "tracker": tracker,
         "tracker_options": dict(tracker_options or {}),
+        **({"fit": names["fit"]} if names.get("fit") is not None else {}),
         "versions": package_versions(),
     }
     return LabelResult(scene, dets, tracks, consensus, timings, backends, scene.content_hash(), dict(quarantined or {}))

@@ -17,6 +17,7 @@ from typing import Any
 
 from trackref3d.errors import ConfigError
 from trackref3d.field.config import TrainConfig
+from trackref3d.fit.config import FitConfig
 from trackref3d.options import check, embed, option
 
 
@@ -93,6 +94,11 @@ class LabelJobConfig:
             (:func:`~trackref3d.pipeline.cluster.check_reachable`).
         lexicon: ``wordnet`` (senses, lexical aliases and texts from WordNet 3.0:
             :mod:`trackref3d.language.lexicon`) or ``none`` (the dataset is what it was without one).
+        fit: a scene without a 3DGS model (posed images only) is fitted first
+            (:mod:`trackref3d.pipeline.fitting`) and the fitted scene is labelled; a scene with a
+            model is labelled as it is. Without it such a scene fails (the Gaussian tracker needs a model).
+        fitting: the fit's :class:`~trackref3d.fit.config.FitConfig`; its options are offered as the
+            job's own after ``fit_`` (``fit_steps``, ``--fit-steps``).
     """
 
     out: str = option(help="Dataset root: writes <out>/<dataset>/<scene id>/ (local or s3://).", kind="uri")
@@ -155,6 +161,11 @@ class LabelJobConfig:
     lexicon: str = option(
         "wordnet", "Lexical knowledge: wordnet (senses, synonyms, hypernyms, plurals) or none.", choices=("wordnet", "none")
     )
+    fit: bool = option(
+        False,
+        "Fit a 3DGS model (the --fit-* settings) to each scene that has none before labelling it; cached by the scene's hash.",
+    )
+    fitting: FitConfig = embed(FitConfig, prefix="fit_")
 
     def __post_init__(self) -> None:
         check(self)

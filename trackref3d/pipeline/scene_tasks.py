@@ -1,5 +1,7 @@
 """What a label job runs as Ray tasks per scene (:func:`~trackref3d.pipeline.label_job.run_label_job`).
 
+- :func:`~trackref3d.pipeline.fitting.fit_stage` (with ``--fit``, first): fit a scene that has no
+  3DGS model, or reuse the job cache's fit of it.
 - :func:`prepare_scene`: read the scene, hash it, fingerprint the backends, read the cache. Its
   Scene stays in the object store for the scene's last task.
 - :func:`finish_scene` (submitted as soon as the scene's last chunk is through perception):
@@ -22,31 +24,37 @@ if TYPE_CHECKING:
     from trackref3d.pipeline.options import LabelJobConfig
 
 
-def prepare_scene(uri: str, config: LabelJobConfig) -> tuple[dict, Any]:
-    """Read and check a scene; returns ``(meta, scene)``. Runs where the scene is readable (a worker)."""
+def prepare_scene(uri: str, config: LabelJobConfig, scene_id: str | None = None, fit: dict | None = None) -> tuple[dict, Any]:
+    """Read and check a scene; returns ``(meta, scene)``. Runs where the scene is readable (a worker).
+
+    ``scene_id`` and ``fit``: for a fitted scene (``uri`` in the fit cache), the capture's id and
+    the fit's record (:func:`~trackref3d.pipeline.fitting.fit_stage`)."""
     from trackref3d.dataset.store import scene_uri as dataset_scene_uri
     from trackref3d.perception.registry import spec_for_scene
     from trackref3d.pipeline.cache import StageCache, backend_fingerprint, cache_root
+    from trackref3d.pipeline.fitting import check_model
     from trackref3d.pipeline.local import NothingToLabelError
     from trackref3d.scene import load_scene
     from trackref3d.tracking import check_tracker
 
     t0 = time.perf_counter()
-    scene = load_scene(uri)
-    check_tracker(config.tracker, scene)
+    scene = load_scene(uri, scene_id=scene_id)
     views = [v for v in scene.views if v.image_uri is not None]
-    if not views:
-        raise NothingToLabelError(scene.uri, "the scene has no views with images")
     dest = dataset_scene_uri(config.out, config.dataset, scene.scene_id)
     meta: dict[str, Any] = {"scene_id": scene.scene_id, "dataset_uri": dest, "views": views, "cached": {}, "fingerprints": {}}
-    if storage.is_published(dest) and not config.overwrite:
+    if storage.is_published(dest) and not config.overwrite:  # skipped as it is: nothing to check
         meta["published"] = True
         return meta, None
+    check_model(scene, config)
+    check_tracker(config.tracker, scene)
+    if not views:
+        raise NothingToLabelError(scene.uri, "the scene has no views with images")
     meta["scene_hash"] = scene.content_hash()
-    det_spec = spec_for_scene(config.detector, scene.uri).text
+    source = fit["source_uri"] if fit else scene.uri  # a simulated backend reads the capture's ground truth
+    det_spec = spec_for_scene(config.detector, source).text
     fps = {"detect": backend_fingerprint(det_spec, batch_size=config.batch_size, device=config.device)}
     if config.segmenter:
-        seg_spec = spec_for_scene(config.segmenter, scene.uri).text
+        seg_spec = spec_for_scene(config.segmenter, source).text
         fps["segment"] = backend_fingerprint(seg_spec, batch_size=config.batch_size, device=config.device, upstream=fps["detect"])
     meta["fingerprints"] = fps
     if config.cache:
@@ -96,12 +104,14 @@ def finish_scene(
     captioners: Sequence[Any],
     timings: dict,
     supports: dict[str, str] | None = None,
+    fit: dict | None = None,
 ) -> dict:
     """Tracking, consensus and descriptions on a scene's detections, then the atomic publish.
 
     ``supports``: view id -> the cache entry of its supports (the supports stage's
     :attr:`~.supports.SupportsOutput.entries`); the Gaussian tracker reads them as it reaches each
     view, and computes here any view without a readable entry. None: it computes every view here.
+    ``fit``: the record of the fit that made the scene's model, for the manifest (None: the capture's own).
     Returns the dataset's URI, counts and how many supports were read and computed here."""
     from trackref3d.dataset import write_dataset
     from trackref3d.perception.registry import spec_for_scene
@@ -113,12 +123,14 @@ def finish_scene(
     reader = None
     if supports is not None and config.tracker == "gaussian":
         reader = SupportsReader(scene, ordered, supports, SupportParams.of(config.support_size))
+    source = fit["source_uri"] if fit else scene.uri  # a simulated backend reads the capture's ground truth
     names = {
-        "detector": spec_for_scene(config.detector, scene.uri).text,
-        "segmenter": spec_for_scene(config.segmenter, scene.uri).text if config.segmenter else None,
-        "captioner": spec_for_scene(config.captioner, scene.uri).text if config.captioner else None,
+        "detector": spec_for_scene(config.detector, source).text,
+        "segmenter": spec_for_scene(config.segmenter, source).text if config.segmenter else None,
+        "captioner": spec_for_scene(config.captioner, source).text if config.captioner else None,
+        **({"fit": fit} if fit is not None else {}),
     }
-    describer = PoolDescriber(captioners, scene.uri) if captioners else None
+    describer = PoolDescriber(captioners, source) if captioners else None
     result = label_detections(
         scene,
         ordered,

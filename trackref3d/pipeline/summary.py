@@ -120,6 +120,9 @@ class SceneReport:
         supports_in_finish: of ``supports_computed``, those the finishing task computed itself (views
             without a cache entry: every view with ``--no-cache``).
         quarantined: views left out after repeated failures, by id with the error.
+        fit: with ``--fit``, what the fit stage did (:func:`~trackref3d.pipeline.fitting.fit_stage`):
+            None before it ran, ``{"fitted": False}`` for a scene labelled with its own model, else
+            the fit's record (``cached``: an earlier job's fit was reused).
         counts: the dataset's counts (masks, tracks, labels, descriptions) when published.
         timings: seconds: ``prepare`` (read + hash), ``perception`` (first view submitted to last view
             done), ``finish`` (tracking, consensus, descriptions, publish), ``total``.
@@ -137,6 +140,7 @@ class SceneReport:
     supports_cached: int = 0
     supports_in_finish: int = 0
     quarantined: dict[str, str] = field(default_factory=dict)
+    fit: dict | None = None
     counts: dict = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -190,6 +194,8 @@ class JobSummary:
             "quarantined": sum(len(s.quarantined) for s in self.scenes),
             "supports_computed": sum(s.supports_computed for s in self.scenes),
             "supports_cached": sum(s.supports_cached for s in self.scenes),
+            "fitted": sum(1 for s in self.scenes if s.fit and s.fit.get("fitted") and not s.fit.get("cached")),
+            "fit_cached": sum(1 for s in self.scenes if s.fit and s.fit.get("fitted") and s.fit.get("cached")),
             "views_per_second": computed / self.seconds if self.seconds > 0 else 0.0,
             "perception_seconds": self.perception_seconds,
             "perception_views_per_second": computed / self.perception_seconds if self.perception_seconds > 0 else 0.0,
