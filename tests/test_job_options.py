@@ -124,6 +124,10 @@ def test_the_argv_of_a_record_parses_back_into_an_equal_record(command, record, 
         (LabelJobConfig, {"batch_size": 1000}, "--batch-size"),
         (LabelJobConfig, {"tracker": "nope"}, "--tracker"),
         (LabelJobConfig, {"device": "tpu"}, "--device"),
+        # the embedded fit settings are refused under the flags the label commands offer them as
+        (LabelJobConfig, {"fit_steps": 0}, "--fit-steps"),
+        (LabelJobConfig, {"fit_masks": "alpha"}, "--fit-masks"),
+        (LabelJobConfig, {"fit_refine_start": 10, "fit_refine_stop": 5}, "--fit-refine-stop"),
         (TrainJobConfig, {"objective": "mse"}, "--objective"),
         (TrainJobConfig, {"epochs": 0}, "--epochs"),
         (TrainJobConfig, {"gpus_per_task": -1}, "--gpus-per-task"),
@@ -140,6 +144,21 @@ def test_records_refuse_values_their_options_do_not_take(record, options, flag):
     with pytest.raises(ConfigError) as exc:
         from_dict(record, {**required, **options})
     assert exc.value.where == flag
+
+
+def test_the_fit_settings_of_label_are_the_fit_commands_own_under_a_prefix():
+    from trackref3d.fit import FitConfig
+
+    params = _cli_params("label")
+    fit = option_fields(FitConfig)
+    embedded = [f for f in option_fields(LabelJobConfig) if f.path == ("fitting",)]
+    assert [f.name for f in embedded] == ["fit_" + f.name for f in fit]
+    assert [f.default for f in embedded] == [f.default for f in fit]  # declared once: the defaults are the record's
+    for f in embedded:
+        assert f.name in params and f.flag in params[f.name].opts, f.name
+    job = from_dict(LabelJobConfig, {"out": "/o", "detector": "simulated", "fit": True, "fit_steps": 7, "fit_max_gaussians": 0})
+    assert job.fitting == FitConfig(steps=7, max_gaussians=None)
+    assert as_dict(job)["fit_steps"] == 7 and "steps" not in as_dict(job)
 
 
 def test_the_service_refuses_what_the_record_refuses():
