@@ -4,6 +4,9 @@
 --ray-address`` and ``jobs/label_scenes.py``; :class:`~trackref3d.pipeline.options.LabelJobConfig` holds its options. What
 runs where:
 
+- ``fit_stage`` (with ``--fit``, a task per scene first, :mod:`~trackref3d.pipeline.fitting`): a
+  scene without a 3DGS model is fitted (or its fit is read from the job's cache); the rest of the
+  job labels the fitted scene. It requests ``scene_cpus`` CPUs and ``gpus_per_worker`` GPUs.
 - ``prepare_scene`` (a task per scene, :mod:`~trackref3d.pipeline.scene_tasks`): read the scene,
   hash it, fingerprint the backends, read the cache. Its Scene stays in the object store for the
   scene's last task.
