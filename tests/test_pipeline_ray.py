@@ -295,6 +295,36 @@ def test_train_bulk_trains_one_field_per_published_scene(ray_head, bulk):
     assert again.returncode == 0 and "0 trained, 2 skipped" in again.stderr
 
 
+def test_label_bulk_fit_fits_a_scene_once_and_labels_one_with_a_model_as_it_is(ray_head, tmp_path):
+    """``--fit`` in the Ray job: two copies of a model-less capture (one content hash: the second
+    reads the first's fit from the cache) and a scene with its model, one scene at a time."""
+    scenes = tmp_path / "scenes"
+    make_scene(str(scenes / "with-model"), SceneParams.profile("tiny", seed=5, objects=2, views=6, width=48, height=36))
+    shutil.copytree(scenes / "with-model", scenes / "a")
+    for ply in (scenes / "a").rglob("*.ply"):
+        ply.unlink()
+    shutil.copytree(scenes / "a", scenes / "b")
+    out = str(tmp_path / "out")
+    fit = ["--fit", "--fit-steps", "6", "--fit-size", "32", "--fit-init-gaussians", "150", "--no-fit-densify"]
+    r = subprocess.run(
+        [*CLI, "label-bulk", "--scenes", str(scenes), "--out", out, "--detector", "simulated", "--lexicon", "none"]
+        + ["--ray-address", ray_head.address, "--max-active-scenes", "1", *fit],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=ENV,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "3 published, 0 skipped, 0 failed of 3 scenes; 1 fitted, 1 fits from the cache" in r.stderr, r.stderr
+    by_id = {s["scene_id"]: s for s in job_summary(out)["scenes"]}
+    assert by_id["with-model"]["fit"] == {"fitted": False} and "labelled with it (no fit)" in r.stderr
+    first, second = by_id["a"]["fit"], by_id["b"]["fit"]
+    assert first["cached"] is False and second["cached"] is True and first["model_uri"] == second["model_uri"]
+    manifest = json.loads(Path(out, "default", "b", "manifest.json").read_text())
+    assert manifest["backends"]["fit"]["source_uri"].endswith("/scenes/b") and manifest["backends"]["fit"]["gaussians"] == 150
+    assert "fit" not in json.loads(Path(out, "default", "with-model", "manifest.json").read_text())["backends"]
+
+
 def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tmp_path):
     """``trackref3d label`` without --ray-address: a local Ray on 127.0.0.1, three pools (detector,
     segmenter and a tiny Florence-2 captioner whose keyframe captions come back through its pool)."""
