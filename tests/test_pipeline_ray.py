@@ -87,6 +87,8 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
         "quarantined": 0,
         "supports_computed": summary["totals"]["supports_computed"],
         "supports_cached": 0,
+        "fitted": 0,
+        "fit_cached": 0,
         **rates,
     }
     # Each view's supports, once, by the segmenter's workers (into the cache on S3): none by the finishing task.
