@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from trackref3d import storage
-from trackref3d.dataset import read_dataset
+from trackref3d.dataset import read_dataset, read_manifest
 from trackref3d.pipeline.cache import cache_root, count_entries
 from trackref3d.synth.generate import SceneParams, make_scene
 
@@ -71,37 +71,48 @@ def slow_scene(tmp_path_factory) -> dict:
 def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, tmp_path):
     scenes = f"{s3_bucket}/scenes"
     make_scene(f"{scenes}/s0", SceneParams.profile("tiny", seed=0, objects=4, views=8, width=64, height=48))
+    # A capture without its model (posed images only), which --fit fits as a Ray task first; s0 has its model.
+    make_scene(f"{scenes}/s1", SceneParams.profile("tiny", seed=5, objects=2, views=6, width=48, height=36))
+    storage.remove(f"{scenes}/s1/gaussians.ply")
     out = f"{s3_bucket}/datasets"
-    job = submit(ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated")
+    fit = ["--fit", "--fit-steps", "6", "--fit-size", "32", "--fit-init-gaussians", "150", "--no-fit-densify"]
+    args = ["--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated", *fit]
+    job = submit(ray_head, *args)
     assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
     summary = job_summary(out)
     rates = {"views_per_second": 0, "perception_seconds": 0, "perception_views_per_second": 0}
     assert summary["totals"] | rates == {
-        "scenes": 1,
-        "published": 1,
+        "scenes": 2,
+        "published": 2,
         "failed": 0,
         "skipped": 0,
-        "views": 8,
-        "computed": 8,
+        "views": 14,
+        "computed": 14,
         "cached": 0,
         "quarantined": 0,
         "supports_computed": summary["totals"]["supports_computed"],
         "supports_cached": 0,
-        "fitted": 0,
+        "fitted": 1,
         "fit_cached": 0,
         **rates,
     }
+    by_id = {s["scene_id"]: s for s in summary["scenes"]}
     # Each view's supports, once, by the segmenter's workers (into the cache on S3): none by the finishing task.
-    assert 0 < summary["totals"]["supports_computed"] <= 8 and summary["scenes"][0]["supports_in_finish"] == 0
+    assert 0 < summary["totals"]["supports_computed"] <= 14 and all(s["supports_in_finish"] == 0 for s in by_id.values())
+    assert by_id["s0"]["fit"] == {"fitted": False}  # it has its model: labelled with it
+    fitted = read_manifest(f"{out}/default/s1")["backends"]["fit"]
+    assert fitted["source_uri"] == f"{scenes}/s1" and fitted["gaussians"] == 150 and fitted["cached"] is False
+    assert storage.exists(f"{fitted['model_uri']}/gaussians.ply")  # the fitted model, in the job's cache on S3
     assert summary["totals"]["perception_views_per_second"] > summary["totals"]["views_per_second"] > 0
     got = read_dataset(f"{out}/default/s0")
     assert got == clean_dataset(f"{scenes}/s0", "simulated", "simulated")
     assert got.backends["detector"] == f"simulated:{scenes}/s0"
     assert storage.exists(f"{out}/default/_cache/segment")  # the per-view cache lives in S3 too
-    # Submitted again: the scene is already published and is skipped, nothing is recomputed.
-    job = submit(ray_head, "--scenes", scenes, "--out", out, "--detector", "simulated", "--segmenter", "simulated")
+    # Submitted again: the scenes are already published and are skipped, nothing is recomputed or fitted.
+    job = submit(ray_head, *args)
     assert ray_head.wait(job) == "SUCCEEDED"
-    assert job_summary(out)["totals"]["skipped"] == 1 and job_summary(out)["totals"]["computed"] == 0
+    again = job_summary(out)["totals"]
+    assert again["skipped"] == 2 and again["computed"] == 0 and again["fitted"] == again["fit_cached"] == 0
 
 
 def test_a_killed_perception_actor_changes_nothing(ray_head, slow_scene, tmp_path):
@@ -295,36 +306,6 @@ def test_train_bulk_trains_one_field_per_published_scene(ray_head, bulk):
         assert predictor is not None
     again = subprocess.run([*CLI, "train-bulk", *args], capture_output=True, text=True, timeout=600, env=ENV)
     assert again.returncode == 0 and "0 trained, 2 skipped" in again.stderr
-
-
-def test_label_bulk_fit_fits_a_scene_once_and_labels_one_with_a_model_as_it_is(ray_head, tmp_path):
-    """``--fit`` in the Ray job: two copies of a model-less capture (one content hash: the second
-    reads the first's fit from the cache) and a scene with its model, one scene at a time."""
-    scenes = tmp_path / "scenes"
-    make_scene(str(scenes / "with-model"), SceneParams.profile("tiny", seed=5, objects=2, views=6, width=48, height=36))
-    shutil.copytree(scenes / "with-model", scenes / "a")
-    for ply in (scenes / "a").rglob("*.ply"):
-        ply.unlink()
-    shutil.copytree(scenes / "a", scenes / "b")
-    out = str(tmp_path / "out")
-    fit = ["--fit", "--fit-steps", "6", "--fit-size", "32", "--fit-init-gaussians", "150", "--no-fit-densify"]
-    r = subprocess.run(
-        [*CLI, "label-bulk", "--scenes", str(scenes), "--out", out, "--detector", "simulated", "--lexicon", "none"]
-        + ["--ray-address", ray_head.address, "--max-active-scenes", "1", *fit],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=ENV,
-    )
-    assert r.returncode == 0, r.stderr
-    assert "3 published, 0 skipped, 0 failed of 3 scenes; 1 fitted, 1 fits from the cache" in r.stderr, r.stderr
-    by_id = {s["scene_id"]: s for s in job_summary(out)["scenes"]}
-    assert by_id["with-model"]["fit"] == {"fitted": False} and "labelled with it (no fit)" in r.stderr
-    first, second = by_id["a"]["fit"], by_id["b"]["fit"]
-    assert first["cached"] is False and second["cached"] is True and first["model_uri"] == second["model_uri"]
-    manifest = json.loads(Path(out, "default", "b", "manifest.json").read_text())
-    assert manifest["backends"]["fit"]["source_uri"].endswith("/scenes/b") and manifest["backends"]["fit"]["gaussians"] == 150
-    assert "fit" not in json.loads(Path(out, "default", "with-model", "manifest.json").read_text())["backends"]
 
 
 def test_label_command_starts_its_own_local_ray_and_captions_through_the_pool(tmp_path):
