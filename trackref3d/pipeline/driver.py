@@ -476,19 +476,17 @@ class LabelDriver:
         except Exception as exc:  # noqa: BLE001 - the scene's own failure
             return self._end(s, FAILED, f"fit: {error_message(exc)}")
         fit = stage["fit"]
-        if not stage.get("published"):
+        if not stage.get("published"):  # a published dataset: the prepare task skips the scene
             s.report.fit = fit or {"fitted": False}
-        if stage.get("published"):
-            pass  # the prepare task skips it
-        elif fit is None:
-            self.say(f"{s.report.uri} has a 3DGS model: labelled with it (no fit)")
-        elif fit["cached"]:
-            self.say(f"{s.report.uri}: reused the fit cached at {fit['model_uri']} ({fit['gaussians']} Gaussians)")
-        else:
-            self.say(
-                f"fitted {s.report.uri}: {fit['gaussians']} Gaussians in {fit['steps']} steps, "
-                f"PSNR {fit['psnr']:.2f} dB ({fit['seconds']['total']:.1f} s)"
-            )
+            if fit is None:
+                self.say(f"{s.report.uri} has a 3DGS model: labelled with it (no fit)")
+            elif fit["cached"]:
+                self.say(f"{s.report.uri}: reused the fit cached at {fit['model_uri']} ({fit['gaussians']} Gaussians)")
+            else:
+                self.say(
+                    f"fitted {s.report.uri}: {fit['gaussians']} Gaussians in {fit['steps']} steps, "
+                    f"PSNR {fit['psnr']:.2f} dB ({fit['seconds']['total']:.1f} s)"
+                )
         if fit is not None and not fit["cached"]:
             s.report.timings["fit"] = fit["seconds"]["total"]
         self._prepare(s, stage["uri"], stage["scene_id"], fit)
