@@ -164,12 +164,14 @@ def test_cli_field_goes_through_the_loader(scene_uri, synth, tmp_path, capsys, m
     code, out, err = cli(capsys, "eval", "--field", "f.ckpt", "--scene", scene_uri, "--queries", str(qfile), "--json")
     # the stand-in does not know the user's first text: a clear error, not a wrong score
     assert code == 2 and "no ground-truth target for 'the leftmost thing'" in err
-    assert seen == [("f.ckpt", scene_uri, None, {"nearest_text": True})]
+    assert seen == [("f.ckpt", scene_uri, None, {"nearest_text": True, "calibration": None})]
     qfile.write_text(json.dumps([{"text": o.descriptions[0], "objects": [o.id]} for o in synth.objects]))
     code, out, err = cli(capsys, "eval", "--field", "f.ckpt", "--scene", scene_uri, "--queries", str(qfile), "--json")
     assert code == 0, err
     s = json.loads(out)["summary"]
     assert s["all"]["pairs"] + s["all"]["skipped"] == 2 * len(synth.objects) and s["groups"]["custom"]["miou"] >= 0.99
+    cli(capsys, "eval", "--field", "f.ckpt", "--scene", scene_uri, "--queries", str(qfile), "--calibration", "constant")
+    assert seen[-1][3] == {"nearest_text": True, "calibration": "constant"}
 
 
 def test_cli_errors(scene_uri, tmp_path, capsys):
