@@ -10,6 +10,8 @@ file's path, and that it contains a word saying what is wrong. The CLI tests run
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -706,16 +708,37 @@ class CliRun:
     after: dict
 
 
+#: The cases run as ``trackref3d`` processes (the installed entry point, in a narrow terminal: the
+#: error line must not be wrapped); the rest run ``trackref3d.cli.main`` in this process, the same
+#: code without the ~2 s import of torch a process pays.
+PROCESS_CASES = ("ply-truncated", "debug-json-invalid", "control")
+
+
 def _run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    # A narrow terminal: the error line must not be wrapped.
     env = {**os.environ, "COLUMNS": "40", "NO_COLOR": "1", "PYTHONWARNINGS": "ignore"}
     return subprocess.run([str(TRACKREF3D), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
 
 
+def _run_main(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    from trackref3d.cli import main
+
+    out, err, before = io.StringIO(), io.StringIO(), os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            main(args)
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    finally:
+        os.chdir(before)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
+
+
 @pytest.fixture(scope="module")
 def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, CliRun]:
-    """Every CLI case, each in its own directory, run a few at a time: each run pays the
-    ~2 s import of torch, and serially they would dominate this file's runtime."""
+    """Every CLI case, each in its own directory: :data:`PROCESS_CASES` as processes, side by side,
+    the rest in this process meanwhile."""
     assert TRACKREF3D.exists(), f"no trackref3d executable next to {sys.executable}"
     plan = [(case, ["scene", "info"]) for case in CLI_CASES]
     plan += [(f"debug-{case}", ["--debug", "scene", "info"]) for case in DEBUG_CASES]
@@ -727,12 +750,14 @@ def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, CliRun]:
         jobs[key] = (prefix + args, tmp, offending, word, listing(tmp))
     control = tmp_path_factory.mktemp("cli-control")
     jobs["control"] = (["scene", "info", "--json", str(sample("fox"))], control, Path(), "", {})
-    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 2)) as pool:
-        futures = {key: pool.submit(_run_cli, argv, tmp) for key, (argv, tmp, *_) in jobs.items()}
-        runs = {}
-        for key, (_, tmp, offending, word, before) in jobs.items():
-            proc = futures[key].result()
-            runs[key] = CliRun(proc.returncode, proc.stdout, proc.stderr, offending, word, before, listing(tmp))
+    with ThreadPoolExecutor(max_workers=len(PROCESS_CASES)) as pool:
+        futures = {key: pool.submit(_run_cli, jobs[key][0], jobs[key][1]) for key in PROCESS_CASES}
+        procs = {key: _run_main(argv, tmp) for key, (argv, tmp, *_) in jobs.items() if key not in futures}
+        procs |= {key: f.result() for key, f in futures.items()}
+    runs = {}
+    for key, (_, tmp, offending, word, before) in jobs.items():
+        proc = procs[key]
+        runs[key] = CliRun(proc.returncode, proc.stdout, proc.stderr, offending, word, before, listing(tmp))
     return runs
 
 
