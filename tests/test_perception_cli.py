@@ -1,4 +1,6 @@
-"""``trackref3d detect`` as a user runs it (a subprocess), on a three-view cut of the fox capture."""
+"""``trackref3d detect`` on a three-view cut of the fox capture: as a user runs it (a subprocess) with
+model backends, and through ``trackref3d.cli.main`` in this process for the rest (refusals, precomputed
+detections), which pays no import of torch per run."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from cli_runner import run_main
 
 from trackref3d.perception.records import from_table
 
@@ -37,7 +40,7 @@ def small_fox(tmp_path_factory) -> Path:
     return dst
 
 
-def test_detect_with_florence2_and_sam2(tmp_path, tmp_path_factory, small_fox):
+def test_detect_with_florence2_and_sam2(tmp_path, tmp_path_factory, small_fox, capsys):
     base = tmp_path_factory.getbasetemp() / "models"
     florence, sam = build_florence2(base / "florence2", seed=1), build_sam2(base / "sam2")
     out = tmp_path / "out" / "detections.parquet"
@@ -62,11 +65,11 @@ def test_detect_with_florence2_and_sam2(tmp_path, tmp_path_factory, small_fox):
         assert v.image_size == (480, 270) and v.masks is not None and len(v.masks) == len(v)
     assert sorted(p.name for p in out.parent.iterdir()) == ["detections.parquet"]  # no temp files left
     # An existing output is kept unless --overwrite.
-    r = run(*args, "--out", str(out))
-    assert r.returncode == 2 and r.stderr.count("error:") == 1 and "--overwrite" in r.stderr
+    code, text = run_main(capsys, *args, "--out", str(out))
+    assert code == 2 and text.count("error:") == 1 and "--overwrite" in text
 
 
-def test_detect_with_precomputed_keeps_their_masks(tmp_path, small_fox):
+def test_detect_with_precomputed_keeps_their_masks(tmp_path, small_fox, capsys):
     from trackref3d import storage
     from trackref3d.perception import to_table
     from trackref3d.perception.records import ViewDetections
@@ -81,17 +84,18 @@ def test_detect_with_precomputed_keeps_their_masks(tmp_path, small_fox):
     src = tmp_path / "theirs.parquet"
     storage.write_parquet(str(src), to_table(dets))
     out = tmp_path / "ours.parquet"
-    r = run("detect", "--scene", str(small_fox), "--detector", f"precomputed:{src}", "--out", str(out))
-    assert r.returncode == 0, r.stderr
+    code, text = run_main(capsys, "detect", "--scene", str(small_fox), "--detector", f"precomputed:{src}", "--out", str(out))
+    assert code == 0, text
     back = from_table(pq.read_table(out), str(out))
     assert [back[d.view_id] == d for d in dets] == [True, True, True]
 
 
-def test_detect_errors_are_one_line(tmp_path, small_fox):
-    r = run("detect", "--scene", str(small_fox), "--detector", "yolo:/x", "--out", str(tmp_path / "o.parquet"))
-    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
-    assert "unknown detector 'yolo'" in r.stderr and "florence2" in r.stderr
-    r = run("detect", "--scene", str(small_fox), "--detector", f"florence2:{tmp_path}", "--out", str(tmp_path / "o.parquet"))
-    assert r.returncode == 2 and "no config.json" in r.stderr and "Traceback" not in r.stderr
-    r = run("detect", "--scene", str(small_fox), "--detector", "precomputed:/x.json", "--out", str(tmp_path / "o.csv"))
-    assert r.returncode == 2 and ".parquet" in r.stderr
+def test_detect_errors_are_one_line(tmp_path, small_fox, capsys):
+    scene = ["detect", "--scene", str(small_fox)]
+    code, text = run_main(capsys, *scene, "--detector", "yolo:/x", "--out", str(tmp_path / "o.parquet"))
+    assert code == 2 and text.strip().count("\n") == 0
+    assert "unknown detector 'yolo'" in text and "florence2" in text
+    code, text = run_main(capsys, *scene, "--detector", f"florence2:{tmp_path}", "--out", str(tmp_path / "o.parquet"))
+    assert code == 2 and "no config.json" in text and "Traceback" not in text
+    code, text = run_main(capsys, *scene, "--detector", "precomputed:/x.json", "--out", str(tmp_path / "o.csv"))
+    assert code == 2 and ".parquet" in text
