@@ -1,4 +1,5 @@
-"""``trackref3d scene info`` on the shared captures, as a user runs it (a subprocess)."""
+"""``trackref3d scene info`` on the shared captures: once as a user runs it (a subprocess), the rest
+through ``trackref3d.cli.main`` in this process (the same code, without a process's import of torch)."""
 
 from __future__ import annotations
 
@@ -8,21 +9,27 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_runner import run_in_process
 
 from sample_data import DATA, copy_sample
 
 CLI = Path(sys.executable).with_name("trackref3d")
 
 
-def run(*args: str) -> subprocess.CompletedProcess:
+def process(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(CLI), *args], capture_output=True, text=True, timeout=120)
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return run_in_process(*args)
 
 
 @pytest.fixture(scope="module")
 def infos() -> dict[str, dict]:
     out = {}
     for name in ("fox", "ethiopian_head", "plush_dog"):
-        r = run("scene", "info", str(DATA / name), "--json")
+        runner = process if name == "fox" else run
+        r = runner("scene", "info", str(DATA / name), "--json")
         assert r.returncode == 0, r.stderr
         out[name] = json.loads(r.stdout)
     return out

@@ -10,8 +10,6 @@ file's path, and that it contains a word saying what is wrong. The CLI tests run
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import shutil
@@ -26,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_runner import run_in_process
 
 from trackref3d.errors import ConfigError, SceneFormatError, StorageError, TrackRef3DError
 from trackref3d.scene import (
@@ -719,22 +718,6 @@ def _run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([str(TRACKREF3D), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
 
 
-def _run_main(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    from trackref3d.cli import main
-
-    out, err, before = io.StringIO(), io.StringIO(), os.getcwd()
-    os.chdir(cwd)
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            main(args)
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    finally:
-        os.chdir(before)
-    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
-
-
 @pytest.fixture(scope="module")
 def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, CliRun]:
     """Every CLI case, each in its own directory: :data:`PROCESS_CASES` as processes, side by side,
@@ -752,7 +735,7 @@ def cli_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, CliRun]:
     jobs["control"] = (["scene", "info", "--json", str(sample("fox"))], control, Path(), "", {})
     with ThreadPoolExecutor(max_workers=len(PROCESS_CASES)) as pool:
         futures = {key: pool.submit(_run_cli, jobs[key][0], jobs[key][1]) for key in PROCESS_CASES}
-        procs = {key: _run_main(argv, tmp) for key, (argv, tmp, *_) in jobs.items() if key not in futures}
+        procs = {key: run_in_process(*argv, cwd=tmp) for key, (argv, tmp, *_) in jobs.items() if key not in futures}
         procs |= {key: f.result() for key, f in futures.items()}
     runs = {}
     for key, (_, tmp, offending, word, before) in jobs.items():
