@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from cli_runner import run_in_process
 
 from trackref3d import ConfigError, FormatError, StorageError, storage
 from trackref3d.consensus.records import Consensus, MaskLabel, TrackConsensus
@@ -349,30 +350,19 @@ def test_dataset_show_lists_the_scenes_of_a_dataset(tmp_path, labelled):
         write_dataset(dataclasses.replace(ds, scene_id=scene_id), str(tmp_path / "out"))
     (tmp_path / "out" / "v1" / "ramen" / "_SUCCESS").unlink()  # unpublished: not listed
     write_dataset(dataclasses.replace(ds, scene_id="teatime"), str(tmp_path / "out"))
-    cli = Path(sys.executable).with_name("trackref3d")
-    r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1"), "--json"], capture_output=True, text=True)
+    r = run_in_process("dataset", "show", str(tmp_path / "out" / "v1"), "--json")
     assert r.returncode == 0, r.stderr
     listed = json.loads(r.stdout)["scenes"]
     assert [s["scene"] for s in listed] == ["kitchen", "teatime"]
     assert all(s["counts"]["tracks"] == len(ds.tracks) for s in listed)
-    r = subprocess.run([str(cli), "dataset", "show", str(tmp_path / "out" / "v1")], capture_output=True, text=True)
+    r = run_in_process("dataset", "show", str(tmp_path / "out" / "v1"))
     assert r.returncode == 0 and "2 scenes" in r.stdout and "kitchen" in r.stdout and "ramen" not in r.stdout
 
 
 def _export(*args: str) -> tuple[int, str, str]:
     """``trackref3d dataset export ...`` in this process, as the command line's entry point runs it."""
-    import contextlib
-
-    from trackref3d.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main(["dataset", "export", *args])
-            code = 0
-        except SystemExit as exc:
-            code = int(exc.code or 0)
-    return code, out.getvalue(), err.getvalue()
+    r = run_in_process("dataset", "export", *args)
+    return r.returncode, r.stdout, r.stderr
 
 
 def test_dataset_export_command_publishes_both_formats(tmp_path, labelled):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import run_in_process
 
 from trackref3d import StorageError, storage
 from trackref3d.scene import load_scene
@@ -54,9 +55,6 @@ def test_cli_scene_info_on_s3(s3_bucket):
 def test_missing_bucket_is_a_storage_error(s3_server):
     with pytest.raises(StorageError, match="s3://no-such-bucket-trackref3d/scene"):
         load_scene("s3://no-such-bucket-trackref3d/scene")
-    cli = Path(sys.executable).with_name("trackref3d")
-    r = subprocess.run(
-        [str(cli), "scene", "info", "s3://no-such-bucket-trackref3d/scene"], capture_output=True, text=True, timeout=120
-    )
+    r = run_in_process("scene", "info", "s3://no-such-bucket-trackref3d/scene")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no-such-bucket-trackref3d" in r.stderr
     assert "Traceback" not in r.stderr
