@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from cli_runner import run_in_process
 from scipy.spatial import cKDTree
 
 from trackref3d import storage
@@ -280,9 +281,8 @@ def test_reader_names_the_broken_file(tmp_path):
 
 
 def test_cli_synth_make(tmp_path, capsys):
-    """As a user runs it: a subprocess, one line on success, one line and exit code 2 on bad input
-    (the other refusals through the same entry point in this process: each subprocess costs an
-    interpreter and torch)."""
+    """As a user runs it: a subprocess, one line on success; one line and exit code 2 on bad input
+    through the same entry point in this process (each subprocess costs an interpreter and torch)."""
     from trackref3d.cli import main
 
     cli = Path(sys.executable).with_name("trackref3d")
@@ -292,7 +292,7 @@ def test_cli_synth_make(tmp_path, capsys):
     assert done.returncode == 0, done.stderr
     assert "wrote 2 objects, 3 views" in done.stderr
     assert len(load_synthref(str(out)).scene.views) == 3
-    bad = subprocess.run([str(cli), *args], capture_output=True, text=True, timeout=120)
+    bad = run_in_process(*args)
     assert bad.returncode == 2 and "already holds a published scene" in bad.stderr, bad.stderr
     assert "Traceback" not in bad.stderr
     for extra, message in (
@@ -340,20 +340,11 @@ def test_cli_synth_sheet(synthref_scene, tmp_path):
     changed = (gt_row != image).any(-1)
     objects = np.repeat(np.repeat(s.instance_map("0000") > 0, 2, 0), 2, 1)
     assert changed[objects].mean() > 0.95 and changed[~objects].mean() < 0.05
-    only_gt = subprocess.run(
-        [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--count", "3", "--detector", "none"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    # The rest through the same entry point in this process (a subprocess costs an interpreter and torch).
+    only_gt = run_in_process("synth", "sheet", "--scene", synthref_scene, "--out", str(out), "--count", "3", "--detector", "none")
     assert only_gt.returncode == 0 and storage.read_image(str(out)).shape == (3 * 120 + 4, 3 * (3 * 160 + 4), 3)
     for args, message in ((["--views", "0000,9999"], "no view(s) 9999"), (["--out", str(tmp_path / "x.jpg")], ".png")):
-        bad = subprocess.run(
-            [str(cli), "synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        bad = run_in_process("synth", "sheet", "--scene", synthref_scene, "--out", str(out), *args)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr
 
 
