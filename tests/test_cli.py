@@ -20,8 +20,7 @@ def process(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(CLI), *args], capture_output=True, text=True, timeout=120)
 
 
-def run(*args: str) -> subprocess.CompletedProcess:
-    return run_in_process(*args)
+run = run_in_process
 
 
 @pytest.fixture(scope="module")
