@@ -147,8 +147,7 @@ class LocalCluster:
     def kill_head(self) -> None:
         """Kill the head's processes (GCS, its raylet, the dashboard) at once."""
         assert self.cluster is not None, "start() first"
-        # Ray's Cluster does not annotate head_node (None until a head starts): mypy takes it as always None.
-        self.cluster.remove_node(self.cluster.head_node, allow_graceful=False)  # type: ignore[arg-type]
+        self.cluster.remove_node(self.cluster.head_node, allow_graceful=False)
 
     def restart(self) -> LocalCluster:
         """Everything gone (what is left of the old nodes killed), then a new head and worker nodes."""

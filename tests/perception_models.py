@@ -86,7 +86,7 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         resample=3,
     )
     # Florence2Processor reads this off its image processor; CLIPImageProcessor does not declare it.
-    image_processor.image_seq_length = (128 // 32) ** 2 + 1  # type: ignore[attr-defined]
+    image_processor.image_seq_length = (128 // 32) ** 2 + 1
     processor = Florence2Processor(
         image_processor=image_processor, tokenizer=tok, post_processor_config={t: {} for t in POST_PROCESSOR_TASKS}
     )
@@ -113,7 +113,7 @@ def build_florence2(directory: Path, seed: int = 0) -> Path:
         eos_token_id=3,
         decoder_start_token_id=2,
         # Configs take generation and legacy keys through a kwargs wrapper their signature does not show.
-        forced_bos_token_id=2,  # type: ignore[call-arg]
+        forced_bos_token_id=2,
         forced_eos_token_id=3,
     )
     torch.manual_seed(seed)
@@ -272,7 +272,7 @@ def build_idefics3(directory: Path, seed: int = 0) -> Path:
         scale_factor=2,
         image_token_id=tok.convert_tokens_to_ids("<image>"),
         # A legacy key the config's kwargs wrapper accepts; its signature does not show it.
-        pad_token_id=tok.pad_token_id,  # type: ignore[call-arg]
+        pad_token_id=tok.pad_token_id,
     )
     torch.manual_seed(seed)
     model = Idefics3ForConditionalGeneration(config)
