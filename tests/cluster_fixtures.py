@@ -42,10 +42,14 @@ NODE_OBJECT_STORE = 150 * 1024 * 1024
 #: Seconds a raylet or driver keeps trying to reach a GCS that is gone before it exits.
 GCS_RECONNECT_TIMEOUT_S = 5
 #: No idle workers started ahead of tasks (each costs an interpreter start on the tests' two cores).
+#: The GCS checks each raylet every second (Ray's default is every 3 s): a killed node is declared dead
+#: after five failed checks, about 5 s instead of 15 s, so the tests that kill a node wait less. A
+#: check fails on an error or after Ray's 10 s timeout, so a slow but live raylet is not declared dead.
 SYSTEM_CONFIG = {
     "gcs_rpc_server_reconnect_timeout_s": GCS_RECONNECT_TIMEOUT_S,
     "enable_worker_prestart": False,
     "prestart_worker_first_driver": False,
+    "health_check_period_ms": 1000,
 }
 
 

@@ -3,9 +3,11 @@ worker nodes on 127.0.0.1, every scene, cache entry, dataset and field on the mo
 
 One cluster serves the module; the tests run in order and leave it with two worker nodes (a test
 that kills a node adds one back; the head-restart test restarts it all). Every label job labels
-the same four small scenes with simulated perception slowed by ``latency=`` so that faults land
-mid-job, and its datasets are compared file by file with those of the uninterrupted run (the
-``baseline`` fixture, which is also the scale-up case).
+the same two small scenes with simulated perception slowed by ``latency=`` so that faults land
+mid-job, and its datasets are compared file by file with what the in-process labeller makes of the
+same scenes (the ``reference`` fixture). The first job (``late_node_lost``) is both the scale-up case
+and the node-loss case: its actors wait for a node that has their resource, a node with it joins and
+takes them, and that node is then killed mid-job.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from trackref3d.synth.generate import SceneParams, make_scene
 pytestmark = pytest.mark.s3
 
 CLI = [sys.executable, "-m", "trackref3d.cli"]
-N_SCENES, N_VIEWS = 4, 8
+N_SCENES, N_VIEWS = 2, 16
 SLOW = "latency=0.05"
 BATCH = 4
 #: The label job's options in every test (``--perception-resource``: actors only on the worker nodes;
@@ -52,8 +54,9 @@ JOB = [
     PERCEPTION_RESOURCE,
 ]
 JOB_TIMEOUT_S = 300
-#: Capacity of the node that joins mid-job: every actor of a job.
-NODE_LATE = 4
+#: The resource of the first job's actors, which no node has until one joins mid-job, and that
+#: node's capacity of it: every actor of a job.
+LATE_RESOURCE, NODE_LATE = "late_nodes", 4
 
 
 def driver_env(tmp_path) -> dict:
@@ -217,7 +220,7 @@ def cluster(s3_server):
 
 @pytest.fixture(scope="module")
 def scenes(bucket) -> str:
-    """Four small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
+    """Two small SynthRef scenes on S3 (``<bucket>/scenes/sN``)."""
     prefix = f"{bucket}/scenes"
     for i in range(N_SCENES):
         make_scene(f"{prefix}/s{i}", SceneParams.profile("tiny", seed=20 + i, objects=3, views=N_VIEWS, width=64, height=48))
@@ -225,30 +228,82 @@ def scenes(bucket) -> str:
 
 
 @pytest.fixture(scope="module")
-def baseline(cluster, scenes, bucket, tmp_path_factory) -> dict:
-    """The uninterrupted label job of the four scenes every other run is compared with. It is also the
-    scale-up case: its actors need a resource no node has (as on an autoscaling cluster), so they
-    wait while the scene tasks run, until a node that has it joins and does the perception."""
-    out = f"{bucket}/baseline"
-    proc = label(cluster, tmp_path_factory.mktemp("baseline"), scenes, out, "--perception-resource", "late_nodes")
-    wait_for(lambda: cluster.actors("DetectStage", "PENDING_CREATION"), 60, "pending perception actor", proc)
-    waiting = {"running": proc.poll() is None, "placed": perception_nodes(cluster)}
-    joined = cluster.add_worker(resources={"late_nodes": NODE_LATE})
-    nodes: set[str] = set()
+def reference(scenes, bucket) -> dict[str, dict[str, bytes]]:
+    """The scenes labelled by the in-process labeller (no Ray) with the jobs' perception and
+    batch size: what every cluster job's datasets must equal, byte for byte but for timings."""
+    from cli_runner import run_in_process
+
+    out = f"{bucket}/reference"
+    perception = ["--detector", f"simulated?{SLOW}", "--segmenter", f"simulated?{SLOW}", "--batch-size", str(BATCH)]
+    for i in range(N_SCENES):
+        r = run_in_process("label", "--scene", f"{scenes}/s{i}", "--out", out, "--in-process", *perception)
+        assert r.returncode == 0, r.stderr
+    return datasets(out)
+
+
+@pytest.fixture(scope="module")
+def late_node_lost(cluster, scenes, bucket, tmp_path_factory) -> dict:
+    """A label job submitted through ``trackref3d serve --ray-address`` (the head's Jobs API) whose
+    actors need a resource no node has (as on an autoscaling cluster): they wait while the job runs,
+    until a node that has it joins and takes them. Once 8 views are in the cache that node is killed
+    (a lost machine, every actor of the job on it) and another such node joins; the job goes on there."""
+    from service_fixtures import Service
+
+    out = f"{bucket}/late-node-lost"
+    service = Service(tmp_path_factory.mktemp("service") / "state", cluster.dashboard).start()
+    joined = replacement = None
     try:
-        while proc.poll() is None:
-            nodes |= perception_nodes(cluster)
-            time.sleep(0.3)
-        rc, text = finish(proc)
-        assert rc == 0, text[-4000:]
-    finally:
+        token = service.token(bucket, name="cluster")
+        config = {
+            "out": out,
+            "detector": f"simulated?{SLOW}",
+            "segmenter": f"simulated?{SLOW}",
+            "workers": 1,
+            "cpus_per_worker": 0.5,
+            "batch_size": BATCH,
+            "max_active_scenes": 2,
+            "perception_resource": LATE_RESOURCE,
+        }
+        r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
+        assert r.status == 201, r.body
+        job_id = r.json()["id"]
+        cache = cache_root(out, "default")
+
+        def running() -> bool:
+            job = service.api(f"/v1/jobs/{job_id}", token=token).json()
+            if job["state"] in ("succeeded", "failed", "cancelled"):
+                logs = service.api(f"/v1/jobs/{job_id}/logs?tail=40", token=token).body.decode()
+                pytest.fail(f"the job ended ({job['state']}: {job['error']}) before its node was killed:\n{logs}")
+            return job["state"] == "running"
+
+        wait_for(lambda: cluster.actors("DetectStage", "PENDING_CREATION"), JOB_TIMEOUT_S, "pending perception actor")
+        waiting = {"running": running(), "placed": perception_nodes(cluster)}
+        joined = cluster.add_worker(resources={LATE_RESOURCE: NODE_LATE})
+        placed: set[str] = set()
+
+        def perceiving() -> bool:
+            placed.update(perception_nodes(cluster))
+            return running() and count_entries(cache, "segment") >= 8
+
+        wait_for(perceiving, JOB_TIMEOUT_S, "8 views in the cache")
         cluster.kill(joined)
+        replacement = cluster.add_worker(resources={LATE_RESOURCE: NODE_LATE})
+        job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
+        logs = service.api(f"/v1/jobs/{job_id}/logs?tail=60", token=token).body.decode()
+    finally:
+        service.stop()
+        if replacement is not None:
+            cluster.kill(replacement)  # the module's other tests run on the two perception nodes
+        elif joined is not None and joined in cluster.workers:
+            cluster.kill(joined)
     return {
         "out": out,
-        "datasets": datasets(out),
-        "actor_nodes": nodes,
-        "joined": joined.node_id,
+        "job": job,
+        "logs": logs,
         "waiting": waiting,
+        "placed": placed,
+        "victim": joined.node_id,
+        "replacement": replacement.node_id,
         "summary": job_summary(out),
     }
 
@@ -284,15 +339,16 @@ def test_the_cluster_is_three_nodes_on_loopback_whose_workers_have_their_own_hom
     assert os.getcwd() not in {cwd for _, cwd, _ in got}
 
 
-def test_a_node_that_joins_mid_job_takes_its_work(baseline):
-    assert baseline["waiting"] == {"running": True, "placed": set()}  # the job ran, its actors had nowhere to go
-    assert baseline["actor_nodes"] == {baseline["joined"]}
-    summary = baseline["summary"]
-    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["computed"] == N_SCENES * N_VIEWS
-    assert summary["retries"] == [] and len(baseline["datasets"]) == N_SCENES
+def test_a_node_that_joins_mid_job_takes_its_work(late_node_lost):
+    assert late_node_lost["waiting"] == {"running": True, "placed": set()}  # the job ran, its actors had nowhere to go
+    assert late_node_lost["placed"] == {late_node_lost["victim"]}  # then every one of them went to the node that joined
+    summary = late_node_lost["summary"]
+    assert summary["options"]["perception_resource"] == LATE_RESOURCE
+    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
+    assert all(s["computed"] + s["cached"] == N_VIEWS for s in summary["scenes"])
 
 
-def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scenes, bucket, baseline, tmp_path):
+def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scenes, bucket, late_node_lost, tmp_path):
     local_out = str(tmp_path / "out")
     rc, text = finish(label(cluster, tmp_path, scenes, local_out))
     assert rc != 0 and "--out" in text and "not reachable from the cluster's workers: use s3:// or a shared filesystem" in text
@@ -312,7 +368,7 @@ def test_local_paths_are_refused_up_front_on_a_multi_node_cluster(cluster, scene
             tmp_path,
             "train-bulk",
             "--datasets",
-            f"{baseline['out']}/default",
+            f"{late_node_lost['out']}/default",
             "--out",
             str(tmp_path / "fields"),
             "--epochs",
@@ -342,78 +398,23 @@ def test_a_shared_filesystem_is_accepted_when_the_user_says_so(cluster):
 # --------------------------------------------------------------------------- faults
 
 
-@pytest.fixture(scope="module")
-def node_loss(cluster, scenes, bucket, baseline, tmp_path_factory) -> dict:
-    """A label job submitted through ``trackref3d serve --ray-address`` (the head's Jobs API) whose
-    worker node with the most perception actors is killed mid-job (then a fresh node is added)."""
-    from service_fixtures import Service
-
-    out = f"{bucket}/node-killed"
-    service = Service(tmp_path_factory.mktemp("service") / "state", cluster.dashboard).start()
-    try:
-        token = service.token(bucket, name="cluster")
-        config = {
-            "out": out,
-            "detector": f"simulated?{SLOW}",
-            "segmenter": f"simulated?{SLOW}",
-            "workers": 1,
-            "cpus_per_worker": 0.5,
-            "batch_size": BATCH,
-            "max_active_scenes": 2,
-            "perception_resource": PERCEPTION_RESOURCE,
-        }
-        r = service.api("/v1/jobs", "POST", token=token, body={"kind": "label", "inputs": [scenes], "config": config})
-        assert r.status == 201, r.body
-        job_id = r.json()["id"]
-        cache = cache_root(out, "default")
-
-        def perceiving() -> bool:
-            job = service.api(f"/v1/jobs/{job_id}", token=token).json()
-            if job["state"] in ("succeeded", "failed", "cancelled"):
-                logs = service.api(f"/v1/jobs/{job_id}/logs?tail=40", token=token).body.decode()
-                pytest.fail(f"the job ended ({job['state']}: {job['error']}) before a node was killed:\n{logs}")
-            return count_entries(cache, "segment") >= 8
-
-        wait_for(perceiving, JOB_TIMEOUT_S, "8 views in the cache")
-        placed = perception_nodes(cluster)
-        victim = node_with_actors(cluster)
-        cluster.kill(victim)
-        job = service.wait(token, job_id, timeout=JOB_TIMEOUT_S)
-        logs = service.api(f"/v1/jobs/{job_id}/logs?tail=60", token=token).body.decode()
-    finally:
-        service.stop()
-        cluster.add_worker()
-    return {
-        "out": out,
-        "job": job,
-        "logs": logs,
-        "placed": placed,
-        "victim": victim.node_id,
-        "workers": {n.node_id for n in cluster.workers} | {victim.node_id},
-    }
-
-
-def test_a_worker_node_killed_mid_job_changes_no_byte(node_loss, baseline):
-    assert node_loss["job"]["state"] == "succeeded", (node_loss["job"], node_loss["logs"])
-    # --perception-resource: the actors were on worker nodes, never on the head
-    assert node_loss["placed"] and node_loss["placed"] <= node_loss["workers"]
-    summary = job_summary(node_loss["out"])
-    assert summary["options"]["perception_resource"] == PERCEPTION_RESOURCE
-    assert summary["totals"]["published"] == N_SCENES and summary["totals"]["quarantined"] == 0
-    victim = node_loss["victim"]
+def test_a_worker_node_killed_mid_job_changes_no_byte(late_node_lost, reference):
+    assert late_node_lost["job"]["state"] == "succeeded", (late_node_lost["job"], late_node_lost["logs"])
+    summary = late_node_lost["summary"]
+    victim, replacement = late_node_lost["victim"], late_node_lost["replacement"]
     restarted = [r for r in summary["retries"] if r["kind"] == "actor restarted"]
-    assert restarted and all(r["from"][0] == victim and r["to"][0] != victim for r in restarted), summary["retries"]
-    assert not differences(datasets(node_loss["out"]), baseline["datasets"])
+    assert restarted and all(r["from"][0] == victim and r["to"][0] == replacement for r in restarted), summary["retries"]
+    assert not differences(datasets(late_node_lost["out"]), reference)
 
 
-def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(node_loss):
-    job = node_loss["job"]
-    assert job["state"] == "succeeded" and job["error"] is None, (job, node_loss["logs"])
+def test_a_label_job_submitted_through_the_service_survives_a_worker_node_loss(late_node_lost):
+    job = late_node_lost["job"]
+    assert job["state"] == "succeeded" and job["error"] is None, (job, late_node_lost["logs"])
     assert job["progress"]["scenes_done"] == N_SCENES and job["progress"]["views_done"] == N_SCENES * N_VIEWS
-    assert "restarted" in node_loss["logs"]  # the driver's log says which actor came back where
+    assert "restarted" in late_node_lost["logs"]  # the driver's log says which actor came back where
 
 
-def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline, bucket, tmp_path):
+def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, late_node_lost, reference, bucket, tmp_path):
     from ray.util.state import list_tasks
 
     from trackref3d.field.checkpoint import load_checkpoint
@@ -424,7 +425,7 @@ def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline
         tmp_path,
         "train-bulk",
         "--datasets",
-        f"{baseline['out']}/default",
+        f"{late_node_lost['out']}/default",
         "--out",
         out,
         "--epochs",
@@ -445,7 +446,7 @@ def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline
     assert rc == 0, text[-4000:]
     summary = storage.read_json(storage.join(out, "_jobs", storage.list_dir(storage.join(out, "_jobs"))[-1]))
     ids = [f["scene_id"] for f in summary["fields"]]
-    assert sorted(ids) == sorted(baseline["datasets"]) and len(set(ids)) == len(ids)
+    assert sorted(ids) == sorted(reference) and len(set(ids)) == len(ids)
     assert all(f["status"] == "published" for f in summary["fields"]), summary["fields"]
     for sid in ids:  # each a complete checkpoint, and nothing else beside it (no staging, no partial file)
         assert storage.list_dir(storage.join(out, sid)) == ["field.pt", "field.pt._SUCCESS", "field.pt.manifest.json"]
@@ -454,7 +455,7 @@ def test_train_bulk_with_a_node_killed_trains_every_field_once(cluster, baseline
 
 
 def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_missing_views(
-    cluster, scenes, bucket, baseline, tmp_path
+    cluster, scenes, bucket, reference, tmp_path
 ):
     out = f"{bucket}/head-restart"
     cache = cache_root(out, "default")
@@ -471,18 +472,19 @@ def test_a_head_restart_mid_job_loses_the_job_and_resubmitting_recomputes_only_m
     published = sum(1 for _ in datasets(out))
     rc, text = finish(label(cluster, tmp_path, scenes, out))
     assert rc == 0, text[-4000:]
+    assert job_summary(out)["retries"] == []  # an uninterrupted job: nothing failed, nothing was tried again
     t = job_summary(out)["totals"]
     done_before = sum(s["views"] for s in job_summary(out)["scenes"] if s["status"] == "skipped")
     assert t["published"] + t["skipped"] == N_SCENES and t["skipped"] == published
     assert t["cached"] + done_before == kept and t["computed"] == N_SCENES * N_VIEWS - kept
     assert count_entries(cache, "segment") == N_SCENES * N_VIEWS
-    assert not differences(datasets(out), baseline["datasets"])
+    assert not differences(datasets(out), reference)
 
 
 # --------------------------------------------------------------------------- soak
 
 
-#: The soak's perception: 0.5 s a view, so that its four scenes keep the actors busy for about 15 s
+#: The soak's perception: 0.5 s a view, so that its scenes' 32 views keep the actors busy for about 15 s
 #: after their first answer, room for four kills 1.5-3 s apart while they work.
 SOAK_SLOW, SOAK_KILLS = "latency=0.5", 4
 
