@@ -1,7 +1,8 @@
 """The Ray pipeline on a real Ray head (``ray start --head`` on 127.0.0.1, the ``ray_head`` fixture):
-label jobs submitted through ``JobSubmissionClient``, S3 through ``moto_server``, a perception actor
-killed mid-job, a driver killed halfway and resumed from the cache, a bulk job with broken scenes,
-bulk training, and ``trackref3d label`` on its own local Ray."""
+label jobs submitted through ``JobSubmissionClient``, S3 through ``moto_server``, a driver killed
+halfway and resumed from the cache (with a perception actor and the finishing task killed in the
+resumed job), a bulk job with broken scenes, bulk training, and ``trackref3d label`` on its own
+local Ray."""
 
 from __future__ import annotations
 
@@ -115,37 +116,6 @@ def test_label_job_submitted_to_a_ray_head_with_s3_storage(ray_head, s3_bucket, 
     assert again["skipped"] == 2 and again["computed"] == 0 and again["fitted"] == again["fit_cached"] == 0
 
 
-def test_a_killed_perception_actor_changes_nothing(ray_head, slow_scene, tmp_path):
-    out = str(tmp_path / "out")
-    job = submit(
-        ray_head,
-        "--scenes",
-        slow_scene["scene"],
-        "--out",
-        out,
-        "--detector",
-        slow_scene["detector"],
-        "--segmenter",
-        slow_scene["segmenter"],
-        "--no-cache",
-    )
-    deadline = time.monotonic() + 120
-    while not (actors := ray_head.actors("DetectStage")):
-        assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
-        time.sleep(0.2)
-    time.sleep(1.5)  # let it load and take its first chunks (a chunk costs 1 s here)
-    assert ray_head.client.get_job_status(job).value == "RUNNING"
-    os.kill(actors[0].pid, signal.SIGKILL)
-    assert ray_head.wait(job) == "SUCCEEDED", ray_head.client.get_job_logs(job)[-4000:]
-    assert read_dataset(f"{out}/default/slow") == slow_scene["clean"]
-    from ray.util.state import get_actor
-
-    info = get_actor(actors[0].actor_id, address=ray_head.dashboard)
-    assert int(info.num_restarts) >= 1  # it did die and come back
-    s = job_summary(out)["scenes"][0]
-    assert s["status"] == "published" and s["quarantined"] == {} and s["computed"] == N_VIEWS
-
-
 def finish_tasks(ray_head, state: str) -> list:
     """The head's ``finish_scene`` tasks (every job's) in ``state``."""
     from ray.util.state import list_tasks
@@ -153,7 +123,10 @@ def finish_tasks(ray_head, state: str) -> list:
     return list_tasks(address=ray_head.dashboard, filters=[("name", "=", "finish_scene"), ("state", "=", state)])
 
 
-def test_a_killed_driver_resumes_from_the_cache_and_a_killed_finishing_task_recomputes_no_support(ray_head, slow_scene, tmp_path):
+def test_a_killed_driver_resumes_from_the_cache_and_killed_workers_change_nothing(ray_head, slow_scene, tmp_path):
+    """A driver stopped halfway, then in the resubmitted job a perception actor killed while it works
+    and the scene's finishing task killed mid-scene: the dataset is the in-process one, no view is
+    computed twice and no support is recomputed."""
     out = str(tmp_path / "out")
     args = [
         "--scenes",
@@ -181,9 +154,17 @@ def test_a_killed_driver_resumes_from_the_cache_and_a_killed_finishing_task_reco
     assert 4 <= kept < N_VIEWS and not storage.is_published(f"{out}/default/slow")
     retried_before = sum(t.attempt_number >= 1 for t in finish_tasks(ray_head, "FINISHED"))
     job = submit(ray_head, *args)
-    # The resubmitted job's finishing task is killed too, once it runs (every view's supports are in
-    # the cache by then): Ray runs it again, and that attempt reads them all back.
+    # The resubmitted job's detector actor is killed once it has taken its first chunks (a chunk costs
+    # 1 s here): Ray restarts it and the driver sends its chunk again.
     deadline = time.monotonic() + 120
+    while not (actors := ray_head.actors("DetectStage")):
+        assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
+        time.sleep(0.2)
+    time.sleep(1.5)
+    assert ray_head.client.get_job_status(job).value == "RUNNING"
+    os.kill(actors[0].pid, signal.SIGKILL)
+    # Its finishing task is killed too, once it runs (every view's supports are in the cache by then):
+    # Ray runs it again, and that attempt reads them all back.
     running: list = []
     while not running:
         assert time.monotonic() < deadline, ray_head.client.get_job_logs(job)[-4000:]
@@ -199,6 +180,10 @@ def test_a_killed_driver_resumes_from_the_cache_and_a_killed_finishing_task_reco
     assert s["supports_in_finish"] == 0, s
     assert s["supports_computed"] + s["supports_cached"] == count_entries(cache, "supports") > 0, s
     assert read_dataset(f"{out}/default/slow") == slow_scene["clean"]
+    from ray.util.state import get_actor
+
+    assert int(get_actor(actors[0].actor_id, address=ray_head.dashboard).num_restarts) >= 1  # it did die and come back
+    assert s["quarantined"] == {}
 
 
 @pytest.fixture(scope="module")
