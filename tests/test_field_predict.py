@@ -219,6 +219,13 @@ def test_the_predictor_answers_as_the_one_before_the_split(tiny, lexicon, encode
             torch.testing.assert_close(new.responses(QUERIES, index, **args), old.responses(QUERIES, index))
             assert torch.equal(new.select("the red vessel", 0.4, **args), old.select("the red vessel", 0.4))
     assert {"trained", "lexical", "as-is"} <= kinds and (encoder == "bert" or "nearest" in kinds)
+    # every Gaussian's responses kept for many views: the same logits; a budget for two texts keeps two
+    before = [new.predict_logits(cam, QUERIES) for cam in cameras]
+    assert new.keep_responses(QUERIES, max_bytes=2 * 4 * new.model.num_gaussians) == 2
+    assert new.keep_responses(QUERIES, max_bytes=2**30) == len({a for r in new.resolve(QUERIES) for a in r.answers}) - 2
+    for cam, want in zip(cameras, before):
+        torch.testing.assert_close(new.predict_logits(cam, QUERIES), want)
+    new.release_responses()
     # without the spatial median, and a predictor's defaults when a query does not say
     raw = FieldPredictor(base.model, tiny["encoder"], base.scene, state=base.state, neighbours=1)
     assert [type(s).__name__ for s in raw.steps] == ["Calibration"]

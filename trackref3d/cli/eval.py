@@ -46,6 +46,41 @@ def load_field_predictor(
     )
 
 
+def available_memory() -> int:
+    """Bytes of memory available to this process without swapping (``MemAvailable`` of ``/proc/meminfo``;
+    elsewhere the free pages ``os.sysconf`` reports)."""
+    import os
+
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+
+
+def keep_field_responses(predictor, plan, views: list[str] | None) -> None:
+    """Before a field's evaluation of several views (``views``: the evaluation's, None for each query's
+    own): every Gaussian's final responses to the plan's texts computed once and kept
+    (:meth:`~trackref3d.field.FieldPredictor.keep_responses`, within half the available memory), so that
+    each view only gathers and renders them."""
+    keep = getattr(predictor, "keep_responses", None)  # a predictor standing in for the field may not keep any
+    queries = plan.queries or ()
+    if keep is None:
+        return
+    try:
+        views = sorted({v for q in queries for v in q.views_in(views)})
+    except ConfigError:
+        return  # the evaluation itself says what is wrong with the queries' views
+    texts = list(dict.fromkeys(q.text for q in queries))
+    if len(views) < 2 or not texts:
+        return
+    err.print(f"computing every Gaussian's responses to {len(texts)} texts once for {len(views)} views", highlight=False)
+    keep(texts, max_bytes=available_memory() // 2)
+
+
 def _overlays(text: str) -> int | None:
     if text == "all":
         return None
@@ -147,6 +182,8 @@ def evaluate(
         uri = scene or predictor.scene.uri
         synth = load_synthref(uri, load_gaussians=False) if is_synthref(uri) else None
         plan = plan_eval(opts, predictor.scene, synth)
+        if plan.protocol != "3d-ovs":
+            keep_field_responses(predictor, plan, opts.views or None)
         title = f"mIoU: {field}"
     with progress("evaluating views") as advance:
         ev, written = run_eval(predictor, plan, opts, synth=synth, progress=advance)

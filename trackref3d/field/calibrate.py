@@ -135,8 +135,8 @@ def training_pairs(
     Each text is queried as it is (no back-off). The predictor's own offset is included: build it with 0."""
     views = spaced(data.views, max_views)
     texts_read = list(dict.fromkeys(data.texts[i] for v in views for i in v.text_ids.tolist()))
-    if predictor.model.num_gaussians * len(texts_read) * 4 <= predictor.store.max_bytes // 2:
-        predictor.keep_responses(texts_read)  # one pass per text over every Gaussian, not one per view
+    # One pass per text over every Gaussian, not one per view, for as many texts as half the store's budget holds.
+    predictor.keep_responses(texts_read, max_bytes=predictor.store.max_bytes // 2, lexicon=False, nearest_text=False)
     for targets_of in views:
         camera = cameras[targets_of.view_id]
         texts = [data.texts[i] for i in targets_of.text_ids.tolist()]

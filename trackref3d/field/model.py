@@ -213,8 +213,17 @@ class ReferringField(nn.Module):
 
     def responses(self, texts: Texts, index: Tensor | None = None) -> Responses:
         """Responses ``r`` (n, T) of the Gaussians ``index`` (all when None) to ``texts``."""
+        return self.respond(texts, *self.gaussian_terms(index))
+
+    def gaussian_terms(self, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(h, q)``: the (n, C) embeddings ``h_g`` of the Gaussians ``index`` (all when None) and their
+        (n, A) attention queries ``W_q h_g``, which do not depend on the texts (compute them once for
+        several batches of texts, :meth:`respond`)."""
         h = self.embed(index)
-        q = self.query(h)
+        return h, self.query(h)
+
+    def respond(self, texts: Texts, h: Tensor, q: Tensor) -> Responses:
+        """Responses ``r`` (n, T) to ``texts`` of the Gaussians whose :meth:`gaussian_terms` are ``(h, q)``."""
         scale = 1.0 / math.sqrt(self.attn_dim)
         bias = torch.zeros(texts.mask.shape, dtype=q.dtype, device=q.device).masked_fill(~texts.mask, float("-inf"))
         order = torch.argsort(texts.lengths, stable=True)

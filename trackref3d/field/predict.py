@@ -92,6 +92,10 @@ DEFAULT_BACKOFF = "wordnet"
 TEXT_CHUNK = 16
 #: Gaussians per forward pass of a view's query (bounds memory: Gaussians x texts x words).
 GAUSSIAN_CHUNK = 2**18
+#: Texts whose raw responses over every Gaussian :meth:`FieldPredictor.keep_responses` holds at a time
+#: (bounds its memory beside what it keeps: N x this x 4 bytes) while each Gaussian's embedding is
+#: computed once for all of them.
+KEEP_GROUP = 128
 #: Bytes of whole views' contribution lists a predictor keeps in memory (about two 960x720 views
 #: of a million Gaussians; every view of a SynthRef scene).
 VIEW_CACHE_BYTES = 2**30
@@ -127,11 +131,23 @@ def build_field(state: dict, gaussians, device: torch.device, where: str) -> Ref
     return model.eval()
 
 
+def _rows(values: Tensor, need: Tensor | None) -> Tensor:
+    return values if need is None else values[need]
+
+
+def _chunks(items: list, size: int) -> list[list]:
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
 def _union(values: Tensor, rows: list[list[int]], dim: int) -> Tensor:
     """Per query the maximum of its answers' ``values`` along ``dim`` (``rows``: each query's indices)."""
     if all(len(r) == 1 for r in rows) and [r[0] for r in rows] == list(range(values.shape[dim])):
         return values
-    return torch.stack([values.index_select(dim, torch.tensor(r, device=values.device)).amax(dim) for r in rows], dim)
+    out = values.index_select(dim, torch.tensor([r[0] for r in rows], device=values.device))  # one gather for all
+    for j, r in enumerate(rows):
+        if len(r) > 1:
+            out.select(dim, j).copy_(values.index_select(dim, torch.tensor(r, device=values.device)).amax(dim))
+    return out
 
 
 def _flatten(resolved: list[Resolution]) -> tuple[list[str], list[list[int]]]:
@@ -219,6 +235,8 @@ class FieldPredictor:
         self.steps: list[Step] = steps
         self.neighbours = neighbours
         self.logit_offset = offset
+        #: text -> (N,) responses after the response steps, kept on request (:meth:`keep_responses`).
+        self._kept: dict[str, Tensor] = {}
 
     # ---- text resolution
     @property
@@ -304,21 +322,45 @@ class FieldPredictor:
                 todo.append(i)
             else:
                 out[:, i] = kept[index]
-        for start in range(0, len(todo), TEXT_CHUNK):
-            cols = todo[start : start + TEXT_CHUNK]
-            encoded = self._encode([texts[i] for i in cols])
+        batches = [(cols, self._encode([texts[i] for i in cols])) for cols in _chunks(todo, TEXT_CHUNK)]
+        if batches:
             for g in range(0, len(index), GAUSSIAN_CHUNK):
                 part = index[g : g + GAUSSIAN_CHUNK]
-                out[g : g + len(part), cols] = self.model.responses(encoded, part).r
+                h, q = self.model.gaussian_terms(part)  # once per chunk of Gaussians, for every batch of texts
+                for cols, encoded in batches:
+                    out[g : g + len(part), cols] = self.model.respond(encoded, h, q).r
         return out
 
     @torch.no_grad()
-    def keep_responses(self, texts: Sequence[str]) -> None:
-        """Compute every Gaussian's raw responses to ``texts`` into the store (as many as it holds), so that
-        queries of these texts in many views cost one pass per text."""
-        texts = list(dict.fromkeys(texts))
-        for start in range(0, len(texts), TEXT_CHUNK):
-            self._raw_responses(texts[start : start + TEXT_CHUNK])
+    def keep_responses(
+        self, texts: Sequence[str], *, max_bytes: int, lexicon: bool | None = None, nearest_text: bool | None = None
+    ) -> int:
+        """Compute, for the texts ``texts`` resolve to, every Gaussian's responses after the response steps
+        (the neighbour median) and keep them outside the store until :meth:`release_responses`, so that
+        each further view of these texts only gathers and renders them (what an evaluation of many views
+        wants). Texts are kept in order while their responses fit ``max_bytes`` (``N x 4`` bytes a text);
+        the rest are computed per view as usual. Returns the number of texts kept."""
+        resolved = self.resolve(_text_list(texts), lexicon=lexicon, nearest_text=nearest_text)
+        flat = [t for t in dict.fromkeys(a for r in resolved for a in r.answers) if t not in self._kept]
+        n = self.model.num_gaussians
+        room = max(0, int(max_bytes) - sum(v.element_size() * v.nelement() for v in self._kept.values()))
+        flat = flat[: room // (4 * n)]
+        for group in _chunks(flat, KEEP_GROUP):
+            raw = torch.empty(n, len(group), device=self.device)
+            batches = [(cols, self._encode([group[i] for i in cols])) for cols in _chunks(list(range(len(group))), TEXT_CHUNK)]
+            for g in range(0, n, GAUSSIAN_CHUNK):
+                h, q = self.model.gaussian_terms(torch.arange(g, min(n, g + GAUSSIAN_CHUNK), device=self.device))
+                for cols, encoded in batches:
+                    raw[g : g + len(h), cols] = self.model.respond(encoded, h, q).r
+            for cols, _ in batches:
+                final = run_responses(self.steps, None, partial(_rows, raw[:, cols]))
+                for j, i in enumerate(cols):
+                    self._kept[group[i]] = final[:, j].contiguous()
+        return len(flat)
+
+    def release_responses(self) -> None:
+        """Drop the responses :meth:`keep_responses` kept."""
+        self._kept.clear()
 
     # ---- queries
     @torch.no_grad()
@@ -353,7 +395,16 @@ class FieldPredictor:
             return torch.zeros(0, camera.height, camera.width, device=self.device)
         flat, rows = _flatten(resolved)
         visible = view.visible.to(self.device)
-        r = run_responses(self.steps, visible, lambda need: self._view_responses(flat, visible if need is None else need))
+        r = torch.empty(len(visible), len(flat), device=self.device)
+        todo = [i for i, t in enumerate(flat) if t not in self._kept]
+        for i, t in enumerate(flat):
+            if t in self._kept:
+                r[:, i] = self._kept[t][visible]
+        if todo:
+            rest = [flat[i] for i in todo]
+            r[:, todo] = run_responses(
+                self.steps, visible, lambda need: self._view_responses(rest, visible if need is None else need)
+            )
         return run_logits(self.steps, _union(render_logits(view, r, camera), rows, 0))
 
     def predict(

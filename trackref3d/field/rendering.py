@@ -30,4 +30,4 @@ def probabilities(logits: Tensor, view: VisibleView, camera: Camera, min_alpha: 
     prob = torch.sigmoid(logits)
     if min_alpha > 0:
         prob = prob * covered(view, camera, min_alpha)[None].to(prob.device, prob.dtype)
-    return prob.cpu().numpy().astype(np.float32)
+    return prob.cpu().numpy().astype(np.float32, copy=False)
