@@ -15,8 +15,9 @@ from trackref3d.scene.camera import Camera
 
 
 def render_logits(view: VisibleView, responses: Tensor, camera: Camera) -> Tensor:
-    """(T, H, W) alpha-blended ``responses`` ((n, T), one row per Gaussian of ``view.visible``)."""
-    return view.render(responses).reshape(responses.shape[1], camera.height, camera.width)
+    """(T, H, W) alpha-blended ``responses`` ((n, T), one row per Gaussian of ``view.visible``), contiguous
+    (the blend gives pixels as rows: every later step per text reads its own image in one piece)."""
+    return view.render(responses).reshape(responses.shape[1], camera.height, camera.width).contiguous()
 
 
 def covered(view: VisibleView, camera: Camera, min_alpha: float = 0.5) -> Tensor:
@@ -29,5 +30,5 @@ def probabilities(logits: Tensor, view: VisibleView, camera: Camera, min_alpha: 
     ``min_alpha`` (pixels that show mostly background; 0 keeps every pixel)."""
     prob = torch.sigmoid(logits)
     if min_alpha > 0:
-        prob = prob * covered(view, camera, min_alpha)[None].to(prob.device, prob.dtype)
-    return prob.cpu().numpy().astype(np.float32, copy=False)
+        prob.mul_(covered(view, camera, min_alpha)[None].to(prob.device, prob.dtype))
+    return np.ascontiguousarray(prob.cpu().numpy(), dtype=np.float32)
