@@ -51,7 +51,7 @@ def test_label_fit_publishes_a_dataset_and_a_rerun_reuses_the_fit(capture, tmp_p
     root = str(tmp_path / "out")
     code, text = run(capsys, "label", "--scene", capture, "--out", root, "--fit", *FIT, *LABEL)
     assert code == 0, text
-    assert "fitted 200 Gaussians in 8 steps" in text, text
+    assert "200 Gaussians in 8 steps" in text and "PSNR" in text, text
     fits = _fits(root)
     assert len(fits) == 1
     model = storage.join(cache_root(root, "default"), FIT_STAGE, fits[0])

@@ -93,7 +93,7 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
     from trackref3d.perception.registry import spec_for_scene
     from trackref3d.pipeline import LabelJobConfig
     from trackref3d.pipeline.cache import cache_root
-    from trackref3d.pipeline.fitting import check_model, fit_stage
+    from trackref3d.pipeline.fitting import check_model, fit_outcome, fit_stage
     from trackref3d.pipeline.local import label_scene
     from trackref3d.scene import load_scene
     from trackref3d.tracking import check_tracker
@@ -115,14 +115,14 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
     fit = None
     if config.fit:
         if s.gaussians is not None:
-            say(f"{s.uri} has a 3DGS model: labelled with it (no fit)")
+            say(fit_outcome(s.uri, None))
         else:
             err.print(f"fitting a 3DGS model to {escape(s.uri)} ({config.fitting.steps} steps)", highlight=False)
             stage = fit_stage(s.uri, config, cache_root(config.out, config.dataset))
             fit = stage["fit"]
             s = load_scene(stage["uri"], scene_id=stage["scene_id"])
             check_tracker(config.tracker, s)
-            err.print(_fit_line(fit), highlight=False)
+            err.print(escape(fit_outcome(s.uri, fit)), highlight=False)
     # A simulated backend reads the capture's ground truth, not the fitted scene's folder.
     source = fit["source_uri"] if fit is not None else s.uri
     detector, segmenter, captioner = (
@@ -155,15 +155,6 @@ def _label(values: dict, *, scene: str, ray_address: str | None, in_process: boo
         f"(mean agreement {agreement:.2f}), {c['descriptions']} descriptions in {result.timings['total']:.1f} s; "
         f"wrote {escape(uri)}",
         highlight=False,
-    )
-
-
-def _fit_line(fit: dict) -> str:
-    if fit["cached"]:
-        return f"reused the fit cached at {escape(fit['model_uri'])} ({fit['gaussians']} Gaussians, PSNR {fit['psnr']:.2f} dB)"
-    return (
-        f"fitted {fit['gaussians']} Gaussians in {fit['steps']} steps ({fit['seconds']['total']:.1f} s): "
-        f"PSNR {fit['psnr']:.2f} dB; cached at {escape(fit['model_uri'])}"
     )
 
 

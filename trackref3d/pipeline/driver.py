@@ -34,7 +34,7 @@ from typing import Any, cast
 
 from trackref3d.errors import ConfigError
 from trackref3d.pipeline.cache import cache_root as job_cache_root
-from trackref3d.pipeline.fitting import fit_stage
+from trackref3d.pipeline.fitting import fit_outcome, fit_stage
 from trackref3d.pipeline.options import LabelJobConfig, failed_view_limit
 from trackref3d.pipeline.scene_tasks import finish_scene, prepare_scene
 from trackref3d.pipeline.summary import FAILED, PUBLISHED, SKIPPED, Log, Progress, SceneReport, error_message
@@ -478,15 +478,7 @@ class LabelDriver:
         fit = stage["fit"]
         if not stage.get("published"):  # a published dataset: the prepare task skips the scene
             s.report.fit = fit or {"fitted": False}
-            if fit is None:
-                self.say(f"{s.report.uri} has a 3DGS model: labelled with it (no fit)")
-            elif fit["cached"]:
-                self.say(f"{s.report.uri}: reused the fit cached at {fit['model_uri']} ({fit['gaussians']} Gaussians)")
-            else:
-                self.say(
-                    f"fitted {s.report.uri}: {fit['gaussians']} Gaussians in {fit['steps']} steps, "
-                    f"PSNR {fit['psnr']:.2f} dB ({fit['seconds']['total']:.1f} s)"
-                )
+            self.say(fit_outcome(s.report.uri, fit))
         if fit is not None and not fit["cached"]:
             s.report.timings["fit"] = fit["seconds"]["total"]
         self._prepare(s, stage["uri"], stage["scene_id"], fit)

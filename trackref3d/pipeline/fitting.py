@@ -58,6 +58,19 @@ def fit_record(uri: str, fitted_uri: str, report: dict, *, cached: bool) -> dict
     }
 
 
+def fit_outcome(uri: str, fit: dict | None) -> str:
+    """One line saying what the fit stage did with the scene at ``uri`` (``fit``: :func:`fit_stage`'s
+    ``fit``, None when the scene has its model): the log's line for the Ray job and ``--in-process``."""
+    if fit is None:
+        return f"{uri} has a 3DGS model: labelled with it (no fit)"
+    if fit["cached"]:
+        return f"{uri}: reused the fit cached at {fit['model_uri']} ({fit['gaussians']} Gaussians, PSNR {fit['psnr']:.2f} dB)"
+    return (
+        f"fitted {uri}: {fit['gaussians']} Gaussians in {fit['steps']} steps ({fit['seconds']['total']:.1f} s), "
+        f"PSNR {fit['psnr']:.2f} dB; cached at {fit['model_uri']}"
+    )
+
+
 def fit_stage(uri: str, config: LabelJobConfig, cache_root: str) -> dict:
     """Fit the scene at ``uri`` if it has no 3DGS model and ``config.fit`` asks for it.
 
