@@ -67,9 +67,9 @@ def keep_field_responses(predictor, plan, views: list[str] | None) -> None:
     (:meth:`~trackref3d.field.FieldPredictor.keep_responses`, within half the available memory), so that
     each view only gathers and renders them."""
     keep = getattr(predictor, "keep_responses", None)  # a predictor standing in for the field may not keep any
-    queries = plan.queries or ()
     if keep is None:
         return
+    queries = plan.queries or ()
     try:
         views = sorted({v for q in queries for v in q.views_in(views)})
     except ConfigError:
