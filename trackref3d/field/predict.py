@@ -345,17 +345,13 @@ class FieldPredictor:
         n = self.model.num_gaussians
         room = max(0, int(max_bytes) - sum(v.element_size() * v.nelement() for v in self._kept.values()))
         flat = flat[: room // (4 * n)]
+        every = torch.arange(n, device=self.device)
         for group in _chunks(flat, KEEP_GROUP):
-            raw = torch.empty(n, len(group), device=self.device)
-            batches = [(cols, self._encode([group[i] for i in cols])) for cols in _chunks(list(range(len(group))), TEXT_CHUNK)]
-            for g in range(0, n, GAUSSIAN_CHUNK):
-                h, q = self.model.gaussian_terms(torch.arange(g, min(n, g + GAUSSIAN_CHUNK), device=self.device))
-                for cols, encoded in batches:
-                    raw[g : g + len(h), cols] = self.model.respond(encoded, h, q).r
-            for cols, _ in batches:
-                final = run_responses(self.steps, None, partial(_rows, raw[:, cols]))
-                for j, i in enumerate(cols):
-                    self._kept[group[i]] = final[:, j].contiguous()
+            raw = self._view_responses(group, every)
+            for start in range(0, len(group), TEXT_CHUNK):  # the steps a batch of texts at a time (the median's gather)
+                final = run_responses(self.steps, None, partial(_rows, raw[:, start : start + TEXT_CHUNK]))
+                for j, t in enumerate(group[start : start + TEXT_CHUNK]):
+                    self._kept[t] = final[:, j].contiguous()
         return len(flat)
 
     def release_responses(self) -> None:
